@@ -1,0 +1,95 @@
+"""`topofold topic list | echo | hz` over real DDS, across processes."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from msgs_json import decode, to_dict
+from msgs_json.examples import flat_jacket_graph
+
+HELPER = Path(__file__).parent / "helpers" / "topic_publisher.py"
+TOPOFOLD = [sys.executable, "-m", "topofold.cli"]
+
+pytestmark = pytest.mark.ros
+
+
+@pytest.fixture
+def publisher(ros_env: dict[str, str]) -> Iterator[callable]:
+    procs: list[subprocess.Popen] = []
+
+    def start(topic: str, rate_hz: float, kind: str) -> subprocess.Popen:
+        proc = subprocess.Popen([sys.executable, str(HELPER), topic, str(rate_hz), kind],
+                                env=ros_env)
+        procs.append(proc)
+        return proc
+
+    yield start
+    for proc in procs:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def _topofold(env: dict[str, str], *args: str, timeout: float = 30) -> subprocess.CompletedProcess:
+    return subprocess.run([*TOPOFOLD, *args], env=env, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_echo_once_receives_the_published_graph(ros_env, publisher) -> None:
+    publisher("/topofold/graph", 20, "graph")
+    out = _topofold(ros_env, "topic", "echo", "/topofold/graph", "--once", "--json")
+    assert out.returncode == 0, out.stderr
+    body = json.loads(out.stdout.rsplit("---", 1)[0])
+    expected = to_dict(flat_jacket_graph())
+    body_seq, expected["seq"] = body["seq"], 0
+    body["seq"] = 0
+    assert body == expected
+    assert decode(json.dumps({**body, "seq": body_seq})).seq == body_seq
+
+
+def test_echo_field_and_summary(ros_env, publisher) -> None:
+    publisher("/topofold/graph", 20, "graph")
+    out = _topofold(ros_env, "topic", "echo", "/topofold/graph", "--once", "--field",
+                    "nodes.3.p")
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split("---")[0].strip() == "[0.2, 0.3, 0.0]"
+    out = _topofold(ros_env, "topic", "echo", "/topofold/graph", "--once", "--summary")
+    assert out.returncode == 0, out.stderr
+    line = out.stdout.strip()
+    assert "nodes=12 (vertex=6 crease=0 sleeve=6)" in line
+    assert "regions=3 (body=1 sleeve=2)" in line and "edges=12" in line
+
+
+def test_echo_common_interfaces_message_and_list(ros_env, publisher) -> None:
+    publisher("/value", 20, "float")
+    out = _topofold(ros_env, "topic", "echo", "/value", "--count", "2")
+    assert out.returncode == 0, out.stderr
+    values = [float(b.split(":")[1]) for b in out.stdout.split("---") if "data" in b]
+    assert len(values) == 2 and values[1] == values[0] + 1
+    out = _topofold(ros_env, "topic", "list", "-t")
+    assert "/value [std_msgs/msg/Float64]" in out.stdout.splitlines()
+
+
+def test_echo_unknown_topic_times_out_with_a_clear_error(ros_env) -> None:
+    out = _topofold(ros_env, "topic", "echo", "/nobody/here", "--timeout", "1")
+    assert out.returncode == 1
+    assert "no publisher of /nobody/here appeared" in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_hz_reads_a_30_hz_publisher(ros_env, publisher) -> None:
+    publisher("/value", 30, "float")
+    out = _topofold(ros_env, "topic", "hz", "/value", "--duration", "4", "--json")
+    assert out.returncode == 0, out.stderr
+    figures = json.loads(out.stdout)["figures"]
+    assert figures["rate_hz"] == pytest.approx(30, abs=1), figures
+    assert figures["window"] >= 90

@@ -1,0 +1,55 @@
+"""The one entry point: ``topofold COMMAND ...`` (see README).
+
+Each command lives in its own module with ``add_arguments(parser)`` and ``run(args) -> int``;
+modules are imported only for the command that runs, so ``topofold bag info`` never loads rclpy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from topofold import __version__
+from topofold.errors import TopofoldError
+
+# command -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "fold": ("topofold.mainjob", "the main job: run the most complete pipeline, write a run folder"),
+    "launch": ("topofold.launch.cli", "start a node graph profile from ros_ws/launch"),
+    "topic": ("topofold.ros.topic", "list, echo and measure topics (like ros2 topic)"),
+    "bag": ("topofold.bag.cli", "record, play and inspect rosbag2 MCAP bags (like ros2 bag)"),
+}
+
+
+def _parser(command: str | None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="topofold", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"topofold {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, help_text) in COMMANDS.items():
+        sp = sub.add_parser(name, help=help_text, description=help_text)
+        if name == command:
+            importlib.import_module(module).add_arguments(sp)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    command = next((a for a in argv if not a.startswith("-")), None)
+    parser = _parser(command if command in COMMANDS else None)
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    module = importlib.import_module(COMMANDS[args.command][0])
+    try:
+        return int(module.run(args))
+    except TopofoldError as err:
+        print(f"topofold {args.command}: error: {err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

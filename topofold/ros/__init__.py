@@ -1,0 +1,1 @@
+"""Thin ROS modules of the tools: the only place in ``topofold`` that imports rclpy."""
