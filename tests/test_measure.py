@@ -1,0 +1,58 @@
+"""The measuring-command convention: tables for people, one JSON object with --json."""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import math
+
+import pytest
+
+from topofold.measure import Report, add_json_flag, percentiles
+
+
+def _report() -> Report:
+    r = Report(command="topofold bench demo")
+    r.figure("rtf", 0.5)
+    r.figure("tick_ms_p99", 2.25)
+    r.figure("missing_ms", math.nan)
+    t = r.table("per size", ["nodes", "ms_per_frame"])
+    t.add(nodes=16, ms_per_frame=0.75)
+    t.add(nodes=64, ms_per_frame=2.5)
+    return r
+
+
+def test_json_output_is_one_object_with_the_same_figures() -> None:
+    out = io.StringIO()
+    _report().emit(as_json=True, stream=out)
+    lines = out.getvalue().splitlines()
+    assert len(lines) == 1
+    body = json.loads(lines[0])
+    assert body["figures"] == {"rtf": 0.5, "tick_ms_p99": 2.25, "missing_ms": None}
+    assert body["tables"]["per size"][1] == {"nodes": 64, "ms_per_frame": 2.5}
+    assert body["command"] == "topofold bench demo"
+
+
+def test_table_output_is_aligned_and_readable() -> None:
+    out = io.StringIO()
+    _report().emit(as_json=False, stream=out)
+    text = out.getvalue()
+    assert "nodes  ms_per_frame" in text
+    assert "tick_ms_p99  2.25" in text and "n/a" in text
+
+
+def test_names_must_carry_units_in_snake_case() -> None:
+    with pytest.raises(ValueError, match="lower_snake_case"):
+        Report(command="x").figure("Tick Time", 1.0)
+    with pytest.raises(ValueError, match="no columns"):
+        Report(command="x").table("t", ["a"]).add(b=1)
+
+
+def test_percentiles_and_flag() -> None:
+    f = percentiles([1.0, 2.0, 3.0, 4.0], "tick", "ms")
+    assert f["tick_ms_max"] == 4.0 and f["tick_ms_p50"] == 2.5
+    assert math.isnan(percentiles([], "tick", "ms")["tick_ms_mean"])
+    parser = argparse.ArgumentParser()
+    add_json_flag(parser)
+    assert parser.parse_args(["--json"]).json is True

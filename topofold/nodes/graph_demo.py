@@ -1,0 +1,70 @@
+"""graph_demo: publishes the synthetic sleeve fold of ``topofold.demo`` on TopoFold's topics.
+
+Publishes ``/topofold/graph`` (TopoGraph JSON) and ``/topofold/fold_status`` (FoldStatus JSON)
+at ``rate_hz`` for one fold of ``fold_duration_s`` seconds plus ``hold_s``, then exits 0. It
+exists so the launcher, topic tools and bags can be run end to end before the sim lands.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.task import Future
+from std_msgs.msg import String
+
+from msgs_json import encode
+from topofold.demo import DemoConfig, demo_graph, demo_status
+
+
+class GraphDemo(Node):
+    """Timer-driven publisher of the synthetic fold; ``finished`` completes at the end."""
+
+    def __init__(self) -> None:
+        super().__init__("graph_demo")
+        defaults = DemoConfig()
+        for field in dataclasses.fields(DemoConfig):
+            self.declare_parameter(field.name, getattr(defaults, field.name))
+        self.declare_parameter("hold_s", 1.0)
+        self.config = DemoConfig(**{f.name: float(self.get_parameter(f.name).value)
+                                    for f in dataclasses.fields(DemoConfig)})
+        self._end_s = self.config.fold_duration_s + float(self.get_parameter("hold_s").value)
+        self.finished = Future()
+        self._seq = 0
+
+        self._graph_pub = self.create_publisher(String, "/topofold/graph", 10)
+        self._status_pub = self.create_publisher(String, "/topofold/fold_status", 10)
+
+        self._timer = self.create_timer(1.0 / self.config.rate_hz, self._on_timer)
+        self.get_logger().info(f"synthetic sleeve fold at {self.config.rate_hz:g} Hz for "
+                               f"{self._end_s:g} s")
+
+    def _on_timer(self) -> None:
+        t_s = self._seq / self.config.rate_hz
+        self._graph_pub.publish(String(data=encode(demo_graph(t_s, self._seq, self.config))))
+        self._status_pub.publish(String(data=encode(demo_status(t_s, self._seq, self.config))))
+        self._seq += 1
+        if t_s >= self._end_s:
+            self._timer.cancel()
+            self.get_logger().info(f"published {self._seq} graphs; done")
+            self.finished.set_result(self._seq)
+
+
+def main(args: list[str] | None = None) -> None:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = GraphDemo()
+        rclpy.spin_until_future_complete(node, node.finished)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()

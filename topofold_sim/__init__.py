@@ -1,0 +1,2 @@
+"""topofold_sim: the PyBullet bench (jacket mesh, Franka Panda, overhead camera), ground-truth
+graphs and labels, seeded scenarios and dataset generation. Its ROS node lives in node.py."""
