@@ -1,0 +1,1 @@
+"""Small ROS 2 nodes of the tools package (demo nodes used by launch profiles and tests)."""
