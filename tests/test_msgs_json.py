@@ -19,7 +19,6 @@ from msgs_json import (
     MESSAGE_TYPES,
     DecodeError,
     EncodeError,
-    GraphEdge,
     GraphNode,
     Region,
     TopoGraph,

@@ -15,7 +15,7 @@ from topofold.errors import TopofoldError
 
 # command -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "fold": ("topofold.mainjob", "the main job: run the most complete pipeline, write a run folder"),
+    "fold": ("topofold.mainjob", "the main job: run the node graph, write a run folder"),
     "launch": ("topofold.launch.cli", "start a node graph profile from ros_ws/launch"),
     "topic": ("topofold.ros.topic", "list, echo and measure topics (like ros2 topic)"),
     "bag": ("topofold.bag.cli", "record, play and inspect rosbag2 MCAP bags (like ros2 bag)"),

@@ -31,8 +31,13 @@ from topofold.ros.common import (
     wait_for_topic_type,
 )
 
-DISCOVERY_SETTLE_S = 0.6  # the topic set must stay unchanged this long before `list` answers
-DISCOVERY_MAX_S = 3.0
+# Without a daemon, `list` must discover the graph itself. DDS discovery takes 0.3-2 s here and
+# up to one announcement period (~3 s) when the first announcements are missed, so `list`
+# answers once another node is known and the topic set has been unchanged for
+# DISCOVERY_SETTLE_S (and at least DISCOVERY_MIN_S passed), or after --wait seconds.
+DISCOVERY_MIN_S = 1.0
+DISCOVERY_SETTLE_S = 0.5
+DISCOVERY_MAX_S = 5.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -79,15 +84,19 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _list(node: Node, args: argparse.Namespace) -> int:
-    deadline = time.monotonic() + args.wait
+    start = time.monotonic()
+    deadline = start + max(args.wait, 0.0)
+    earliest = start + min(DISCOVERY_MIN_S, args.wait)
     last: list[tuple[str, list[str]]] = []
-    stable_since = time.monotonic()
+    stable_since = start
     while time.monotonic() < deadline:
         rclpy.spin_once(node, timeout_sec=0.05)
         now = sorted(node.get_topic_names_and_types())
+        t = time.monotonic()
         if now != last:
-            last, stable_since = now, time.monotonic()
-        elif now and time.monotonic() - stable_since >= DISCOVERY_SETTLE_S:
+            last, stable_since = now, t
+        elif (t >= earliest and t - stable_since >= DISCOVERY_SETTLE_S
+              and len(node.get_node_names()) > 1):
             break
     for name, types in last:
         print(f"{name} [{', '.join(types)}]" if args.show_types else name)
