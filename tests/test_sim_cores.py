@@ -1,0 +1,142 @@
+"""topofold_sim cores without physics: mesh, camera, rasteriser, ground-truth graph, labels."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from msgs_json import decode, encode
+from topofold_sim.camera import CameraConfig
+from topofold_sim.errors import SimError
+from topofold_sim.garment import (
+    JACKET_RANGES,
+    PART_NAMES,
+    JacketParams,
+    build_jacket_mesh,
+    sample_jacket_params,
+)
+from topofold_sim.labels import BODY_0, BODY_1, SLEEVE, layer_labels, node_visibility
+from topofold_sim.raster import rasterize
+from topofold_sim.truth import TruthGraph, edge_rest_lengths_ok, garment_metrics
+
+MESH = build_jacket_mesh(JacketParams())
+CAMERA = CameraConfig()
+
+
+def test_mesh_is_two_stitched_layers_of_about_500_nodes() -> None:
+    assert 450 <= MESH.num_vertices <= 600
+    assert set(np.unique(MESH.part)) == set(range(len(PART_NAMES)))
+    # Every stitched vertex is shared: used by back-layer and front-layer triangles.
+    layer = MESH.triangle_layer
+    back_v = np.unique(MESH.triangles[layer == 0])
+    front_v = np.unique(MESH.triangles[layer == 1])
+    shared = np.intersect1d(back_v, front_v)
+    assert set(shared) == set(np.nonzero(MESH.stitched)[0])
+    # Open at the hem: hem-centre vertices of the two layers are distinct.
+    assert MESH.flat_area_m2() == pytest.approx(
+        0.30 * 0.34 + 2 * 0.28 * (0.11 + 0.075) / 2, rel=0.08)
+
+
+def test_params_are_checked_and_sampled_within_ranges() -> None:
+    with pytest.raises(SimError, match="sleeve_length_m"):
+        JacketParams(sleeve_length_m=2.0)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        params = sample_jacket_params(rng)
+        for name, (lo, hi) in JACKET_RANGES.items():
+            assert lo <= getattr(params, name) <= hi
+        build_jacket_mesh(params)
+
+
+def test_camera_projection_round_trip_and_orientation() -> None:
+    pts = np.array([[0.1, 0.2, 0.0], [-0.3, -0.1, 0.0]])
+    uv, depth = CAMERA.project(pts)
+    assert np.allclose(depth, CAMERA.height_m)
+    assert uv[0, 0] > CAMERA.width_px / 2 and uv[0, 1] < CAMERA.height_px / 2  # +x right, +y up
+    assert np.allclose(CAMERA.pixel_to_table(uv), pts, atol=1e-12)
+
+
+def test_rasterizer_counts_shared_edges_once() -> None:
+    square = np.array([[[2, 2], [10, 2], [10, 10]], [[2, 2], [10, 10], [2, 10]]], float)
+    r = rasterize(square, np.ones((2, 3)), 16, 16)
+    assert r.count.sum() == 64 and r.count.max() == 1
+    # A nearer triangle wins the depth test.
+    overlap = np.array([[[0, 0], [16, 0], [0, 16]], [[0, 0], [16, 0], [0, 16]]], float)
+    r = rasterize(overlap, np.array([[2.0] * 3, [1.0] * 3]), 16, 16)
+    assert set(np.unique(r.top[r.top >= 0])) == {1} and r.count.max() == 2
+
+
+def _flat_truth() -> tuple[TruthGraph, object]:
+    truth = TruthGraph(MESH)
+    labels = layer_labels(MESH, MESH.rest, CAMERA)
+    pixels, visible = node_visibility(MESH, MESH.rest, truth.node_vertices(), truth.node_uv(),
+                                      CAMERA, labels)
+    graph = truth.graph(MESH.rest, np.zeros_like(MESH.rest), 0, 0, pixels, visible)
+    return truth, (graph, labels)
+
+
+def test_flat_truth_graph_is_valid_connected_and_covers_the_garment() -> None:
+    _, (graph, labels) = _flat_truth()
+    assert decode(encode(graph)) == graph
+    assert graph.count_by_type() == {"vertex": 8, "crease": 0, "sleeve": 8}
+    adjacency: dict[int, set[int]] = {n.id: set() for n in graph.nodes}
+    for e in graph.edges:
+        adjacency[e.source].add(e.target)
+        adjacency[e.target].add(e.source)
+    seen, todo = set(), [graph.nodes[0].id]
+    while todo:
+        n = todo.pop()
+        if n not in seen:
+            seen.add(n)
+            todo.extend(adjacency[n] - seen)
+    assert seen == set(adjacency), "graph is not connected"
+    assert edge_rest_lengths_ok(graph)
+    assert graph.area_m2 == pytest.approx(graph.flat_area_m2, rel=0.03)
+    assert all(n.visible for n in graph.nodes)
+    # Every visible node lies on a cloth pixel (outline corners: within one pixel).
+    for n in graph.nodes:
+        u, v = int(n.pixel[0]), int(n.pixel[1])
+        assert (labels.layers[v - 1:v + 2, u - 1:u + 2] != 0).any()
+
+
+def test_labels_of_a_sleeve_laid_over_the_body() -> None:
+    pos = MESH.rest.copy()
+    right = MESH.part == 4
+    # Mirror the right sleeve over the body about the armhole line, 2 cm up.
+    pos[right, 0] = 2 * (0.15) - pos[right, 0]
+    pos[right, 2] = 0.02 - pos[right, 2]
+    labels = layer_labels(MESH, pos, CAMERA)
+    classes = np.bincount(labels.layers.ravel(), minlength=5)
+    # The body under the sleeve is hidden by it: (almost) no body pixel shows a layer over it.
+    assert classes[SLEEVE] > 0 and classes[BODY_1] <= 0.01 * classes[SLEEVE]
+    truth = TruthGraph(MESH)
+    layers = truth.region_layers(pos)
+    assert layers[0] == 1 and layers[1] == 0  # the sleeve lies over the body's centre
+    pixels, visible = node_visibility(MESH, pos, truth.node_vertices(), truth.node_uv(),
+                                      CAMERA, labels)
+    assert visible[0] and visible[12]  # hem and the (now on top) right cuff
+    assert classes[BODY_0] > 0
+
+
+def test_body_fold_makes_a_crease_and_splits_the_body() -> None:
+    truth = TruthGraph(MESH)
+    before = MESH.rest.copy()
+    after = before.copy()
+    upper = (MESH.uv[:, 1] > 0.0) | np.isin(MESH.part, (3, 4))
+    # Fold the upper body (and the sleeves with it) down about the line v = 0.
+    after[upper, 1] = -before[upper, 1]
+    after[upper, 2] = 0.02 - before[upper, 2]
+    event = truth.apply_fold(before, after)
+    assert event.crease_uv is not None and len(event.new_nodes) == 2
+    graph = truth.graph(after, np.zeros_like(after), 1, 1)
+    assert graph.count_by_type()["crease"] == 2
+    creases = [n for n in graph.nodes if n.type == "crease"]
+    assert sorted(round(abs(n.p[0]), 2) for n in creases) == [0.15, 0.15]
+    assert all(abs(n.p[1]) < 0.03 for n in creases)
+    bodies = [r for r in graph.regions if r.kind == "body"]
+    assert len(bodies) == 2
+    for r in bodies:
+        assert {c.id for c in creases} <= set(r.nodes)
+    assert decode(encode(graph)) == graph
+    area, diameter = garment_metrics(MESH, after)
+    assert area < 0.75 * graph.flat_area_m2 and diameter <= 0.81

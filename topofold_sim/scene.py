@@ -1,0 +1,366 @@
+"""The simulated bench: PyBullet deformable world with a table, the Panda, the jacket and a
+kinematic grasp, stepped at the physics rate and read out at the control rate.
+
+Parts are small classes composed by :class:`Bench`: :class:`Arm` (kinematic joint integration
+under the Panda's limits), :class:`Grasp` (pins cloth vertices near the fingertips to a mass-less
+body that follows them), :class:`Cloth` (the soft body). Only the deformable world honours cloth
+stiffness (measured here); anchors to Panda links do nothing there, hence the kinematic body.
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pybullet as p
+import pybullet_data
+
+from topofold_sim import panda
+from topofold_sim.appearance import DEFAULT_APPEARANCE, Appearance, garment_texture
+from topofold_sim.camera import CameraConfig
+from topofold_sim.errors import SimError
+from topofold_sim.garment import JacketMesh, write_obj
+
+
+@dataclass(frozen=True)
+class ClothConfig:
+    """Mass-spring cloth parameters (the stable set measured on this machine)."""
+
+    mass_kg: float = 0.2
+    spring_elastic_stiffness: float = 40.0
+    spring_damping_stiffness: float = 0.1
+    spring_bending_stiffness: float = 2.0
+    friction: float = 0.5
+    collision_margin_m: float = 0.005
+    self_collision: bool = True
+    face_contact: bool = True
+
+    def __post_init__(self) -> None:
+        if not (0 < self.mass_kg < 5 and self.spring_elastic_stiffness > 0):
+            raise SimError("cloth mass must be in (0, 5) kg and stiffness > 0")
+
+
+@dataclass(frozen=True)
+class GraspConfig:
+    """Cloth vertices within ``pin_radius_m`` of the grasp point are pinned when closing."""
+
+    pin_radius_m: float = 0.02
+    min_pinned_vertices: int = 1
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Rates and parts of the bench."""
+
+    physics_dt_s: float = 1.0 / 240.0
+    control_hz: float = 30.0
+    cloth: ClothConfig = field(default_factory=ClothConfig)
+    grasp: GraspConfig = field(default_factory=GraspConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    max_vertex_speed_m_s: float = 5.0  # above this the cloth is declared exploded
+
+    def __post_init__(self) -> None:
+        steps = 1.0 / (self.control_hz * self.physics_dt_s)
+        if abs(steps - round(steps)) > 1e-6 or round(steps) < 1:
+            raise SimError(f"control period 1/{self.control_hz} s must be a whole number of "
+                           f"physics steps of {self.physics_dt_s} s")
+
+    @property
+    def substeps(self) -> int:
+        return round(1.0 / (self.control_hz * self.physics_dt_s))
+
+
+@dataclass(frozen=True)
+class LimitReport:
+    """What the arm had to clamp in one control period."""
+
+    velocity_clamped: tuple[int, ...] = ()
+    position_clamped: tuple[int, ...] = ()
+
+
+class Arm:
+    """The Panda, moved kinematically: q <- clamp(q + clamp(qd) dt) every physics step."""
+
+    def __init__(self, client: int) -> None:
+        self._client = client
+        self.body = p.loadURDF(str(panda.urdf_path()), list(panda.BASE_XYZ_M),
+                               p.getQuaternionFromEuler([0, 0, panda.BASE_YAW_RAD]),
+                               useFixedBase=True, physicsClientId=client)
+        self.q = np.array(panda.HOME_Q_RAD, dtype=float)
+        self.qd = np.zeros(panda.NUM_JOINTS)
+        self.fingers_open = True
+        self._apply()
+
+    def reset(self, q: np.ndarray | None = None) -> None:
+        self.q = np.array(panda.HOME_Q_RAD if q is None else q, dtype=float)
+        self.qd = np.zeros(panda.NUM_JOINTS)
+        self._apply()
+
+    def command(self, qd: np.ndarray) -> LimitReport:
+        """Take a joint velocity command (rad/s), clamped to the velocity limits."""
+        limited = np.clip(qd, -panda.QD_MAX_RAD_S, panda.QD_MAX_RAD_S)
+        clamped = tuple(int(i) for i in np.nonzero(limited != qd)[0])
+        self.qd = limited
+        return LimitReport(velocity_clamped=clamped)
+
+    def integrate(self, dt_s: float) -> tuple[int, ...]:
+        """Advance the joints by dt; joints that hit a position limit stop there."""
+        q_new = self.q + self.qd * dt_s
+        clipped = np.clip(q_new, panda.Q_MIN_RAD, panda.Q_MAX_RAD)
+        hit = tuple(int(i) for i in np.nonzero(clipped != q_new)[0])
+        self.qd[list(hit)] = 0.0
+        self.q = clipped
+        self._apply()
+        return hit
+
+    def set_fingers(self, open_: bool) -> None:
+        self.fingers_open = open_
+        self._apply()
+
+    def _apply(self) -> None:
+        for j in range(panda.NUM_JOINTS):
+            p.resetJointState(self.body, j, float(self.q[j]), float(self.qd[j]),
+                              physicsClientId=self._client)
+        width = panda.FINGER_OPEN_M if self.fingers_open else 0.0
+        for j in panda.FINGER_JOINTS:
+            p.resetJointState(self.body, j, width, physicsClientId=self._client)
+
+    def grasp_point(self) -> np.ndarray:
+        """Position of the point between the fingertips, table frame (m)."""
+        state = p.getLinkState(self.body, panda.GRASP_LINK, computeForwardKinematics=True,
+                               physicsClientId=self._client)
+        return np.array(state[4])
+
+
+class Cloth:
+    """The jacket as a PyBullet mass-spring soft body; vertex order is the mesh's."""
+
+    def __init__(self, client: int, mesh: JacketMesh, positions: np.ndarray,
+                 cfg: ClothConfig, workdir: Path) -> None:
+        self._client = client
+        self.mesh = mesh
+        obj = write_obj(mesh, workdir / "jacket.obj", positions)
+        self.body = p.loadSoftBody(
+            str(obj), mass=cfg.mass_kg, useNeoHookean=0, useMassSpring=1, useBendingSprings=1,
+            springElasticStiffness=cfg.spring_elastic_stiffness,
+            springDampingStiffness=cfg.spring_damping_stiffness,
+            springBendingStiffness=cfg.spring_bending_stiffness,
+            useSelfCollision=int(cfg.self_collision), frictionCoeff=cfg.friction,
+            useFaceContact=int(cfg.face_contact), collisionMargin=cfg.collision_margin_m,
+            physicsClientId=client)
+        n = self.positions().shape[0]
+        if n != mesh.num_vertices:
+            raise SimError(f"PyBullet loaded {n} cloth vertices for a mesh of "
+                           f"{mesh.num_vertices}: the OBJ was re-indexed")
+
+    def positions(self) -> np.ndarray:
+        """[N, 3] vertex positions, table frame (m)."""
+        _, verts = p.getMeshData(self.body, -1, flags=p.MESH_DATA_SIMULATION_MESH,
+                                 physicsClientId=self._client)
+        return np.asarray(verts, dtype=float)
+
+
+class Grasp:
+    """Pins cloth vertices to a mass-less body that follows the grasp point."""
+
+    def __init__(self, client: int, cfg: GraspConfig) -> None:
+        self._client = client
+        self._cfg = cfg
+        shape = p.createCollisionShape(p.GEOM_SPHERE, radius=0.002, physicsClientId=client)
+        self.body = p.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=shape,
+                                      basePosition=[0, 0, -1], physicsClientId=client)
+        # The helper sphere must not push the cloth: it only carries anchors.
+        p.setCollisionFilterGroupMask(self.body, -1, 0, 0, physicsClientId=client)
+        self._anchors: list[int] = []
+        self.pinned: np.ndarray = np.zeros(0, dtype=np.int64)
+
+    @property
+    def closed(self) -> bool:
+        return bool(self._anchors)
+
+    def follow(self, point: np.ndarray) -> None:
+        p.resetBasePositionAndOrientation(self.body, point.tolist(), [0, 0, 0, 1],
+                                          physicsClientId=self._client)
+
+    def close(self, cloth: Cloth, point: np.ndarray) -> int:
+        """Pin the vertices within the pin radius of ``point``; returns how many."""
+        if self.closed:
+            return len(self.pinned)
+        self.follow(point)
+        pos = cloth.positions()
+        near = np.nonzero(np.linalg.norm(pos - point, axis=1) <= self._cfg.pin_radius_m)[0]
+        for v in near:
+            local = (pos[v] - point).tolist()
+            self._anchors.append(p.createSoftBodyAnchor(cloth.body, int(v), self.body, -1,
+                                                        local, physicsClientId=self._client))
+        self.pinned = near
+        return len(near)
+
+    def open(self) -> None:
+        for a in self._anchors:
+            p.removeConstraint(a, physicsClientId=self._client)
+        self._anchors = []
+        self.pinned = np.zeros(0, dtype=np.int64)
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One camera frame: ``rgb`` [H, W, 3] uint8, ``depth_m`` [H, W] float32 along the optical
+    axis, ``segmentation`` [H, W] PyBullet body id per pixel (-1 background)."""
+
+    rgb: np.ndarray
+    depth_m: np.ndarray
+    segmentation: np.ndarray
+
+
+class Bench:
+    """Table, Panda, jacket, grasp and camera in one PyBullet DIRECT client.
+
+    | call | in | out |
+    | --- | --- | --- |
+    | ``load_cloth(mesh, positions)`` | mesh, [N, 3] m | — |
+    | ``step(qd, close)`` | 7 joint velocities rad/s, gripper bool | LimitReport |
+    | ``render()`` | — | Frame (rgb8, depth m, segmentation) |
+    | ``cloth_positions()`` | — | [N, 3] m, table frame |
+    """
+
+    def __init__(self, cfg: SimConfig | None = None) -> None:
+        self.cfg = cfg or SimConfig()
+        self._client = p.connect(p.DIRECT)
+        self._workdir = tempfile.TemporaryDirectory(prefix="topofold_sim_")
+        p.resetSimulation(p.RESET_USE_DEFORMABLE_WORLD, physicsClientId=self._client)
+        p.setGravity(0, 0, -9.81, physicsClientId=self._client)
+        p.setTimeStep(self.cfg.physics_dt_s, physicsClientId=self._client)
+        p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=self._client)
+        self.table = p.loadURDF("plane.urdf", physicsClientId=self._client)
+        self.arm = Arm(self._client)
+        self.grasp = Grasp(self._client, self.cfg.grasp)
+        self.cloth: Cloth | None = None
+        self.sim_time_s = 0.0
+        self._view, self._proj = self.cfg.camera.pybullet_matrices()
+        self._light = list(DEFAULT_APPEARANCE.light_direction)
+        p.changeVisualShape(self.table, -1, rgbaColor=[*DEFAULT_APPEARANCE.table_rgb, 1.0],
+                            textureUniqueId=-1, physicsClientId=self._client)
+
+    def close(self) -> None:
+        if p.isConnected(self._client):
+            p.disconnect(self._client)
+        self._workdir.cleanup()
+
+    def __enter__(self) -> Bench:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def load_cloth(self, mesh: JacketMesh, positions: np.ndarray,
+                   look: Appearance = DEFAULT_APPEARANCE) -> Cloth:
+        if self.cloth is not None:
+            raise SimError("a cloth is already loaded; make a new Bench per episode")
+        self.cloth = Cloth(self._client, mesh, positions, self.cfg.cloth,
+                           Path(self._workdir.name))
+        self.set_appearance(look)
+        return self.cloth
+
+    def set_appearance(self, look: Appearance) -> None:
+        """Garment texture, table colour and light direction for the following renders."""
+        self._light = list(look.light_direction)
+        p.changeVisualShape(self.table, -1, rgbaColor=[*look.table_rgb, 1.0],
+                            textureUniqueId=-1, physicsClientId=self._client)
+        if self.cloth is not None:
+            png = garment_texture(self.cloth.mesh.params, look,
+                                  Path(self._workdir.name) / "garment.png")
+            tex = p.loadTexture(str(png), physicsClientId=self._client)
+            p.changeVisualShape(self.cloth.body, -1, rgbaColor=[1, 1, 1, 1],
+                                textureUniqueId=tex, physicsClientId=self._client)
+
+    def cloth_positions(self) -> np.ndarray:
+        if self.cloth is None:
+            raise SimError("no cloth loaded")
+        return self.cloth.positions()
+
+    def physics_step(self) -> None:
+        """One physics step with the grasp body following the arm."""
+        if self.grasp.closed:
+            self.grasp.follow(self.arm.grasp_point())
+        p.stepSimulation(physicsClientId=self._client)
+        self.sim_time_s += self.cfg.physics_dt_s
+
+    def step(self, qd: np.ndarray, close_gripper: bool) -> LimitReport:
+        """Advance one control period under a joint-velocity command and a gripper command."""
+        if qd.shape != (panda.NUM_JOINTS,) or not np.all(np.isfinite(qd)):
+            raise SimError(f"joint velocity command must be 7 finite numbers, got {qd!r}")
+        report = self.arm.command(qd)
+        if close_gripper and not self.grasp.closed and self.cloth is not None:
+            self.arm.set_fingers(open_=False)
+            self.grasp.close(self.cloth, self.arm.grasp_point())
+        elif not close_gripper and (self.grasp.closed or not self.arm.fingers_open):
+            self.grasp.open()
+            self.arm.set_fingers(open_=True)
+        hit: set[int] = set()
+        for _ in range(self.cfg.substeps):
+            hit.update(self.arm.integrate(self.cfg.physics_dt_s))
+            self.physics_step()
+        return LimitReport(velocity_clamped=report.velocity_clamped,
+                           position_clamped=tuple(sorted(hit)))
+
+    def render(self) -> Frame:
+        cam = self.cfg.camera
+        _, _, rgba, zbuf, seg = p.getCameraImage(
+            cam.width_px, cam.height_px, self._view, self._proj, lightDirection=self._light,
+            shadow=0, renderer=p.ER_TINY_RENDERER, physicsClientId=self._client)
+        rgb = np.reshape(np.asarray(rgba, dtype=np.uint8), (cam.height_px, cam.width_px, 4))
+        depth = cam.depth_from_buffer(np.reshape(np.asarray(zbuf, dtype=np.float32),
+                                                 (cam.height_px, cam.width_px)))
+        seg = np.reshape(np.asarray(seg, dtype=np.int32), (cam.height_px, cam.width_px))
+        return Frame(rgb=np.ascontiguousarray(rgb[:, :, :3]), depth_m=depth.astype(np.float32),
+                     segmentation=seg)
+
+    def max_cloth_speed_m_s(self, previous: np.ndarray, dt_s: float) -> float:
+        return float(np.linalg.norm(self.cloth_positions() - previous, axis=1).max() / dt_s)
+
+
+def _sane(positions: np.ndarray) -> bool:
+    return bool(np.all(np.isfinite(positions)) and np.abs(positions).max() < 2.0)
+
+
+def rotation_z(theta_rad: float) -> np.ndarray:
+    c, s = math.cos(theta_rad), math.sin(theta_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def drag_pinned(bench: Bench, vertices: np.ndarray, path_m: np.ndarray,
+                speed_m_s: float) -> None:
+    """Pin ``vertices`` to the grasp body and move it along ``path_m`` [K, 3] (table frame) at
+    ``speed_m_s``, then release: a hand that is not the arm, for setting up scenarios."""
+    if bench.cloth is None:
+        raise SimError("no cloth loaded")
+    if bench.grasp.closed:
+        raise SimError("the arm's grasp is closed; open it before a scripted drag")
+    pos = bench.cloth_positions()
+    start = pos[vertices].mean(axis=0)
+    bench.grasp.follow(start)
+    anchors = [p.createSoftBodyAnchor(bench.cloth.body, int(v), bench.grasp.body, -1,
+                                      (pos[v] - start).tolist(),
+                                      physicsClientId=bench._client) for v in vertices]
+    dt = bench.cfg.physics_dt_s
+    points = np.vstack([start, path_m])
+    step = 0
+    for a, b in zip(points[:-1], points[1:], strict=True):
+        steps = max(1, int(np.ceil(np.linalg.norm(b - a) / (speed_m_s * dt))))
+        for k in range(1, steps + 1):
+            bench.grasp.follow(a + (b - a) * k / steps)
+            p.stepSimulation(physicsClientId=bench._client)
+            bench.sim_time_s += dt
+            step += 1
+            if step % 24 == 0 and not _sane(bench.cloth_positions()):
+                break  # exploded: the caller sees it and discards the state
+        else:
+            continue
+        break
+    for a in anchors:
+        p.removeConstraint(a, physicsClientId=bench._client)
+    bench.grasp.follow(np.array([0.0, 0.0, -1.0]))
