@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "launch": ("topofold.launch.cli", "start a node graph profile from ros_ws/launch"),
     "topic": ("topofold.ros.topic", "list, echo and measure topics (like ros2 topic)"),
     "bag": ("topofold.bag.cli", "record, play and inspect rosbag2 MCAP bags (like ros2 bag)"),
+    "sim": ("topofold_sim.cli", "the simulated bench: seeded flings and the scripted fold"),
 }
 
 

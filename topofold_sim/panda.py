@@ -24,7 +24,7 @@ QD_MAX_RAD_S = np.array([2.1750, 2.1750, 2.1750, 2.1750, 2.6100, 2.6100, 2.6100]
 QDD_MAX_RAD_S2 = np.array([15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0])
 
 # Where the arm stands in the table frame (m, rad): at the near edge of the table, facing +y.
-BASE_XYZ_M = (0.0, -0.56, 0.0)
+BASE_XYZ_M = (0.0, -0.53, 0.0)
 BASE_YAW_RAD = math.pi / 2
 # Home pose: retracted over the base, out of the overhead camera's view.
 HOME_Q_RAD = (0.0, -1.7, 0.0, -2.7, 0.0, 1.5, math.pi / 4)

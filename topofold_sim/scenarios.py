@@ -26,6 +26,8 @@ class FlingConfig:
 
     drop_height_m: tuple[float, float] = (0.05, 0.15)
     max_tilt_deg: float = 25.0
+    max_yaw_deg: float = 25.0
+    centre_xy_m: tuple[float, float] = (0.0, -0.04)
     max_offset_m: float = 0.04
     flip_probability: float = 0.5
     sleeve_across_probability: float = 0.35
@@ -66,13 +68,16 @@ def _initial_positions(mesh: JacketMesh, rng: np.random.Generator, cfg: FlingCon
     if flipped:  # turn it over about its own v axis: front faces the table
         pos[:, 0] *= -1
         pos[:, 2] *= -1
-    yaw = float(rng.uniform(-math.pi, math.pi))
+    # Sleeves roughly across the robot's view (the Panda at the near edge must reach both
+    # cuffs with the gripper pointing down), turned by up to max_yaw_deg either way.
+    yaw = math.radians(float(rng.uniform(-cfg.max_yaw_deg, cfg.max_yaw_deg)))
     axis_angle = float(rng.uniform(0, 2 * math.pi))
     tilt = math.radians(float(rng.uniform(0, cfg.max_tilt_deg)))
     axis = np.array([math.cos(axis_angle), math.sin(axis_angle), 0.0])
     pos = pos @ _rodrigues(np.array([0.0, 0.0, 1.0]), yaw).T
     pos = pos @ _rodrigues(axis, tilt).T
-    pos[:, :2] += rng.uniform(-cfg.max_offset_m, cfg.max_offset_m, size=2)
+    pos[:, :2] += rng.uniform(-cfg.max_offset_m, cfg.max_offset_m, size=2) + np.array(
+        cfg.centre_xy_m)
     pos[:, 2] += float(rng.uniform(*cfg.drop_height_m)) - pos[:, 2].min()
     return pos, yaw, flipped
 
@@ -106,13 +111,28 @@ def _settle(bench: Bench, seconds: float) -> None:
         bench.physics_step()
 
 
-def cloth_is_sane(positions: np.ndarray, max_extent_m: float = 1.2,
-                  z_range_m: tuple[float, float] = (-0.03, 0.5)) -> bool:
-    """False when the mass-spring cloth has exploded (vertices far away, under the table)."""
+def cloth_is_sane(positions: np.ndarray, mesh: JacketMesh | None = None,
+                  max_extent_m: float = 1.2, z_range_m: tuple[float, float] = (-0.03, 0.5),
+                  max_edge_stretch: float = 1.6) -> bool:
+    """False when the mass-spring cloth has exploded: vertices far away or under the table,
+    or (given the mesh) an edge stretched beyond ``max_edge_stretch`` times its rest length."""
     z = positions[:, 2]
-    return bool(np.all(np.isfinite(positions)) and z.min() >= z_range_m[0]
-                and z.max() <= z_range_m[1]
-                and np.ptp(positions[:, :2], axis=0).max() <= max_extent_m)
+    ok = bool(np.all(np.isfinite(positions)) and z.min() >= z_range_m[0]
+              and z.max() <= z_range_m[1]
+              and np.ptp(positions[:, :2], axis=0).max() <= max_extent_m)
+    if ok and mesh is not None:
+        edges = mesh_edges(mesh)
+        rest = np.linalg.norm(mesh.rest[edges[:, 0]] - mesh.rest[edges[:, 1]], axis=1)
+        now = np.linalg.norm(positions[edges[:, 0]] - positions[edges[:, 1]], axis=1)
+        ok = bool((now <= max_edge_stretch * rest + 1e-4).all())
+    return ok
+
+
+def mesh_edges(mesh: JacketMesh) -> np.ndarray:
+    """[E, 2] unique vertex pairs of the mesh's triangle edges."""
+    t = mesh.triangles
+    e = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1)
+    return np.unique(e, axis=0)
 
 
 def fling(make_bench: Callable[[], Bench], seed: int, params: JacketParams | None = None,
@@ -134,7 +154,7 @@ def fling(make_bench: Callable[[], Bench], seed: int, params: JacketParams | Non
         attempt_rng = np.random.default_rng([seed, attempt])
         mesh, scenario = _arrange(bench, seed, attempt, attempt_rng, params, look, cfg,
                                   spacing_m, plain)
-        if cloth_is_sane(bench.cloth_positions()):
+        if cloth_is_sane(bench.cloth_positions(), mesh):
             return bench, mesh, scenario
         bench.close()
     raise SimError(f"seed {seed}: the cloth exploded in all {cfg.max_attempts} attempts")

@@ -92,6 +92,11 @@ class Arm:
         self.q = np.array(panda.HOME_Q_RAD, dtype=float)
         self.qd = np.zeros(panda.NUM_JOINTS)
         self.fingers_open = True
+        # The arm is moved kinematically (teleported every physics step): a teleported link
+        # inside the cloth makes the self-colliding solver explode, so the arm collides with
+        # nothing; it acts on the cloth only through the grasp, and the camera still sees it.
+        for link in range(-1, p.getNumJoints(self.body, physicsClientId=client)):
+            p.setCollisionFilterGroupMask(self.body, link, 0, 0, physicsClientId=client)
         self._apply()
 
     def reset(self, q: np.ndarray | None = None) -> None:

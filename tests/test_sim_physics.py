@@ -1,0 +1,83 @@
+"""topofold_sim with PyBullet: the bench, a seeded fling and its determinism (small cases)."""
+
+from __future__ import annotations
+
+import hashlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from topofold_sim.scenarios import FlingConfig
+from topofold_sim.scene import Bench
+from topofold_sim.session import SessionConfig, SimSession
+
+# A plain drop (no drags, no sleeves moved): the quickest valid fling, for tests.
+QUICK = SessionConfig(fling=FlingConfig(max_drags=0, sleeve_across_probability=0.0))
+
+_HASH_SCRIPT = """
+import hashlib, sys
+from topofold_sim.session import SimSession, SessionConfig
+from topofold_sim.scenarios import FlingConfig
+s = SimSession(SessionConfig(fling=FlingConfig(max_drags=0, sleeve_across_probability=0.0)))
+s.reset(int(sys.argv[1]))
+for _ in range(15):
+    s.step(__import__('numpy').zeros(7), False)
+print(hashlib.sha256(s.bench.cloth_positions().tobytes()).hexdigest())
+"""
+
+
+def _positions_hash(seed: int) -> str:
+    out = subprocess.run([sys.executable, "-c", _HASH_SCRIPT, str(seed)], capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return out.stdout.strip().splitlines()[-1]
+
+
+def test_same_seed_same_vertex_positions_in_fresh_processes() -> None:
+    assert _positions_hash(5) == _positions_hash(5)
+
+
+def test_home_pose_is_out_of_view_and_limits_are_enforced() -> None:
+    with Bench() as bench:
+        assert (bench.render().segmentation == bench.arm.body).sum() == 0
+        report = bench.step(np.full(7, 100.0), False)
+        assert set(report.velocity_clamped) == set(range(7))
+        assert np.all(np.abs(bench.arm.qd) <= 2.61 + 1e-12)
+
+
+def test_quick_fling_gives_a_valid_labelled_state() -> None:
+    session = SimSession(QUICK)
+    try:
+        session.reset(3)
+        obs = session.observe()
+        graph = obs.truth
+        assert 0.6 < graph.area_ratio <= 1.05
+        pos = session.bench.cloth_positions()
+        assert pos[:, 2].min() > -0.02 and pos[:, 2].max() < 0.1  # on the table
+        assert all(e.d_ij + 1e-9 >= e.length for e in graph.edges)
+        visible = [n for n in graph.nodes if n.visible]
+        assert len(visible) >= len(graph.nodes) // 2
+        for n in visible:  # every visible node lies on cloth (corners: within a pixel)
+            u, v = int(n.pixel[0]), int(n.pixel[1])
+            assert (obs.labels.layers[v - 1:v + 2, u - 1:u + 2] != 0).any(), n
+        h, w = obs.frame.rgb.shape[:2]
+        assert (h, w) == (256, 256) and obs.frame.depth_m.min() > 0.5
+        assert hashlib.sha256(obs.frame.rgb.tobytes()).hexdigest()
+    finally:
+        session.close()
+
+
+def test_malformed_command_never_reaches_the_physics() -> None:
+    session = SimSession(QUICK)
+    try:
+        session.reset(1)
+        before = session.bench.arm.q.copy()
+        from topofold_sim.errors import SimError
+        for bad in (np.full(7, np.nan), np.zeros(6), np.array([np.inf] * 7)):
+            with pytest.raises(SimError):
+                session.step(bad, False)
+        assert np.array_equal(session.bench.arm.q, before)
+    finally:
+        session.close()

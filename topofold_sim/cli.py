@@ -1,0 +1,136 @@
+"""``topofold sim ...``: the simulated bench from the command line.
+
+    topofold sim fling --seed 3 --out runs/fling3.png      # the seeded initial state
+    topofold sim fold-demo --seed 3                         # scripted sleeves + body fold
+    topofold sim fold-demo --seeds 0..19 --json             # a table over seeds
+
+Every seed runs in a fresh process: Bullet's soft-body code keeps process-global random state
+that advances with every cloth loaded, so only a fresh process reproduces a seed exactly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from topofold.measure import Report, add_json_flag
+from topofold_sim.errors import SimError
+
+
+def _seed_range(text: str) -> list[int]:
+    if ".." in text:
+        lo, hi = text.split("..", 1)
+        if not (lo.isdigit() and hi.isdigit()) or int(hi) < int(lo):
+            raise argparse.ArgumentTypeError(f"--seeds {text!r}: use A..B with A <= B")
+        return list(range(int(lo), int(hi) + 1))
+    if not text.isdigit():
+        raise argparse.ArgumentTypeError(f"--seeds {text!r}: use A..B or one number")
+    return [int(text)]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    verbs = parser.add_subparsers(dest="verb", metavar="VERB", required=True)
+    p = verbs.add_parser("fling", help="make the seeded initial state and save its image")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("runs/fling.png"))
+    p = verbs.add_parser("fold-demo", help="scripted fold from ground-truth keypoints")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seeds", type=_seed_range, help="A..B: one fresh process per seed")
+    p.add_argument("--out", type=Path, default=Path("runs/fold_demo"),
+                   help="folder for the PNG strips (default %(default)s)")
+    p.add_argument("--only", nargs="+", choices=["sleeve_left", "sleeve_right", "body"],
+                   help="run only these folds")
+    add_json_flag(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.verb == "fling":
+        return _fling(args)
+    if args.seeds:
+        return _many(args)
+    return _one(args)
+
+
+def _fling(args: argparse.Namespace) -> int:
+    import cv2
+
+    from topofold_sim.session import SimSession
+
+    session = SimSession()
+    try:
+        scenario = session.reset(args.seed)
+        obs = session.observe()
+    finally:
+        session.close()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(args.out), cv2.cvtColor(obs.frame.rgb, cv2.COLOR_RGB2BGR))
+    print(f"seed {args.seed}: flipped={scenario.flipped} sleeves across="
+          f"{list(scenario.sleeves_across)} drags={scenario.drags} attempt={scenario.attempt} "
+          f"area ratio {obs.truth.area_ratio:.3f} -> {args.out}")
+    return 0
+
+
+def _one(args: argparse.Namespace) -> int:
+    import cv2
+
+    from topofold_sim.scripted import fold_demo
+
+    t0 = time.monotonic()
+    result = fold_demo(args.seed, only=tuple(args.only) if args.only else None,
+                       log=lambda m: print(f"[sim] {m}", file=sys.stderr, flush=True))
+    wall = time.monotonic() - t0
+    args.out.mkdir(parents=True, exist_ok=True)
+    strip = args.out / f"seed{args.seed:03d}.png"
+    cv2.imwrite(str(strip), cv2.cvtColor(np.hstack(result.snapshots), cv2.COLOR_RGB2BGR))
+    report = Report(command=f"topofold sim fold-demo --seed {args.seed}")
+    report.figure("seed", args.seed)
+    report.figure("area_ratio_start", result.area_ratios[0])
+    report.figure("area_ratio_end", result.area_ratios[-1])
+    report.figure("folds_done", len(result.area_ratios) - 1)
+    report.figure("max_diameter_m", result.max_diameter_m)
+    report.figure("max_vertex_speed_m_s", result.max_vertex_speed_m_s)
+    report.figure("exploded", int(result.exploded))
+    report.figure("on_table", int(result.on_table))
+    report.figure("unreachable", ",".join(result.unreachable) or "")
+    report.figure("sim_time_s", result.sim_time_s)
+    report.figure("wall_s", wall)
+    report.figure("rtf", result.sim_time_s / wall if wall > 0 else float("nan"))
+    report.figure("strip_png", str(strip))
+    report.emit(args.json)
+    return 0
+
+
+def _many(args: argparse.Namespace) -> int:
+    report = Report(command=f"topofold sim fold-demo --seeds {args.seeds[0]}..{args.seeds[-1]}")
+    table = report.table("scripted fold per seed", [
+        "seed", "area_ratio_start", "area_ratio_end", "folds_done", "max_diameter_m",
+        "exploded", "on_table", "wall_s"])
+    passed = 0
+    for seed in args.seeds:
+        cmd = [sys.executable, "-m", "topofold.cli", "sim", "fold-demo", "--seed", str(seed),
+               "--out", str(args.out), "--json"]
+        if args.only:
+            cmd += ["--only", *args.only]
+        out = subprocess.run(cmd, capture_output=True, text=True)
+        if out.returncode != 0:
+            raise SimError(f"seed {seed} failed: {out.stderr.strip().splitlines()[-1:]}")
+        f = json.loads(out.stdout.strip().splitlines()[-1])["figures"]
+        ok = (not f["exploded"] and f["on_table"] and f["area_ratio_end"] <= 0.55)
+        passed += ok
+        table.add(seed=seed, area_ratio_start=f["area_ratio_start"],
+                  area_ratio_end=f["area_ratio_end"], folds_done=f["folds_done"],
+                  max_diameter_m=f["max_diameter_m"], exploded=bool(f["exploded"]),
+                  on_table=bool(f["on_table"]), wall_s=f["wall_s"])
+        print(f"[sim] seed {seed}: area {f['area_ratio_end']:.3f} "
+              f"exploded={bool(f['exploded'])}", file=sys.stderr, flush=True)
+    report.figure("seeds", len(args.seeds))
+    report.figure("passed", passed)
+    report.figure("pass_rate", passed / len(args.seeds))
+    report.emit(args.json)
+    return 0

@@ -1,0 +1,237 @@
+"""The scripted fold: both sleeves, then the body, from ground-truth keypoints and hand-written
+trajectories (no perception, no learned model, no Jacobian). It proves the bench can fold a
+jacket and gives the reference the learned controller is measured against.
+
+Each fold is a lift-and-place: approach above the grasp point, descend, close, carry the grasp
+point on a half circle about the fold line (the lifted part hangs from it: the paper's L-shape
+seen from the side), lower it just above its mirror image, open, rise, and return home. The arm
+follows the path with PyBullet's IK turned into joint velocities under the Panda's limits.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import pybullet as p
+
+from topofold_sim import panda
+from topofold_sim.errors import SimError
+from topofold_sim.scenarios import cloth_is_sane
+from topofold_sim.session import SimSession
+
+
+@dataclass(frozen=True)
+class ScriptedFoldConfig:
+    """Speeds in m/s, heights in m."""
+
+    speed_m_s: float = 0.15
+    approach_height_m: float = 0.06
+    grasp_depth_m: float = 0.004  # below the top of the cloth at the grasp point
+    place_clearance_m: float = 0.03
+    arc_radius_scale: float = 0.9  # < 1: the carried cloth hangs slack, never stretched
+    arc_steps_per_m: float = 200.0
+    gain_per_s: float = 12.0  # joint-space tracking gain of the IK follower
+    ik_iterations: int = 60
+    settle_s: float = 0.6
+    max_track_error_m: float = 0.03
+
+
+@dataclass(frozen=True)
+class FoldStep:
+    """One lift-and-place: grasp this vertex, fold about the line (point, unit direction)."""
+
+    name: str
+    grasp_vertex: int
+    crease_point: np.ndarray
+    crease_direction: np.ndarray
+
+
+@dataclass
+class FoldDemoResult:
+    """Area ratios after each fold (1 = flat), max diameter, and what went wrong if anything."""
+
+    seed: int
+    area_ratios: list[float] = field(default_factory=list)
+    max_diameter_m: float = math.nan
+    max_vertex_speed_m_s: float = 0.0
+    on_table: bool = True
+    exploded: bool = False
+    unreachable: list[str] = field(default_factory=list)
+    snapshots: list[np.ndarray] = field(default_factory=list)
+    sim_time_s: float = 0.0
+
+
+class ArmFollower:
+    """Moves the grasp point of the session's arm along Cartesian waypoints."""
+
+    def __init__(self, session: SimSession, cfg: ScriptedFoldConfig,
+                 on_tick: Callable[[], None] | None = None) -> None:
+        self.s = session
+        self.cfg = cfg
+        self._down = p.getQuaternionFromEuler([math.pi, 0.0, 0.0])
+        self._on_tick = on_tick
+        self.max_error_m = 0.0
+
+    def _ik(self, target: np.ndarray) -> np.ndarray:
+        arm = self.s.bench.arm
+        lower = list(panda.Q_MIN_RAD) + [0.0, 0.0]
+        upper = list(panda.Q_MAX_RAD) + [panda.FINGER_OPEN_M] * 2
+        q = p.calculateInverseKinematics(
+            arm.body, panda.GRASP_LINK, target.tolist(), self._down, lowerLimits=lower,
+            upperLimits=upper, jointRanges=[u - lo for u, lo in zip(upper, lower, strict=True)],
+            restPoses=list(arm.q) + [panda.FINGER_OPEN_M] * 2,
+            maxNumIterations=self.cfg.ik_iterations, residualThreshold=1e-5)
+        return np.clip(np.array(q[:panda.NUM_JOINTS]), panda.Q_MIN_RAD, panda.Q_MAX_RAD)
+
+    def tick_towards(self, q_target: np.ndarray, closed: bool) -> None:
+        qd = self.cfg.gain_per_s * (q_target - self.s.bench.arm.q)
+        self.s.step(qd, closed)
+        if self._on_tick is not None:
+            self._on_tick()
+
+    def go(self, waypoints: list[np.ndarray], closed: bool) -> None:
+        """Follow straight segments between waypoints at the configured speed."""
+        dt = 1.0 / self.s.cfg.sim.control_hz
+        for goal in waypoints:
+            start = self.s.bench.arm.grasp_point()
+            n = max(1, int(math.ceil(np.linalg.norm(goal - start) / (self.cfg.speed_m_s * dt))))
+            for k in range(1, n + 1):
+                self.tick_towards(self._ik(start + (goal - start) * k / n), closed)
+            for _ in range(3):  # let the joints catch up with the last point
+                self.tick_towards(self._ik(goal), closed)
+            err = float(np.linalg.norm(self.s.bench.arm.grasp_point() - goal))
+            self.max_error_m = max(self.max_error_m, err)
+
+    def home(self) -> None:
+        for _ in range(int(1.5 * self.s.cfg.sim.control_hz)):
+            self.tick_towards(np.array(panda.HOME_Q_RAD), False)
+
+
+def arc_about_line(start: np.ndarray, point: np.ndarray, direction: np.ndarray,
+                   radius_scale: float, clearance_m: float, steps: int) -> list[np.ndarray]:
+    """Points of a half turn of ``start`` about the horizontal line (point, direction), radius
+    scaled, ending ``clearance_m`` above the mirror image of ``start``."""
+    d = direction / np.linalg.norm(direction)
+    rel = start - point
+    along = (rel @ d) * d
+    radial = rel - along
+    radial[2] = 0.0
+    r = float(np.linalg.norm(radial))
+    if r < 1e-6:
+        raise SimError("the grasp point lies on the fold line")
+    out_dir = radial / r
+    up = np.array([0.0, 0.0, 1.0])
+    base = point + along
+    rad = r * radius_scale
+    pts = []
+    for k in range(1, steps + 1):
+        th = math.pi * k / steps
+        z = start[2] + rad * math.sin(th) + clearance_m * (k / steps)
+        pts.append(base + out_dir * rad * math.cos(th) + up * (z - base[2]))
+    pts[-1] = base - out_dir * r * radius_scale + up * (start[2] + clearance_m - base[2])
+    return pts
+
+
+def plan_jacket_folds(session: SimSession) -> list[FoldStep]:
+    """Sleeves first (cuff folded over its armhole line), then the body (hem centre folded
+    over the waist line), from the ground-truth mesh keypoints."""
+    mesh = session.mesh
+    pos = session.bench.cloth_positions()
+    kp = mesh.keypoints
+    steps = []
+    for side in ("left", "right"):
+        armpit, shoulder = pos[kp[f"armpit_{side}"]], pos[kp[f"shoulder_{side}"]]
+        steps.append(FoldStep(f"sleeve_{side}", kp[f"sleeve_{side}_3"], (armpit + shoulder) / 2,
+                              shoulder - armpit))
+    hem_l, hem_r = pos[kp["hem_left"]], pos[kp["hem_right"]]
+    arm_l, arm_r = pos[kp["armpit_left"]], pos[kp["armpit_right"]]
+    waist_l, waist_r = (hem_l + arm_l) / 2, (hem_r + arm_r) / 2
+    hem_centre = (hem_l + hem_r) / 2
+    back = np.nonzero(mesh.layer == 0)[0]
+    grasp = int(back[np.argmin(np.linalg.norm(pos[back] - hem_centre, axis=1))])
+    steps.append(FoldStep("body", grasp, (waist_l + waist_r) / 2, waist_r - waist_l))
+    return steps
+
+
+def run_fold(session: SimSession, follower: ArmFollower, step: FoldStep,
+             cfg: ScriptedFoldConfig) -> None:
+    """One lift-and-place on the session's cloth."""
+    pos = session.bench.cloth_positions()
+    g = pos[step.grasp_vertex].copy()
+    top = float(pos[np.linalg.norm(pos[:, :2] - g[:2], axis=1) < 0.02, 2].max())
+    grasp = np.array([g[0], g[1], max(top - cfg.grasp_depth_m, 0.002)])
+    follower.go([grasp + [0, 0, cfg.approach_height_m], grasp], closed=False)
+    follower.tick_towards(session.bench.arm.q, True)  # close
+    length = np.pi * np.linalg.norm((grasp - step.crease_point)[:2])
+    arc = arc_about_line(grasp, step.crease_point, step.crease_direction, cfg.arc_radius_scale,
+                         cfg.place_clearance_m, max(8, int(length * cfg.arc_steps_per_m / 4)))
+    follower.go(arc, closed=True)
+    follower.tick_towards(session.bench.arm.q, False)  # open
+    follower.go([session.bench.arm.grasp_point() + [0, 0, cfg.approach_height_m]], closed=False)
+    for _ in range(int(cfg.settle_s * session.cfg.sim.control_hz)):
+        follower.tick_towards(session.bench.arm.q, False)
+
+
+class ClothExplodedError(SimError):
+    """The mass-spring cloth blew up during a fold."""
+
+
+def fold_demo(seed: int, session: SimSession | None = None,
+              cfg: ScriptedFoldConfig | None = None, snapshots: bool = True,
+              only: tuple[str, ...] | None = None,
+              log: Callable[[str], None] = lambda _msg: None) -> FoldDemoResult:
+    """Fling the seeded jacket, fold both sleeves and the body, and measure the result."""
+    cfg = cfg or ScriptedFoldConfig()
+    session = session or SimSession()
+    scenario = session.reset(seed)
+    log(f"seed {seed}: flung at sim {session.sim_time_s:.1f} s (attempt {scenario.attempt}, "
+        f"sleeves across {scenario.sleeves_across or 'none'}, {scenario.drags} drags)")
+    result = FoldDemoResult(seed=seed)
+    prev = [session.bench.cloth_positions()]
+
+    def watch() -> None:
+        cur = session.bench.cloth_positions()
+        if not cloth_is_sane(cur, session.mesh):
+            raise ClothExplodedError(f"seed {seed}: the cloth exploded at sim time "
+                                f"{session.sim_time_s:.2f} s")
+        speed = float(np.linalg.norm(cur - prev[0], axis=1).max() * session.cfg.sim.control_hz)
+        result.max_vertex_speed_m_s = max(result.max_vertex_speed_m_s, speed)
+        prev[0] = cur
+
+    follower = ArmFollower(session, cfg, on_tick=watch)
+    obs = session.observe(render=snapshots)
+    result.area_ratios.append(obs.truth.area_ratio)
+    if snapshots:
+        result.snapshots.append(obs.frame.rgb)
+    for step in plan_jacket_folds(session):
+        if only is not None and step.name not in only:
+            continue
+        if step is not None and step.name == "body":
+            step = plan_jacket_folds(session)[-1]  # re-read the body after the sleeve folds
+        try:
+            run_fold(session, follower, step, cfg)
+        except ClothExplodedError:
+            result.exploded = True
+            break
+        log(f"seed {seed}: {step.name} fold done at sim {session.sim_time_s:.1f} s")
+        if follower.max_error_m > cfg.max_track_error_m:
+            result.unreachable.append(step.name)
+            follower.max_error_m = 0.0
+        obs = session.observe(render=snapshots)
+        result.area_ratios.append(obs.truth.area_ratio)
+        if snapshots:
+            result.snapshots.append(obs.frame.rgb)
+    if not result.exploded:
+        follower.home()
+    final = session.observe(render=snapshots)
+    if snapshots:
+        result.snapshots.append(final.frame.rgb)
+    pos = session.bench.cloth_positions()
+    result.on_table = bool(np.all(np.abs(pos[:, :2]) < 0.7) and pos[:, 2].min() > -0.03)
+    result.max_diameter_m = final.truth.max_diameter_m
+    result.area_ratios[-1] = final.truth.area_ratio
+    result.sim_time_s = session.sim_time_s
+    return result
