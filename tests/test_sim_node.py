@@ -1,0 +1,88 @@
+"""The sim node over DDS: lockstep answers commands, image stamps follow /clock, and a burst of
+malformed commands is rejected without reaching the physics."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+import pytest
+
+pytestmark = pytest.mark.ros
+
+PERIOD_NS = 33_333_333  # 1/30 s, rounded as the sim rounds
+
+
+def _spin_until(node, predicate, timeout_s: float) -> bool:
+    import rclpy
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        rclpy.spin_once(node, timeout_sec=0.05)
+        if predicate():
+            return True
+    return False
+
+
+def test_sim_node_lockstep(ros_env) -> None:
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.node import Node
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import Image
+    from std_msgs.msg import Float64MultiArray, String
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "topofold_sim.node", "--ros-args", "-p", "seed:=2",
+         "-p", "arrange:=false", "-p", "lockstep_timeout_s:=60.0", "-p", "publish_depth:=false"],
+        env=ros_env)
+    rclpy.init()
+    node = Node("sim_node_test")
+    clocks: list[int] = []
+    images: list[int] = []
+    truths: list[str] = []
+    diags: list[dict[str, str]] = []
+    reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    node.create_subscription(Clock, "/clock",
+                             lambda m: clocks.append(m.clock.sec * 10**9 + m.clock.nanosec), 10)
+    node.create_subscription(
+        Image, "/camera/color/image_raw",
+        lambda m: images.append(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec), reliable)
+    node.create_subscription(String, "/sim/garment_truth", lambda m: truths.append(m.data),
+                             reliable)
+    node.create_subscription(
+        DiagnosticArray, "/diagnostics",
+        lambda m: diags.append({kv.key: kv.value for kv in m.status[0].values}), 10)
+    cmd = node.create_publisher(Float64MultiArray, "/velocity_controller/commands", 10)
+    try:
+        assert _spin_until(node, lambda: cmd.get_subscription_count() > 0 and images, 120), \
+            "the sim node did not come up"
+        start_image = images[-1]
+        # A burst of malformed commands: none may advance the sim.
+        for k in range(30):
+            bad = [float("nan")] * 7 if k % 2 else [0.1] * (k % 7)
+            cmd.publish(Float64MultiArray(data=bad))
+            if k % 5 == 4:  # bursts of five, within the subscription's queue depth
+                rclpy.spin_once(node, timeout_sec=0.02)
+        assert _spin_until(node, lambda: diags and int(diags[-1]["rejected_commands"]) >= 30,
+                           10), diags[-1:] if diags else "no diagnostics"
+        assert images[-1] == start_image and int(diags[-1]["ticks"]) == 0
+        # Five valid commands: five ticks of exactly one control period each.
+        for k in range(1, 6):
+            n = len(images)
+            cmd.publish(Float64MultiArray(data=[0.0] * 7))
+            assert _spin_until(node, lambda n=n: len(images) > n, 30), f"no frame for tick {k}"
+            assert images[-1] - start_image == pytest.approx(k * PERIOD_NS, abs=2)
+            assert images[-1] in clocks  # the image is stamped with the sim clock
+        assert proc.poll() is None, "the sim node died"
+        assert '"schema":"topofold/GarmentTruth"' in truths[-1]
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()

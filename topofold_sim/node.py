@@ -1,0 +1,214 @@
+"""sim node: the PyBullet bench as a ROS 2 node (DESIGN.md sections 3 and 4).
+
+Publishes ``/clock``, ``/camera/color/image_raw`` (rgb8, reliable), ``/camera/color/camera_info``,
+``/camera/depth/image_raw`` (32FC1, m), ``/joint_states``, ``/sim/garment_truth`` (GarmentTruth
+JSON) and ``/diagnostics``; takes ``/velocity_controller/commands`` (7 joint velocities, rad/s),
+``/gripper/command`` (true = close) and ``/sim/reset`` (JSON ``{"seed": N}``).
+
+Lockstep (default): after publishing the frame of tick k the sim waits for the next velocity
+command, then advances one control period, so the same seed gives the same run on a busy or an
+idle machine; if none arrives within ``lockstep_timeout_s`` (wall) it advances holding the arm
+still and counts it. Free-running: one control period per 1/control_hz of wall time.
+Malformed commands (wrong length, NaN/inf) are logged, counted and never reach the physics.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, fields
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import CameraInfo, Image, JointState
+from std_msgs.msg import Bool, Float64MultiArray, String
+
+from msgs_json import encode
+from topofold_sim import panda
+from topofold_sim.errors import SimError
+from topofold_sim.scenarios import FlingConfig
+from topofold_sim.session import Observation, SessionConfig, SimSession
+
+CAMERA_FRAME = "camera_color_optical"
+
+
+@dataclass(frozen=True)
+class SimNodeConfig:
+    """ROS parameters of the sim node (defaults live here)."""
+
+    seed: int = 0
+    lockstep: bool = True
+    lockstep_timeout_s: float = 2.0
+    publish_depth: bool = True
+    arrange: bool = True  # false: a plain drop (no sleeves moved, no drags), for quick tests
+    max_ticks: int = 0  # stop after this many control periods (0 = never)
+
+    def __post_init__(self) -> None:
+        if self.lockstep_timeout_s <= 0:
+            raise SimError("lockstep_timeout_s must be > 0")
+
+
+class SimNode(Node):
+    """Thin ROS shell over :class:`~topofold_sim.session.SimSession`."""
+
+    def __init__(self) -> None:
+        super().__init__("sim")
+        defaults = SimNodeConfig()
+        for f in fields(SimNodeConfig):
+            self.declare_parameter(f.name, getattr(defaults, f.name))
+        self.config = SimNodeConfig(**{f.name: self.get_parameter(f.name).value
+                                       for f in fields(SimNodeConfig)})
+        fling = FlingConfig() if self.config.arrange else FlingConfig(
+            max_drags=0, sleeve_across_probability=0.0)
+        self.session = SimSession(SessionConfig(fling=fling))
+        self._qd = np.zeros(panda.NUM_JOINTS)
+        self._close = False
+        self._command_fresh = False
+        self._counts = {"ticks": 0, "rejected_commands": 0, "velocity_clamps": 0,
+                        "position_clamps": 0, "lockstep_timeouts": 0}
+        self._last_reason = ""
+        self._waiting_since = time.monotonic()
+
+        reliable = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
+        self._clock_pub = self.create_publisher(Clock, "/clock", 10)
+        self._image_pub = self.create_publisher(Image, "/camera/color/image_raw", reliable)
+        self._info_pub = self.create_publisher(CameraInfo, "/camera/color/camera_info", reliable)
+        self._depth_pub = self.create_publisher(Image, "/camera/depth/image_raw", reliable)
+        self._joint_pub = self.create_publisher(JointState, "/joint_states", 10)
+        self._truth_pub = self.create_publisher(String, "/sim/garment_truth", reliable)
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_subscription(Float64MultiArray, "/velocity_controller/commands",
+                                 self._on_command, 10)
+        self.create_subscription(Bool, "/gripper/command", self._on_gripper, 10)
+        self.create_subscription(String, "/sim/reset", self._on_reset, 10)
+
+        self._reset(self.config.seed)
+        period = 1.0 / self.session.cfg.sim.control_hz
+        self._timer = self.create_timer(0.002 if self.config.lockstep else period, self._tick)
+        self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
+
+    # --- inputs -----------------------------------------------------------------------------
+
+    def _on_command(self, msg: Float64MultiArray) -> None:
+        qd = np.asarray(msg.data, dtype=float)
+        if qd.shape != (panda.NUM_JOINTS,) or not np.all(np.isfinite(qd)):
+            self._counts["rejected_commands"] += 1
+            what = (f"{qd.size} values" if qd.size != panda.NUM_JOINTS
+                    else "non-finite values")
+            self._last_reason = (f"rejected a velocity command with {what} (need "
+                                 f"{panda.NUM_JOINTS} finite joint velocities in rad/s)")
+            self.get_logger().warning(self._last_reason, throttle_duration_sec=1.0)
+            return
+        self._qd = qd
+        self._command_fresh = True
+
+    def _on_gripper(self, msg: Bool) -> None:
+        self._close = bool(msg.data)
+
+    def _on_reset(self, msg: String) -> None:
+        try:
+            seed = int(json.loads(msg.data)["seed"])
+        except (ValueError, KeyError, TypeError) as err:
+            self.get_logger().warning(f"bad /sim/reset {msg.data!r}: {err}; want "
+                                      '{"seed": N}')
+            return
+        self._reset(seed)
+
+    def _reset(self, seed: int) -> None:
+        t0 = time.monotonic()
+        scenario = self.session.reset(seed)
+        self._qd = np.zeros(panda.NUM_JOINTS)
+        self._close = False
+        self.get_logger().info(f"reset to seed {seed} (attempt {scenario.attempt}) in "
+                               f"{time.monotonic() - t0:.1f} s")
+        self._publish(self.session.observe())
+
+    # --- stepping ---------------------------------------------------------------------------
+
+    def _tick(self) -> None:
+        if self.config.max_ticks and self._counts["ticks"] >= self.config.max_ticks:
+            return
+        if self.config.lockstep and not self._command_fresh:
+            if time.monotonic() - self._waiting_since < self.config.lockstep_timeout_s:
+                return
+            self._counts["lockstep_timeouts"] += 1
+            self._qd = np.zeros(panda.NUM_JOINTS)
+        self._command_fresh = False
+        report = self.session.step(self._qd, self._close)
+        self._counts["ticks"] += 1
+        self._counts["velocity_clamps"] += len(report.velocity_clamped)
+        self._counts["position_clamps"] += len(report.position_clamped)
+        self._publish(self.session.observe())
+        self._waiting_since = time.monotonic()
+
+    # --- outputs ----------------------------------------------------------------------------
+
+    def _publish(self, obs: Observation) -> None:
+        stamp = _stamp(obs.stamp_ns)
+        self._clock_pub.publish(Clock(clock=stamp))
+        cam = self.session.cfg.sim.camera
+        image = Image(height=cam.height_px, width=cam.width_px, encoding="rgb8", is_bigendian=0,
+                      step=3 * cam.width_px, data=obs.frame.rgb.tobytes())
+        image.header.stamp, image.header.frame_id = stamp, CAMERA_FRAME
+        self._image_pub.publish(image)
+        info = CameraInfo(height=cam.height_px, width=cam.width_px,
+                          distortion_model="plumb_bob", d=[0.0] * 5,
+                          k=cam.K.ravel().tolist(), r=np.eye(3).ravel().tolist(),
+                          p=np.hstack([cam.K, np.zeros((3, 1))]).ravel().tolist())
+        info.header.stamp, info.header.frame_id = stamp, CAMERA_FRAME
+        self._info_pub.publish(info)
+        if self.config.publish_depth:
+            depth = Image(height=cam.height_px, width=cam.width_px, encoding="32FC1",
+                          is_bigendian=0, step=4 * cam.width_px,
+                          data=obs.frame.depth_m.astype(np.float32).tobytes())
+            depth.header.stamp, depth.header.frame_id = stamp, CAMERA_FRAME
+            self._depth_pub.publish(depth)
+        joints = JointState(name=list(panda.JOINT_NAMES), position=obs.q_rad.tolist(),
+                            velocity=obs.qd_rad_s.tolist())
+        joints.header.stamp = stamp
+        self._joint_pub.publish(joints)
+        self._truth_pub.publish(String(data=encode(obs.truth)))
+
+    def _publish_diagnostics(self) -> None:
+        status = DiagnosticStatus(name="sim", hardware_id="pybullet",
+                                  level=DiagnosticStatus.OK if not self._last_reason
+                                  else DiagnosticStatus.WARN,
+                                  message=self._last_reason or "ok")
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in self._counts.items()]
+        status.values.append(KeyValue(key="sim_time_s", value=f"{self.session.sim_time_s:.3f}"))
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = _stamp(int(self.session.sim_time_s * 1e9))
+        self._diag_pub.publish(msg)
+
+    def destroy_node(self) -> None:
+        self.session.close()
+        super().destroy_node()
+
+
+def _stamp(ns: int):  # -> builtin_interfaces/Time
+    from builtin_interfaces.msg import Time
+
+    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def main(args: list[str] | None = None) -> None:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = SimNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()
