@@ -116,13 +116,16 @@ class BagPlayer(Node):
             time.sleep(_POLL_S)
         return self.matched()
 
-    def _sleep_until(self, wall_ns: int, clock: PlaybackClock, stop: StopFlag) -> None:
-        """Sleep until ``wall_ns`` (monotonic), publishing /clock ticks on the way."""
+    def _sleep_until(self, bag_ns: int, clock: PlaybackClock, stop: StopFlag) -> None:
+        """Sleep until the wall time of bag time ``bag_ns``, publishing /clock ticks on the way
+        (never ahead of ``bag_ns``: an oversleeping loop must not run the clock past the
+        message about to be published)."""
+        wall_ns = clock.wall_time_ns(bag_ns)
         period_ns = seconds_to_ns(1.0 / self._config.clock_hz) if self._clock_pub else 0
         while not stop:
             now = time.monotonic_ns()
             if self._clock_pub is not None and now >= self._next_clock_ns:
-                self._clock_pub.publish(_clock_message(clock.bag_time_ns(now)))
+                self._clock_pub.publish(_clock_message(min(clock.bag_time_ns(now), bag_ns)))
                 self._next_clock_ns = now + period_ns
             if now >= wall_ns:
                 return
@@ -140,7 +143,7 @@ class BagPlayer(Node):
                 clock = PlaybackClock(message.log_time_ns, time.monotonic_ns(),
                                       self._config.rate)
                 self._next_clock_ns = 0
-            self._sleep_until(clock.wall_time_ns(message.log_time_ns), clock, stop)
+            self._sleep_until(message.log_time_ns, clock, stop)
             if stop:
                 break
             self._pubs[message.topic].publish(message.data)
