@@ -64,7 +64,7 @@ def bench_sim(ticks: int = 60, seed: int = 0) -> Report:
             report.figure(k, v)
     table = report.table("one 1/30 s control period", ["part", "ms_mean", "ms_p95",
                                                         "share_of_tick"])
-    for name, samples in (("physics (%d steps)" % substeps, physics_ms),
+    for name, samples in ((f"physics ({substeps} steps)", physics_ms),
                           ("render 256x256", render_ms), ("labels + truth graph", label_ms)):
         table.add(part=name, ms_mean=float(np.mean(samples)),
                   ms_p95=float(np.percentile(samples, 95)),
