@@ -47,8 +47,12 @@ class ClothConfig:
 class GraspConfig:
     """Cloth vertices within ``pin_radius_m`` of the grasp point are pinned when closing."""
 
-    pin_radius_m: float = 0.02
+    pin_radius_m: float = 0.012
     min_pinned_vertices: int = 1
+    # Pin only the fabric on top within the radius (what fingers closing from above take
+    # first); pinning both layers of a stack made PyBullet's cloth explode more often.
+    top_layer_only: bool = True
+    top_layer_depth_m: float = 0.004
 
 
 @dataclass(frozen=True)
@@ -196,7 +200,13 @@ class Grasp:
             return len(self.pinned)
         self.follow(point)
         pos = cloth.positions()
-        near = np.nonzero(np.linalg.norm(pos - point, axis=1) <= self._cfg.pin_radius_m)[0]
+        if self._cfg.top_layer_only:
+            near = np.nonzero(np.linalg.norm(pos[:, :2] - point[:2], axis=1)
+                              <= self._cfg.pin_radius_m)[0]
+            if len(near):
+                near = near[pos[near, 2] >= pos[near, 2].max() - self._cfg.top_layer_depth_m]
+        else:
+            near = np.nonzero(np.linalg.norm(pos - point, axis=1) <= self._cfg.pin_radius_m)[0]
         for v in near:
             local = (pos[v] - point).tolist()
             self._anchors.append(p.createSoftBodyAnchor(cloth.body, int(v), self.body, -1,

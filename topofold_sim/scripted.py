@@ -5,7 +5,7 @@ jacket and gives the reference the learned controller is measured against.
 Each fold is a lift-and-place: approach above the grasp point, descend, close, carry the grasp
 point on a half circle about the fold line (the lifted part hangs from it: the paper's L-shape
 seen from the side), lower it just above its mirror image, open, rise, and return home. The arm
-follows the path with PyBullet's IK turned into joint velocities under the Panda's limits.
+follows the path by resolved-rate control on PyBullet's Jacobian under the Panda's limits.
 """
 
 from __future__ import annotations
@@ -28,13 +28,18 @@ class ScriptedFoldConfig:
     """Speeds in m/s, heights in m."""
 
     speed_m_s: float = 0.15
+    max_speed_m_s: float = 0.4
     approach_height_m: float = 0.06
     grasp_depth_m: float = 0.004  # below the top of the cloth at the grasp point
     place_clearance_m: float = 0.03
     arc_radius_scale: float = 0.9  # < 1: the carried cloth hangs slack, never stretched
     arc_steps_per_m: float = 200.0
-    gain_per_s: float = 12.0  # joint-space tracking gain of the IK follower
-    ik_iterations: int = 60
+    position_gain_per_s: float = 8.0
+    orientation_gain_per_s: float = 4.0
+    posture_gain_per_s: float = 0.5
+    joint_gain_per_s: float = 3.0
+    damping: float = 0.05
+    settle_ticks: int = 4
     settle_s: float = 0.6
     max_track_error_m: float = 0.03
 
@@ -65,7 +70,10 @@ class FoldDemoResult:
 
 
 class ArmFollower:
-    """Moves the grasp point of the session's arm along Cartesian waypoints."""
+    """Moves the grasp point of the session's arm along Cartesian waypoints by resolved-rate
+    control: damped least squares on PyBullet's Jacobian of the grasp point, gripper pointing
+    down, a posture term in the null space. Continuous by construction, where position IK can
+    jump between solutions and jerk the cloth it holds."""
 
     def __init__(self, session: SimSession, cfg: ScriptedFoldConfig,
                  on_tick: Callable[[], None] | None = None) -> None:
@@ -75,22 +83,43 @@ class ArmFollower:
         self._on_tick = on_tick
         self.max_error_m = 0.0
 
-    def _ik(self, target: np.ndarray) -> np.ndarray:
+    def _qd_towards(self, target: np.ndarray, feedforward: np.ndarray) -> np.ndarray:
         arm = self.s.bench.arm
-        lower = list(panda.Q_MIN_RAD) + [0.0, 0.0]
-        upper = list(panda.Q_MAX_RAD) + [panda.FINGER_OPEN_M] * 2
-        q = p.calculateInverseKinematics(
-            arm.body, panda.GRASP_LINK, target.tolist(), self._down, lowerLimits=lower,
-            upperLimits=upper, jointRanges=[u - lo for u, lo in zip(upper, lower, strict=True)],
-            restPoses=list(arm.q) + [panda.FINGER_OPEN_M] * 2,
-            maxNumIterations=self.cfg.ik_iterations, residualThreshold=1e-5)
-        return np.clip(np.array(q[:panda.NUM_JOINTS]), panda.Q_MIN_RAD, panda.Q_MAX_RAD)
+        fingers = [panda.FINGER_OPEN_M if arm.fingers_open else 0.0] * 2
+        q_all = [*arm.q.tolist(), *fingers]
+        zeros = [0.0] * len(q_all)
+        lin, ang = p.calculateJacobian(arm.body, panda.GRASP_LINK, [0.0, 0.0, 0.0], q_all,
+                                       zeros, zeros)
+        jac = np.vstack([np.asarray(lin)[:, :panda.NUM_JOINTS],
+                         np.asarray(ang)[:, :panda.NUM_JOINTS]])  # world frame, [6, 7]
+        state = p.getLinkState(arm.body, panda.GRASP_LINK, computeForwardKinematics=True)
+        pos, orn = np.asarray(state[4]), state[5]
+        # Orientation error in the world frame (the angular Jacobian's frame):
+        # e = 1/2 sum_i r_i x r_i_desired over the columns of the rotation matrices.
+        r_now = np.asarray(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
+        r_want = np.asarray(p.getMatrixFromQuaternion(self._down)).reshape(3, 3)
+        rot_err = 0.5 * np.cross(r_now.T, r_want.T).sum(axis=0)
+        v_lin = feedforward + self.cfg.position_gain_per_s * (target - pos)
+        speed = float(np.linalg.norm(v_lin))
+        if speed > self.cfg.max_speed_m_s:
+            v_lin *= self.cfg.max_speed_m_s / speed
+        twist = np.concatenate([v_lin, self.cfg.orientation_gain_per_s * rot_err])
+        damp = self.cfg.damping ** 2 * np.eye(6)
+        jpinv = jac.T @ np.linalg.inv(jac @ jac.T + damp)
+        qd = jpinv @ twist
+        qd += (np.eye(panda.NUM_JOINTS) - jpinv @ jac) @ (
+            self.cfg.posture_gain_per_s * (np.asarray(POSTURE_Q_RAD) - arm.q))
+        scale = float(np.max(np.abs(qd) / (0.8 * panda.QD_MAX_RAD_S)))
+        return qd / scale if scale > 1.0 else qd
 
-    def tick_towards(self, q_target: np.ndarray, closed: bool) -> None:
-        qd = self.cfg.gain_per_s * (q_target - self.s.bench.arm.q)
+    def _tick(self, qd: np.ndarray, closed: bool) -> None:
         self.s.step(qd, closed)
         if self._on_tick is not None:
             self._on_tick()
+
+    def hold(self, closed: bool, ticks: int = 1) -> None:
+        for _ in range(ticks):
+            self._tick(np.zeros(panda.NUM_JOINTS), closed)
 
     def go(self, waypoints: list[np.ndarray], closed: bool) -> None:
         """Follow straight segments between waypoints at the configured speed."""
@@ -98,16 +127,22 @@ class ArmFollower:
         for goal in waypoints:
             start = self.s.bench.arm.grasp_point()
             n = max(1, int(math.ceil(np.linalg.norm(goal - start) / (self.cfg.speed_m_s * dt))))
+            velocity = (goal - start) / (n * dt)
             for k in range(1, n + 1):
-                self.tick_towards(self._ik(start + (goal - start) * k / n), closed)
-            for _ in range(3):  # let the joints catch up with the last point
-                self.tick_towards(self._ik(goal), closed)
+                self._tick(self._qd_towards(start + (goal - start) * k / n, velocity), closed)
+            for _ in range(self.cfg.settle_ticks):
+                self._tick(self._qd_towards(goal, np.zeros(3)), closed)
             err = float(np.linalg.norm(self.s.bench.arm.grasp_point() - goal))
             self.max_error_m = max(self.max_error_m, err)
 
     def home(self) -> None:
         for _ in range(int(1.5 * self.s.cfg.sim.control_hz)):
-            self.tick_towards(np.array(panda.HOME_Q_RAD), False)
+            qd = self.cfg.joint_gain_per_s * (np.asarray(panda.HOME_Q_RAD) - self.s.bench.arm.q)
+            self._tick(qd, False)
+
+
+# A comfortable posture over the table, pulled towards in the Jacobian's null space.
+POSTURE_Q_RAD = (0.0, 0.2, 0.0, -2.0, 0.0, 2.2, math.pi / 4)
 
 
 def arc_about_line(start: np.ndarray, point: np.ndarray, direction: np.ndarray,
@@ -164,15 +199,14 @@ def run_fold(session: SimSession, follower: ArmFollower, step: FoldStep,
     top = float(pos[np.linalg.norm(pos[:, :2] - g[:2], axis=1) < 0.02, 2].max())
     grasp = np.array([g[0], g[1], max(top - cfg.grasp_depth_m, 0.002)])
     follower.go([grasp + [0, 0, cfg.approach_height_m], grasp], closed=False)
-    follower.tick_towards(session.bench.arm.q, True)  # close
+    follower.hold(closed=True)
     length = np.pi * np.linalg.norm((grasp - step.crease_point)[:2])
     arc = arc_about_line(grasp, step.crease_point, step.crease_direction, cfg.arc_radius_scale,
                          cfg.place_clearance_m, max(8, int(length * cfg.arc_steps_per_m / 4)))
     follower.go(arc, closed=True)
-    follower.tick_towards(session.bench.arm.q, False)  # open
+    follower.hold(closed=False)
     follower.go([session.bench.arm.grasp_point() + [0, 0, cfg.approach_height_m]], closed=False)
-    for _ in range(int(cfg.settle_s * session.cfg.sim.control_hz)):
-        follower.tick_towards(session.bench.arm.q, False)
+    follower.hold(False, int(cfg.settle_s * session.cfg.sim.control_hz))
 
 
 class ClothExplodedError(SimError):
