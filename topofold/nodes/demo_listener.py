@@ -5,12 +5,12 @@ Parameter ``exit_after`` (int): messages to hear before exiting 0; 0 = forever.
 
 from __future__ import annotations
 
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.task import Future
 from std_msgs.msg import String
+
+from topofold.ros.common import run_node
 
 
 class Listener(Node):
@@ -37,17 +37,7 @@ class Listener(Node):
 
 def main(args: list[str] | None = None) -> None:
     """Run the listener until ``exit_after`` messages, Ctrl-C or an external shutdown."""
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = Listener()
-        rclpy.spin_until_future_complete(node, node.finished)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    run_node(Listener, args, finished=lambda node: node.finished)
 
 
 if __name__ == "__main__":

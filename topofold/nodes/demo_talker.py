@@ -8,12 +8,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.task import Future
 from std_msgs.msg import String
+
+from topofold.ros.common import run_node
 
 
 @dataclass(frozen=True)
@@ -66,17 +66,7 @@ class Talker(Node):
 
 def main(args: list[str] | None = None) -> None:
     """Run the talker until ``count`` messages are sent, Ctrl-C or an external shutdown."""
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = Talker()
-        rclpy.spin_until_future_complete(node, node.finished)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    run_node(Talker, args, finished=lambda node: node.finished)
 
 
 if __name__ == "__main__":

@@ -11,14 +11,13 @@ from __future__ import annotations
 
 import dataclasses
 
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.task import Future
 from std_msgs.msg import String
 
 from msgs_json import encode
 from topofold.demo import DemoConfig, demo_graph, demo_status
+from topofold.ros.common import run_node
 
 
 class GraphDemo(Node):
@@ -67,17 +66,7 @@ class GraphDemo(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = GraphDemo()
-        rclpy.spin_until_future_complete(node, node.finished)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    run_node(GraphDemo, args, finished=lambda node: node.finished)
 
 
 if __name__ == "__main__":

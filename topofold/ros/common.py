@@ -7,13 +7,15 @@ from __future__ import annotations
 
 import importlib
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
 
 import rclpy
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.task import Future
 
 from topofold.errors import TopofoldError
 
@@ -113,3 +115,24 @@ def message_to_plain(msg: Any, truncate: int | None = 128) -> Any:
             return [*items[:truncate], "..."]
         return items
     return msg
+
+
+def run_node(make_node: Callable[[], Node], args: list[str] | None = None,
+             finished: Callable[[Node], Future] | None = None) -> None:
+    """The Jazzy ``main()`` idiom, once: init, build the node, spin (until ``finished(node)``
+    completes when given), stop quietly on Ctrl-C or an external shutdown, destroy the node
+    and ``rclpy.try_shutdown()``."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = make_node()
+        if finished is None:
+            rclpy.spin(node)
+        else:
+            rclpy.spin_until_future_complete(node, finished(node))
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
