@@ -29,7 +29,10 @@ class FlingConfig:
     max_yaw_deg: float = 25.0
     centre_xy_m: tuple[float, float] = (0.0, -0.04)
     max_offset_m: float = 0.04
-    flip_probability: float = 0.5
+    # Face-down flings are off for now: a sleeve fold of a face-down jacket exploded
+    # PyBullet's cloth in 2 of 2 trials where the same fold face-up held in 5 of 5 (a small
+    # sample; face-up folds from other flings explode too, see the sim issue's notes).
+    flip_probability: float = 0.0
     sleeve_across_probability: float = 0.35
     max_drags: int = 2
     drag_lift_m: tuple[float, float] = (0.04, 0.10)
