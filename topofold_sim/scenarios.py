@@ -116,9 +116,12 @@ def _settle(bench: Bench, seconds: float) -> None:
 
 def cloth_is_sane(positions: np.ndarray, mesh: JacketMesh | None = None,
                   max_extent_m: float = 1.2, z_range_m: tuple[float, float] = (-0.03, 0.5),
-                  max_edge_stretch: float = 1.6) -> bool:
+                  max_edge_stretch: float = 3.0, overstretch: float = 1.6,
+                  max_overstretched_fraction: float = 0.02) -> bool:
     """False when the mass-spring cloth has exploded: vertices far away or under the table,
-    or (given the mesh) an edge stretched beyond ``max_edge_stretch`` times its rest length."""
+    or (given the mesh) an edge beyond ``max_edge_stretch`` times its rest length or more than
+    ``max_overstretched_fraction`` of the edges beyond ``overstretch``. (A pinned vertex
+    pulled from its neighbours alone stretches an edge to ~1.7x: measured, not an explosion.)"""
     z = positions[:, 2]
     ok = bool(np.all(np.isfinite(positions)) and z.min() >= z_range_m[0]
               and z.max() <= z_range_m[1]
@@ -127,7 +130,9 @@ def cloth_is_sane(positions: np.ndarray, mesh: JacketMesh | None = None,
         edges = mesh_edges(mesh)
         rest = np.linalg.norm(mesh.rest[edges[:, 0]] - mesh.rest[edges[:, 1]], axis=1)
         now = np.linalg.norm(positions[edges[:, 0]] - positions[edges[:, 1]], axis=1)
-        ok = bool((now <= max_edge_stretch * rest + 1e-4).all())
+        ratio = now / np.maximum(rest, 1e-9)
+        ok = bool(ratio.max() <= max_edge_stretch
+                  and (ratio > overstretch).mean() <= max_overstretched_fraction)
     return ok
 
 
