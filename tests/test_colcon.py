@@ -56,6 +56,10 @@ def test_sourced_workspace_imports_from_install_space(built_workspace: Path) -> 
     assert str(built_workspace) in out.stdout
 
 
+def test_built_sim_executable_is_installed(built_workspace: Path) -> None:
+    assert (built_workspace / "topofold_sim" / "lib" / "topofold_sim" / "sim").exists()
+
+
 @pytest.mark.ros
 def test_built_node_runs(built_workspace: Path, ros_env: dict[str, str]) -> None:
     exe = built_workspace / "topofold" / "lib" / "topofold" / "demo_talker"
