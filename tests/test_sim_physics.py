@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import subprocess
 import sys
 
@@ -64,7 +63,13 @@ def test_quick_fling_gives_a_valid_labelled_state() -> None:
             assert (obs.labels.layers[v - 1:v + 2, u - 1:u + 2] != 0).any(), n
         h, w = obs.frame.rgb.shape[:2]
         assert (h, w) == (256, 256) and obs.frame.depth_m.min() > 0.5
-        assert hashlib.sha256(obs.frame.rgb.tobytes()).hexdigest()
+        # The camera image agrees with the labels: cloth pixels do not look like the table.
+        rgb = obs.frame.rgb.astype(float)
+        cloth = obs.labels.layers != 0
+        table = np.median(rgb[~cloth], axis=0)
+        assert np.median(np.abs(rgb[cloth] - table).sum(axis=1)) > 30
+        # and the cloth is nearer the camera than the table where the labels put it.
+        assert np.median(obs.frame.depth_m[cloth]) < np.median(obs.frame.depth_m[~cloth])
     finally:
         session.close()
 
