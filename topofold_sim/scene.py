@@ -1,10 +1,12 @@
-"""The simulated bench: PyBullet deformable world with a table, the Panda, the jacket and a
-kinematic grasp, stepped at the physics rate and read out at the control rate.
+"""The simulated bench: the table, the Panda and the overhead camera in PyBullet, the jacket in
+our position-based cloth solver (:mod:`topofold_sim.cloth`), stepped at the physics rate and read
+out at the control rate.
 
 Parts are small classes composed by :class:`Bench`: :class:`Arm` (kinematic joint integration
-under the Panda's limits), :class:`Grasp` (pins cloth vertices near the fingertips to a mass-less
-body that follows them), :class:`Cloth` (the soft body). Only the deformable world honours cloth
-stiffness (measured here); anchors to Panda links do nothing there, hence the kinematic body.
+under the Panda's limits), :class:`Grasp` (pins cloth vertices near the fingertips and carries
+them with the grasp point), :class:`Cloth` (the solver's state plus a render-only PyBullet soft
+body that receives the vertices before every frame). PyBullet's own mass-spring cloth exploded
+in folds here (see :mod:`topofold_sim.cloth`), so PyBullet only draws the cloth.
 """
 
 from __future__ import annotations
@@ -21,26 +23,9 @@ import pybullet_data
 from topofold_sim import panda
 from topofold_sim.appearance import DEFAULT_APPEARANCE, Appearance, garment_texture
 from topofold_sim.camera import CameraConfig
+from topofold_sim.cloth import ClothConfig, PBDCloth
 from topofold_sim.errors import SimError
 from topofold_sim.garment import JacketMesh, write_obj
-
-
-@dataclass(frozen=True)
-class ClothConfig:
-    """Mass-spring cloth parameters (the stable set measured on this machine)."""
-
-    mass_kg: float = 0.2
-    spring_elastic_stiffness: float = 40.0
-    spring_damping_stiffness: float = 0.1
-    spring_bending_stiffness: float = 2.0
-    friction: float = 0.5
-    collision_margin_m: float = 0.005
-    self_collision: bool = True
-    face_contact: bool = True
-
-    def __post_init__(self) -> None:
-        if not (0 < self.mass_kg < 5 and self.spring_elastic_stiffness > 0):
-            raise SimError("cloth mass must be in (0, 5) kg and stiffness > 0")
 
 
 @dataclass(frozen=True)
@@ -49,8 +34,7 @@ class GraspConfig:
 
     pin_radius_m: float = 0.012
     min_pinned_vertices: int = 1
-    # Pin only the fabric on top within the radius (what fingers closing from above take
-    # first); pinning both layers of a stack made PyBullet's cloth explode more often.
+    # Pin only the fabric on top within the radius: what fingers closing from above take first.
     top_layer_only: bool = True
     top_layer_depth_m: float = 0.004
 
@@ -64,7 +48,7 @@ class SimConfig:
     cloth: ClothConfig = field(default_factory=ClothConfig)
     grasp: GraspConfig = field(default_factory=GraspConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
-    max_vertex_speed_m_s: float = 5.0  # above this the cloth is declared exploded
+    max_vertex_speed_m_s: float = 3.0  # above this the cloth is declared exploded
 
     def __post_init__(self) -> None:
         steps = 1.0 / (self.control_hz * self.physics_dt_s)
@@ -102,6 +86,10 @@ class Arm:
         for link in range(-1, p.getNumJoints(self.body, physicsClientId=client)):
             p.setCollisionFilterGroupMask(self.body, link, 0, 0, physicsClientId=client)
         self._apply()
+
+    @property
+    def client(self) -> int:
+        return self._client
 
     def reset(self, q: np.ndarray | None = None) -> None:
         self.q = np.array(panda.HOME_Q_RAD if q is None else q, dtype=float)
@@ -145,80 +133,89 @@ class Arm:
 
 
 class Cloth:
-    """The jacket as a PyBullet mass-spring soft body; vertex order is the mesh's."""
+    """The jacket: the solver's state (vertex order is the mesh's) and a render-only PyBullet
+    soft body that collides with nothing and is given the vertices before each frame."""
 
     def __init__(self, client: int, mesh: JacketMesh, positions: np.ndarray,
                  cfg: ClothConfig, workdir: Path) -> None:
         self._client = client
         self.mesh = mesh
+        self.solver = PBDCloth(mesh.triangles, mesh.rest, positions, cfg)
         obj = write_obj(mesh, workdir / "jacket.obj", positions)
-        self.body = p.loadSoftBody(
-            str(obj), mass=cfg.mass_kg, useNeoHookean=0, useMassSpring=1, useBendingSprings=1,
-            springElasticStiffness=cfg.spring_elastic_stiffness,
-            springDampingStiffness=cfg.spring_damping_stiffness,
-            springBendingStiffness=cfg.spring_bending_stiffness,
-            useSelfCollision=int(cfg.self_collision), frictionCoeff=cfg.friction,
-            useFaceContact=int(cfg.face_contact), collisionMargin=cfg.collision_margin_m,
-            physicsClientId=client)
-        n = self.positions().shape[0]
-        if n != mesh.num_vertices:
-            raise SimError(f"PyBullet loaded {n} cloth vertices for a mesh of "
+        self.body = p.loadSoftBody(str(obj), mass=cfg.mass_kg, useNeoHookean=0,
+                                   useMassSpring=1, useBendingSprings=0, useSelfCollision=0,
+                                   collisionMargin=0.0, physicsClientId=client)
+        p.setCollisionFilterGroupMask(self.body, -1, 0, 0, physicsClientId=client)
+        _, verts = p.getMeshData(self.body, -1, flags=p.MESH_DATA_SIMULATION_MESH,
+                                 physicsClientId=client)
+        if len(verts) != mesh.num_vertices:
+            raise SimError(f"PyBullet loaded {len(verts)} cloth vertices for a mesh of "
                            f"{mesh.num_vertices}: the OBJ was re-indexed")
+        self._drawn: np.ndarray | None = None
 
     def positions(self) -> np.ndarray:
-        """[N, 3] vertex positions, table frame (m)."""
-        _, verts = p.getMeshData(self.body, -1, flags=p.MESH_DATA_SIMULATION_MESH,
-                                 physicsClientId=self._client)
-        return np.asarray(verts, dtype=float)
+        """[N, 3] vertex positions, table frame (m) (a copy)."""
+        return self.solver.x.copy()
+
+    def sync_visual(self) -> None:
+        """Give the render-only soft body the solver's vertices (PyBullet redraws a soft body
+        only in stepSimulation, so it takes one step of 1e-9 s in a world without gravity)."""
+        if self._drawn is not None and np.array_equal(self._drawn, self.solver.x):
+            return
+        p.resetMeshData(self.body, vertices=self.solver.x.tolist(),
+                        physicsClientId=self._client)
+        p.stepSimulation(physicsClientId=self._client)
+        self._drawn = self.solver.x.copy()
 
 
 class Grasp:
-    """Pins cloth vertices to a mass-less body that follows the grasp point."""
+    """Pins the cloth vertices near the grasp point and carries them with it, keeping their
+    offsets (a pinch: the fabric between the fingertips moves with them)."""
 
-    def __init__(self, client: int, cfg: GraspConfig) -> None:
-        self._client = client
+    def __init__(self, cfg: GraspConfig) -> None:
         self._cfg = cfg
-        shape = p.createCollisionShape(p.GEOM_SPHERE, radius=0.002, physicsClientId=client)
-        self.body = p.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=shape,
-                                      basePosition=[0, 0, -1], physicsClientId=client)
-        # The helper sphere must not push the cloth: it only carries anchors.
-        p.setCollisionFilterGroupMask(self.body, -1, 0, 0, physicsClientId=client)
-        self._anchors: list[int] = []
         self.pinned: np.ndarray = np.zeros(0, dtype=np.int64)
+        self._offsets = np.zeros((0, 3))
 
     @property
     def closed(self) -> bool:
-        return bool(self._anchors)
+        return len(self.pinned) > 0
 
-    def follow(self, point: np.ndarray) -> None:
-        p.resetBasePositionAndOrientation(self.body, point.tolist(), [0, 0, 0, 1],
-                                          physicsClientId=self._client)
+    def select(self, positions: np.ndarray, point: np.ndarray) -> np.ndarray:
+        """The vertices a close at ``point`` takes."""
+        if self._cfg.top_layer_only:
+            near = np.nonzero(np.linalg.norm(positions[:, :2] - point[:2], axis=1)
+                              <= self._cfg.pin_radius_m)[0]
+            near = near[np.abs(positions[near, 2] - point[2]) <= self._cfg.pin_radius_m]
+            if len(near):
+                top = positions[near, 2].max()
+                near = near[positions[near, 2] >= top - self._cfg.top_layer_depth_m]
+            return near
+        return np.nonzero(np.linalg.norm(positions - point, axis=1)
+                          <= self._cfg.pin_radius_m)[0]
 
-    def close(self, cloth: Cloth, point: np.ndarray) -> int:
-        """Pin the vertices within the pin radius of ``point``; returns how many."""
+    def close(self, cloth: Cloth, point: np.ndarray, vertices: np.ndarray | None = None) -> int:
+        """Pin the vertices within the pin radius of ``point`` (or ``vertices``); how many."""
         if self.closed:
             return len(self.pinned)
-        self.follow(point)
-        pos = cloth.positions()
-        if self._cfg.top_layer_only:
-            near = np.nonzero(np.linalg.norm(pos[:, :2] - point[:2], axis=1)
-                              <= self._cfg.pin_radius_m)[0]
-            if len(near):
-                near = near[pos[near, 2] >= pos[near, 2].max() - self._cfg.top_layer_depth_m]
-        else:
-            near = np.nonzero(np.linalg.norm(pos - point, axis=1) <= self._cfg.pin_radius_m)[0]
-        for v in near:
-            local = (pos[v] - point).tolist()
-            self._anchors.append(p.createSoftBodyAnchor(cloth.body, int(v), self.body, -1,
-                                                        local, physicsClientId=self._client))
+        pos = cloth.solver.x
+        near = self.select(pos, point) if vertices is None else np.asarray(vertices, np.int64)
+        if len(near) < self._cfg.min_pinned_vertices:
+            return 0
         self.pinned = near
+        self._offsets = pos[near] - point
+        cloth.solver.pin(near, pos[near])
         return len(near)
 
-    def open(self) -> None:
-        for a in self._anchors:
-            p.removeConstraint(a, physicsClientId=self._client)
-        self._anchors = []
+    def follow(self, cloth: Cloth, point: np.ndarray) -> None:
+        if self.closed:
+            cloth.solver.pin(self.pinned, point + self._offsets)
+
+    def open(self, cloth: Cloth | None) -> None:
+        if cloth is not None:
+            cloth.solver.unpin()
         self.pinned = np.zeros(0, dtype=np.int64)
+        self._offsets = np.zeros((0, 3))
 
 
 @dataclass(frozen=True)
@@ -247,12 +244,14 @@ class Bench:
         self._client = p.connect(p.DIRECT)
         self._workdir = tempfile.TemporaryDirectory(prefix="topofold_sim_")
         p.resetSimulation(p.RESET_USE_DEFORMABLE_WORLD, physicsClientId=self._client)
-        p.setGravity(0, 0, -9.81, physicsClientId=self._client)
-        p.setTimeStep(self.cfg.physics_dt_s, physicsClientId=self._client)
+        # PyBullet simulates nothing here (the arm is kinematic, the cloth is ours): its steps
+        # only redraw the soft body, so they are made without gravity and (almost) no time.
+        p.setGravity(0, 0, 0, physicsClientId=self._client)
+        p.setTimeStep(1e-9, physicsClientId=self._client)
         p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=self._client)
         self.table = p.loadURDF("plane.urdf", physicsClientId=self._client)
         self.arm = Arm(self._client)
-        self.grasp = Grasp(self._client, self.cfg.grasp)
+        self.grasp = Grasp(self.cfg.grasp)
         self.cloth: Cloth | None = None
         self.sim_time_s = 0.0
         self._view, self._proj = self.cfg.camera.pybullet_matrices()
@@ -298,10 +297,11 @@ class Bench:
         return self.cloth.positions()
 
     def physics_step(self) -> None:
-        """One physics step with the grasp body following the arm."""
-        if self.grasp.closed:
-            self.grasp.follow(self.arm.grasp_point())
-        p.stepSimulation(physicsClientId=self._client)
+        """One physics step of the cloth with the grasped vertices following the arm."""
+        if self.cloth is None:
+            raise SimError("no cloth loaded")
+        self.grasp.follow(self.cloth, self.arm.grasp_point())
+        self.cloth.solver.step(self.cfg.physics_dt_s)
         self.sim_time_s += self.cfg.physics_dt_s
 
     def step(self, qd: np.ndarray, close_gripper: bool) -> LimitReport:
@@ -313,17 +313,22 @@ class Bench:
             self.arm.set_fingers(open_=False)
             self.grasp.close(self.cloth, self.arm.grasp_point())
         elif not close_gripper and (self.grasp.closed or not self.arm.fingers_open):
-            self.grasp.open()
+            self.grasp.open(self.cloth)
             self.arm.set_fingers(open_=True)
         hit: set[int] = set()
         for _ in range(self.cfg.substeps):
             hit.update(self.arm.integrate(self.cfg.physics_dt_s))
-            self.physics_step()
+            if self.cloth is not None:
+                self.physics_step()
+            else:
+                self.sim_time_s += self.cfg.physics_dt_s
         return LimitReport(velocity_clamped=report.velocity_clamped,
                            position_clamped=tuple(sorted(hit)))
 
     def render(self) -> Frame:
         cam = self.cfg.camera
+        if self.cloth is not None:
+            self.cloth.sync_visual()
         _, _, rgba, zbuf, seg = p.getCameraImage(
             cam.width_px, cam.height_px, self._view, self._proj, lightDirection=self._light,
             shadow=0, renderer=p.ER_TINY_RENDERER, physicsClientId=self._client)
@@ -338,10 +343,6 @@ class Bench:
         return float(np.linalg.norm(self.cloth_positions() - previous, axis=1).max() / dt_s)
 
 
-def _sane(positions: np.ndarray) -> bool:
-    return bool(np.all(np.isfinite(positions)) and np.abs(positions).max() < 2.0)
-
-
 def rotation_z(theta_rad: float) -> np.ndarray:
     c, s = math.cos(theta_rad), math.sin(theta_rad)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -349,33 +350,21 @@ def rotation_z(theta_rad: float) -> np.ndarray:
 
 def drag_pinned(bench: Bench, vertices: np.ndarray, path_m: np.ndarray,
                 speed_m_s: float) -> None:
-    """Pin ``vertices`` to the grasp body and move it along ``path_m`` [K, 3] (table frame) at
-    ``speed_m_s``, then release: a hand that is not the arm, for setting up scenarios."""
+    """Pin ``vertices`` and move them along ``path_m`` [K, 3] (table frame) at ``speed_m_s``,
+    then release: a hand that is not the arm, for setting up scenarios."""
     if bench.cloth is None:
         raise SimError("no cloth loaded")
     if bench.grasp.closed:
         raise SimError("the arm's grasp is closed; open it before a scripted drag")
-    pos = bench.cloth_positions()
-    start = pos[vertices].mean(axis=0)
-    bench.grasp.follow(start)
-    anchors = [p.createSoftBodyAnchor(bench.cloth.body, int(v), bench.grasp.body, -1,
-                                      (pos[v] - start).tolist(),
-                                      physicsClientId=bench._client) for v in vertices]
+    solver = bench.cloth.solver
+    start = solver.x[vertices].mean(axis=0)
+    offsets = solver.x[vertices] - start
     dt = bench.cfg.physics_dt_s
     points = np.vstack([start, path_m])
-    step = 0
     for a, b in zip(points[:-1], points[1:], strict=True):
         steps = max(1, int(np.ceil(np.linalg.norm(b - a) / (speed_m_s * dt))))
         for k in range(1, steps + 1):
-            bench.grasp.follow(a + (b - a) * k / steps)
-            p.stepSimulation(physicsClientId=bench._client)
+            solver.pin(vertices, a + (b - a) * k / steps + offsets)
+            solver.step(dt)
             bench.sim_time_s += dt
-            step += 1
-            if step % 24 == 0 and not _sane(bench.cloth_positions()):
-                break  # exploded: the caller sees it and discards the state
-        else:
-            continue
-        break
-    for a in anchors:
-        p.removeConstraint(a, physicsClientId=bench._client)
-    bench.grasp.follow(np.array([0.0, 0.0, -1.0]))
+    solver.unpin()

@@ -27,7 +27,8 @@ from topofold_sim.session import SimSession
 class ScriptedFoldConfig:
     """Speeds in m/s, heights in m."""
 
-    speed_m_s: float = 0.15
+    speed_m_s: float = 0.15  # carrying cloth
+    transit_speed_m_s: float = 0.3  # gripper open
     max_speed_m_s: float = 0.4
     approach_height_m: float = 0.06
     grasp_depth_m: float = 0.004  # below the top of the cloth at the grasp point
@@ -88,11 +89,17 @@ class ArmFollower:
         fingers = [panda.FINGER_OPEN_M if arm.fingers_open else 0.0] * 2
         q_all = [*arm.q.tolist(), *fingers]
         zeros = [0.0] * len(q_all)
+        cid = arm.client
         lin, ang = p.calculateJacobian(arm.body, panda.GRASP_LINK, [0.0, 0.0, 0.0], q_all,
-                                       zeros, zeros)
-        jac = np.vstack([np.asarray(lin)[:, :panda.NUM_JOINTS],
-                         np.asarray(ang)[:, :panda.NUM_JOINTS]])  # world frame, [6, 7]
-        state = p.getLinkState(arm.body, panda.GRASP_LINK, computeForwardKinematics=True)
+                                       zeros, zeros, physicsClientId=cid)
+        # PyBullet gives the Jacobian in the base frame (checked against finite differences
+        # of the forward kinematics); the base is turned by BASE_YAW_RAD, so rotate it.
+        _, base_orn = p.getBasePositionAndOrientation(arm.body, physicsClientId=cid)
+        r_base = np.asarray(p.getMatrixFromQuaternion(base_orn)).reshape(3, 3)
+        jac = np.vstack([r_base @ np.asarray(lin)[:, :panda.NUM_JOINTS],
+                         r_base @ np.asarray(ang)[:, :panda.NUM_JOINTS]])  # world, [6, 7]
+        state = p.getLinkState(arm.body, panda.GRASP_LINK, computeForwardKinematics=True,
+                               physicsClientId=cid)
         pos, orn = np.asarray(state[4]), state[5]
         # Orientation error in the world frame (the angular Jacobian's frame):
         # e = 1/2 sum_i r_i x r_i_desired over the columns of the rotation matrices.
@@ -124,21 +131,35 @@ class ArmFollower:
     def go(self, waypoints: list[np.ndarray], closed: bool) -> None:
         """Follow straight segments between waypoints at the configured speed."""
         dt = 1.0 / self.s.cfg.sim.control_hz
+        speed = self.cfg.speed_m_s if closed else self.cfg.transit_speed_m_s
+        start = self.s.bench.arm.grasp_point()
         for goal in waypoints:
-            start = self.s.bench.arm.grasp_point()
-            n = max(1, int(math.ceil(np.linalg.norm(goal - start) / (self.cfg.speed_m_s * dt))))
+            n = max(1, int(math.ceil(np.linalg.norm(goal - start) / (speed * dt))))
             velocity = (goal - start) / (n * dt)
             for k in range(1, n + 1):
                 self._tick(self._qd_towards(start + (goal - start) * k / n, velocity), closed)
-            for _ in range(self.cfg.settle_ticks):
-                self._tick(self._qd_towards(goal, np.zeros(3)), closed)
-            err = float(np.linalg.norm(self.s.bench.arm.grasp_point() - goal))
-            self.max_error_m = max(self.max_error_m, err)
+            start = goal
+        for _ in range(self.cfg.settle_ticks):
+            self._tick(self._qd_towards(waypoints[-1], np.zeros(3)), closed)
+        err = float(np.linalg.norm(self.s.bench.arm.grasp_point() - waypoints[-1]))
+        self.max_error_m = max(self.max_error_m, err)
+
+    def ready(self) -> None:
+        """Joint-space move to the working posture above the table (from home, Cartesian
+        control alone would take the elbow through a poor branch)."""
+        self._joint_move(np.asarray(POSTURE_Q_RAD), closed=False)
 
     def home(self) -> None:
-        for _ in range(int(1.5 * self.s.cfg.sim.control_hz)):
-            qd = self.cfg.joint_gain_per_s * (np.asarray(panda.HOME_Q_RAD) - self.s.bench.arm.q)
-            self._tick(qd, False)
+        self._joint_move(np.asarray(panda.HOME_Q_RAD), closed=False)
+
+    def _joint_move(self, q_goal: np.ndarray, closed: bool, tolerance_rad: float = 0.01,
+                    max_s: float = 4.0) -> None:
+        for _ in range(int(max_s * self.s.cfg.sim.control_hz)):
+            err = q_goal - self.s.bench.arm.q
+            if np.abs(err).max() < tolerance_rad:
+                break
+            self._tick(np.clip(self.cfg.joint_gain_per_s * err, -0.8 * panda.QD_MAX_RAD_S,
+                               0.8 * panda.QD_MAX_RAD_S), closed)
 
 
 # A comfortable posture over the table, pulled towards in the Jacobian's null space.
@@ -198,6 +219,8 @@ def run_fold(session: SimSession, follower: ArmFollower, step: FoldStep,
     g = pos[step.grasp_vertex].copy()
     top = float(pos[np.linalg.norm(pos[:, :2] - g[:2], axis=1) < 0.02, 2].max())
     grasp = np.array([g[0], g[1], max(top - cfg.grasp_depth_m, 0.002)])
+    if np.abs(session.bench.arm.q - np.asarray(POSTURE_Q_RAD)).max() > 0.5:
+        follower.ready()
     follower.go([grasp + [0, 0, cfg.approach_height_m], grasp], closed=False)
     follower.hold(closed=True)
     length = np.pi * np.linalg.norm((grasp - step.crease_point)[:2])
