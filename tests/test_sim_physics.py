@@ -86,3 +86,20 @@ def test_malformed_command_never_reaches_the_physics() -> None:
         assert np.array_equal(session.bench.arm.q, before)
     finally:
         session.close()
+
+
+def test_same_seed_same_vertex_positions_after_a_fold_in_one_process() -> None:
+    """The cloth solver keeps no hidden state: two sessions of one seed, one sleeve fold each,
+    end with identical vertex positions (PyBullet's own cloth could not promise this)."""
+    from topofold_sim.scripted import fold_demo
+
+    ends = []
+    for _ in range(2):
+        session = SimSession(QUICK)
+        try:
+            result = fold_demo(2, session=session, snapshots=False, only=("sleeve_left",))
+            assert not result.exploded and result.area_ratios[-1] < result.area_ratios[0]
+            ends.append(session.bench.cloth_positions())
+        finally:
+            session.close()
+    assert np.array_equal(ends[0], ends[1])

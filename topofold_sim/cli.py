@@ -41,7 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=Path("runs/fling.png"))
     p = verbs.add_parser("fold-demo", help="scripted fold from ground-truth keypoints")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--seeds", type=_seed_range, help="A..B: one fresh process per seed")
+    p.add_argument("--seeds", type=_seed_range, help="A..B: one process per seed")
+    p.add_argument("--workers", type=int, default=2, help="seeds run at once (default 2)")
     p.add_argument("--out", type=Path, default=Path("runs/fold_demo"),
                    help="folder for the PNG strips (default %(default)s)")
     p.add_argument("--only", nargs="+", choices=["sleeve_left", "sleeve_right", "body"],
@@ -107,12 +108,14 @@ def _one(args: argparse.Namespace) -> int:
 
 
 def _many(args: argparse.Namespace) -> int:
+    from concurrent.futures import ThreadPoolExecutor
+
     report = Report(command=f"topofold sim fold-demo --seeds {args.seeds[0]}..{args.seeds[-1]}")
     table = report.table("scripted fold per seed", [
         "seed", "area_ratio_start", "area_ratio_end", "folds_done", "max_diameter_m",
-        "exploded", "on_table", "wall_s"])
-    passed = 0
-    for seed in args.seeds:
+        "max_vertex_speed_m_s", "exploded", "on_table", "unreachable", "passed", "wall_s"])
+
+    def one(seed: int) -> dict:
         cmd = [sys.executable, "-m", "topofold.cli", "sim", "fold-demo", "--seed", str(seed),
                "--out", str(args.out), "--json"]
         if args.only:
@@ -121,14 +124,23 @@ def _many(args: argparse.Namespace) -> int:
         if out.returncode != 0:
             raise SimError(f"seed {seed} failed: {out.stderr.strip().splitlines()[-1:]}")
         f = json.loads(out.stdout.strip().splitlines()[-1])["figures"]
-        ok = (not f["exploded"] and f["on_table"] and f["area_ratio_end"] <= 0.55)
+        print(f"[sim] seed {seed}: area {f['area_ratio_end']:.3f} "
+              f"exploded={bool(f['exploded'])} ({f['wall_s']:.0f} s)", file=sys.stderr,
+              flush=True)
+        return f
+
+    with ThreadPoolExecutor(max_workers=max(1, args.workers)) as pool:
+        results = list(pool.map(one, args.seeds))
+    passed = 0
+    for seed, f in zip(args.seeds, results, strict=True):
+        ok = bool(not f["exploded"] and f["on_table"] and f["area_ratio_end"] <= 0.55)
         passed += ok
         table.add(seed=seed, area_ratio_start=f["area_ratio_start"],
                   area_ratio_end=f["area_ratio_end"], folds_done=f["folds_done"],
-                  max_diameter_m=f["max_diameter_m"], exploded=bool(f["exploded"]),
-                  on_table=bool(f["on_table"]), wall_s=f["wall_s"])
-        print(f"[sim] seed {seed}: area {f['area_ratio_end']:.3f} "
-              f"exploded={bool(f['exploded'])}", file=sys.stderr, flush=True)
+                  max_diameter_m=f["max_diameter_m"],
+                  max_vertex_speed_m_s=f["max_vertex_speed_m_s"], exploded=bool(f["exploded"]),
+                  on_table=bool(f["on_table"]), unreachable=f["unreachable"] or "-",
+                  passed=ok, wall_s=f["wall_s"])
     report.figure("seeds", len(args.seeds))
     report.figure("passed", passed)
     report.figure("pass_rate", passed / len(args.seeds))

@@ -11,12 +11,14 @@ Per substep of length h (Macklin et al., "Small Steps in Physics Simulation", 20
 1. predict ``p = x + h v + h^2 g`` (velocities damped by ``exp(-damping h)``); pinned vertices
    move to their targets and have zero inverse mass;
 2. ``iterations`` Gauss-Seidel sweeps over the distance constraints (stretch along mesh edges,
-   bending across the two triangles of each interior edge), coloured so that each colour is one
-   vectorised update with no vertex touched twice;
+   bending across the two triangles of each interior edge);
 3. self-collision: vertex-triangle pairs found with a k-d tree; a vertex keeps the side of the
    triangle it was on at the start of the substep, at least ``thickness_m`` away;
 4. the table: ``z >= radius_m`` with Coulomb friction on the tangential displacement;
 5. ``v = (p - x) / h``, ``x = p``.
+
+The loops are compiled with numba (:mod:`topofold_sim.cloth_kernels`); candidate pairs come from
+scipy's k-d tree and are re-found only after the cloth moved half a margin.
 
 | call | in | out |
 | --- | --- | --- |
@@ -32,6 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from topofold_sim import cloth_kernels as kernels
 from topofold_sim.errors import SimError
 
 GRAVITY_M_S2 = np.array([0.0, 0.0, -9.81])
@@ -50,7 +53,7 @@ class ClothConfig:
     radius_m: float = 0.002  # vertex height above the table at rest
     table_friction: float = 0.8
     self_friction: float = 0.5  # fraction of relative tangential velocity removed on contact
-    max_speed_m_s: float = 4.0  # velocity clamp (a runaway vertex cannot blow the cloth up)
+    max_speed_m_s: float = 6.0  # velocity clamp: a safety net, far above a fold's ~1.5 m/s
     candidate_margin_m: float = 0.01  # collision pairs are re-found after moving half this
 
     def __post_init__(self) -> None:
@@ -83,24 +86,6 @@ def bending_pairs(triangles: np.ndarray) -> np.ndarray:
     return np.unique(pairs, axis=0)
 
 
-def colour_constraints(pairs: np.ndarray, num_vertices: int) -> list[np.ndarray]:
-    """Greedy colouring: index arrays into ``pairs``, none sharing a vertex within a colour."""
-    used: list[set[int]] = []
-    colour_of = np.empty(len(pairs), dtype=np.int64)
-    vertex_colours: list[set[int]] = [set() for _ in range(num_vertices)]
-    for k, (i, j) in enumerate(pairs):
-        taken = vertex_colours[i] | vertex_colours[j]
-        c = 0
-        while c in taken:
-            c += 1
-        if c == len(used):
-            used.append(set())
-        colour_of[k] = c
-        vertex_colours[i].add(c)
-        vertex_colours[j].add(c)
-    return [np.nonzero(colour_of == c)[0] for c in range(len(used))]
-
-
 def vertex_masses(triangles: np.ndarray, rest: np.ndarray, total_kg: float) -> np.ndarray:
     """Lumped masses: a third of each rest triangle's area to each of its vertices."""
     a, b, c = (rest[triangles[:, k]] for k in range(3))
@@ -131,17 +116,19 @@ class PBDCloth:
         stretch = unique_edges(self.triangles)
         bend = bending_pairs(self.triangles)
         pairs = np.concatenate([stretch, bend])
-        self._i, self._j = pairs[:, 0], pairs[:, 1]
+        self._i, self._j = (np.ascontiguousarray(pairs[:, k]) for k in range(2))
         self._rest = np.linalg.norm(rest[self._i] - rest[self._j], axis=1)
         self._k = np.concatenate([np.full(len(stretch), self.cfg.stretch_stiffness),
                                   np.full(len(bend), self.cfg.bend_stiffness)])
-        self._colours = [(self._i[c], self._j[c], self._rest[c], self._k[c])
-                         for c in colour_constraints(pairs, n)]
         self.edges = stretch
         self._exclude = _excluded_pair_keys(self.triangles, stretch, n)
         self._pinned = np.zeros(0, dtype=np.int64)
         self._pin_targets = np.zeros((0, 3))
         self._candidates: tuple[np.ndarray, np.ndarray] = (np.zeros(0, np.int64),) * 2
+        self._contact = np.zeros(0, dtype=np.bool_)
+        self._normals = np.zeros((0, 3))
+        self._barys = np.zeros((0, 3))
+        self._touching = np.zeros(n, dtype=np.bool_)
         self._x_at_candidates: np.ndarray | None = None
         self._reach = float(np.linalg.norm(
             rest[self.triangles] - rest[self.triangles].mean(axis=1, keepdims=True),
@@ -180,37 +167,33 @@ class PBDCloth:
         p = x + h * v
         if len(self._pinned):
             p[self._pinned] = self._pin_targets
-        self._refresh_candidates(h)
-        side = self._sides(x)
+        self._refresh_candidates()
+        ver, tri = self._candidates
+        side = kernels.triangle_sides(x, self.triangles, ver, tri)
         predicted_z = p[:, 2].copy()
         for _ in range(cfg.iterations):
-            self._solve_distances(p)
+            kernels.solve_distances(p, self.w, self._i, self._j, self._rest, self._k)
             np.maximum(p[:, 2], cfg.radius_m, out=p[:, 2])
             # Fabric lying on the table cannot be pushed into it: it takes no share of a
             # self-collision correction (otherwise the table pushes it back through the top).
-            on_table = p[:, 2] <= cfg.radius_m + 1e-4
-            self._solve_self_collisions(p, side, np.where(on_table, 0.0, self.w))
-        in_contact = self._solve_table(p, x, predicted_z)
+            w_eff = np.where(p[:, 2] <= cfg.radius_m + 1e-4, 0.0, self.w)
+            self.contacts = kernels.solve_self_collisions(
+                p, w_eff, self.triangles, ver, tri, side, cfg.thickness_m, self._contact,
+                self._normals, self._barys)
+        kernels.solve_table(p, x, self.w, predicted_z, cfg.radius_m, cfg.table_friction,
+                            self._touching)
         v = (p - x) / h
-        self._self_friction(v)
-        v[in_contact, 2] = np.maximum(v[in_contact, 2], 0.0)
+        if self.contacts and cfg.self_friction > 0:
+            kernels.self_friction(v, self.w, self.triangles, ver, tri, self._contact,
+                                  self._normals, self._barys, cfg.self_friction)
+        v[self._touching, 2] = np.maximum(v[self._touching, 2], 0.0)
         speed = np.linalg.norm(v, axis=1, keepdims=True)
         v *= np.minimum(1.0, cfg.max_speed_m_s / np.maximum(speed, 1e-12))
         if len(self._pinned):
             v[self._pinned] = 0.0
         self.x, self.v = p, v
 
-    def _solve_distances(self, p: np.ndarray) -> None:
-        w = self.w
-        for i, j, rest, k in self._colours:
-            d = p[i] - p[j]
-            length = np.sqrt(np.einsum("ij,ij->i", d, d))
-            wi, wj = w[i], w[j]
-            s = (k * (length - rest) / np.maximum((wi + wj) * length, 1e-12))[:, None] * d
-            p[i] -= wi[:, None] * s
-            p[j] += wj[:, None] * s
-
-    def _refresh_candidates(self, h: float) -> None:
+    def _refresh_candidates(self) -> None:
         """Vertex-triangle pairs that can touch before the positions move ``margin`` more."""
         margin = self.cfg.candidate_margin_m
         if self._x_at_candidates is not None:
@@ -237,95 +220,12 @@ class PBDCloth:
         near = (np.abs(np.einsum("ij,ij->i", n, x[ver] - a))
                 < self.cfg.thickness_m + 2 * margin)
         near &= np.all(_barycentric(x[ver], a, b, c) >= -0.35, axis=1)
-        self._candidates = (ver[near], tri[near])
+        self._candidates = (np.ascontiguousarray(ver[near]), np.ascontiguousarray(tri[near]))
+        k = len(self._candidates[0])
+        self._contact = np.zeros(k, dtype=np.bool_)
+        self._normals = np.zeros((k, 3))
+        self._barys = np.zeros((k, 3))
         self._x_at_candidates = self.x.copy()
-
-    def _sides(self, x: np.ndarray) -> np.ndarray:
-        ver, tri = self._candidates
-        a, b, c = (x[self.triangles[tri, k]] for k in range(3))
-        n = np.cross(b - a, c - a)
-        s = np.einsum("ij,ij->i", n, x[ver] - a)
-        return np.where(s >= 0, 1.0, -1.0)
-
-    def _solve_self_collisions(self, p: np.ndarray, side: np.ndarray, w: np.ndarray) -> None:
-        ver, tri = self._candidates
-        self.contacts = 0
-        if len(ver) == 0:
-            return
-        t = self.triangles[tri]
-        a, b, c = p[t[:, 0]], p[t[:, 1]], p[t[:, 2]]
-        n = np.cross(b - a, c - a)
-        nn = np.linalg.norm(n, axis=1)
-        good = nn > 1e-12
-        n = n / np.where(good, nn, 1.0)[:, None]
-        q = p[ver]
-        bary = _barycentric(q, a, b, c)
-        inside = good & np.all(bary >= -0.02, axis=1)
-        dist = side * np.einsum("ij,ij->i", n, q - a)
-        act = np.nonzero(inside & (dist < self.cfg.thickness_m)
-                         & (dist > -2 * self.cfg.thickness_m - 0.02))[0]
-        self.contacts = len(act)
-        if len(act) == 0:
-            return
-        ver, t, n, bary, side = ver[act], t[act], n[act], bary[act], side[act]
-        wv = w[ver]
-        wt = w[t]
-        # A triangle lying on the table has nothing under it: whatever is near it goes on top.
-        flat = np.all(wt == 0, axis=1) & (wv > 0)
-        up = np.where(n[:, 2] >= 0, 1.0, -1.0)
-        side = np.where(flat, up, side)
-        c_val = np.where(flat, side * np.einsum("ij,ij->i", n, q[act] - a[act]),
-                         dist[act]) - self.cfg.thickness_m  # < 0: violated
-        denom = wv + np.einsum("ij,ij->i", bary ** 2, wt)
-        ok = denom > 0
-        lam = np.where(ok, c_val / np.where(ok, denom, 1.0), 0.0)
-        # No point moves further than the penetration: a barely-weighted triangle corner
-        # would otherwise take a huge step when the rest of the pair cannot move.
-        reach = np.maximum(wv, (wt * np.abs(bary)).max(axis=1))
-        lam = np.clip(lam, c_val / np.maximum(reach, 1e-12), 0.0)
-        dirn = (side * lam)[:, None] * n
-        index = np.concatenate([ver, t[:, 0], t[:, 1], t[:, 2]])
-        moves = np.concatenate([-wv[:, None] * dirn] + [(wt[:, k] * bary[:, k])[:, None] * dirn
-                                                       for k in range(3)])
-        p += _scatter_mean(index, moves, len(p))
-        self._contact = (ver, t, n, bary)
-
-    def _self_friction(self, v: np.ndarray) -> None:
-        if not self.contacts or self.cfg.self_friction <= 0:
-            return
-        ver, t, n, bary = self._contact
-        rel = v[ver] - np.einsum("ij,ijk->ik", bary, v[t])
-        tangential = rel - np.einsum("ij,ij->i", rel, n)[:, None] * n
-        share = self.w[ver] / np.maximum(self.w[ver] + np.einsum("ij,ij->i", bary ** 2,
-                                                                   self.w[t]), 1e-12)
-        v += _scatter_sum(ver, -self.cfg.self_friction * share[:, None] * tangential, len(v))
-
-    def _solve_table(self, p: np.ndarray, x: np.ndarray, predicted_z: np.ndarray
-                     ) -> np.ndarray:
-        """Project onto the table and apply Coulomb friction to the vertices touching it; the
-        normal impulse is the penetration of the prediction (PBD friction, Macklin 2014)."""
-        r = self.cfg.radius_m
-        np.maximum(p[:, 2], r, out=p[:, 2])
-        touching = np.nonzero((p[:, 2] <= r + 1e-6) & (self.w > 0))[0]
-        if len(touching) == 0:
-            return touching
-        depth = np.maximum(r - predicted_z[touching], 0.0)
-        slide = p[touching, :2] - x[touching, :2]
-        dist = np.linalg.norm(slide, axis=1)
-        limit = self.cfg.table_friction * depth
-        keep = np.where(dist > limit, 1.0 - limit / np.maximum(dist, 1e-12), 0.0)
-        p[touching, :2] = x[touching, :2] + slide * keep[:, None]
-        return touching
-
-
-def _scatter_sum(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
-    """[n, 3] sums of ``values`` [K, 3] grouped by ``index`` [K] (bincount: fast)."""
-    return np.stack([np.bincount(index, values[:, k], n) for k in range(3)], axis=1)
-
-
-def _scatter_mean(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
-    count = np.bincount(index, minlength=n)
-    return _scatter_sum(index, values, n) / np.maximum(count, 1)[:, None]
 
 
 def _barycentric(q: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:

@@ -3,7 +3,7 @@
 A fling loads the flat jacket rigidly rotated (random yaw, face up or down, a tilt) above the
 table, drops it, optionally lays one or both sleeves across the body (self-occlusion), drags a
 few random points (wrinkles), and lets it settle. All randomness comes from one seed, and the
-same seed gives the same vertex positions (PyBullet DIRECT is deterministic).
+same seed gives the same vertex positions (the cloth solver is deterministic numpy).
 """
 
 from __future__ import annotations
@@ -29,9 +29,8 @@ class FlingConfig:
     max_yaw_deg: float = 25.0
     centre_xy_m: tuple[float, float] = (0.0, -0.04)
     max_offset_m: float = 0.04
-    # Face-down flings are off for now: a sleeve fold of a face-down jacket exploded
-    # PyBullet's cloth in 2 of 2 trials where the same fold face-up held in 5 of 5 (a small
-    # sample; face-up folds from other flings explode too, see the sim issue's notes).
+    # Face-down flings are off: the ground-truth graph and the fold plans assume the back
+    # lies on the table (the paper's trials show the jacket face up too).
     flip_probability: float = 0.0
     sleeve_across_probability: float = 0.35
     max_drags: int = 2
@@ -118,7 +117,7 @@ def cloth_is_sane(positions: np.ndarray, mesh: JacketMesh | None = None,
                   max_extent_m: float = 1.2, z_range_m: tuple[float, float] = (-0.03, 0.5),
                   max_edge_stretch: float = 3.0, overstretch: float = 1.6,
                   max_overstretched_fraction: float = 0.02) -> bool:
-    """False when the mass-spring cloth has exploded: vertices far away or under the table,
+    """False when the cloth has exploded: vertices far away or under the table,
     or (given the mesh) an edge beyond ``max_edge_stretch`` times its rest length or more than
     ``max_overstretched_fraction`` of the edges beyond ``overstretch``. (A pinned vertex
     pulled from its neighbours alone stretches an edge to ~1.7x: measured, not an explosion.)"""
@@ -148,9 +147,9 @@ def fling(make_bench: Callable[[], Bench], seed: int, params: JacketParams | Non
           ) -> tuple[Bench, JacketMesh, Scenario]:
     """The seeded initial state on a new bench from ``make_bench``.
 
-    PyBullet's self-colliding cloth occasionally explodes while it is being arranged; such an
-    attempt is thrown away and the next one is drawn from the same seed (deterministically),
-    up to ``cfg.max_attempts``; the last attempt is a plain drop, which has always been stable.
+    An attempt whose cloth is not sane afterwards (a safety net: the position-based solver has
+    not produced one in the seeds measured) is thrown away and the next one is drawn from the
+    same seed (deterministically), up to ``cfg.max_attempts``; the last is a plain drop.
     """
     cfg = cfg or FlingConfig()
     rng = np.random.default_rng(seed)
@@ -209,7 +208,7 @@ def _arrange(bench: Bench, seed: int, attempt: int, rng: np.random.Generator,
         top = cur[v] + np.array([0.0, 0.0, lift])
         end = top + np.array([direction[0] * shift, direction[1] * shift, 0.0])
         # Lower it only to just above the cloth already there: a kinematic pin pushed into
-        # the cloth below forces the layers through each other and the solver explodes.
+        # the cloth below would force the layers through each other.
         low = end.copy()
         low[2] = max(_surface_z(cur, end, exclude=near) + cfg.release_clearance_m,
                      end[2] - lift)

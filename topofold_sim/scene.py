@@ -34,9 +34,10 @@ class GraspConfig:
 
     pin_radius_m: float = 0.012
     min_pinned_vertices: int = 1
-    # Pin only the fabric on top within the radius: what fingers closing from above take first.
+    # Pin the fabric on top within the radius: the stack a pinch from above takes (both layers
+    # of a sleeve or of the body's hem, ~4 mm apart), not what lies under a fold.
     top_layer_only: bool = True
-    top_layer_depth_m: float = 0.004
+    top_layer_depth_m: float = 0.006
 
 
 @dataclass(frozen=True)

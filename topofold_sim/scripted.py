@@ -192,24 +192,36 @@ def arc_about_line(start: np.ndarray, point: np.ndarray, direction: np.ndarray,
 
 
 def plan_jacket_folds(session: SimSession) -> list[FoldStep]:
-    """Sleeves first (cuff folded over its armhole line), then the body (hem centre folded
-    over the waist line), from the ground-truth mesh keypoints."""
+    """Sleeves first (cuff folded over its armhole line; a sleeve already lying across the body
+    is left as it is), then the body (hem centre folded over the line halfway to the shoulders), from the
+    ground-truth mesh keypoints."""
     mesh = session.mesh
     pos = session.bench.cloth_positions()
     kp = mesh.keypoints
     steps = []
+    body_centre = pos[mesh.part <= 2].mean(axis=0)
     for side in ("left", "right"):
         armpit, shoulder = pos[kp[f"armpit_{side}"]], pos[kp[f"shoulder_{side}"]]
-        steps.append(FoldStep(f"sleeve_{side}", kp[f"sleeve_{side}_3"], (armpit + shoulder) / 2,
-                              shoulder - armpit))
+        point, direction = (armpit + shoulder) / 2, shoulder - armpit
+        cuff = kp[f"sleeve_{side}_3"]
+        over_body = np.linalg.norm(pos[mesh.part <= 2, :2] - pos[cuff, :2], axis=1).min()
+        if over_body < 0.03 and _same_side(point, direction, pos[cuff], body_centre):
+            continue  # the fling already laid this sleeve across the body
+        steps.append(FoldStep(f"sleeve_{side}", cuff, point, direction))
     hem_l, hem_r = pos[kp["hem_left"]], pos[kp["hem_right"]]
-    arm_l, arm_r = pos[kp["armpit_left"]], pos[kp["armpit_right"]]
-    waist_l, waist_r = (hem_l + arm_l) / 2, (hem_r + arm_r) / 2
+    top_l, top_r = pos[kp["shoulder_left"]], pos[kp["shoulder_right"]]
     hem_centre = (hem_l + hem_r) / 2
+    middle = (hem_l + hem_r + top_l + top_r) / 4  # the body folded in half, hem to shoulders
     back = np.nonzero(mesh.layer == 0)[0]
     grasp = int(back[np.argmin(np.linalg.norm(pos[back] - hem_centre, axis=1))])
-    steps.append(FoldStep("body", grasp, (waist_l + waist_r) / 2, waist_r - waist_l))
+    steps.append(FoldStep("body", grasp, middle, (hem_r - hem_l + top_r - top_l) / 2))
     return steps
+
+
+def _same_side(point: np.ndarray, direction: np.ndarray, a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether a and b lie on the same side of the horizontal line (point, direction)."""
+    normal = np.array([-direction[1], direction[0]])
+    return bool(np.sign(normal @ (a - point)[:2]) == np.sign(normal @ (b - point)[:2]))
 
 
 def run_fold(session: SimSession, follower: ArmFollower, step: FoldStep,
@@ -233,7 +245,7 @@ def run_fold(session: SimSession, follower: ArmFollower, step: FoldStep,
 
 
 class ClothExplodedError(SimError):
-    """The mass-spring cloth blew up during a fold."""
+    """The cloth blew up during a fold (edges torn far beyond their length, vertices away)."""
 
 
 def fold_demo(seed: int, session: SimSession | None = None,

@@ -1,0 +1,96 @@
+"""The position-based cloth solver on its own: small seeded cases, no PyBullet."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from topofold_sim.cloth import (
+    ClothConfig,
+    PBDCloth,
+    bending_pairs,
+)
+from topofold_sim.garment import JacketParams, build_jacket_mesh
+
+
+def _square(n: int = 6, spacing: float = 0.03) -> tuple[np.ndarray, np.ndarray]:
+    xs, ys = np.meshgrid(np.arange(n) * spacing, np.arange(n) * spacing)
+    rest = np.stack([xs.ravel(), ys.ravel(), np.zeros(n * n)], axis=1)
+    tris = []
+    for i in range(n - 1):
+        for j in range(n - 1):
+            a, b, c, d = i * n + j, i * n + j + 1, (i + 1) * n + j, (i + 1) * n + j + 1
+            tris += [(a, b, d), (a, d, c)]
+    return np.array(tris), rest
+
+
+def test_bending_pairs_are_the_vertices_opposite_interior_edges() -> None:
+    tris = np.array([(0, 1, 2), (1, 3, 2)])
+    assert bending_pairs(tris).tolist() == [[0, 3]]
+
+
+def test_dropped_sheet_lands_flat_on_the_table_unstretched() -> None:
+    tris, rest = _square()
+    cloth = PBDCloth(tris, rest, rest + [0, 0, 0.05])
+    for _ in range(30):
+        cloth.step(1 / 30, 8)
+    assert np.allclose(cloth.x[:, 2], cloth.cfg.radius_m, atol=1e-3)
+    e = cloth.edges
+    ratio = (np.linalg.norm(cloth.x[e[:, 0]] - cloth.x[e[:, 1]], axis=1)
+             / np.linalg.norm(rest[e[:, 0]] - rest[e[:, 1]], axis=1))
+    assert 0.97 < ratio.min() and ratio.max() < 1.03
+    assert np.abs(cloth.v).max() < 0.05
+
+
+def test_a_sheet_dropped_on_another_stays_on_top() -> None:
+    """Self-collision: the upper sheet of two identical ones never passes through the lower."""
+    tris, rest = _square()
+    n = len(rest)
+    both = np.concatenate([tris, tris + n])
+    upper = rest + [0.01, 0.01, 0.03]
+    cloth = PBDCloth(both, np.concatenate([rest, rest]), np.concatenate([rest, upper]),
+                     ClothConfig(mass_kg=0.02))
+    for _ in range(30):
+        cloth.step(1 / 30, 8)
+    gap = cloth.x[n:, 2].mean() - cloth.x[:n, 2].mean()
+    assert gap >= 0.8 * cloth.cfg.thickness_m
+    assert cloth.x[n:, 2].min() > cloth.x[:n, 2].max() - 1e-3
+
+
+def test_table_friction_stops_a_sliding_sheet_like_coulomb() -> None:
+    """A sheet sliding at v stops within about v^2 / (2 mu g)."""
+    tris, rest = _square()
+    cloth = PBDCloth(tris, rest, rest + [0, 0, ClothConfig().radius_m])
+    for _ in range(5):
+        cloth.step(1 / 30, 8)
+    start = cloth.x[:, 0].mean()
+    v0 = 0.5
+    cloth.v[:, 0] = v0
+    for _ in range(30):
+        cloth.step(1 / 30, 8)
+    slid = cloth.x[:, 0].mean() - start
+    coulomb = v0 ** 2 / (2 * cloth.cfg.table_friction * 9.81)
+    assert 0.5 * coulomb < slid < 1.5 * coulomb
+    assert np.abs(cloth.v).max() < 1e-3
+
+
+def test_pinned_vertices_follow_their_targets_and_fall_when_released() -> None:
+    tris, rest = _square()
+    cloth = PBDCloth(tris, rest, rest + [0, 0, 0.002])
+    cloth.pin(np.array([0]), rest[[0]] + [0.0, 0.0, 0.05])
+    for _ in range(15):
+        cloth.step(1 / 30, 8)
+    assert np.allclose(cloth.x[0], rest[0] + [0, 0, 0.05])
+    cloth.unpin()
+    for _ in range(30):
+        cloth.step(1 / 30, 8)
+    assert cloth.x[0, 2] < 0.01  # released, it falls
+
+
+def test_jacket_layers_keep_their_order_after_a_drop() -> None:
+    mesh = build_jacket_mesh(JacketParams())
+    cloth = PBDCloth(mesh.triangles, mesh.rest, mesh.rest + [0, 0, 0.05])
+    for _ in range(20):
+        cloth.step(1 / 30, 8)
+    front = (mesh.layer == 1) & ~mesh.stitched
+    back = (mesh.layer == 0) & ~mesh.stitched
+    assert cloth.x[front, 2].mean() > cloth.x[back, 2].mean() + 0.5 * cloth.cfg.thickness_m

@@ -1,0 +1,205 @@
+"""The cloth solver's inner loops, compiled with numba (sequential Gauss-Seidel: each
+constraint sees the corrections of the ones before it, which converges faster than the
+vectorised Jacobi form and needs no colouring). Compiled once and cached next to this file.
+
+All arrays are float64 / int64 and C-contiguous; ``p`` is updated in place.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def solve_distances(p: np.ndarray, w: np.ndarray, ii: np.ndarray, jj: np.ndarray,
+                    rest: np.ndarray, k: np.ndarray) -> None:
+    """Distance constraints |p_i - p_j| = rest, stiffness k per sweep."""
+    for c in range(ii.shape[0]):
+        i = ii[c]
+        j = jj[c]
+        wi = w[i]
+        wj = w[j]
+        ws = wi + wj
+        if ws == 0.0:
+            continue
+        dx = p[i, 0] - p[j, 0]
+        dy = p[i, 1] - p[j, 1]
+        dz = p[i, 2] - p[j, 2]
+        length = np.sqrt(dx * dx + dy * dy + dz * dz)
+        if length < 1e-12:
+            continue
+        s = k[c] * (length - rest[c]) / (ws * length)
+        p[i, 0] -= wi * s * dx
+        p[i, 1] -= wi * s * dy
+        p[i, 2] -= wi * s * dz
+        p[j, 0] += wj * s * dx
+        p[j, 1] += wj * s * dy
+        p[j, 2] += wj * s * dz
+
+
+@njit(cache=True, inline="always")
+def _normal(p: np.ndarray, ia: int, ib: int, ic: int) -> tuple:
+    """Edge vectors e0 = b - a, e1 = c - a and the (unnormalised) normal e0 x e1, as scalars
+    (small arrays inside a compiled loop would be allocated on the heap every time)."""
+    e0x = p[ib, 0] - p[ia, 0]
+    e0y = p[ib, 1] - p[ia, 1]
+    e0z = p[ib, 2] - p[ia, 2]
+    e1x = p[ic, 0] - p[ia, 0]
+    e1y = p[ic, 1] - p[ia, 1]
+    e1z = p[ic, 2] - p[ia, 2]
+    nx = e0y * e1z - e0z * e1y
+    ny = e0z * e1x - e0x * e1z
+    nz = e0x * e1y - e0y * e1x
+    return e0x, e0y, e0z, e1x, e1y, e1z, nx, ny, nz
+
+
+@njit(cache=True)
+def triangle_sides(x: np.ndarray, tris: np.ndarray, ver: np.ndarray, tri: np.ndarray
+                   ) -> np.ndarray:
+    """+1 / -1: the side of each candidate's triangle its vertex lies on (normal direction)."""
+    out = np.empty(ver.shape[0])
+    for c in range(ver.shape[0]):
+        ia = tris[tri[c], 0]
+        _, _, _, _, _, _, nx, ny, nz = _normal(x, ia, tris[tri[c], 1], tris[tri[c], 2])
+        v = ver[c]
+        s = nx * (x[v, 0] - x[ia, 0]) + ny * (x[v, 1] - x[ia, 1]) + nz * (x[v, 2] - x[ia, 2])
+        out[c] = 1.0 if s >= 0.0 else -1.0
+    return out
+
+
+@njit(cache=True)
+def solve_self_collisions(p: np.ndarray, w: np.ndarray, tris: np.ndarray, ver: np.ndarray,
+                          tri: np.ndarray, side: np.ndarray, thickness: float,
+                          contact: np.ndarray, normals: np.ndarray, barys: np.ndarray) -> int:
+    """Vertex-triangle constraints: a vertex over its triangle stays ``thickness`` away on the
+    side it started the substep on. A triangle whose vertices cannot move (lying on the
+    table) has nothing under it, so its neighbour goes on top. No point moves further than
+    the penetration (a barely-weighted triangle corner would otherwise jump). Writes which
+    candidates were in contact, their normals and barycentric coordinates; returns the count."""
+    active = 0
+    for c in range(ver.shape[0]):
+        contact[c] = False
+        v = ver[c]
+        ia = tris[tri[c], 0]
+        ib = tris[tri[c], 1]
+        ic = tris[tri[c], 2]
+        e0x, e0y, e0z, e1x, e1y, e1z, nx, ny, nz = _normal(p, ia, ib, ic)
+        nn = np.sqrt(nx * nx + ny * ny + nz * nz)
+        if nn < 1e-12:
+            continue
+        nx /= nn
+        ny /= nn
+        nz /= nn
+        qx = p[v, 0] - p[ia, 0]
+        qy = p[v, 1] - p[ia, 1]
+        qz = p[v, 2] - p[ia, 2]
+        d00 = e0x * e0x + e0y * e0y + e0z * e0z
+        d01 = e0x * e1x + e0y * e1y + e0z * e1z
+        d11 = e1x * e1x + e1y * e1y + e1z * e1z
+        d20 = qx * e0x + qy * e0y + qz * e0z
+        d21 = qx * e1x + qy * e1y + qz * e1z
+        den = d00 * d11 - d01 * d01
+        if abs(den) < 1e-18:
+            continue
+        b1 = (d11 * d20 - d01 * d21) / den
+        b2 = (d00 * d21 - d01 * d20) / den
+        b0 = 1.0 - b1 - b2
+        if b0 < -0.02 or b1 < -0.02 or b2 < -0.02:
+            continue
+        s = side[c]
+        height = nx * qx + ny * qy + nz * qz
+        dist = s * height
+        if dist >= thickness or dist <= -2.0 * thickness - 0.02:
+            continue
+        wv = w[v]
+        wa = w[ia]
+        wb = w[ib]
+        wc = w[ic]
+        if wa == 0.0 and wb == 0.0 and wc == 0.0 and wv > 0.0:
+            s = 1.0 if nz >= 0.0 else -1.0
+            dist = s * height
+            if dist >= thickness:
+                continue
+        cval = dist - thickness
+        denom = wv + b0 * b0 * wa + b1 * b1 * wb + b2 * b2 * wc
+        if denom <= 0.0:
+            continue
+        lam = cval / denom
+        reach = max(wv, wa * abs(b0), wb * abs(b1), wc * abs(b2))
+        lam = max(lam, cval / max(reach, 1e-12))
+        f = s * lam
+        fx = f * nx
+        fy = f * ny
+        fz = f * nz
+        p[v, 0] -= wv * fx
+        p[v, 1] -= wv * fy
+        p[v, 2] -= wv * fz
+        p[ia, 0] += wa * b0 * fx
+        p[ia, 1] += wa * b0 * fy
+        p[ia, 2] += wa * b0 * fz
+        p[ib, 0] += wb * b1 * fx
+        p[ib, 1] += wb * b1 * fy
+        p[ib, 2] += wb * b1 * fz
+        p[ic, 0] += wc * b2 * fx
+        p[ic, 1] += wc * b2 * fy
+        p[ic, 2] += wc * b2 * fz
+        contact[c] = True
+        normals[c, 0] = nx
+        normals[c, 1] = ny
+        normals[c, 2] = nz
+        barys[c, 0] = b0
+        barys[c, 1] = b1
+        barys[c, 2] = b2
+        active += 1
+    return active
+
+
+@njit(cache=True)
+def self_friction(v: np.ndarray, w: np.ndarray, tris: np.ndarray, ver: np.ndarray,
+                  tri: np.ndarray, contact: np.ndarray, normals: np.ndarray,
+                  barys: np.ndarray, friction: float) -> None:
+    """Remove ``friction`` of the relative tangential velocity of each contact (the vertex's
+    share by inverse mass)."""
+    for c in range(ver.shape[0]):
+        if not contact[c]:
+            continue
+        vi = ver[c]
+        t0 = tris[tri[c], 0]
+        t1 = tris[tri[c], 1]
+        t2 = tris[tri[c], 2]
+        b0 = barys[c, 0]
+        b1 = barys[c, 1]
+        b2 = barys[c, 2]
+        den = w[vi] + b0 * b0 * w[t0] + b1 * b1 * w[t1] + b2 * b2 * w[t2]
+        if den <= 0.0:
+            continue
+        rx = v[vi, 0] - (b0 * v[t0, 0] + b1 * v[t1, 0] + b2 * v[t2, 0])
+        ry = v[vi, 1] - (b0 * v[t0, 1] + b1 * v[t1, 1] + b2 * v[t2, 1])
+        rz = v[vi, 2] - (b0 * v[t0, 2] + b1 * v[t1, 2] + b2 * v[t2, 2])
+        rn = rx * normals[c, 0] + ry * normals[c, 1] + rz * normals[c, 2]
+        g = friction * w[vi] / den
+        v[vi, 0] -= g * (rx - rn * normals[c, 0])
+        v[vi, 1] -= g * (ry - rn * normals[c, 1])
+        v[vi, 2] -= g * (rz - rn * normals[c, 2])
+
+
+@njit(cache=True)
+def solve_table(p: np.ndarray, x: np.ndarray, w: np.ndarray, predicted_z: np.ndarray,
+                radius: float, friction: float, touching: np.ndarray) -> None:
+    """``z >= radius``; Coulomb friction on the tangential displacement of touching vertices,
+    the normal impulse being the penetration of the prediction (Macklin et al. 2014)."""
+    for i in range(p.shape[0]):
+        if p[i, 2] < radius:
+            p[i, 2] = radius
+        touching[i] = p[i, 2] <= radius + 1e-6 and w[i] > 0.0
+        if not touching[i]:
+            continue
+        depth = max(radius - predicted_z[i], 0.0)
+        sx = p[i, 0] - x[i, 0]
+        sy = p[i, 1] - x[i, 1]
+        dist = np.sqrt(sx * sx + sy * sy)
+        limit = friction * depth
+        keep = 1.0 - limit / dist if dist > limit else 0.0
+        p[i, 0] = x[i, 0] + sx * keep
+        p[i, 1] = x[i, 1] + sy * keep
