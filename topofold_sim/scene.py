@@ -34,10 +34,10 @@ class GraspConfig:
 
     pin_radius_m: float = 0.012
     min_pinned_vertices: int = 1
-    # Pin the fabric on top within the radius: the stack a pinch from above takes (both layers
-    # of a sleeve or of the body's hem, ~4 mm apart), not what lies under a fold.
+    # Pin the fabric stack within the radius down to this depth below its top: what a pinch
+    # from above takes (both layers of a cuff; at the hem the back and both front halves).
     top_layer_only: bool = True
-    top_layer_depth_m: float = 0.006
+    top_layer_depth_m: float = 0.015
 
 
 @dataclass(frozen=True)

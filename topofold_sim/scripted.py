@@ -32,8 +32,9 @@ class ScriptedFoldConfig:
     max_speed_m_s: float = 0.4
     approach_height_m: float = 0.06
     grasp_depth_m: float = 0.004  # below the top of the cloth at the grasp point
-    place_clearance_m: float = 0.03
-    arc_radius_scale: float = 0.9  # < 1: the carried cloth hangs slack, never stretched
+    place_clearance_m: float = 0.01
+    place_drag_m: float = 0.03
+    arc_radius_scale: float = 1.0  # the grasp point turns about the fold line
     arc_steps_per_m: float = 200.0
     position_gain_per_s: float = 8.0
     orientation_gain_per_s: float = 4.0
@@ -238,7 +239,12 @@ def run_fold(session: SimSession, follower: ArmFollower, step: FoldStep,
     length = np.pi * np.linalg.norm((grasp - step.crease_point)[:2])
     arc = arc_about_line(grasp, step.crease_point, step.crease_direction, cfg.arc_radius_scale,
                          cfg.place_clearance_m, max(8, int(length * cfg.arc_steps_per_m / 4)))
-    follower.go(arc, closed=True)
+    # Place: a short drag on past the mirror point, low, pulls the folded flap flat (released
+    # standing in an arch, a body flap fell back open: seen in seed 10).
+    outward = arc[-1] - arc[-2]
+    outward[2] = 0.0
+    outward *= cfg.place_drag_m / max(float(np.linalg.norm(outward)), 1e-9)
+    follower.go([*arc, arc[-1] + outward], closed=True)
     follower.hold(closed=False)
     follower.go([session.bench.arm.grasp_point() + [0, 0, cfg.approach_height_m]], closed=False)
     follower.hold(False, int(cfg.settle_s * session.cfg.sim.control_hz))

@@ -310,11 +310,16 @@ class TruthGraph:
                 1, (self.mesh.layer[region.members] == 0).sum())
             if not (MIN_SPLIT_FRACTION <= frac <= 1 - MIN_SPLIT_FRACTION):
                 continue
+            n_nodes, n_new, n_ends = len(self._nodes), len(new_nodes), len(endpoints)
             made = (self._split_body(region, point, direction, new_nodes, endpoints)
                     if region.kind == "body"
                     else self._split_sleeve(region, folded_back, new_nodes, endpoints))
             if made:
                 split.append(rid)
+            else:  # roll back crease nodes made for a split that did not happen
+                for nid in range(n_nodes, len(self._nodes)):
+                    del self._nodes[nid]
+                del new_nodes[n_new:], endpoints[n_ends:]
         ends = None
         if len(endpoints) >= 2:
             ends = (tuple(float(x) for x in endpoints[0]), tuple(float(x) for x in endpoints[1]))
@@ -381,6 +386,8 @@ class TruthGraph:
         uv = self.mesh.uv[members]
         in_a = PolygonPath(poly_a).contains_points(uv, radius=1e-9) | \
             PolygonPath(poly_a).contains_points(uv, radius=-1e-9)
+        if in_a.all() or not in_a.any():
+            return False  # the crease misses the fabric of this region
         new_id = max(self._regions) + 1
         self._regions[region.id] = _Region(region.id, "body", nodes_a, poly_a, members[in_a])
         self._regions[new_id] = _Region(new_id, "body", nodes_b, poly_b, members[~in_a])
@@ -405,6 +412,8 @@ class TruthGraph:
         length = float(np.linalg.norm(d))
         near = [n for n, nt in zip(region.nodes, node_t, strict=True)
                 if abs(nt - hinge_t) * length < REUSE_NODE_SPACINGS * spacing]
+        if (t <= hinge_t).all() or (t > hinge_t).all():
+            return False
         if near and near[0] in (region.nodes[0], region.nodes[-1]):
             return False  # folded at its root or cuff: no new crease inside the sleeve
         if near:
