@@ -140,3 +140,20 @@ def test_body_fold_makes_a_crease_and_splits_the_body() -> None:
     assert decode(encode(graph)) == graph
     area, diameter = garment_metrics(MESH, after)
     assert area < 0.75 * graph.flat_area_m2 and diameter <= 0.81
+
+
+def test_compiled_rasterizer_equals_the_numpy_reference_on_a_jacket() -> None:
+    from topofold_sim.labels import rasterize_cloth
+    from topofold_sim.raster import rasterize_reference
+
+    rng = np.random.default_rng(0)
+    pos = MESH.rest + rng.normal(scale=0.01, size=MESH.rest.shape)  # crumpled, overlapping
+    fast = rasterize_cloth(MESH, pos, CAMERA)
+    px, depth = CAMERA.project(pos)
+    ref = rasterize_reference(px[MESH.triangles], depth[MESH.triangles], CAMERA.width_px,
+                              CAMERA.height_px, marked=MESH.triangle_layer == 0)
+    assert np.array_equal(fast.count, ref.count)
+    assert np.array_equal(fast.count_marked, ref.count_marked)
+    assert np.array_equal(fast.top, ref.top)
+    assert np.allclose(fast.depth, ref.depth)
+    assert np.allclose(fast.bary, ref.bary, atol=1e-6)

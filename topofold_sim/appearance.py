@@ -49,16 +49,22 @@ def sample_appearance(rng: np.random.Generator) -> Appearance:
                       stripe_period_m=period, table_rgb=table, light_direction=light)
 
 
-def garment_texture(params: JacketParams, look: Appearance, path: Path) -> Path:
-    """Write the garment's texture PNG (canonical uv square, 1 m wide) and return its path."""
+def texture_image(params: JacketParams, look: Appearance) -> np.ndarray:
+    """The garment's texture [TEXTURE_PX, TEXTURE_PX, 3] RGB in [0, 1] over the canonical
+    (u, v) square, 1 m wide; row 0 is v = +0.5 (texture coordinate t = 1)."""
     n = TEXTURE_PX
     u = (np.arange(n) + 0.5) / n - 0.5  # metres
-    uu, vv = np.meshgrid(u, u[::-1])  # image row 0 is v = +0.5 (OBJ t = 1)
+    uu, vv = np.meshgrid(u, u[::-1])
     sleeve = np.abs(uu) > params.body_width_m / 2
     img = np.where(sleeve[..., None], np.array(look.sleeve_rgb), np.array(look.body_rgb))
     if look.stripe_period_m > 0:
         stripes = (np.floor(vv / look.stripe_period_m) % 2) == 0
         img = np.where(stripes[..., None], 0.7 * img + 0.3 * np.array(look.stripe_rgb), img)
-    bgr = (np.clip(img, 0, 1)[..., ::-1] * 255).astype(np.uint8)
+    return np.clip(img, 0.0, 1.0)
+
+
+def garment_texture(params: JacketParams, look: Appearance, path: Path) -> Path:
+    """Write the garment's texture PNG (see :func:`texture_image`) and return its path."""
+    bgr = (texture_image(params, look)[..., ::-1] * 255).astype(np.uint8)
     cv2.imwrite(str(path), bgr)
     return path

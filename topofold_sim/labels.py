@@ -36,26 +36,25 @@ class FrameLabels:
     cloth_depth_m: np.ndarray
 
 
-def rasterize_cloth(mesh: JacketMesh, positions: np.ndarray, camera: CameraConfig
-                    ) -> tuple[Raster, Raster]:
-    """(all triangles, back-layer triangles) rasterised in the camera image."""
+def rasterize_cloth(mesh: JacketMesh, positions: np.ndarray, camera: CameraConfig) -> Raster:
+    """The cloth rasterised in the camera image, counting the back-layer triangles over each
+    pixel (``count_marked``): one pass gives the labels and the drawn cloth."""
     px, depth = camera.project(positions)
-    r_all = rasterize(px[mesh.triangles], depth[mesh.triangles], camera.width_px,
-                      camera.height_px)
-    back = mesh.triangles[mesh.triangle_layer == 0]
-    r_back = rasterize(px[back], depth[back], camera.width_px, camera.height_px)
-    return r_all, r_back
+    return rasterize(px[mesh.triangles], depth[mesh.triangles], camera.width_px,
+                     camera.height_px, marked=mesh.triangle_layer == 0)
 
 
 def layer_labels(mesh: JacketMesh, positions: np.ndarray, camera: CameraConfig,
-                 scene_depth_m: np.ndarray | None = None) -> FrameLabels:
-    """The occlusion-layer label image of the cloth at ``positions`` [N, 3] (table frame)."""
-    r_all, r_back = rasterize_cloth(mesh, positions, camera)
+                 scene_depth_m: np.ndarray | None = None, raster: Raster | None = None
+                 ) -> FrameLabels:
+    """The occlusion-layer label image of the cloth at ``positions`` [N, 3] (table frame);
+    pass the frame's ``raster`` of the same positions to save a second rasterisation."""
+    r_all = raster if raster is not None else rasterize_cloth(mesh, positions, camera)
     layers = np.full((camera.height_px, camera.width_px), BACKGROUND, dtype=np.uint8)
     cloth = r_all.top >= 0
     top_part = np.where(cloth, mesh.triangle_part[np.maximum(r_all.top, 0)], -1)
     is_sleeve = cloth & np.isin(top_part, (SLEEVE_LEFT, SLEEVE_RIGHT))
-    over = np.clip(r_back.count - 1, 0, 2)
+    over = np.clip(r_all.count_marked - 1, 0, 2)
     layers[cloth] = (BODY_0 + over[cloth]).astype(np.uint8)
     layers[is_sleeve] = SLEEVE
     if scene_depth_m is not None:

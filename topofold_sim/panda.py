@@ -16,6 +16,7 @@ NUM_JOINTS = 7
 JOINT_NAMES: tuple[str, ...] = tuple(f"panda_joint{i}" for i in range(1, 8))
 FINGER_JOINTS: tuple[int, int] = (9, 10)  # PyBullet joint indices of the two fingers
 GRASP_LINK = 11  # panda_grasptarget: the point between the fingertips
+HAND_LINK = 8  # panda_hand; the fingers are 9 and 10
 FINGER_OPEN_M = 0.04
 
 Q_MIN_RAD = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])
@@ -35,3 +36,17 @@ def urdf_path() -> Path:
     import pybullet_data
 
     return Path(pybullet_data.getDataPath()) / "franka_panda" / "panda.urdf"
+
+
+def drawing_urdf(workdir: Path) -> Path:
+    """A copy of :func:`urdf_path` whose links are drawn with the simplified collision meshes
+    (~3.5k triangles instead of ~100k: TinyRenderer spent ~24 ms per frame on the full ones).
+    Kinematics, joints and limits are the original's, byte for byte."""
+    src = urdf_path()
+    meshes = src.parent / "meshes"
+    text = src.read_text()
+    text = text.replace("package://meshes/visual/", "package://meshes/collision/")
+    text = text.replace("package://meshes/", f"{meshes.as_posix()}/")
+    out = workdir / "panda_drawing.urdf"
+    out.write_text(text)
+    return out

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 # Triangles are rasterised in buckets of square tiles of these sizes (pixels); larger ones
 # one at a time.
@@ -20,11 +21,15 @@ _TILES_PX = (5, 8, 12, 20, 32)
 class Raster:
     """``count`` [H, W] number of triangles covering each pixel centre; ``top`` [H, W] index
     of the nearest (smallest depth) covering triangle or -1; ``depth`` [H, W] its depth (m,
-    inf where empty)."""
+    inf where empty); ``bary`` [H, W, 3] the barycentric weights of the pixel centre in the top
+    triangle (its vertices in order); ``count_marked`` [H, W] how many of the covering
+    triangles are marked (``rasterize(..., marked=)``; 0 when none are)."""
 
     count: np.ndarray
     top: np.ndarray
     depth: np.ndarray
+    bary: np.ndarray
+    count_marked: np.ndarray
 
 
 def _fragments(tri_px: np.ndarray, tile: int) -> tuple[np.ndarray, np.ndarray, np.ndarray,
@@ -65,16 +70,92 @@ def _fragments(tri_px: np.ndarray, tile: int) -> tuple[np.ndarray, np.ndarray, n
     return ti, xs[ti, ix], ys[ti, iy], bary
 
 
-def rasterize(tri_px: np.ndarray, tri_depth: np.ndarray, width: int, height: int) -> Raster:
-    """Rasterise triangles [T, 3, 2] (pixel coordinates) with vertex depths [T, 3] (m)."""
+def rasterize(tri_px: np.ndarray, tri_depth: np.ndarray, width: int, height: int,
+              marked: np.ndarray | None = None) -> Raster:
+    """Rasterise triangles [T, 3, 2] (pixel coordinates) with vertex depths [T, 3] (m);
+    ``marked`` [T] bool selects the triangles counted in ``count_marked``. Compiled (numba);
+    :func:`rasterize_reference` is the vectorised numpy form it is tested against."""
+    tri_px = np.ascontiguousarray(tri_px, dtype=np.float64).reshape(-1, 3, 2)
+    tri_depth = np.ascontiguousarray(tri_depth, dtype=np.float64).reshape(-1, 3)
+    mark = (np.zeros(len(tri_px), dtype=np.bool_) if marked is None
+            else np.ascontiguousarray(marked, dtype=np.bool_))
+    count = np.zeros((height, width), dtype=np.int32)
+    count_marked = np.zeros((height, width), dtype=np.int32)
+    top = np.full((height, width), -1, dtype=np.int64)
+    depth = np.full((height, width), np.inf)
+    weights = np.zeros((height, width, 3), dtype=np.float32)
+    _raster_kernel(tri_px, tri_depth, mark, count, count_marked, top, depth, weights)
+    return Raster(count, top, depth, weights, count_marked)
+
+
+@njit(cache=True)
+def _raster_kernel(tri_px: np.ndarray, tri_depth: np.ndarray, marked: np.ndarray,
+                   count: np.ndarray, count_marked: np.ndarray, top: np.ndarray,
+                   depth: np.ndarray, weights: np.ndarray) -> None:
+    height, width = count.shape
+    for t in range(tri_px.shape[0]):
+        ax, ay = tri_px[t, 0, 0], tri_px[t, 0, 1]
+        bx, by = tri_px[t, 1, 0], tri_px[t, 1, 1]
+        cx, cy = tri_px[t, 2, 0], tri_px[t, 2, 1]
+        area = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+        if abs(area) <= 1e-12:
+            continue
+        sign = -1.0 if area < 0 else 1.0
+        # Edge k is opposite vertex k: (b, c), (c, a), (a, b); top-left rule per edge.
+        e0dx, e0dy = (cx - bx) * sign, (cy - by) * sign
+        e1dx, e1dy = (ax - cx) * sign, (ay - cy) * sign
+        e2dx, e2dy = (bx - ax) * sign, (by - ay) * sign
+        tl0 = e0dy < 0 or (e0dy == 0 and e0dx > 0)
+        tl1 = e1dy < 0 or (e1dy == 0 and e1dx > 0)
+        tl2 = e2dy < 0 or (e2dy == 0 and e2dx > 0)
+        x0 = max(0, int(np.floor(min(ax, bx, cx) - 0.5)))
+        x1 = min(width - 1, int(np.ceil(max(ax, bx, cx))))
+        y0 = max(0, int(np.floor(min(ay, by, cy) - 0.5)))
+        y1 = min(height - 1, int(np.ceil(max(ay, by, cy))))
+        inv = 1.0 / abs(area)
+        for y in range(y0, y1 + 1):
+            py = y + 0.5
+            for x in range(x0, x1 + 1):
+                px = x + 0.5
+                w0 = e0dx * (py - by) - e0dy * (px - bx)
+                if not (w0 > 0 or (w0 == 0 and tl0)):
+                    continue
+                w1 = e1dx * (py - cy) - e1dy * (px - cx)
+                if not (w1 > 0 or (w1 == 0 and tl1)):
+                    continue
+                w2 = e2dx * (py - ay) - e2dy * (px - ax)
+                if not (w2 > 0 or (w2 == 0 and tl2)):
+                    continue
+                b0, b1, b2 = w0 * inv, w1 * inv, w2 * inv
+                z = b0 * tri_depth[t, 0] + b1 * tri_depth[t, 1] + b2 * tri_depth[t, 2]
+                count[y, x] += 1
+                if marked[t]:
+                    count_marked[y, x] += 1
+                if z < depth[y, x]:  # ties keep the lower triangle index
+                    depth[y, x] = z
+                    top[y, x] = t
+                    weights[y, x, 0] = b0
+                    weights[y, x, 1] = b1
+                    weights[y, x, 2] = b2
+
+
+def rasterize_reference(tri_px: np.ndarray, tri_depth: np.ndarray, width: int, height: int,
+                        marked: np.ndarray | None = None) -> Raster:
+    """The same as :func:`rasterize` in vectorised numpy (tiles of candidate pixels)."""
     tri_px = np.asarray(tri_px, dtype=float)
     tri_depth = np.asarray(tri_depth, dtype=float)
     count = np.zeros(width * height, dtype=np.int32)
     depth = np.full(width * height, np.inf)
     top = np.full(width * height, -1, dtype=np.int64)
-    if len(tri_px) == 0:
+    weights = np.zeros((width * height, 3), dtype=np.float32)
+
+    def result(count_marked: np.ndarray) -> Raster:
         return Raster(count.reshape(height, width), top.reshape(height, width),
-                      depth.reshape(height, width))
+                      depth.reshape(height, width), weights.reshape(height, width, 3),
+                      count_marked.reshape(height, width))
+
+    if len(tri_px) == 0:
+        return result(np.zeros(width * height, dtype=np.int32))
     # A tile starting at floor(min - 0.5) must reach past max: extent + 2 pixels suffice.
     need = (tri_px.max(axis=1) - tri_px.min(axis=1)).max(axis=1) + 2.0
     bucket = np.searchsorted(np.asarray(_TILES_PX), need)
@@ -99,11 +180,14 @@ def rasterize(tri_px: np.ndarray, tri_depth: np.ndarray, width: int, height: int
     pix = ys * width + xs
     # Barycentric weight k belongs to the vertex opposite edge k: (b,c)->a, (c,a)->b, (a,b)->c.
     z = (bary * tri_depth[tri_idx]).sum(axis=1)
-    np.add.at(count, pix, 1)
+    count[:] = np.bincount(pix, minlength=width * height)
+    count_marked = (np.zeros(width * height, dtype=np.int32) if marked is None else
+                    np.bincount(pix[marked[tri_idx]], minlength=width * height).astype(np.int32))
     order = np.lexsort((tri_idx, z, pix))
     first = np.unique(pix[order], return_index=True)[1]
     winners = order[first]
     top[pix[winners]] = tri_idx[winners]
     depth[pix[winners]] = z[winners]
-    return Raster(count.reshape(height, width), top.reshape(height, width),
-                  depth.reshape(height, width))
+    # Weight k belongs to the vertex opposite edge k: (b,c)->a, (c,a)->b, (a,b)->c.
+    weights[pix[winners]] = bary[winners]
+    return result(count_marked)

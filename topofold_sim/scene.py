@@ -4,9 +4,9 @@ out at the control rate.
 
 Parts are small classes composed by :class:`Bench`: :class:`Arm` (kinematic joint integration
 under the Panda's limits), :class:`Grasp` (pins cloth vertices near the fingertips and carries
-them with the grasp point), :class:`Cloth` (the solver's state plus a render-only PyBullet soft
-body that receives the vertices before every frame). PyBullet's own mass-spring cloth exploded
-in folds here (see :mod:`topofold_sim.cloth`), so PyBullet only draws the cloth.
+them with the grasp point), :class:`Cloth` (the solver's state and its painter). PyBullet's own
+mass-spring cloth exploded in folds here (see :mod:`topofold_sim.cloth`); PyBullet draws the
+table and the arm, and the cloth is drawn from the label raster (:mod:`topofold_sim.render`).
 """
 
 from __future__ import annotations
@@ -21,11 +21,14 @@ import pybullet as p
 import pybullet_data
 
 from topofold_sim import panda
-from topofold_sim.appearance import DEFAULT_APPEARANCE, Appearance, garment_texture
+from topofold_sim.appearance import DEFAULT_APPEARANCE, Appearance
 from topofold_sim.camera import CameraConfig
 from topofold_sim.cloth import ClothConfig, PBDCloth
 from topofold_sim.errors import SimError
-from topofold_sim.garment import JacketMesh, write_obj
+from topofold_sim.garment import JacketMesh
+from topofold_sim.labels import rasterize_cloth
+from topofold_sim.raster import Raster
+from topofold_sim.render import ClothPainter, composite
 
 
 @dataclass(frozen=True)
@@ -73,9 +76,9 @@ class LimitReport:
 class Arm:
     """The Panda, moved kinematically: q <- clamp(q + clamp(qd) dt) every physics step."""
 
-    def __init__(self, client: int) -> None:
+    def __init__(self, client: int, urdf: Path | None = None) -> None:
         self._client = client
-        self.body = p.loadURDF(str(panda.urdf_path()), list(panda.BASE_XYZ_M),
+        self.body = p.loadURDF(str(urdf or panda.urdf_path()), list(panda.BASE_XYZ_M),
                                p.getQuaternionFromEuler([0, 0, panda.BASE_YAW_RAD]),
                                useFixedBase=True, physicsClientId=client)
         self.q = np.array(panda.HOME_Q_RAD, dtype=float)
@@ -134,39 +137,17 @@ class Arm:
 
 
 class Cloth:
-    """The jacket: the solver's state (vertex order is the mesh's) and a render-only PyBullet
-    soft body that collides with nothing and is given the vertices before each frame."""
+    """The jacket: the solver's state (vertex order is the mesh's) and how it is drawn."""
 
-    def __init__(self, client: int, mesh: JacketMesh, positions: np.ndarray,
-                 cfg: ClothConfig, workdir: Path) -> None:
-        self._client = client
+    def __init__(self, mesh: JacketMesh, positions: np.ndarray, cfg: ClothConfig,
+                 look: Appearance) -> None:
         self.mesh = mesh
         self.solver = PBDCloth(mesh.triangles, mesh.rest, positions, cfg)
-        obj = write_obj(mesh, workdir / "jacket.obj", positions)
-        self.body = p.loadSoftBody(str(obj), mass=cfg.mass_kg, useNeoHookean=0,
-                                   useMassSpring=1, useBendingSprings=0, useSelfCollision=0,
-                                   collisionMargin=0.0, physicsClientId=client)
-        p.setCollisionFilterGroupMask(self.body, -1, 0, 0, physicsClientId=client)
-        _, verts = p.getMeshData(self.body, -1, flags=p.MESH_DATA_SIMULATION_MESH,
-                                 physicsClientId=client)
-        if len(verts) != mesh.num_vertices:
-            raise SimError(f"PyBullet loaded {len(verts)} cloth vertices for a mesh of "
-                           f"{mesh.num_vertices}: the OBJ was re-indexed")
-        self._drawn: np.ndarray | None = None
+        self.painter = ClothPainter(mesh, look)
 
     def positions(self) -> np.ndarray:
         """[N, 3] vertex positions, table frame (m) (a copy)."""
         return self.solver.x.copy()
-
-    def sync_visual(self) -> None:
-        """Give the render-only soft body the solver's vertices (PyBullet redraws a soft body
-        only in stepSimulation, so it takes one step of 1e-9 s in a world without gravity)."""
-        if self._drawn is not None and np.array_equal(self._drawn, self.solver.x):
-            return
-        p.resetMeshData(self.body, vertices=self.solver.x.tolist(),
-                        physicsClientId=self._client)
-        p.stepSimulation(physicsClientId=self._client)
-        self._drawn = self.solver.x.copy()
 
 
 class Grasp:
@@ -222,7 +203,8 @@ class Grasp:
 @dataclass(frozen=True)
 class Frame:
     """One camera frame: ``rgb`` [H, W, 3] uint8, ``depth_m`` [H, W] float32 along the optical
-    axis, ``segmentation`` [H, W] PyBullet body id per pixel (-1 background)."""
+    axis, ``segmentation`` [H, W] PyBullet body id per pixel (-1 background,
+    ``render.CLOTH_SEGMENTATION_ID`` for the cloth)."""
 
     rgb: np.ndarray
     depth_m: np.ndarray
@@ -244,21 +226,21 @@ class Bench:
         self.cfg = cfg or SimConfig()
         self._client = p.connect(p.DIRECT)
         self._workdir = tempfile.TemporaryDirectory(prefix="topofold_sim_")
-        p.resetSimulation(p.RESET_USE_DEFORMABLE_WORLD, physicsClientId=self._client)
-        # PyBullet simulates nothing here (the arm is kinematic, the cloth is ours): its steps
-        # only redraw the soft body, so they are made without gravity and (almost) no time.
-        p.setGravity(0, 0, 0, physicsClientId=self._client)
-        p.setTimeStep(1e-9, physicsClientId=self._client)
+        # PyBullet simulates nothing here (the arm is kinematic, the cloth is ours): it holds
+        # the arm's kinematics and draws the table and the arm.
         p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=self._client)
-        self.table = p.loadURDF("plane.urdf", physicsClientId=self._client)
-        self.arm = Arm(self._client)
+        self.arm = Arm(self._client, panda.drawing_urdf(Path(self._workdir.name)))
+        for link in range(-1, p.getNumJoints(self.arm.body, physicsClientId=self._client)):
+            grey = 0.25 if link >= panda.HAND_LINK else 0.92  # Franka white, dark hand
+            p.changeVisualShape(self.arm.body, link, rgbaColor=[grey, grey, grey, 1.0],
+                                physicsClientId=self._client)
+        self._background: tuple[tuple, Frame] | None = None
         self.grasp = Grasp(self.cfg.grasp)
         self.cloth: Cloth | None = None
         self.sim_time_s = 0.0
         self._view, self._proj = self.cfg.camera.pybullet_matrices()
         self._light = list(DEFAULT_APPEARANCE.light_direction)
-        p.changeVisualShape(self.table, -1, rgbaColor=[*DEFAULT_APPEARANCE.table_rgb, 1.0],
-                            textureUniqueId=-1, physicsClientId=self._client)
+        self._table: Frame = self._capture_table(DEFAULT_APPEARANCE)
 
     def close(self) -> None:
         if p.isConnected(self._client):
@@ -275,22 +257,17 @@ class Bench:
                    look: Appearance = DEFAULT_APPEARANCE) -> Cloth:
         if self.cloth is not None:
             raise SimError("a cloth is already loaded; make a new Bench per episode")
-        self.cloth = Cloth(self._client, mesh, positions, self.cfg.cloth,
-                           Path(self._workdir.name))
+        self.cloth = Cloth(mesh, positions, self.cfg.cloth, look)
         self.set_appearance(look)
         return self.cloth
 
     def set_appearance(self, look: Appearance) -> None:
         """Garment texture, table colour and light direction for the following renders."""
         self._light = list(look.light_direction)
-        p.changeVisualShape(self.table, -1, rgbaColor=[*look.table_rgb, 1.0],
-                            textureUniqueId=-1, physicsClientId=self._client)
+        self._table = self._capture_table(look)
+        self._background = None
         if self.cloth is not None:
-            png = garment_texture(self.cloth.mesh.params, look,
-                                  Path(self._workdir.name) / "garment.png")
-            tex = p.loadTexture(str(png), physicsClientId=self._client)
-            p.changeVisualShape(self.cloth.body, -1, rgbaColor=[1, 1, 1, 1],
-                                textureUniqueId=tex, physicsClientId=self._client)
+            self.cloth.painter = ClothPainter(self.cloth.mesh, look)
 
     def cloth_positions(self) -> np.ndarray:
         if self.cloth is None:
@@ -326,10 +303,56 @@ class Bench:
         return LimitReport(velocity_clamped=report.velocity_clamped,
                            position_clamped=tuple(sorted(hit)))
 
-    def render(self) -> Frame:
+    def render(self, raster: Raster | None = None) -> Frame:
+        """The camera frame: PyBullet's table and arm with the cloth drawn over them where it
+        is nearer (``raster``: the cloth's raster of the current positions, if already made)."""
+        background = self.render_background()
+        if self.cloth is None:
+            return background
+        pos = self.cloth.solver.x
+        if raster is None:
+            raster = rasterize_cloth(self.cloth.mesh, pos, self.cfg.camera)
+        cloth = self.cloth.painter.paint(raster, pos)
+        rgb, depth, seg = composite(background.rgb, background.depth_m,
+                                    background.segmentation, cloth)
+        return Frame(rgb=rgb, depth_m=depth, segmentation=seg)
+
+    def render_background(self) -> Frame:
+        """The table with the arm over it; reused while the arm stands still. TinyRenderer
+        draws only the arm (the table plane alone cost it ~11 ms a frame): the table's pixels
+        come from one picture of it taken when the look is set."""
+        key = (tuple(np.round(self.arm.q, 9)), self.arm.fingers_open)
+        if self._background is not None and self._background[0] == key:
+            return self._background[1]
+        arm = self._tiny_render()
+        hit = arm.segmentation >= 0
+        frame = Frame(rgb=np.where(hit[..., None], arm.rgb, self._table.rgb),
+                      depth_m=np.where(hit, arm.depth_m, self._table.depth_m),
+                      segmentation=np.where(hit, arm.segmentation, self._table.segmentation))
+        self._background = (key, frame)
+        return frame
+
+    def _capture_table(self, look: Appearance) -> Frame:
+        """The table alone under this look's colour and light, photographed with the arm at
+        its home pose (out of view), then taken out of the world."""
+        table = p.loadURDF("plane.urdf", physicsClientId=self._client)
+        p.changeVisualShape(table, -1, rgbaColor=[*look.table_rgb, 1.0], textureUniqueId=-1,
+                            physicsClientId=self._client)
+        q, qd = self.arm.q.copy(), self.arm.qd.copy()
+        self.arm.reset()
+        frame = self._tiny_render()
+        self.arm.q, self.arm.qd = q, qd
+        self.arm.reset(q)
+        self.arm.qd = qd
+        p.removeBody(table, physicsClientId=self._client)
+        if (frame.segmentation != table).any():
+            raise SimError("the arm's home pose is in the camera's view: the table picture "
+                           "needs an unobstructed view (check panda.HOME_Q_RAD)")
+        return Frame(rgb=frame.rgb, depth_m=frame.depth_m,
+                     segmentation=np.full_like(frame.segmentation, -1))
+
+    def _tiny_render(self) -> Frame:
         cam = self.cfg.camera
-        if self.cloth is not None:
-            self.cloth.sync_visual()
         _, _, rgba, zbuf, seg = p.getCameraImage(
             cam.width_px, cam.height_px, self._view, self._proj, lightDirection=self._light,
             shadow=0, renderer=p.ER_TINY_RENDERER, physicsClientId=self._client)
@@ -337,8 +360,8 @@ class Bench:
         depth = cam.depth_from_buffer(np.reshape(np.asarray(zbuf, dtype=np.float32),
                                                  (cam.height_px, cam.width_px)))
         seg = np.reshape(np.asarray(seg, dtype=np.int32), (cam.height_px, cam.width_px))
-        return Frame(rgb=np.ascontiguousarray(rgb[:, :, :3]), depth_m=depth.astype(np.float32),
-                     segmentation=seg)
+        return Frame(rgb=np.ascontiguousarray(rgb[:, :, :3]),
+                     depth_m=depth.astype(np.float32), segmentation=seg)
 
     def max_cloth_speed_m_s(self, previous: np.ndarray, dt_s: float) -> float:
         return float(np.linalg.norm(self.cloth_positions() - previous, axis=1).max() / dt_s)

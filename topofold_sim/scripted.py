@@ -194,8 +194,8 @@ def arc_about_line(start: np.ndarray, point: np.ndarray, direction: np.ndarray,
 
 def plan_jacket_folds(session: SimSession) -> list[FoldStep]:
     """Sleeves first (cuff folded over its armhole line; a sleeve already lying across the body
-    is left as it is), then the body (hem centre folded over the line halfway to the shoulders), from the
-    ground-truth mesh keypoints."""
+    is left as it is), then the body (hem centre folded over the line halfway to the
+    shoulders), from the ground-truth mesh keypoints."""
     mesh = session.mesh
     pos = session.bench.cloth_positions()
     kp = mesh.keypoints

@@ -9,6 +9,7 @@ when a grasp is released and the cloth has settled (the fold is over).
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -16,7 +17,7 @@ import numpy as np
 from msgs_json import GarmentTruth
 from topofold_sim import panda
 from topofold_sim.garment import JacketMesh, JacketParams
-from topofold_sim.labels import FrameLabels, layer_labels, node_visibility
+from topofold_sim.labels import FrameLabels, layer_labels, node_visibility, rasterize_cloth
 from topofold_sim.scenarios import FlingConfig, Scenario, fling
 from topofold_sim.scene import Bench, Frame, LimitReport, SimConfig
 from topofold_sim.truth import FoldEvent, TruthGraph
@@ -61,6 +62,7 @@ class SimSession:
         self._prev_positions: np.ndarray | None = None
         self._grasp_start: np.ndarray | None = None
         self._release_time_s: float | None = None
+        self.last_observe_ms: dict[str, float] = {}
 
     def reset(self, seed: int, params: JacketParams | None = None) -> Scenario:
         """A fresh bench with the seeded flung jacket; the arm at home."""
@@ -121,15 +123,22 @@ class SimSession:
     def observe(self, render: bool = True) -> Observation:
         """Render (optional) and label the current instant."""
         bench, mesh, truth = self._require()
+        clock = _Stopwatch()
         pos = bench.cloth_positions()
         cam = self.cfg.sim.camera
-        frame = bench.render() if render else None
+        raster = rasterize_cloth(mesh, pos, cam)  # one pass: the drawn cloth and its labels
+        clock.lap("raster")
+        frame = bench.render(raster) if render else None
+        clock.lap("render")
         depth = None if frame is None else frame.depth_m
-        labels = layer_labels(mesh, pos, cam, depth)
+        labels = layer_labels(mesh, pos, cam, depth, raster)
         pixels, visible = node_visibility(mesh, pos, truth.node_vertices(), truth.node_uv(),
                                           cam, labels, depth)
+        clock.lap("labels")
         stamp_ns = int(round(bench.sim_time_s * 1e9))
         graph = truth.graph(pos, self.cloth_velocities(), stamp_ns, self._seq, pixels, visible)
+        clock.lap("truth")
+        self.last_observe_ms = clock.laps_ms
         self._seq += 1
         if frame is None:
             h, w = cam.height_px, cam.width_px
@@ -140,6 +149,19 @@ class SimSession:
                            q_rad=bench.arm.q.copy(), qd_rad_s=bench.arm.qd.copy(),
                            gripper_closed=bench.grasp.closed,
                            grasp_point_m=bench.arm.grasp_point())
+
+
+class _Stopwatch:
+    """Wall time of the named parts of one call, in ms (for ``topofold bench sim``)."""
+
+    def __init__(self) -> None:
+        self.laps_ms: dict[str, float] = {}
+        self._t = time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.laps_ms[name] = (now - self._t) * 1e3
+        self._t = now
 
 
 def joint_names() -> tuple[str, ...]:
