@@ -10,6 +10,7 @@ import pytest
 
 from topofold_sim.scenarios import FlingConfig
 from topofold_sim.scene import Bench
+from tests.helpers.truth_checks import truth_problems
 from topofold_sim.session import SessionConfig, SimSession
 
 # A plain drop (no drags, no sleeves moved): the quickest valid fling, for tests.
@@ -100,6 +101,13 @@ def test_same_seed_same_vertex_positions_after_a_fold_in_one_process() -> None:
             result = fold_demo(2, session=session, snapshots=False, only=("sleeve_left",))
             assert not result.exploded and result.area_ratios[-1] < result.area_ratios[0]
             ends.append(session.bench.cloth_positions())
+            obs = session.observe()  # the truth after a real fold is as valid as a flat one
+            regions = [r.members for r in session.truth._regions.values()]
+            assert truth_problems(obs.truth, obs.labels.layers, regions,
+                                  session.mesh.num_vertices) == []
+            # The fold was seen: the sleeve's fabric turned over (folded at its root, so the
+            # crease is the sleeve's root node and no new node is made).
+            assert session.fold_events and session.fold_events[-1].folded_vertices > 20
         finally:
             session.close()
     assert np.array_equal(ends[0], ends[1])
