@@ -8,9 +8,9 @@ import sys
 import numpy as np
 import pytest
 
+from tests.helpers.truth_checks import truth_problems
 from topofold_sim.scenarios import FlingConfig
 from topofold_sim.scene import Bench
-from tests.helpers.truth_checks import truth_problems
 from topofold_sim.session import SessionConfig, SimSession
 
 # A plain drop (no drags, no sleeves moved): the quickest valid fling, for tests.
