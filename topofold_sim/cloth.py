@@ -29,6 +29,7 @@ scipy's k-d tree and are re-found only after the cloth moved half a margin.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,7 +55,7 @@ class ClothConfig:
     table_friction: float = 0.8
     self_friction: float = 0.5  # fraction of relative tangential velocity removed on contact
     max_speed_m_s: float = 6.0  # velocity clamp: a safety net, far above a fold's ~1.5 m/s
-    candidate_margin_m: float = 0.01  # collision pairs are re-found after moving half this
+    candidate_margin_m: float = 0.016  # collision pairs are re-found after moving half this
 
     def __post_init__(self) -> None:
         if not (0 < self.mass_kg < 5):
@@ -153,6 +154,17 @@ class PBDCloth:
 
     def unpin(self) -> None:
         self.pin(np.zeros(0, dtype=np.int64), np.zeros((0, 3)))
+
+    def fork(self) -> PBDCloth:
+        """An independent copy of the state that shares the constant topology (for probing
+        the cloth's response, e.g. a finite-difference Jacobian, without touching this one)."""
+        other = copy.copy(self)
+        other.x, other.v, other.w = self.x.copy(), self.v.copy(), self.w.copy()
+        other._contact = self._contact.copy()
+        other._normals = self._normals.copy()
+        other._barys = self._barys.copy()
+        other._touching = self._touching.copy()
+        return other
 
     def step(self, dt: float, substeps: int = 1) -> None:
         h = dt / substeps

@@ -1,0 +1,317 @@
+"""topofold_control cores: kinematics against the sim, IK and its limits, the planner on
+graphs whose answer is known, the trajectory equations, the law and the watchdog."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from msgs_json import DeformationJacobian, TopoGraph
+from msgs_json.types import GraphEdge, GraphNode, Region
+from topofold_control.arm import POSTURE_Q_RAD, DiffIK
+from topofold_control.controller import ControllerConfig, ControllerInput, FoldController
+from topofold_control.law import LawConfig, jacobian_velocity
+from topofold_control.planner import Crease, PlannerConfig, body_plan, max_diameter, sleeve_plans
+from topofold_control.trajectory import FoldTrajectory
+from topofold_sim import panda
+
+DT = 1 / 30
+BASE_XY = np.array(panda.BASE_XYZ_M[:2])
+
+
+@pytest.fixture(scope="module")
+def ik() -> DiffIK:
+    return DiffIK()
+
+
+def test_pinocchio_fk_matches_the_sim_to_a_micrometre(ik: DiffIK) -> None:
+    from topofold_sim.scene import Bench
+
+    rng = np.random.default_rng(1)
+    with Bench() as bench:
+        for _ in range(20):
+            q = rng.uniform(panda.Q_MIN_RAD, panda.Q_MAX_RAD)
+            bench.arm.reset(q)
+            assert np.abs(ik.model.grasp_position(q) - bench.arm.grasp_point()).max() < 1e-6
+
+
+def test_jacobian_matches_finite_differences_of_fk(ik: DiffIK) -> None:
+    q = np.array(POSTURE_Q_RAD) + 0.1
+    jac = ik.model.jacobian(q)[:3]
+    num = np.zeros((3, 7))
+    for j in range(7):
+        dq = np.zeros(7)
+        dq[j] = 1e-6
+        num[:, j] = (ik.model.grasp_position(q + dq) - ik.model.grasp_position(q - dq)) / 2e-6
+    assert np.abs(jac - num).max() < 1e-6
+
+
+def test_ik_reaches_random_reachable_points(ik: DiffIK) -> None:
+    rng = np.random.default_rng(0)
+    q, qd = np.array(POSTURE_Q_RAD), np.zeros(7)
+    for _ in range(6):
+        goal = rng.uniform([-0.3, -0.25, 0.03], [0.3, 0.2, 0.25])
+        for _ in range(120):
+            v = 3.0 * (goal - ik.model.grasp_position(q))
+            v *= min(1.0, 0.3 / max(np.linalg.norm(v), 1e-9))
+            qd = ik.command(q, qd, v, DT).qd
+            q = q + qd * DT
+        assert np.linalg.norm(ik.model.grasp_position(q) - goal) < 0.003, goal
+
+
+def test_limits_hold_under_adversarial_targets(ik: DiffIK) -> None:
+    """Random huge, reversing and out-of-workspace targets: every command keeps the position,
+    velocity and acceleration limits (checked on each one), and the grasp point stays in the
+    workspace box."""
+    rng = np.random.default_rng(2)
+    q, qd = np.array(POSTURE_Q_RAD), np.zeros(7)
+    for k in range(600):
+        v = rng.normal(scale=5.0, size=3) if k % 50 else np.array([0.0, 0.0, -50.0])
+        cmd = ik.command(q, qd, v, DT)
+        assert ik.admissible(q, qd, cmd.qd, DT)
+        assert np.all(np.abs(cmd.qd) <= panda.QD_MAX_RAD_S)
+        assert np.all(np.abs(cmd.qd - qd) <= panda.QDD_MAX_RAD_S2 * DT + 1e-9)
+        q = q + cmd.qd * DT
+        qd = cmd.qd
+        assert np.all(q >= panda.Q_MIN_RAD) and np.all(q <= panda.Q_MAX_RAD)
+        assert ik.cfg.workspace.contains(ik.model.grasp_position(q), tol=0.02)
+    # Joint-space commands towards a goal beyond the limits stop at them.
+    for _ in range(300):
+        qd = ik.joint_command(q, qd, np.full(7, 10.0), DT)
+        q = q + qd * DT
+    assert np.all(q <= panda.Q_MAX_RAD)
+
+
+def test_singularity_scale_follows_moveit_servo_thresholds(ik: DiffIK) -> None:
+    assert ik._singularity_scale(5.0) == 1.0
+    assert ik._singularity_scale(23.5) == pytest.approx(0.5)
+    assert ik._singularity_scale(30.0) == 0.0 and ik._singularity_scale(math.inf) == 0.0
+
+
+# --- planner --------------------------------------------------------------------------------
+
+def _graph(points: dict[int, tuple[float, float]], regions: list[tuple[str, list[int]]],
+           types: dict[int, str] | None = None, stamp_ns: int = 0) -> TopoGraph:
+    types = types or {}
+    member: dict[int, list[int]] = {i: [] for i in points}
+    for rid, (_, nodes) in enumerate(regions):
+        for n in nodes:
+            member[n].append(rid)
+    nodes = tuple(GraphNode(id=i, type=types.get(i, "vertex"), p=(x, y, 0.0),
+                            velocity=(0.0, 0.0, 0.0), h=0.0, p_c=(0.0, 0.0, 0.0),
+                            regions=tuple(member[i]), pixel=None, visible=True)
+                  for i, (x, y) in points.items())
+    edges, seen = [], set()
+    for kind, ring in regions:
+        pairs = list(zip(ring, ring[1:], strict=False))
+        if kind == "body":
+            pairs.append((ring[-1], ring[0]))
+        for a, b in pairs:
+            if frozenset((a, b)) in seen:
+                continue
+            seen.add(frozenset((a, b)))
+            d = math.dist(points[a], points[b])
+            edges.append(GraphEdge(source=a, target=b, length=d, stretch=1.0, d_ij=d,
+                                   p_ij=(0.0, 0.0, 0.0), r_ij=(0.0, 0.0, 0.0)))
+    return TopoGraph(stamp_ns=stamp_ns, frame_id="table", seq=0, source="truth", nodes=nodes,
+                     edges=tuple(edges),
+                     regions=tuple(Region(id=k, kind=kind, layer=0, nodes=tuple(r))
+                                   for k, (kind, r) in enumerate(regions)))
+
+
+def test_planner_folds_a_long_rectangle_across_its_long_axis() -> None:
+    """A 0.4 x 0.2 rectangle: folding it in half across the long side gives a 0.2 x 0.2
+    square (diameter 0.283); along the long side 0.4 x 0.1 (0.412): the planner must pick the
+    first, grasp a far corner and send the folded corners to their mirror images."""
+    pts = {0: (-0.2, -0.1), 1: (0.2, -0.1), 2: (0.2, 0.1), 3: (-0.2, 0.1)}
+    plan = body_plan(_graph(pts, [("body", [0, 1, 2, 3])]), PlannerConfig(), BASE_XY)
+    assert abs(plan.crease.direction[0]) < 1e-9  # a vertical line
+    assert abs(plan.crease.point[0]) < 0.021  # through the middle
+    after = np.array([pts[i] + (0.0,) for i in pts])
+    after[list(plan.feature_nodes)] = plan.targets
+    cuts = np.array([[plan.crease.point[0], y, 0.0] for y in (-0.1, 0.1)])
+    assert max_diameter(np.vstack([after, cuts])) == pytest.approx(math.hypot(0.2, 0.2),
+                                                                    abs=0.03)
+    assert plan.grasp_node in plan.feature_nodes and len(plan.feature_nodes) == 2
+
+
+def _folded_diameter(poly: np.ndarray, point: np.ndarray, direction: np.ndarray) -> float:
+    """Oracle: clip the polygon by the line (Sutherland-Hodgman), mirror one side onto the
+    other, and measure the diameter of both pieces, for either side folded (the smaller)."""
+    normal = np.array([-direction[1], direction[0]])
+
+    def clip(keep_positive: bool) -> list[np.ndarray]:
+        out = []
+        for k in range(len(poly)):
+            a, b = poly[k], poly[(k + 1) % len(poly)]
+            sa, sb = (a - point) @ normal, (b - point) @ normal
+            if not keep_positive:
+                sa, sb = -sa, -sb
+            if sa >= 0:
+                out.append(a)
+            if (sa >= 0) != (sb >= 0):
+                out.append(a + sa / (sa - sb) * (b - a))
+        return out
+
+    best = math.inf
+    for folded_positive in (True, False):
+        stay, moved = clip(not folded_positive), clip(folded_positive)
+        if not stay or not moved:
+            continue
+        mirrored = [m - 2 * ((m - point) @ normal) * normal for m in moved]
+        pts = np.array(stay + mirrored)
+        best = min(best, max_diameter(np.c_[pts, np.zeros(len(pts))]))
+    return best
+
+
+def test_planner_picks_the_diameter_minimising_crease_of_an_l_shape() -> None:
+    """An L of two 0.3 x 0.1 arms, against a brute-force oracle over a finer grid of lines."""
+    pts = {0: (0.0, 0.0), 1: (0.3, 0.0), 2: (0.3, 0.1), 3: (0.1, 0.1), 4: (0.1, 0.3),
+           5: (0.0, 0.3)}
+    poly = np.array(list(pts.values()))
+    plan = body_plan(_graph(pts, [("body", list(pts))]), PlannerConfig(crease_angles=48,
+                                                                       crease_offsets=41),
+                     BASE_XY)
+    chosen = _folded_diameter(poly, plan.crease.point[:2], plan.crease.direction[:2])
+    centre = poly.mean(axis=0)
+    oracle = math.inf
+    for th in np.linspace(0, math.pi, 180, endpoint=False):
+        d = np.array([math.cos(th), math.sin(th)])
+        n = np.array([-d[1], d[0]])
+        span = (poly - centre) @ n
+        for off in np.linspace(span.min(), span.max(), 120)[1:-1]:
+            oracle = min(oracle, _folded_diameter(poly, centre + off * n, d))
+    before = max_diameter(np.c_[poly, np.zeros(len(poly))])
+    assert chosen <= oracle * 1.03 and chosen < 0.8 * before
+
+
+def test_sleeve_plan_mirrors_the_sleeve_about_its_root_line() -> None:
+    # Body square with a sleeve leaving its right side at node 2 (between armpit 1, shoulder 3).
+    pts = {0: (-0.1, -0.1), 1: (0.1, -0.1), 2: (0.1, 0.0), 3: (0.1, 0.1), 4: (-0.1, 0.1),
+           5: (0.15, 0.0), 6: (0.2, 0.0)}
+    g = _graph(pts, [("body", [0, 1, 2, 3, 4]), ("sleeve", [2, 5, 6])],
+               types={2: "sleeve", 5: "sleeve", 6: "sleeve"})
+    plans = sleeve_plans(g, PlannerConfig(), BASE_XY)
+    assert len(plans) == 1
+    plan = plans[0]
+    assert plan.grasp_node == 6 and plan.feature_nodes == (5, 6)
+    assert np.allclose(plan.targets[:, :2], [[0.05, 0.0], [0.0, 0.0]])
+    # Folded already (cuff over the body): nothing to do.
+    pts[5], pts[6] = (0.05, 0.0), (0.0, 0.0)
+    assert sleeve_plans(_graph(pts, [("body", [0, 1, 2, 3, 4]), ("sleeve", [2, 5, 6])]),
+                        PlannerConfig(), BASE_XY) == []
+
+
+# --- trajectory ------------------------------------------------------------------------------
+
+def _trajectory() -> tuple[FoldTrajectory, np.ndarray]:
+    crease = Crease(point=np.array([0.0, 0.0, 0.0]), direction=np.array([0.0, 1.0, 0.0]))
+    start = np.array([[0.1, 0.0, 0.0], [0.2, 0.05, 0.0]])
+    return FoldTrajectory(crease, start, crease.mirror(start)), start
+
+
+def test_lift_is_a_quarter_circle_about_the_crease_and_place_ends_on_the_targets() -> None:
+    traj, start = _trajectory()
+    assert np.allclose(traj.lift(0.0), start)
+    top = traj.lift(1.0)
+    assert np.allclose(top[:, 0], 0.0, atol=1e-12) and np.allclose(top[:, 2], [0.1, 0.2])
+    for tau in np.linspace(0, 1, 7):  # on the circle all the way
+        assert np.allclose(np.hypot(traj.lift(tau)[:, 0], traj.lift(tau)[:, 2]), [0.1, 0.2])
+    assert np.allclose(traj.place(0.0), top) and np.allclose(traj.place(1.0), traj.targets)
+
+
+def test_refinement_without_slip_equals_the_initial_trajectory() -> None:
+    traj, _ = _trajectory()
+    ref, _ = _trajectory()
+    ref.refine_lift(0.4, traj.lift(0.4))
+    for tau in np.linspace(0.4, 1.0, 7):
+        assert np.allclose(ref.lift(tau), traj.lift(tau))
+    ref.refine_place(0.3, traj.place(0.3))
+    for tau in np.linspace(0.3, 1.0, 7):
+        assert np.allclose(ref.place(tau), traj.place(tau))
+
+
+def test_refinement_after_a_slip_is_continuous_and_reaches_the_goal() -> None:
+    traj, _ = _trajectory()
+    slipped = traj.lift(0.5) + [0.0, 0.0, -0.02]
+    traj.refine_lift(0.5, slipped)
+    assert np.allclose(traj.lift(0.5), slipped)  # continuous at tau_0
+    assert np.allclose(traj.lift(1.0)[:, 0], 0.0, atol=1e-9)  # still ends at the top
+    slipped = traj.place(0.6) + [0.01, 0.0, 0.0]
+    traj.refine_place(0.6, slipped)
+    assert np.allclose(traj.place(0.6), slipped) and np.allclose(traj.place(1.0), traj.targets)
+
+
+def test_refinement_limits_of_tau() -> None:
+    traj, start = _trajectory()
+    slipped = start + [0.0, 0.0, 0.01]
+    traj.refine_lift(0.0, slipped)  # tau_0 = 0: the whole arc again, from the slipped start
+    assert np.allclose(traj.lift(0.0), slipped)
+    assert np.allclose(traj.lift(1.0)[:, 0], 0.0, atol=1e-9)
+    traj.refine_lift(1.0, slipped)  # tau_0 = 1: no time left: hold where observed
+    assert np.allclose(traj.lift(1.0), slipped)
+    traj.refine_place(1.0, slipped)
+    assert np.allclose(traj.place(1.0), slipped)
+
+
+# --- law and watchdog ----------------------------------------------------------------------
+
+def test_law_inverts_a_known_jacobian_and_falls_back_when_it_cannot() -> None:
+    jac = np.vstack([np.eye(3), 0.5 * np.eye(3)])
+    v = np.array([0.01, -0.02, 0.005])
+    ds = (jac @ v) * DT
+    out = jacobian_velocity(jac, ds, np.zeros(3), DT, LawConfig(feature_weight=1.0))
+    assert out.mode == "jacobian" and np.allclose(out.v_grasp, v)
+    singular = np.zeros((6, 3))
+    out = jacobian_velocity(singular, ds, np.array([0.003, 0, 0]), DT, LawConfig())
+    assert out.mode == "fallback" and np.allclose(out.v_grasp, [0.09, 0, 0])
+    out = jacobian_velocity(None, ds, np.full(3, np.nan), DT, LawConfig())
+    assert out.mode == "hold" and np.all(out.v_grasp == 0)
+
+
+def _sleeve_graph(stamp_ns: int) -> TopoGraph:
+    pts = {0: (-0.1, -0.1), 1: (0.1, -0.1), 2: (0.1, 0.0), 3: (0.1, 0.1), 4: (-0.1, 0.1),
+           5: (0.15, 0.0), 6: (0.2, 0.0)}
+    return _graph(pts, [("body", [0, 1, 2, 3, 4]), ("sleeve", [2, 5, 6])],
+                  types={2: "sleeve", 5: "sleeve", 6: "sleeve"}, stamp_ns=stamp_ns)
+
+
+def test_watchdog_brakes_within_one_tick_of_stale_input() -> None:
+    ctrl = FoldController(ControllerConfig(settle_s=0.0))
+    q, qd, t = np.array(panda.HOME_Q_RAD), np.zeros(7), 0.0
+    moving_seen = False
+    for _ in range(400):  # plan, then approach the cuff with fresh graphs
+        out = ctrl.tick(ControllerInput(t, q, qd, False, _sleeve_graph(int(t * 1e9))))
+        q, qd, t = q + out.qd * DT, out.qd, t + DT
+        if ctrl.stage == "approach" and np.abs(qd).max() > 0.05:
+            moving_seen = True
+            break
+    assert moving_seen
+    stale = _sleeve_graph(int((t - 0.5) * 1e9))  # half a second old
+    out = ctrl.tick(ControllerInput(t, q, qd, False, stale))
+    assert out.status.control_mode == "hold" and "watchdog" in out.status.message
+    assert np.all(np.abs(out.qd) <= np.maximum(np.abs(qd) - panda.QDD_MAX_RAD_S2 * DT * 0.9,
+                                                0.0) + 1e-9)
+    q, qd, t = q + out.qd * DT, out.qd, t + DT
+    for _ in range(10):
+        out = ctrl.tick(ControllerInput(t, q, qd, False, None))
+        q, qd, t = q + out.qd * DT, out.qd, t + DT
+    assert np.abs(qd).max() == 0.0  # stopped while the input stays stale
+    out = ctrl.tick(ControllerInput(t, q, qd, False, _sleeve_graph(int(t * 1e9))))
+    assert out.status.control_mode != "hold"  # fresh data: moving again
+
+
+def test_stale_jacobian_holds_and_a_wrong_one_falls_back() -> None:
+    ctrl = FoldController()
+    ctrl.plan = sleeve_plans(_sleeve_graph(0), PlannerConfig(), BASE_XY)[0]
+    jac = DeformationJacobian(stamp_ns=0, frame_id="table", seq=0, graph_seq=0,
+                              grasp_node=6, feature_nodes=(5, 6),
+                              jacobian=tuple((1.0, 0.0, 0.0) for _ in range(6)),
+                              condition_number=1.0)
+    inp = ControllerInput(1.0, np.zeros(7), np.zeros(7), True, None, jac)
+    assert ctrl._usable_jacobian(inp) is False  # 1 s old
+    other = DeformationJacobian(**{**jac.__dict__, "stamp_ns": int(1e9), "grasp_node": 5})
+    assert ctrl._usable_jacobian(ControllerInput(1.0, np.zeros(7), np.zeros(7), True, None,
+                                                 other)) is None

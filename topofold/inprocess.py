@@ -1,0 +1,134 @@
+"""The fold, in one process, through the same cores the ROS nodes run: the sim session, the
+fold controller and a Jacobian source, ticked in lockstep at 30 Hz (no ROS).
+
+Jacobian sources: ``sim_fd`` (the simulator's finite-difference response, no learned parts) or
+``none`` (the controller's fallback: the grasp point follows its own path). The graph is the
+sim's ground truth (``perception="truth"``).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from msgs_json import DeformationJacobian
+from topofold_control.controller import ControllerConfig, ControllerInput, FoldController
+from topofold_sim.probe import finite_difference_jacobian
+from topofold_sim.session import SessionConfig, SimSession
+
+
+@dataclass
+class FoldRecord:
+    """One pick-and-place as it happened."""
+
+    kind: str
+    grasp_node: int
+    feature_nodes: tuple[int, ...]
+    placed_error_m: float = float("nan")  # max feature-target distance at release
+    settled_error_m: float = float("nan")  # the same once the cloth settled, arm home
+    slips: int = 0
+    modes: dict[str, int] = field(default_factory=dict)
+
+
+@dataclass
+class RunResult:
+    seed: int
+    folds: list[FoldRecord] = field(default_factory=list)
+    area_ratio: float = float("nan")
+    max_diameter_m: float = float("nan")
+    done: bool = False
+    sim_time_s: float = 0.0
+    wall_s: float = 0.0
+    tick_ms: list[float] = field(default_factory=list)
+    message: str = ""
+
+
+def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
+             session_cfg: SessionConfig | None = None,
+             controller_cfg: ControllerConfig | None = None,
+             on_tick: Callable[[SimSession, FoldController], None] | None = None,
+             log: Callable[[str], None] = lambda _m: None) -> RunResult:
+    """Fling the seeded jacket and fold it under the controller until done or ``max_sim_s``."""
+    if jacobian not in ("sim_fd", "none"):
+        raise ValueError(f"unknown jacobian source {jacobian!r}: use sim_fd or none")
+    t0 = time.monotonic()
+    session = SimSession(session_cfg)
+    result = RunResult(seed=seed)
+    try:
+        session.reset(seed)
+        ctrl = FoldController(controller_cfg)
+        current: FoldRecord | None = None
+        last_stage = ctrl.stage
+        while not ctrl.done and session.sim_time_s < max_sim_s:
+            obs = session.observe(render=False)
+            jac = None
+            if jacobian == "sim_fd" and ctrl.plan is not None and ctrl.stage in ("lift",
+                                                                               "place"):
+                jac = _sim_jacobian(session, ctrl, obs.stamp_ns)
+            t1 = time.perf_counter()
+            out = ctrl.tick(ControllerInput(now_s=session.sim_time_s, q=obs.q_rad,
+                                            qd=obs.qd_rad_s, gripper_closed=obs.gripper_closed,
+                                            graph=obs.truth, jacobian=jac))
+            result.tick_ms.append((time.perf_counter() - t1) * 1e3)
+            if ctrl.stage == "approach" and last_stage != "approach" and ctrl.plan is not None:
+                if current is not None:
+                    _settled(current, obs.truth, ctrl)
+                current = FoldRecord(ctrl.plan.kind, ctrl.plan.grasp_node,
+                                     ctrl.plan.feature_nodes)
+                result.folds.append(current)
+                log(f"seed {seed}: {ctrl.message} at sim {session.sim_time_s:.1f} s")
+            if current is not None:
+                current.modes[out.status.control_mode] = \
+                    current.modes.get(out.status.control_mode, 0) + 1
+                if last_stage == "place" and ctrl.stage == "leave" and ctrl.place_errors_m:
+                    current.placed_error_m = float(ctrl.place_errors_m[-1].max())
+                    current.slips = ctrl.slips
+            last_stage = ctrl.stage
+            if on_tick is not None:
+                on_tick(session, ctrl)
+            session.step(out.qd, out.close_gripper)
+        final = session.observe(render=False)
+        if current is not None:
+            _settled(current, final.truth, ctrl)
+        result.area_ratio = final.truth.area_ratio
+        result.max_diameter_m = final.truth.max_diameter_m
+        result.done = ctrl.done
+        result.message = ctrl.message
+        result.sim_time_s = session.sim_time_s
+    finally:
+        session.close()
+    result.wall_s = time.monotonic() - t0
+    return result
+
+
+def _settled(record: FoldRecord, graph, ctrl: FoldController) -> None:
+    """Feature-target error once the fold is over (the graph keeps the node ids)."""
+    plan_targets = ctrl.last_fold_targets
+    if plan_targets is None:
+        return
+    pos = {n.id: np.asarray(n.p) for n in graph.nodes}
+    ids, targets = plan_targets
+    err = [np.linalg.norm(pos[i] - t) for i, t in zip(ids, targets, strict=True) if i in pos]
+    if err:
+        record.settled_error_m = float(max(err))
+
+
+def _sim_jacobian(session: SimSession, ctrl: FoldController, stamp_ns: int
+                  ) -> DeformationJacobian | None:
+    plan = ctrl.plan
+    verts = session.truth.node_vertices()
+    ids = [i for i in plan.feature_nodes if i in verts]
+    if len(ids) != len(plan.feature_nodes):
+        return None
+    jac = finite_difference_jacobian(session.bench, np.array([verts[i] for i in ids]))
+    if jac is None:
+        return None
+    sv = np.linalg.svd(jac, compute_uv=False)
+    cond = float(sv[0] / sv[-1]) if sv[-1] > 1e-12 else 1e12
+    return DeformationJacobian(stamp_ns=stamp_ns, frame_id="table", seq=0, graph_seq=0,
+                               grasp_node=plan.grasp_node, feature_nodes=plan.feature_nodes,
+                               jacobian=tuple(tuple(float(x) for x in row) for row in jac),
+                               condition_number=min(cond, 1e12))

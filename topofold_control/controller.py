@@ -1,0 +1,347 @@
+"""The 30 Hz fold controller (pure): plan → approach → lift → place → leave, per tick.
+
+Each :meth:`FoldController.tick` takes the joint state, the measured gripper state, the latest
+graph and the latest deformation Jacobian (either may be missing or old), and returns one joint
+velocity command that keeps every limit (:class:`~topofold_control.arm.DiffIK`), the gripper
+command, the action a_t for the dynamics model, and the fold status.
+
+Safety: during approach, lift and place a graph older than ``max_input_age_s`` (sim time), or a
+Jacobian that was arriving and went stale, puts the controller in ``hold``: the arm brakes as hard
+as its acceleration limits allow, the stage clock stops, and motion resumes when fresh data
+returns. A gripper found open while the plan holds cloth aborts the fold (the grasp was lost);
+the controller leaves and plans again from the next graph.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from msgs_json import DeformationJacobian, FoldStatus, RobotAction, TopoGraph
+from msgs_json.types import ControlMode, FoldStage
+from topofold_control.arm import DiffIK
+from topofold_control.law import LawConfig, jacobian_velocity
+from topofold_control.planner import FoldPlan, PlannerConfig, max_diameter, plan_next
+from topofold_control.trajectory import FoldTrajectory
+from topofold_sim import panda
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    rate_hz: float = 30.0
+    max_input_age_s: float = 0.2  # MoveIt Servo's command timeout is 0.1 s
+    transit_speed_m_s: float = 0.3
+    fold_speed_m_s: float = 0.12  # of the farthest feature node along its path
+    approach_height_m: float = 0.06
+    grasp_depth_m: float = 0.004  # below the grasp node
+    position_gain_per_s: float = 6.0
+    slip_threshold_m: float = 0.015
+    lag_gain: float = 1.0  # of the grasp point's lag behind its path, removed per tick
+    max_lag_m: float = 0.03  # the stage clock waits while the grasp lags more than this
+    close_ticks: int = 3
+    release_ticks: int = 3
+    settle_s: float = 0.5  # after reaching home, before planning from a new graph
+    home_tolerance_rad: float = 0.02
+    joint_gain_per_s: float = 3.0
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    law: LawConfig = field(default_factory=LawConfig)
+
+
+@dataclass(frozen=True)
+class ControllerInput:
+    now_s: float
+    q: np.ndarray
+    qd: np.ndarray
+    gripper_closed: bool
+    graph: TopoGraph | None
+    jacobian: DeformationJacobian | None = None
+
+
+@dataclass(frozen=True)
+class ControllerOutput:
+    qd: np.ndarray
+    close_gripper: bool
+    action: RobotAction
+    status: FoldStatus
+    plan: FoldPlan | None
+    preview: np.ndarray  # [M, 3] the feature nodes' remaining path (for markers)
+
+
+def _age(stamp_ns: int, now_s: float) -> float:
+    return now_s - stamp_ns * 1e-9
+
+
+class FoldController:
+    """See the module docstring."""
+
+    def __init__(self, cfg: ControllerConfig | None = None, ik: DiffIK | None = None) -> None:
+        self.cfg = cfg or ControllerConfig()
+        self.ik = ik or DiffIK()
+        self.dt = 1.0 / self.cfg.rate_hz
+        self.base_xy = np.array(panda.BASE_XYZ_M[:2])
+        self.home = np.asarray(panda.HOME_Q_RAD, dtype=float)
+        self.stage: FoldStage = "extract"
+        self.plan: FoldPlan | None = None
+        self.traj: FoldTrajectory | None = None
+        self.folds_done = 0
+        self.tau = 0.0
+        self.done = False
+        self.message = ""
+        self.mode: ControlMode = "hold"
+        self._seq = 0
+        self._ticks_in_stage = 0
+        self._waypoints: list[np.ndarray] = []
+        self._closed = False
+        self._home_since: float | None = None
+        self._jacobian_seen = False
+        self._first_area: float | None = None
+        self.slips = 0
+        self._rise_goal: np.ndarray | None = None
+        self.last_fold_targets: tuple[tuple[int, ...], np.ndarray] | None = None
+        self._rows: list[int] = []
+        self._grasp_row = 0
+        self._grasp_offset = np.zeros(3)
+        self.place_errors_m: list[np.ndarray] = []
+
+    # ------------------------------------------------------------------------------------
+    def tick(self, inp: ControllerInput) -> ControllerOutput:
+        q = np.asarray(inp.q, dtype=float)
+        qd_prev = np.asarray(inp.qd, dtype=float)
+        grasp_now = self.ik.model.grasp_position(q)
+        v = np.zeros(3)
+        joint_target: np.ndarray | None = None
+        self.mode = "hold"
+        graph = inp.graph
+        fresh_graph = graph is not None and _age(graph.stamp_ns, inp.now_s) <= \
+            self.cfg.max_input_age_s
+        if graph is not None and self._first_area is None:
+            self._first_area = getattr(graph, "flat_area_m2", None)
+        stage = self.stage
+        if stage in ("approach", "lift", "place") and not fresh_graph:
+            self.message = "watchdog: graph older than max_input_age_s (or none): holding"
+        elif stage == "extract":
+            joint_target = self._extract(inp, q)
+        elif stage == "approach":
+            v = self._approach(inp, grasp_now)
+        elif stage in ("lift", "place"):
+            v = self._fold(inp, grasp_now)
+        elif stage == "leave":
+            v, joint_target = self._leave(inp, q, grasp_now)
+        if joint_target is not None:
+            err = joint_target - q
+            qd = self.ik.joint_command(q, qd_prev, self.cfg.joint_gain_per_s * err, self.dt)
+            self.mode = "fallback" if np.abs(err).max() > 1e-3 else "hold"
+        elif self.mode == "hold":
+            qd = self.ik.joint_command(q, qd_prev, np.zeros(7), self.dt)  # brake
+        else:
+            qd = self.ik.command(q, qd_prev, v, self.dt).qd
+        if not self.ik.admissible(q, qd_prev, qd, self.dt):  # last line of defence
+            qd = self.ik.joint_command(q, qd_prev, np.zeros(7), self.dt)
+            self.message = "a command outside the limits was replaced by braking"
+        self._ticks_in_stage += 1
+        return self._output(inp, qd, grasp_now, graph)
+
+    # -- stages --------------------------------------------------------------------------
+    def _extract(self, inp: ControllerInput, q: np.ndarray) -> np.ndarray | None:
+        """At home, out of view: wait for the cloth to settle and a fresh graph, then plan."""
+        if np.abs(q - self.home).max() > self.cfg.home_tolerance_rad:
+            return self.home
+        if self._home_since is None:
+            self._home_since = inp.now_s
+        g = inp.graph
+        if g is None or g.stamp_ns * 1e-9 < self._home_since + self.cfg.settle_s:
+            return self.home
+        if self.done:
+            return self.home
+        try:
+            plan = plan_next(g, self.cfg.planner, self.base_xy, self.folds_done)
+        except ValueError as exc:
+            self.message = f"no plan from this graph ({exc}); waiting for the next one"
+            return self.home
+        if plan is None:
+            self.done = True
+            self.stage = "done"
+            self.message = "done: the garment is small enough" if self.folds_done < \
+                self.cfg.planner.max_folds else "done: out of folds"
+            return self.home
+        self._start(plan, g)
+        return None
+
+    def _start(self, plan: FoldPlan, graph: TopoGraph) -> None:
+        pos = {n.id: np.asarray(n.p) for n in graph.nodes}
+        feature = [pos[i] for i in plan.feature_nodes]
+        rows = list(plan.feature_nodes)
+        targets = list(plan.targets)
+        if plan.grasp_node not in plan.feature_nodes:
+            rows.append(plan.grasp_node)
+            feature.append(pos[plan.grasp_node])
+            targets.append(plan.crease.mirror(pos[plan.grasp_node])[0]
+                           * [1, 1, 0] + [0, 0, self.cfg.planner.place_height_m])
+        self._rows = rows
+        self._grasp_row = rows.index(plan.grasp_node)
+        self.plan = plan
+        self.traj = FoldTrajectory(plan.crease, np.array(feature), np.array(targets))
+        g = pos[plan.grasp_node]
+        grasp_z = max(g[2] - self.cfg.grasp_depth_m, 0.002)
+        self._waypoints = [np.array([g[0], g[1], grasp_z + self.cfg.approach_height_m]),
+                           np.array([g[0], g[1], grasp_z])]
+        self._grasp_offset = np.array([0.0, 0.0, grasp_z - g[2]])
+        self._enter("approach")
+        self.message = f"fold {self.folds_done + 1}: {plan.kind}" + (
+            "" if plan.reachable else " (some targets beyond the arm's reach)")
+        self._home_since = None
+
+    def _approach(self, inp: ControllerInput, grasp_now: np.ndarray) -> np.ndarray:
+        self.mode = "fallback"
+        if self._closed:
+            if self._ticks_in_stage >= self.cfg.close_ticks and inp.gripper_closed:
+                self._enter("lift")
+            return np.zeros(3)
+        goal = self._waypoints[0]
+        if np.linalg.norm(goal - grasp_now) < 0.004:
+            if len(self._waypoints) > 1:
+                self._waypoints.pop(0)
+            else:
+                self._closed = True
+                self._ticks_in_stage = 0
+                return np.zeros(3)
+        return self._towards(goal, grasp_now, self.cfg.transit_speed_m_s)
+
+    def _fold(self, inp: ControllerInput, grasp_now: np.ndarray) -> np.ndarray:
+        assert self.traj is not None and self.plan is not None
+        if not inp.gripper_closed:
+            self.message = "gripper found open while holding the cloth: grasp lost, leaving"
+            self._closed = False
+            self._enter("leave")
+            return np.zeros(3)
+        graph = inp.graph
+        pos = {n.id: np.asarray(n.p) for n in graph.nodes}
+        lift = self.stage == "lift"
+        lift_len, place_len = self.traj.path_length_m()
+        duration = max(1.0, (lift_len if lift else place_len) / self.cfg.fold_speed_m_s)
+        want = self.traj.lift(self.tau) if lift else self.traj.place(self.tau)
+        observed = np.array([pos.get(i, want[k]) for k, i in enumerate(self._rows)])
+        if np.abs(observed - want).max() > self.cfg.slip_threshold_m:
+            self.slips += 1
+            (self.traj.refine_lift if lift else self.traj.refine_place)(self.tau, observed)
+            want = observed
+        grasp_want = want[self._grasp_row] + self._grasp_offset
+        if np.linalg.norm(grasp_want - grasp_now) <= self.cfg.max_lag_m:
+            self.tau = min(1.0, self.tau + self.dt / duration)
+        nxt = self.traj.lift(self.tau) if lift else self.traj.place(self.tau)
+        k = len(self.plan.feature_nodes)
+        # The law's ds_f/dτ: the (refined) trajectory's own increment; the observations enter
+        # through the refinement, which restarts the trajectory where the nodes are.
+        ds_f = (nxt[:k] - want[:k]).ravel()
+        grasp_ds = nxt[self._grasp_row] + self._grasp_offset - grasp_now
+        jac = self._usable_jacobian(inp)
+        if jac is False:
+            return np.zeros(3)  # stale Jacobian: hold
+        grasped_row = self._grasp_row if self._grasp_row < k else None
+        out = jacobian_velocity(jac, ds_f, grasp_ds, self.dt, self.cfg.law, grasped_row)
+        self.mode = out.mode
+        v = out.v_grasp
+        if out.mode == "jacobian":  # and the gripper's lag behind its own path is corrected
+            v = v + self.cfg.lag_gain * (grasp_want - grasp_now) / self.dt
+            n = float(np.linalg.norm(v))
+            cap = self.cfg.law.max_speed_m_s
+            v = v * (cap / n) if n > cap else v
+        if self.tau >= 1.0 and np.linalg.norm(grasp_ds) < 0.005:
+            if lift:
+                self._enter("lift_done")
+                self._enter("place")
+            else:
+                self.place_errors_m.append(np.linalg.norm(observed[:k] - self.traj.targets[:k],
+                                                          axis=1))
+                self.last_fold_targets = (self.plan.feature_nodes, self.traj.targets[:k].copy())
+                self._closed = False
+                self._enter("leave")
+        return v
+
+    def _usable_jacobian(self, inp: ControllerInput) -> np.ndarray | None | bool:
+        """J_f [3K, 3] if usable; None (fallback) if absent or for another plan; False if it
+        was arriving and went stale (hold)."""
+        j = inp.jacobian
+        plan = self.plan
+        if j is None:
+            if self._jacobian_seen:
+                self.message = "watchdog: no Jacobian any more: holding"
+                return False
+            return None
+        self._jacobian_seen = True
+        if _age(j.stamp_ns, inp.now_s) > self.cfg.max_input_age_s:
+            self.message = "watchdog: Jacobian older than max_input_age_s: holding"
+            return False
+        if j.grasp_node != plan.grasp_node or tuple(j.feature_nodes) != plan.feature_nodes:
+            return None
+        return np.asarray(j.jacobian, dtype=float)
+
+    def _leave(self, inp: ControllerInput, q: np.ndarray, grasp_now: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray | None]:
+        self.mode = "fallback"
+        if self._ticks_in_stage < self.cfg.release_ticks:
+            return np.zeros(3), None
+        if self._rise_goal is None:
+            self._rise_goal = grasp_now + [0.0, 0.0, self.cfg.approach_height_m]
+        if np.linalg.norm(self._rise_goal - grasp_now) > 0.01 and self._ticks_in_stage < 60:
+            return self._towards(self._rise_goal, grasp_now, self.cfg.transit_speed_m_s), None
+        if np.abs(q - self.home).max() <= self.cfg.home_tolerance_rad:
+            self._rise_goal = None
+            self.folds_done += 1
+            self.plan, self.traj = None, None
+            self._enter("extract")
+            return np.zeros(3), self.home
+        return np.zeros(3), self.home
+
+    # -- helpers ---------------------------------------------------------------------------
+    def _enter(self, stage: str) -> None:
+        if stage != "lift_done":
+            self.stage = stage  # type: ignore[assignment]
+        self._ticks_in_stage = 0
+        self.tau = 0.0
+
+    def _towards(self, goal: np.ndarray, now: np.ndarray, speed: float) -> np.ndarray:
+        v = self.cfg.position_gain_per_s * (goal - now)
+        n = float(np.linalg.norm(v))
+        return v * (speed / n) if n > speed else v
+
+    def _output(self, inp: ControllerInput, qd: np.ndarray, grasp_now: np.ndarray,
+                graph: TopoGraph | None) -> ControllerOutput:
+        stamp = int(round(inp.now_s * 1e9))
+        self._seq += 1
+        plan = self.plan
+        grasped = plan.grasp_node if (plan is not None and self._closed) else None
+        action = RobotAction(stamp_ns=stamp, frame_id="table", seq=self._seq,
+                             p_robot=tuple(float(x) for x in grasp_now),
+                             gripper=int(self._closed), grasped_node=grasped)
+        area_ratio = None
+        diameter = None
+        if graph is not None:
+            diameter = max_diameter(np.array([n.p for n in graph.nodes]))
+            area = getattr(graph, "area_m2", None)
+            flat = getattr(graph, "flat_area_m2", None)
+            if area is not None and flat:
+                area_ratio = float(area / flat)
+        success = None
+        if self.done and area_ratio is not None:
+            success = bool(area_ratio <= self.cfg.planner.success_area_ratio)
+        targets = () if plan is None else tuple(tuple(float(x) for x in t) for t in plan.targets)
+        status = FoldStatus(
+            stamp_ns=stamp, frame_id="table", seq=self._seq,
+            fold_index=self.folds_done + (0 if plan is None else 1),
+            folds_planned=self.cfg.planner.max_folds,
+            fold_kind="none" if plan is None else plan.kind, stage=self.stage,
+            grasp_node=None if plan is None else plan.grasp_node,
+            feature_nodes=() if plan is None else plan.feature_nodes, targets=targets,
+            control_mode=self.mode, done=self.done, success=success,
+            max_diameter_m=None if diameter is None or not math.isfinite(diameter) else diameter,
+            area_ratio=area_ratio, message=self.message)
+        preview = np.zeros((0, 3))
+        if self.traj is not None and plan is not None and self.stage in ("lift", "place"):
+            taus = np.linspace(self.tau, 1.0, 8)
+            fn = self.traj.lift if self.stage == "lift" else self.traj.place
+            preview = np.concatenate([fn(t)[:len(plan.feature_nodes)] for t in taus])
+        return ControllerOutput(qd=qd, close_gripper=self._closed, action=action,
+                                status=status, plan=plan, preview=preview)

@@ -1,0 +1,263 @@
+"""The fold planner (pure): which node to grasp, about which crease, which feature nodes go
+where, from a topological graph alone (DESIGN.md section 1, step 5).
+
+- **Sleeves first.** A sleeve region's nodes run root (shared with the body) to cuff. Its fold
+  line passes through the root, along the body contour there (the root's two body neighbours:
+  armpit and shoulder). Grasp the cuff; the feature nodes are the sleeve's other nodes; their
+  targets are their mirror images about the line. A sleeve whose cuff would land beyond the
+  body (too long for one fold) is folded twice: first at a new crease halfway along the sleeve,
+  then at the root. A sleeve whose cuff already lies on the body's side of its line is done.
+- **Then the body**: the crease, among lines through the body, that minimises the garment's
+  maximum diameter after folding (nodes on the folded side mirrored); grasp the node farthest
+  from it on that side; feature nodes are that side's vertex nodes, targets their mirrors.
+- **Done** when the maximum diameter is below ``done_diameter_m``; a trial succeeds when the area
+  ratio is at most ``success_area_ratio`` after at most ``max_folds`` folds.
+
+Targets outside the arm's reach are reported (``FoldPlan.reachable``), not silently clipped.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from msgs_json import TopoGraph
+from msgs_json.types import FoldKind
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    done_diameter_m: float = 0.40
+    success_area_ratio: float = 0.40
+    max_folds: int = 4
+    place_height_m: float = 0.012  # targets: the folded fabric lies this high
+    crease_angles: int = 24  # body crease directions tried over 180 degrees
+    crease_offsets: int = 21  # positions tried across the body per direction
+    long_sleeve_margin_m: float = 0.02  # a cuff landing this far past the body: two folds
+    reach_m: float = 0.80  # grasp-point reach from the base axis (horizontal)
+
+
+@dataclass(frozen=True)
+class Crease:
+    """A fold line on the table: ``point`` [3] and unit horizontal ``direction`` [3]."""
+
+    point: np.ndarray
+    direction: np.ndarray
+
+    def normal(self) -> np.ndarray:
+        d = self.direction
+        return np.array([-d[1], d[0], 0.0])
+
+    def signed_distance(self, p: np.ndarray) -> np.ndarray:
+        return (np.atleast_2d(p) - self.point)[:, :2] @ self.normal()[:2]
+
+    def mirror(self, p: np.ndarray) -> np.ndarray:
+        """Mirror images (xy) of points [K, 3]; z is kept."""
+        p = np.atleast_2d(np.asarray(p, dtype=float))
+        out = p.copy()
+        out[:, :2] -= 2.0 * self.signed_distance(p)[:, None] * self.normal()[:2]
+        return out
+
+
+@dataclass(frozen=True)
+class FoldPlan:
+    """One pick-and-place: grasp ``grasp_node``, fold about ``crease``, bring ``feature_nodes``
+    to ``targets`` [K, 3]."""
+
+    kind: FoldKind
+    grasp_node: int
+    crease: Crease
+    feature_nodes: tuple[int, ...]
+    targets: np.ndarray
+    reachable: bool
+    note: str = ""
+
+
+def positions(graph: TopoGraph) -> dict[int, np.ndarray]:
+    return {n.id: np.asarray(n.p, dtype=float) for n in graph.nodes}
+
+
+def max_diameter(points: np.ndarray) -> float:
+    """Largest horizontal distance between two points [K, 3]."""
+    xy = np.atleast_2d(points)[:, :2]
+    if len(xy) < 2:
+        return 0.0
+    d = xy[:, None, :] - xy[None, :, :]
+    return float(np.sqrt((d ** 2).sum(axis=2)).max())
+
+
+def _body(graph: TopoGraph):
+    bodies = [r for r in graph.regions if r.kind == "body"]
+    if not bodies:
+        raise ValueError("the graph has no body region")
+    return bodies
+
+
+def sleeve_plans(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray
+                 ) -> list[FoldPlan]:
+    """Fold plans of the sleeves still lying outside the body (see the module doc)."""
+    pos = positions(graph)
+    body_nodes: list[int] = []
+    for r in _body(graph):
+        body_nodes += list(r.nodes)
+    body_set = set(body_nodes)
+    body_pts = np.array([pos[n] for n in body_set])
+    centre = body_pts.mean(axis=0)
+    plans = []
+    sleeves = sorted((r for r in graph.regions if r.kind == "sleeve"), key=lambda r: r.id)
+    for region in sleeves:
+        nodes = list(region.nodes)
+        if nodes[-1] in body_set and nodes[0] not in body_set:
+            nodes.reverse()
+        root = nodes[0]
+        if root not in body_set or len(nodes) < 2:
+            continue  # a sleeve run that is not attached to the body: already folded over
+        ring = _ring_of(graph, root)
+        if ring is None:
+            continue
+        i = ring.index(root)
+        a, b = pos[ring[i - 1]], pos[ring[(i + 1) % len(ring)]]
+        direction = _unit(b - a)
+        crease = Crease(point=pos[root].copy(), direction=direction)
+        cuff = nodes[-1]
+        side_cuff = crease.signed_distance(pos[cuff])[0]
+        side_body = crease.signed_distance(centre)[0]
+        if side_cuff * side_body > 0:
+            continue  # the cuff already lies on the body's side: folded
+        kind: FoldKind = _sleeve_kind(region.id, pos[root], centre, base_xy)
+        feature = tuple(n for n in nodes[1:])
+        targets = _targets(crease, np.array([pos[n] for n in feature]), cfg)
+        landing = targets[-1]
+        past = _distance_outside(body_pts, landing)
+        if past > cfg.long_sleeve_margin_m and len(nodes) >= 3:
+            # Too long for one fold: first fold the outer half about a crease halfway along.
+            mid = len(nodes) // 2
+            pm = pos[nodes[mid]]
+            axis = _unit(pos[cuff] - pos[root])
+            half = Crease(point=pm.copy(), direction=np.array([-axis[1], axis[0], 0.0]))
+            f1 = tuple(nodes[mid + 1:])
+            t1 = _targets(half, np.array([pos[n] for n in f1]), cfg)
+            plans.append(FoldPlan(kind, cuff, half, f1, t1,
+                                  _reachable(t1, base_xy, cfg), note="long sleeve: first half"))
+        plans.append(FoldPlan(kind, cuff, crease, feature, targets,
+                              _reachable(targets, base_xy, cfg)))
+    return plans
+
+
+def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray) -> FoldPlan:
+    """The diameter-minimising body fold (see the module doc)."""
+    pos = positions(graph)
+    ids = np.array(sorted(pos))
+    pts = np.array([pos[i] for i in ids])
+    body_ids: set[int] = set()
+    for r in _body(graph):
+        body_ids |= set(r.nodes)
+    body_pts = np.array([pos[i] for i in sorted(body_ids)])
+    centre = body_pts.mean(axis=0)
+    rings = [np.array([pos[i] for i in r.nodes]) for r in _body(graph)]
+    best: tuple[float, Crease, np.ndarray] | None = None
+    for k in range(cfg.crease_angles):
+        th = math.pi * k / cfg.crease_angles
+        direction = np.array([math.cos(th), math.sin(th), 0.0])
+        normal = np.array([-direction[1], direction[0], 0.0])
+        span = (body_pts - centre)[:, :2] @ normal[:2]
+        for off in np.linspace(span.min(), span.max(), cfg.crease_offsets)[1:-1]:
+            crease = Crease(point=centre + off * normal, direction=direction)
+            side = crease.signed_distance(pts)
+            for sign in (1.0, -1.0):
+                folded = sign * side > 0
+                body_folded = sign * crease.signed_distance(body_pts) > 0
+                if not folded.any() or body_folded.all() or not body_folded.any():
+                    continue
+                after = pts.copy()
+                after[folded] = crease.mirror(pts[folded])
+                # The fold line's ends on the body contour bound the folded garment too.
+                d = max_diameter(np.vstack([after, _cuts(crease, rings)]))
+                # Ties (symmetric garments) go to the side farther from the robot, folded
+                # towards it: the arm reaches over less.
+                key = d + 1e-6 * float(-(pts[folded][:, 1].mean() - base_xy[1]))
+                if best is None or key < best[0] - 1e-12:
+                    best = (key, crease, folded)
+    if best is None:
+        raise ValueError("no line through the body folds it: is the body region empty?")
+    _, crease, folded = best
+    dist = np.abs(crease.signed_distance(pts))
+    folded_ids = ids[folded]
+    grasp = int(folded_ids[np.argmax(dist[folded])])
+    vertex_ids = {n.id for n in graph.nodes if n.type == "vertex"}
+    feature = tuple(int(i) for i in folded_ids if int(i) in vertex_ids) or (grasp,)
+    targets = _targets(crease, np.array([pos[i] for i in feature]), cfg)
+    return FoldPlan("body", grasp, crease, feature, targets, _reachable(targets, base_xy, cfg))
+
+
+def plan_next(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
+              folds_done: int) -> FoldPlan | None:
+    """The next fold, or None when the garment is done (small enough, or out of folds)."""
+    if folds_done >= cfg.max_folds:
+        return None
+    sleeves = sleeve_plans(graph, cfg, base_xy)
+    if sleeves:
+        return sleeves[0]
+    pts = np.array([n.p for n in graph.nodes])
+    if max_diameter(pts) <= cfg.done_diameter_m:
+        return None
+    return body_plan(graph, cfg, base_xy)
+
+
+def _cuts(crease: Crease, rings: list[np.ndarray]) -> np.ndarray:
+    """Points [M, 3] where the line crosses the closed contours ``rings``."""
+    out = []
+    for ring in rings:
+        side = crease.signed_distance(ring)
+        nxt = np.roll(np.arange(len(ring)), -1)
+        cross = np.nonzero((side > 0) != (side[nxt] > 0))[0]
+        for k in cross:
+            t = side[k] / (side[k] - side[nxt[k]])
+            out.append(ring[k] + t * (ring[nxt[k]] - ring[k]))
+    return np.array(out).reshape(-1, 3)
+
+
+def _targets(crease: Crease, pts: np.ndarray, cfg: PlannerConfig) -> np.ndarray:
+    t = crease.mirror(pts)
+    t[:, 2] = cfg.place_height_m
+    return t
+
+
+def _reachable(targets: np.ndarray, base_xy: np.ndarray, cfg: PlannerConfig) -> bool:
+    return bool((np.linalg.norm(targets[:, :2] - base_xy, axis=1) <= cfg.reach_m).all())
+
+
+def _distance_outside(body_pts: np.ndarray, p: np.ndarray) -> float:
+    """How far ``p`` lies outside the convex hull of the body nodes (0 inside), in xy."""
+    from scipy.spatial import ConvexHull
+
+    xy = body_pts[:, :2]
+    hull = ConvexHull(xy)
+    eq = hull.equations  # a x + b y + c <= 0 inside, (a, b) unit
+    return float(max(0.0, (eq[:, :2] @ p[:2] + eq[:, 2]).max()))
+
+
+def _ring_of(graph: TopoGraph, node: int) -> list[int] | None:
+    for r in graph.regions:
+        if r.kind == "body" and node in r.nodes:
+            return list(r.nodes)
+    return None
+
+
+def _sleeve_kind(region_id: int, root: np.ndarray, centre: np.ndarray,
+                 base_xy: np.ndarray) -> FoldKind:
+    """Left or right as the robot sees it, from the side of the body the sleeve leaves."""
+    forward = _unit(np.array([*(centre[:2] - base_xy), 0.0]))
+    left = np.array([-forward[1], forward[0]])
+    return "sleeve_left" if (root - centre)[:2] @ left > 0 else "sleeve_right"
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    v = np.asarray(v, dtype=float).copy()
+    v[2] = 0.0
+    n = float(np.linalg.norm(v))
+    if n < 1e-12:
+        raise ValueError("degenerate direction in the graph (coincident nodes)")
+    return v / n

@@ -1,0 +1,123 @@
+"""Feature-node trajectories of one fold and their slip refinement (pure).
+
+A fold turns the feature nodes about the crease axis (point c, unit direction u oriented so
+that the folded side rises). With the node's radial vector r = p - c - ((p - c)·u) u, its angle
+θ above the table and radius ρ = |r|:
+
+- **lift**, τ ∈ [0, 1]: ``s_f(τ) = c + a + ρ (cos θ(τ) n + sin θ(τ) z)``, θ(τ) = θ_top τ
+  (θ_top = 90°: the lifted part hangs from the grasp, the garment an L seen from the side);
+- **place**, τ ∈ [0, 1]: ``s_pf(τ) = s_f(1) + τ (T - s_f(1))``: straight lines to the targets T.
+
+Slip refinement (our reading of the paper's s_f(τ) with τ_0 and s_pf(τ) with τ_1; the paper's
+text is not available here, so this is the reconstruction, with its properties tested): when
+the tracked nodes Ŝ leave the plan at τ_0 during the lift, each node's remaining arc restarts
+from where it is, θ_k(τ) = θ̂_k + (θ_top - θ̂_k)(τ - τ_0)/(1 - τ_0) at its observed radius;
+during the place at τ_1, ``s_pf(τ) = Ŝ(τ_1) + (τ - τ_1)/(1 - τ_1) (T - Ŝ(τ_1))``. With no slip
+both equal the initial trajectory; both are continuous at τ_0, τ_1 (they start at Ŝ); as
+τ_0, τ_1 → 1 they hold the observed positions (no time left to move).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from topofold_control.planner import Crease
+
+THETA_TOP_RAD = math.pi / 2
+_EPS_TAU = 1e-6
+
+
+@dataclass(frozen=True)
+class Arc:
+    """Cylindrical coordinates of points about the crease axis."""
+
+    centre: np.ndarray  # [3] a point on the axis
+    axis: np.ndarray  # [3] unit, oriented so the folded side rises
+    normal: np.ndarray  # [3] unit, horizontal, from the axis towards the folded side
+
+    @classmethod
+    def about(cls, crease: Crease, folded_point: np.ndarray) -> Arc:
+        c = np.asarray(crease.point, dtype=float).copy()
+        c[2] = 0.0
+        n = crease.normal()
+        if crease.signed_distance(folded_point)[0] < 0:
+            n = -n
+        # u = n x z, so that (u x n) = z: turning about u by a positive angle raises n.
+        return cls(centre=c, axis=np.cross(n, [0.0, 0.0, 1.0]), normal=n)
+
+    def coords(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(along [K], radius [K], angle [K]) of points [K, 3]."""
+        rel = np.atleast_2d(p) - self.centre
+        along = rel @ self.axis
+        radial = rel - along[:, None] * self.axis
+        x = radial @ self.normal
+        z = radial[:, 2]
+        return along, np.hypot(x, z), np.arctan2(z, x)
+
+    def point(self, along: np.ndarray, radius: np.ndarray, angle: np.ndarray) -> np.ndarray:
+        z = np.array([0.0, 0.0, 1.0])
+        return (self.centre + along[:, None] * self.axis
+                + (radius * np.cos(angle))[:, None] * self.normal
+                + (radius * np.sin(angle))[:, None] * z)
+
+
+class FoldTrajectory:
+    """The lift arc and place lines of the feature nodes, refined on slip."""
+
+    def __init__(self, crease: Crease, start: np.ndarray, targets: np.ndarray,
+                 theta_top: float = THETA_TOP_RAD) -> None:
+        start = np.atleast_2d(np.asarray(start, dtype=float))
+        self.targets = np.atleast_2d(np.asarray(targets, dtype=float))
+        self.arc = Arc.about(crease, start[np.argmax(np.abs(crease.signed_distance(start)))])
+        self.theta_top = theta_top
+        along, radius, angle = self.arc.coords(start)
+        self._along, self._radius = along, radius
+        self._angle0 = angle  # ~0 on the table
+        self._tau0 = 0.0
+        self._angle_from = angle.copy()
+        self._place_from: np.ndarray | None = None
+        self._tau1 = 0.0
+
+    # -- lift --------------------------------------------------------------------------
+    def lift(self, tau: float) -> np.ndarray:
+        """s_f(τ) [K, 3] for τ in [0, 1]."""
+        tau = float(np.clip(tau, 0.0, 1.0))
+        if self._tau0 >= 1.0 - _EPS_TAU:
+            frac = 0.0
+        else:
+            frac = float(np.clip((tau - self._tau0) / (1.0 - self._tau0), 0.0, 1.0))
+        angle = self._angle_from + (self.theta_top - self._angle_from) * frac
+        return self.arc.point(self._along, self._radius, angle)
+
+    def refine_lift(self, tau0: float, observed: np.ndarray) -> None:
+        """Restart the remaining arc of every node from its observed position at τ_0."""
+        along, radius, angle = self.arc.coords(observed)
+        self._tau0 = float(np.clip(tau0, 0.0, 1.0))
+        self._along, self._radius, self._angle_from = along, radius, angle
+
+    # -- place -------------------------------------------------------------------------
+    def place(self, tau: float) -> np.ndarray:
+        """s_pf(τ) [K, 3] for τ in [0, 1]."""
+        tau = float(np.clip(tau, 0.0, 1.0))
+        start = self.lift(1.0) if self._place_from is None else self._place_from
+        if self._place_from is None:
+            return start + tau * (self.targets - start)
+        if self._tau1 >= 1.0 - _EPS_TAU:
+            return start.copy()
+        frac = max(tau - self._tau1, 0.0) / (1.0 - self._tau1)
+        return start + frac * (self.targets - start)
+
+    def refine_place(self, tau1: float, observed: np.ndarray) -> None:
+        """Straight lines from the observed positions at τ_1 to the targets."""
+        self._tau1 = float(np.clip(tau1, 0.0, 1.0))
+        self._place_from = np.atleast_2d(np.asarray(observed, dtype=float)).copy()
+
+    def path_length_m(self) -> tuple[float, float]:
+        """(lift, place) path length of the farthest-travelling node (m)."""
+        lift = float((self._radius * np.abs(self.theta_top - self._angle0)).max())
+        top = self.lift(1.0)
+        place = float(np.linalg.norm(self.targets - top, axis=1).max())
+        return lift, place
