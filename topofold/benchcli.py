@@ -13,6 +13,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--ticks", type=int, default=60, help="control periods to time")
     p.add_argument("--seed", type=int, default=0)
     add_json_flag(p)
+    p = verbs.add_parser("control", help="controller tick time; --ros: period jitter via ROS")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sim-s", type=float, default=20.0, help="sim seconds of folding to time")
+    p.add_argument("--ros", type=float, default=0.0, metavar="SECONDS",
+                   help="also measure the period through the ROS graph for this long (wall)")
+    p.add_argument("--domain-id", type=int, default=91)
+    add_json_flag(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -20,4 +27,8 @@ def run(args: argparse.Namespace) -> int:
         from topofold_sim.bench import bench_sim
 
         bench_sim(args.ticks, args.seed).emit(args.json)
+    elif args.verb == "control":
+        from topofold_control.bench import bench_control
+
+        bench_control(args.seed, args.sim_s, args.ros, args.domain_id).emit(args.json)
     return 0

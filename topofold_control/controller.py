@@ -98,6 +98,7 @@ class FoldController:
         self._jacobian_seen = False
         self._first_area: float | None = None
         self.slips = 0
+        self.body_folded = False
         self._rise_goal: np.ndarray | None = None
         self.last_fold_targets: tuple[tuple[int, ...], np.ndarray] | None = None
         self._rows: list[int] = []
@@ -156,7 +157,8 @@ class FoldController:
         if self.done:
             return self.home
         try:
-            plan = plan_next(g, self.cfg.planner, self.base_xy, self.folds_done)
+            plan = plan_next(g, self.cfg.planner, self.base_xy, self.folds_done,
+                             self.body_folded)
         except ValueError as exc:
             self.message = f"no plan from this graph ({exc}); waiting for the next one"
             return self.home
@@ -290,6 +292,7 @@ class FoldController:
         if np.abs(q - self.home).max() <= self.cfg.home_tolerance_rad:
             self._rise_goal = None
             self.folds_done += 1
+            self.body_folded |= self.plan is not None and self.plan.kind == "body"
             self.plan, self.traj = None, None
             self._enter("extract")
             return np.zeros(3), self.home

@@ -193,11 +193,12 @@ def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray) -> Fold
 
 
 def plan_next(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
-              folds_done: int) -> FoldPlan | None:
-    """The next fold, or None when the garment is done (small enough, or out of folds)."""
+              folds_done: int, body_folded: bool = False) -> FoldPlan | None:
+    """The next fold, or None when the garment is done (small enough, or out of folds).
+    Once the body has been folded the sleeves went over with it: no sleeve folds after."""
     if folds_done >= cfg.max_folds:
         return None
-    sleeves = sleeve_plans(graph, cfg, base_xy)
+    sleeves = [] if body_folded else sleeve_plans(graph, cfg, base_xy)
     if sleeves:
         return sleeves[0]
     pts = np.array([n.p for n in graph.nodes])

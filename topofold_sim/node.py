@@ -34,6 +34,7 @@ from topofold_sim.scenarios import FlingConfig
 from topofold_sim.session import Observation, SessionConfig, SimSession
 
 CAMERA_FRAME = "camera_color_optical"
+FINGER_JOINT_NAMES = ("panda_finger_joint1", "panda_finger_joint2")
 
 
 @dataclass(frozen=True)
@@ -167,8 +168,10 @@ class SimNode(Node):
                           data=obs.frame.depth_m.astype(np.float32).tobytes())
             depth.header.stamp, depth.header.frame_id = stamp, CAMERA_FRAME
             self._depth_pub.publish(depth)
-        joints = JointState(name=list(panda.JOINT_NAMES), position=obs.q_rad.tolist(),
-                            velocity=obs.qd_rad_s.tolist())
+        finger = 0.0 if obs.gripper_closed else panda.FINGER_OPEN_M
+        joints = JointState(name=[*panda.JOINT_NAMES, *FINGER_JOINT_NAMES],
+                            position=[*obs.q_rad.tolist(), finger, finger],
+                            velocity=[*obs.qd_rad_s.tolist(), 0.0, 0.0])
         joints.header.stamp = stamp
         self._joint_pub.publish(joints)
         self._truth_pub.publish(String(data=encode(obs.truth)))

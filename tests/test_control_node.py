@@ -1,0 +1,97 @@
+"""The controller node over DDS with the sim in lockstep: it answers every frame, reaches the
+lift of its first fold from the ground-truth graph, every command it sends keeps the Panda's
+limits, and malformed graphs and Jacobians are dropped and counted."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.ros
+
+
+def _spin_until(node, predicate, timeout_s: float) -> bool:
+    import rclpy
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        rclpy.spin_once(node, timeout_sec=0.05)
+        if predicate():
+            return True
+    return False
+
+
+def test_controller_folds_from_truth_in_lockstep(ros_env) -> None:
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.node import Node
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray, String
+
+    from msgs_json import decode
+    from topofold_control.arm import DiffIK
+    from topofold_sim import panda
+
+    launch = subprocess.Popen(
+        [sys.executable, "-m", "topofold.cli", "launch", "control_truth", "-p", "sim.seed:=1",
+         "-p", "sim.arrange:=false", "-p", "sim.lockstep_timeout_s:=60.0",
+         "-p", "sim.publish_depth:=false"], env=ros_env, start_new_session=True)
+    rclpy.init()
+    node = Node("control_node_test")
+    reliable = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+    stages: list[str] = []
+    commands: list[np.ndarray] = []
+    joints: list[tuple[int, np.ndarray]] = []
+    diags: list[dict[str, str]] = []
+    node.create_subscription(String, "/topofold/fold_status",
+                             lambda m: stages.append(decode(m.data).stage), reliable)
+    node.create_subscription(Float64MultiArray, "/velocity_controller/commands",
+                             lambda m: commands.append(np.array(m.data)), 50)
+    node.create_subscription(
+        JointState, "/joint_states",
+        lambda m: joints.append((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec,
+                                 np.array(m.position[:7]))), 50)
+    node.create_subscription(
+        DiagnosticArray, "/diagnostics",
+        lambda m: [diags.append({kv.key: kv.value for kv in s.values})
+                   for s in m.status if s.name == "controller"], 10)
+    bad_graph = node.create_publisher(String, "/sim/garment_truth", reliable)
+    bad_jac = node.create_publisher(String, "/topofold/jacobian", reliable)
+    try:
+        assert _spin_until(node, lambda: "approach" in stages, 120), \
+            f"the controller did not start a fold: stages {sorted(set(stages))}"
+        for k in range(10):  # malformed inputs while it works (paced: the queues are short)
+            bad_graph.publish(String(data='{"schema": "topofold/TopoGraph", "version": 1}'))
+            bad_jac.publish(String(data="not json" if k % 2 else '{"nodes": []}'))
+            rclpy.spin_once(node, timeout_sec=0.05)
+        assert _spin_until(node, lambda: "lift" in stages, 120), \
+            f"no lift: stages {sorted(set(stages))}"
+        assert _spin_until(node, lambda: diags and int(diags[-1]["dropped_graphs"]) >= 10
+                           and int(diags[-1]["dropped_jacobians"]) >= 10, 15), diags[-1:]
+        # Lockstep: one command per frame; every command inside the limits.
+        assert len(commands) > 30
+        ik = DiffIK()
+        for qd in commands:
+            assert qd.shape == (7,) and np.all(np.isfinite(qd))
+            assert np.all(np.abs(qd) <= panda.QD_MAX_RAD_S)
+        stamps = [s for s, _ in joints]
+        assert np.all(np.diff(stamps) > 0)
+        for _, q in joints:
+            assert np.all(q >= panda.Q_MIN_RAD - 1e-9) and np.all(q <= panda.Q_MAX_RAD + 1e-9)
+        assert ik is not None and launch.poll() is None, "a node died"
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        import os
+        import signal
+
+        os.killpg(launch.pid, signal.SIGINT)
+        try:
+            launch.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            os.killpg(launch.pid, signal.SIGKILL)

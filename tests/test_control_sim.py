@@ -1,0 +1,19 @@
+"""The controller in the sim, in one process: ground-truth graph, the sim's finite-difference
+Jacobian, no learned parts. One sleeve fold places its feature nodes within 2 cm."""
+
+from __future__ import annotations
+
+from topofold.inprocess import run_fold
+from topofold_control.controller import ControllerConfig
+from topofold_control.planner import PlannerConfig
+
+
+def test_a_sleeve_fold_places_the_feature_nodes_within_2_cm() -> None:
+    result = run_fold(0, jacobian="sim_fd", max_sim_s=20.0,
+                      controller_cfg=ControllerConfig(planner=PlannerConfig(max_folds=1)))
+    assert len(result.folds) == 1
+    fold = result.folds[0]
+    assert fold.kind.startswith("sleeve")
+    assert fold.placed_error_m <= 0.02, fold
+    assert fold.modes.get("jacobian", 0) > 0.3 * sum(fold.modes.values())  # J_f drove it
+    assert result.area_ratio < 0.95

@@ -1,0 +1,44 @@
+"""``topofold bench control``: the controller's tick compute time (in process, over a real
+fold in the sim) and, with ``--ros``, its period and jitter through the ROS graph on sim time
+and on wall time (the sim free-running at wall pace, as a real robot would)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from topofold.measure import Report, percentiles
+
+PERIOD_S = 1.0 / 30.0
+
+
+def bench_control(seed: int = 0, sim_s: float = 20.0, ros_seconds: float = 0.0,
+                  domain_id: int = 91) -> Report:
+    from topofold.inprocess import run_fold
+
+    result = run_fold(seed, jacobian="sim_fd", max_sim_s=sim_s)
+    report = Report(command=f"topofold bench control --seed {seed} --sim-s {sim_s}"
+                            + (f" --ros {ros_seconds}" if ros_seconds else ""))
+    for k, v in percentiles(result.tick_ms, "tick_compute", "ms").items():
+        report.figure(k, v)
+    report.figure("ticks", len(result.tick_ms))
+    table = report.table("controller period (s) and jitter |period - 1/30 s| (ms)",
+                         ["clock", "ticks", "period_mean_s", "jitter_p50_ms", "jitter_p99_ms",
+                          "jitter_max_ms"])
+    if ros_seconds > 0:
+        from topofold.ros.bench_control import record_status_times
+
+        for lockstep in (True, False):
+            samples = record_status_times(ros_seconds, seed, lockstep, domain_id)
+            wall = np.diff([s[0] for s in samples])
+            sim = np.diff([s[1] for s in samples]) * 1e-9
+            for clock, periods in ((f"sim time ({'lockstep' if lockstep else 'free'})", sim),
+                                   (f"wall ({'lockstep' if lockstep else 'free-running'})",
+                                    wall)):
+                jitter = np.abs(periods - PERIOD_S) * 1e3
+                table.add(clock=clock, ticks=len(periods), period_mean_s=float(periods.mean()),
+                          jitter_p50_ms=float(np.percentile(jitter, 50)),
+                          jitter_p99_ms=float(np.percentile(jitter, 99)),
+                          jitter_max_ms=float(jitter.max()))
+                if not lockstep and clock.startswith("wall"):
+                    report.figure("wall_jitter_free_p99_ms", float(np.percentile(jitter, 99)))
+    return report

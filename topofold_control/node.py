@@ -1,0 +1,236 @@
+"""controller node: the fold controller as a ROS 2 node (DESIGN.md sections 3 and 4).
+
+Subscribes ``/joint_states``, the graph (``graph_topic``: ``/topofold/graph`` from the dynamics
+node, or ``/sim/garment_truth`` to fold from the sim's ground truth) and ``/topofold/jacobian``;
+publishes ``/velocity_controller/commands``, ``/gripper/command``, ``/topofold/action``,
+``/topofold/fold_status``, ``/topofold/markers`` and ``/diagnostics``.
+
+Timing: one control tick per 1/rate_hz of ROS time (``/clock`` under ``use_sim_time``). A tick
+that is due waits, at most ``input_wait_s`` of wall time, for the graph of the current instant
+(stamped at the clock's time), so that in the sim's lockstep mode every tick uses the frame it
+answers (30 Hz feedback) whatever the machine's load. Malformed or inconsistent graphs and
+Jacobians are dropped with a logged reason and counted in the diagnostics.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, fields
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Point
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool, ColorRGBA, Float64MultiArray, String
+from visualization_msgs.msg import Marker, MarkerArray
+
+from msgs_json import DecodeError, DeformationJacobian, TopoGraph, decode, encode
+from topofold.ros.common import run_node
+from topofold_control.controller import (
+    ControllerConfig,
+    ControllerInput,
+    ControllerOutput,
+    FoldController,
+)
+from topofold_control.planner import PlannerConfig
+from topofold_sim import panda
+
+FINGER_NAMES = ("panda_finger_joint1", "panda_finger_joint2")
+
+
+@dataclass(frozen=True)
+class ControllerNodeConfig:
+    graph_topic: str = "/topofold/graph"
+    rate_hz: float = 30.0
+    max_input_age_s: float = 0.2
+    input_wait_s: float = 0.5
+    max_folds: int = 4
+
+
+class ControllerNode(Node):
+    """Thin ROS shell over :class:`~topofold_control.controller.FoldController`."""
+
+    def __init__(self) -> None:
+        super().__init__("controller")
+        defaults = ControllerNodeConfig()
+        for f in fields(ControllerNodeConfig):
+            self.declare_parameter(f.name, getattr(defaults, f.name))
+        cfg = ControllerNodeConfig(**{f.name: self.get_parameter(f.name).value
+                                      for f in fields(ControllerNodeConfig)})
+        self.cfg = cfg
+        self.core = FoldController(ControllerConfig(
+            rate_hz=float(cfg.rate_hz), max_input_age_s=float(cfg.max_input_age_s),
+            planner=PlannerConfig(max_folds=int(cfg.max_folds))))
+        self._q: np.ndarray | None = None
+        self._qd = np.zeros(panda.NUM_JOINTS)
+        self._gripper_closed = False
+        self._graph: TopoGraph | None = None
+        self._jacobian: DeformationJacobian | None = None
+        self._next_tick_s: float | None = None
+        self._due_since: float | None = None
+        self._counts = {"ticks": 0, "dropped_graphs": 0, "dropped_jacobians": 0,
+                        "input_waits_timed_out": 0}
+        self._last_reason = ""
+        self.tick_ms: list[float] = []
+
+        reliable = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
+        self._cmd_pub = self.create_publisher(Float64MultiArray,
+                                              "/velocity_controller/commands", 10)
+        self._grip_pub = self.create_publisher(Bool, "/gripper/command", 10)
+        self._action_pub = self.create_publisher(String, "/topofold/action", reliable)
+        self._status_pub = self.create_publisher(String, "/topofold/fold_status", reliable)
+        self._marker_pub = self.create_publisher(MarkerArray, "/topofold/markers", 2)
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_subscription(JointState, "/joint_states", self._on_joints, 10)
+        self.create_subscription(String, cfg.graph_topic, self._on_graph, reliable)
+        self.create_subscription(String, "/topofold/jacobian", self._on_jacobian, reliable)
+        # A steady (wall) poll: a timer on ROS time would wait for a /clock that, in lockstep,
+        # only advances after this node's command. The ticks themselves follow ROS time.
+        self._poll = self.create_timer(0.002, self._maybe_tick,
+                                       clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.create_timer(1.0, self._publish_diagnostics)
+
+    # --- inputs ---------------------------------------------------------------------------
+    def _on_joints(self, msg: JointState) -> None:
+        pos = dict(zip(msg.name, msg.position, strict=False))
+        vel = dict(zip(msg.name, msg.velocity, strict=False))
+        try:
+            self._q = np.array([pos[n] for n in panda.JOINT_NAMES], dtype=float)
+            self._qd = np.array([vel.get(n, 0.0) for n in panda.JOINT_NAMES], dtype=float)
+        except KeyError as err:
+            self._drop("joint_states", f"joint state without {err}")
+            return
+        fingers = [pos[n] for n in FINGER_NAMES if n in pos]
+        if fingers:
+            self._gripper_closed = float(np.mean(fingers)) < panda.FINGER_OPEN_M / 2
+
+    def _on_graph(self, msg: String) -> None:
+        try:
+            graph = decode(msg.data)
+        except DecodeError as err:
+            self._counts["dropped_graphs"] += 1
+            self._drop("graph", str(err))
+            return
+        if not isinstance(graph, TopoGraph):
+            self._counts["dropped_graphs"] += 1
+            self._drop("graph", f"a {type(graph).__name__} on the graph topic")
+            return
+        if not all(np.all(np.isfinite(n.p)) for n in graph.nodes):
+            self._counts["dropped_graphs"] += 1
+            self._drop("graph", "non-finite node position")
+            return
+        self._graph = graph
+
+    def _on_jacobian(self, msg: String) -> None:
+        try:
+            jac = decode(msg.data)
+        except DecodeError as err:
+            self._counts["dropped_jacobians"] += 1
+            self._drop("jacobian", str(err))
+            return
+        if not isinstance(jac, DeformationJacobian) or not np.all(np.isfinite(jac.jacobian)):
+            self._counts["dropped_jacobians"] += 1
+            self._drop("jacobian", "not a finite DeformationJacobian")
+            return
+        self._jacobian = jac
+
+    def _drop(self, what: str, reason: str) -> None:
+        self._last_reason = f"dropped a {what}: {reason}"
+        self.get_logger().warning(self._last_reason, throttle_duration_sec=1.0)
+
+    # --- ticking --------------------------------------------------------------------------
+    def _maybe_tick(self) -> None:
+        if self._q is None:
+            return
+        now_ns = self.get_clock().now().nanoseconds
+        now = now_ns * 1e-9
+        if self._next_tick_s is None:
+            self._next_tick_s = now
+        if now + 1e-9 < self._next_tick_s:
+            return
+        if self._due_since is None:
+            self._due_since = time.monotonic()
+        current = self._graph is not None and self._graph.stamp_ns >= now_ns - 1000
+        if not current and time.monotonic() - self._due_since < self.cfg.input_wait_s:
+            return
+        if not current:
+            self._counts["input_waits_timed_out"] += 1
+        self._due_since = None
+        period = 1.0 / float(self.cfg.rate_hz)
+        self._next_tick_s = max(self._next_tick_s + period, now + 0.5 * period)
+        t0 = time.perf_counter()
+        out = self.core.tick(ControllerInput(now_s=now, q=self._q, qd=self._qd,
+                                             gripper_closed=self._gripper_closed,
+                                             graph=self._graph, jacobian=self._jacobian))
+        self.tick_ms.append((time.perf_counter() - t0) * 1e3)
+        self._counts["ticks"] += 1
+        self._qd = out.qd  # what was commanded is the reference for the next limits
+        self._publish(out)
+
+    # --- outputs --------------------------------------------------------------------------
+    def _publish(self, out: ControllerOutput) -> None:
+        self._cmd_pub.publish(Float64MultiArray(data=[float(x) for x in out.qd]))
+        self._grip_pub.publish(Bool(data=bool(out.close_gripper)))
+        self._action_pub.publish(String(data=encode(out.action)))
+        self._status_pub.publish(String(data=encode(out.status)))
+        self._marker_pub.publish(markers(out, self._graph, self.get_clock().now().to_msg()))
+
+    def _publish_diagnostics(self) -> None:
+        ms = self.tick_ms[-300:]
+        status = DiagnosticStatus(name="controller", hardware_id="topofold",
+                                  level=DiagnosticStatus.OK if not self._last_reason
+                                  else DiagnosticStatus.WARN,
+                                  message=self._last_reason or "ok")
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in self._counts.items()]
+        status.values += [KeyValue(key="stage", value=self.core.stage),
+                          KeyValue(key="mode", value=self.core.mode),
+                          KeyValue(key="tick_ms_p99",
+                                   value=f"{np.percentile(ms, 99):.3f}" if ms else "n/a")]
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self._diag_pub.publish(msg)
+
+
+def _colour(r: float, g: float, b: float, a: float = 1.0) -> ColorRGBA:
+    return ColorRGBA(r=r, g=g, b=b, a=a)
+
+
+def markers(out: ControllerOutput, graph: TopoGraph | None, stamp) -> MarkerArray:
+    """The graph grey, grasp node blue, feature nodes green, targets red, paths yellow."""
+    arr = MarkerArray()
+
+    def marker(mid: int, kind: int, colour: ColorRGBA, scale: float,
+               points: list[tuple[float, float, float]]) -> None:
+        m = Marker(id=mid, type=kind, action=Marker.ADD, ns="topofold")
+        m.header.frame_id, m.header.stamp = "table", stamp
+        m.scale.x = m.scale.y = m.scale.z = scale
+        m.pose.orientation.w = 1.0
+        m.color = colour
+        m.points = [Point(x=float(p[0]), y=float(p[1]), z=float(p[2])) for p in points]
+        arr.markers.append(m)
+
+    if graph is not None:
+        pos = {n.id: n.p for n in graph.nodes}
+        marker(0, Marker.SPHERE_LIST, _colour(0.6, 0.6, 0.6), 0.012, list(pos.values()))
+        marker(1, Marker.LINE_LIST, _colour(0.6, 0.6, 0.6), 0.003,
+               [p for e in graph.edges for p in (pos[e.source], pos[e.target])])
+        s = out.status
+        if s.grasp_node is not None and s.grasp_node in pos:
+            marker(2, Marker.SPHERE_LIST, _colour(0.1, 0.3, 1.0), 0.02, [pos[s.grasp_node]])
+        feats = [pos[i] for i in s.feature_nodes if i in pos]
+        marker(3, Marker.SPHERE_LIST, _colour(0.1, 0.8, 0.2), 0.016, feats)
+        marker(4, Marker.SPHERE_LIST, _colour(0.9, 0.1, 0.1), 0.016, list(s.targets))
+    if len(out.preview):
+        marker(5, Marker.POINTS, _colour(0.95, 0.8, 0.1), 0.006, [tuple(p) for p in out.preview])
+    return arr
+
+
+def main(args: list[str] | None = None) -> None:
+    run_node(ControllerNode, args)
+
+
+if __name__ == "__main__":
+    main()
