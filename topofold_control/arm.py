@@ -13,7 +13,8 @@ Frames: the table frame of DESIGN.md (z up, metres); the arm's base stands at
 
 The guards, in order: the workspace box (no velocity that leaves it), the singularity scale
 (MoveIt Servo's: full speed below a condition number of 17, slowing linearly to a stop at 30),
-damped least squares with a gripper-down orientation task and a posture task in the null space,
+damped least squares on the grasp point's position and the gripper axis pointing down (yaw
+free), with a posture task in the null space,
 then per joint the intersection of the velocity limit, the acceleration limit from the previous
 command and the speed from which the joint can still stop before its position limit. Every
 command that leaves :meth:`DiffIK.command` satisfies all of them (checked, not assumed).
@@ -113,7 +114,6 @@ class DiffIK:
         self.q_hi = panda.Q_MAX_RAD - self.cfg.position_margin_rad
         self.qd_max = panda.QD_MAX_RAD_S * self.cfg.velocity_fraction
         self.qdd_max = panda.QDD_MAX_RAD_S2 * self.cfg.acceleration_fraction
-        self._down = np.diag([1.0, -1.0, -1.0])  # gripper z axis pointing at the table
 
     def command(self, q: np.ndarray, qd_prev: np.ndarray, v_grasp: np.ndarray,
                 dt: float) -> IKCommand:
@@ -126,12 +126,15 @@ class DiffIK:
         jac = self.model.jacobian(q)
         cond = float(np.linalg.cond(jac[:3]))
         scale = self._singularity_scale(cond)
-        rot_err = 0.5 * np.cross(rot.T, self._down.T).sum(axis=0)  # table frame
-        twist = np.concatenate([v * scale, self.cfg.orientation_gain_per_s * rot_err])
-        jjt = jac @ jac.T + self.cfg.damping ** 2 * np.eye(6)
-        jpinv = jac.T @ np.linalg.solve(jjt, np.eye(6))
+        # The gripper's axis points down; its yaw about the vertical is left free (a fixed yaw
+        # drove the last wrist joint into its limit reaching across the table: seen).
+        rot_err = np.cross(rot[:, 2], np.array([0.0, 0.0, -1.0]))  # table frame
+        task = jac[:5]  # linear x, y, z; angular x, y
+        twist = np.concatenate([v * scale, self.cfg.orientation_gain_per_s * rot_err[:2]])
+        jjt = task @ task.T + self.cfg.damping ** 2 * np.eye(5)
+        jpinv = task.T @ np.linalg.solve(jjt, np.eye(5))
         qd = jpinv @ twist
-        qd += (np.eye(panda.NUM_JOINTS) - jpinv @ jac) @ (
+        qd += (np.eye(panda.NUM_JOINTS) - jpinv @ task) @ (
             self.cfg.posture_gain_per_s * (np.asarray(POSTURE_Q_RAD) - q))
         qd, limited = self.limit(q, qd_prev, qd, dt)
         return IKCommand(qd=qd, condition_number=cond, singularity_scale=scale,

@@ -21,7 +21,7 @@ import numpy as np
 
 from msgs_json import DeformationJacobian, FoldStatus, RobotAction, TopoGraph
 from msgs_json.types import ControlMode, FoldStage
-from topofold_control.arm import DiffIK
+from topofold_control.arm import POSTURE_Q_RAD, DiffIK
 from topofold_control.law import LawConfig, jacobian_velocity
 from topofold_control.planner import FoldPlan, PlannerConfig, max_diameter, plan_next
 from topofold_control.trajectory import FoldTrajectory
@@ -36,11 +36,13 @@ class ControllerConfig:
     fold_speed_m_s: float = 0.12  # of the farthest feature node along its path
     approach_height_m: float = 0.06
     grasp_depth_m: float = 0.004  # below the grasp node
+    grasp_inset_m: float = 0.015  # body grasps: this far inside the edge (the mesh is 2.5 cm)
     position_gain_per_s: float = 6.0
     slip_threshold_m: float = 0.015
     lag_gain: float = 1.0  # of the grasp point's lag behind its path, removed per tick
     max_lag_m: float = 0.03  # the stage clock waits while the grasp lags more than this
     close_ticks: int = 3
+    approach_timeout_s: float = 20.0
     release_ticks: int = 3
     settle_s: float = 0.5  # after reaching home, before planning from a new graph
     home_tolerance_rad: float = 0.02
@@ -67,6 +69,18 @@ class ControllerOutput:
     status: FoldStatus
     plan: FoldPlan | None
     preview: np.ndarray  # [M, 3] the feature nodes' remaining path (for markers)
+
+
+GRASP_BETWEEN = -1  # trajectory row id of a grasp point between two nodes
+
+
+def _positions(graph: TopoGraph, plan: FoldPlan) -> dict[int, np.ndarray]:
+    """Node positions by id, plus the grasp point between two nodes when the plan has one."""
+    pos = {n.id: np.asarray(n.p, dtype=float) for n in graph.nodes}
+    if plan.grasp_between and all(i in pos for i in plan.grasp_between):
+        a, b = plan.grasp_between
+        pos[GRASP_BETWEEN] = (pos[a] + pos[b]) / 2
+    return pos
 
 
 def _age(stamp_ns: int, now_s: float) -> float:
@@ -99,6 +113,8 @@ class FoldController:
         self._first_area: float | None = None
         self.slips = 0
         self.body_folded = False
+        self._posture = np.asarray(POSTURE_Q_RAD, dtype=float)
+        self._to_posture = False
         self._rise_goal: np.ndarray | None = None
         self.last_fold_targets: tuple[tuple[int, ...], np.ndarray] | None = None
         self._rows: list[int] = []
@@ -125,7 +141,11 @@ class FoldController:
         elif stage == "extract":
             joint_target = self._extract(inp, q)
         elif stage == "approach":
-            v = self._approach(inp, grasp_now)
+            if self._to_posture and np.abs(q - self._posture).max() > 0.05:
+                joint_target = self._posture  # from home, Cartesian control alone would take
+            else:                             # the elbow through a poor branch (seen: stuck)
+                self._to_posture = False
+                v = self._approach(inp, grasp_now)
         elif stage in ("lift", "place"):
             v = self._fold(inp, grasp_now)
         elif stage == "leave":
@@ -172,31 +192,42 @@ class FoldController:
         return None
 
     def _start(self, plan: FoldPlan, graph: TopoGraph) -> None:
-        pos = {n.id: np.asarray(n.p) for n in graph.nodes}
+        pos = _positions(graph, plan)
         feature = [pos[i] for i in plan.feature_nodes]
         rows = list(plan.feature_nodes)
         targets = list(plan.targets)
-        if plan.grasp_node not in plan.feature_nodes:
-            rows.append(plan.grasp_node)
-            feature.append(pos[plan.grasp_node])
-            targets.append(plan.crease.mirror(pos[plan.grasp_node])[0]
+        grasp_id = GRASP_BETWEEN if plan.grasp_between else plan.grasp_node
+        if grasp_id not in plan.feature_nodes:
+            rows.append(grasp_id)
+            feature.append(pos[grasp_id])
+            targets.append(plan.crease.mirror(pos[grasp_id])[0]
                            * [1, 1, 0] + [0, 0, self.cfg.planner.place_height_m])
         self._rows = rows
-        self._grasp_row = rows.index(plan.grasp_node)
+        self._grasp_row = rows.index(grasp_id)
         self.plan = plan
         self.traj = FoldTrajectory(plan.crease, np.array(feature), np.array(targets))
-        g = pos[plan.grasp_node]
+        g = pos[grasp_id].copy()
+        if plan.kind == "body":  # pinch a little inside the edge, towards the crease
+            inward = -plan.crease.normal() * np.sign(plan.crease.signed_distance(g)[0])
+            g[:2] += self.cfg.grasp_inset_m * inward[:2]
         grasp_z = max(g[2] - self.cfg.grasp_depth_m, 0.002)
         self._waypoints = [np.array([g[0], g[1], grasp_z + self.cfg.approach_height_m]),
                            np.array([g[0], g[1], grasp_z])]
         self._grasp_offset = np.array([0.0, 0.0, grasp_z - g[2]])
         self._enter("approach")
+        self._to_posture = True
         self.message = f"fold {self.folds_done + 1}: {plan.kind}" + (
             "" if plan.reachable else " (some targets beyond the arm's reach)")
         self._home_since = None
 
     def _approach(self, inp: ControllerInput, grasp_now: np.ndarray) -> np.ndarray:
         self.mode = "fallback"
+        if self._ticks_in_stage > self.cfg.approach_timeout_s * self.cfg.rate_hz:
+            self.message = (f"could not reach the grasp node {self.plan.grasp_node} in "
+                            f"{self.cfg.approach_timeout_s:.0f} s: fold abandoned")
+            self._closed = False
+            self._enter("leave")
+            return np.zeros(3)
         if self._closed:
             if self._ticks_in_stage >= self.cfg.close_ticks and inp.gripper_closed:
                 self._enter("lift")
@@ -219,12 +250,15 @@ class FoldController:
             self._enter("leave")
             return np.zeros(3)
         graph = inp.graph
-        pos = {n.id: np.asarray(n.p) for n in graph.nodes}
+        pos = _positions(graph, self.plan)
         lift = self.stage == "lift"
         lift_len, place_len = self.traj.path_length_m()
         duration = max(1.0, (lift_len if lift else place_len) / self.cfg.fold_speed_m_s)
         want = self.traj.lift(self.tau) if lift else self.traj.place(self.tau)
         observed = np.array([pos.get(i, want[k]) for k, i in enumerate(self._rows)])
+        # The grasped point is where the gripper holds it (a point between two nodes is not
+        # observed at all; their mean hangs below the gripper).
+        observed[self._grasp_row] = grasp_now - self._grasp_offset
         if np.abs(observed - want).max() > self.cfg.slip_threshold_m:
             self.slips += 1
             (self.traj.refine_lift if lift else self.traj.refine_place)(self.tau, observed)
@@ -242,6 +276,12 @@ class FoldController:
         if jac is False:
             return np.zeros(3)  # stale Jacobian: hold
         grasped_row = self._grasp_row if self._grasp_row < k else None
+        if jac is not None and grasped_row is None:
+            # The grasped point is not a feature node (a point between two): it moves with the
+            # gripper (J = I) and joins the law with the grasped row's weight.
+            jac = np.vstack([jac, np.eye(3)])
+            ds_f = np.concatenate([ds_f, nxt[self._grasp_row] - want[self._grasp_row]])
+            grasped_row = k
         out = jacobian_velocity(jac, ds_f, grasp_ds, self.dt, self.cfg.law, grasped_row)
         self.mode = out.mode
         v = out.v_grasp

@@ -9,7 +9,8 @@ where, from a topological graph alone (DESIGN.md section 1, step 5).
   then at the root. A sleeve whose cuff already lies on the body's side of its line is done.
 - **Then the body**: the crease, among lines through the body, that minimises the garment's
   maximum diameter after folding (nodes on the folded side mirrored); grasp the node farthest
-  from it on that side; feature nodes are that side's vertex nodes, targets their mirrors.
+  from it on that side (the middle of the edge between two adjacent nodes that are equally far,
+  such as a hem's corners); feature nodes are that side's vertex nodes, targets their mirrors.
 - **Done** when the maximum diameter is below ``done_diameter_m``; a trial succeeds when the area
   ratio is at most ``success_area_ratio`` after at most ``max_folds`` folds.
 
@@ -35,6 +36,8 @@ class PlannerConfig:
     place_height_m: float = 0.012  # targets: the folded fabric lies this high
     crease_angles: int = 24  # body crease directions tried over 180 degrees
     crease_offsets: int = 21  # positions tried across the body per direction
+    crease_tie_m: float = 0.008  # creases this close to the best diameter count as ties
+    grasp_tie_m: float = 0.04  # two farthest nodes this close: grasp between them
     long_sleeve_margin_m: float = 0.02  # a cuff landing this far past the body: two folds
     reach_m: float = 0.80  # grasp-point reach from the base axis (horizontal)
 
@@ -73,6 +76,10 @@ class FoldPlan:
     targets: np.ndarray
     reachable: bool
     note: str = ""
+    # When two adjacent contour nodes are (nearly) equally farthest from the crease (a hem's
+    # two corners), the grasp takes the middle of the edge between them instead of one corner:
+    # a corner alone folds the flap into a triangle (seen: body folds 0 of 22 within 2 cm).
+    grasp_between: tuple[int, int] | None = None
 
 
 def positions(graph: TopoGraph) -> dict[int, np.ndarray]:
@@ -157,7 +164,7 @@ def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray) -> Fold
     body_pts = np.array([pos[i] for i in sorted(body_ids)])
     centre = body_pts.mean(axis=0)
     rings = [np.array([pos[i] for i in r.nodes]) for r in _body(graph)]
-    best: tuple[float, Crease, np.ndarray] | None = None
+    candidates: list[tuple[float, float, Crease, np.ndarray]] = []
     for k in range(cfg.crease_angles):
         th = math.pi * k / cfg.crease_angles
         direction = np.array([math.cos(th), math.sin(th), 0.0])
@@ -175,21 +182,36 @@ def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray) -> Fold
                 after[folded] = crease.mirror(pts[folded])
                 # The fold line's ends on the body contour bound the folded garment too.
                 d = max_diameter(np.vstack([after, _cuts(crease, rings)]))
-                # Ties (symmetric garments) go to the side farther from the robot, folded
-                # towards it: the arm reaches over less.
-                key = d + 1e-6 * float(-(pts[folded][:, 1].mean() - base_xy[1]))
-                if best is None or key < best[0] - 1e-12:
-                    best = (key, crease, folded)
-    if best is None:
+                # Near-ties (a jacket is nearly symmetric) go to the side nearer
+                # the robot, folded away from it: the flap is laid over the far half, which
+                # then holds still under it (folded towards the robot, the pull at the end of
+                # the place line slid the whole garment towards the arm: seen in seed 5).
+                near = float(np.linalg.norm(pts[folded][:, :2].mean(axis=0) - base_xy))
+                candidates.append((d, near, crease, folded))
+    if not candidates:
         raise ValueError("no line through the body folds it: is the body region empty?")
-    _, crease, folded = best
+    d_min = min(c[0] for c in candidates)
+    close = [c for c in candidates if c[0] <= d_min + cfg.crease_tie_m]
+    _, _, crease, folded = min(close, key=lambda c: (c[1], c[0]))
     dist = np.abs(crease.signed_distance(pts))
     folded_ids = ids[folded]
-    grasp = int(folded_ids[np.argmax(dist[folded])])
+    order = np.argsort(-dist[folded])
+    grasp = int(folded_ids[order[0]])
+    between = None
+    if len(order) > 1:
+        second = int(folded_ids[order[1]])
+        if dist[folded][order[0]] - dist[folded][order[1]] <= cfg.grasp_tie_m and \
+                _adjacent(graph, grasp, second):
+            between = (grasp, second)
     vertex_ids = {n.id for n in graph.nodes if n.type == "vertex"}
     feature = tuple(int(i) for i in folded_ids if int(i) in vertex_ids) or (grasp,)
     targets = _targets(crease, np.array([pos[i] for i in feature]), cfg)
-    return FoldPlan("body", grasp, crease, feature, targets, _reachable(targets, base_xy, cfg))
+    return FoldPlan("body", grasp, crease, feature, targets, _reachable(targets, base_xy, cfg),
+                    grasp_between=between)
+
+
+def _adjacent(graph: TopoGraph, a: int, b: int) -> bool:
+    return any({e.source, e.target} == {a, b} for e in graph.edges)
 
 
 def plan_next(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
