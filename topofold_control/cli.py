@@ -43,6 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--jacobian", choices=["sim_fd", "none"], default="sim_fd")
     p.add_argument("--max-folds", type=int, default=4)
     p.add_argument("--max-sim-s", type=float, default=150.0)
+    p.add_argument("--lift-top-deg", type=float, default=90.0,
+                   help="where the lift arc ends round the crease (default 90: the L-shape)")
     add_json_flag(p)
 
 
@@ -57,7 +59,8 @@ def _one(args: argparse.Namespace) -> int:
     from topofold_control.controller import ControllerConfig
     from topofold_control.planner import PlannerConfig
 
-    cfg = ControllerConfig(planner=PlannerConfig(max_folds=args.max_folds))
+    cfg = ControllerConfig(planner=PlannerConfig(max_folds=args.max_folds),
+                           lift_top_deg=args.lift_top_deg)
     r = run_fold(args.seed, jacobian=args.jacobian, max_sim_s=args.max_sim_s,
                  controller_cfg=cfg,
                  log=lambda m: print(f"[control] {m}", file=sys.stderr, flush=True))
@@ -92,7 +95,8 @@ def _many(args: argparse.Namespace) -> int:
     def one(seed: int) -> dict:
         cmd = [sys.executable, "-m", "topofold.cli", "control", "fold", "--seed", str(seed),
                "--jacobian", args.jacobian, "--max-folds", str(args.max_folds),
-               "--max-sim-s", str(args.max_sim_s), "--json"]
+               "--max-sim-s", str(args.max_sim_s), "--lift-top-deg", str(args.lift_top_deg),
+               "--json"]
         out = subprocess.run(cmd, capture_output=True, text=True)
         if out.returncode != 0:
             raise TopofoldError(f"seed {seed} failed: {out.stderr.strip().splitlines()[-1:]}")

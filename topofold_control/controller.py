@@ -38,6 +38,7 @@ class ControllerConfig:
     grasp_depth_m: float = 0.004  # below the grasp node
     grasp_inset_m: float = 0.015  # body grasps: this far inside the edge (the mesh is 2.5 cm)
     position_gain_per_s: float = 6.0
+    lift_top_deg: float = 90.0  # the lift arc ends this far round the crease (90: L-shape)
     slip_threshold_m: float = 0.015
     lag_gain: float = 1.0  # of the grasp point's lag behind its path, removed per tick
     max_lag_m: float = 0.03  # the stage clock waits while the grasp lags more than this
@@ -205,7 +206,8 @@ class FoldController:
         self._rows = rows
         self._grasp_row = rows.index(grasp_id)
         self.plan = plan
-        self.traj = FoldTrajectory(plan.crease, np.array(feature), np.array(targets))
+        self.traj = FoldTrajectory(plan.crease, np.array(feature), np.array(targets),
+                                   theta_top=math.radians(self.cfg.lift_top_deg))
         g = pos[grasp_id].copy()
         if plan.kind == "body":  # pinch a little inside the edge, towards the crease
             inward = -plan.crease.normal() * np.sign(plan.crease.signed_distance(g)[0])
