@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "topic": ("topofold.ros.topic", "list, echo and measure topics (like ros2 topic)"),
     "bag": ("topofold.bag.cli", "record, play and inspect rosbag2 MCAP bags (like ros2 bag)"),
     "sim": ("topofold_sim.cli", "the simulated bench: seeded flings and the scripted fold"),
+    "data": ("topofold.datacli", "generate datasets in the sim (progress, seeds, cards)"),
     "control": ("topofold_control.cli", "the fold controller in the sim, in one process"),
     "bench": ("topofold.benchcli", "measured benchmarks (--json for one JSON object)"),
 }
