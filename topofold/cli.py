@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bag": ("topofold.bag.cli", "record, play and inspect rosbag2 MCAP bags (like ros2 bag)"),
     "sim": ("topofold_sim.cli", "the simulated bench: seeded flings and the scripted fold"),
     "data": ("topofold.datacli", "generate datasets in the sim (progress, seeds, cards)"),
+    "train": ("topofold_dynamics.cli", "train the learned models (seeded, progress, curves)"),
     "control": ("topofold_control.cli", "the fold controller in the sim, in one process"),
     "bench": ("topofold.benchcli", "measured benchmarks (--json for one JSON object)"),
 }

@@ -1,0 +1,36 @@
+"""``topofold train dynamics``: train f_forward on a fold dataset (see topofold_dynamics.train).
+
+    topofold data folds --episodes 200 --seed 1 --out data/folds
+    topofold train dynamics --data data/folds --out topofold_dynamics/weights/forward.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    verbs = parser.add_subparsers(dest="verb", metavar="MODEL", required=True)
+    p = verbs.add_parser("dynamics", help="the predictive GNN f_forward")
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--out", type=Path, default=Path("runs/train/forward.pt"))
+    p.add_argument("--epochs", type=int, default=30)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=3, help="message-passing steps K")
+    p.add_argument("--no-regions", action="store_true", help="the ablation without f_R")
+    p.add_argument("--max-samples", type=int, default=0, help="per split, 0 = all")
+
+
+def run(args: argparse.Namespace) -> int:
+    from topofold_dynamics.model import ModelConfig
+    from topofold_dynamics.train import TrainConfig, train
+
+    result = train(args.data, args.out, ModelConfig(steps=args.steps,
+                                                    regions=not args.no_regions),
+                   TrainConfig(epochs=args.epochs, seed=args.seed,
+                               max_samples_per_split=args.max_samples))
+    print(f"best val MSE {result['best_val_mse']:.4f} (normalised displacement) after "
+          f"{result['epochs']} epochs on {result['train_samples']} transitions, "
+          f"{result['wall_s']:.0f} s -> {args.out} and {args.out.with_suffix('.curve.png')}")
+    return 0

@@ -1,0 +1,112 @@
+"""Graph tensors (pure numpy/torch, no ROS): a TopoGraph and an action as the arrays the GNNs
+eat, and batches of them.
+
+Node features (13): p (3), velocity (3), h (1), type one-hot (vertex, crease, sleeve: 3), p_c
+(3). Edge features (8), both directions of every edge: length, stretch = length / d_ij,
+p_ij - midpoint (3), r_ij (3). Regions: (node, region) membership pairs. The action enters as
+the grasped-node flag (gripper embedding) and the robot position, concatenated to the grasped
+node only (zeros elsewhere), as the paper does.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from msgs_json import RobotAction, TopoGraph
+from msgs_json.types import NODE_TYPES
+
+NODE_FEATURES = 13
+EDGE_FEATURES = 8
+
+
+@dataclass
+class GraphTensors:
+    """One graph (or a batch: indices offset, ``graph_of_node`` says which)."""
+
+    x: torch.Tensor  # [N, 13]
+    node_type: torch.Tensor  # [N] long
+    grasped: torch.Tensor  # [N] long 0/1
+    robot: torch.Tensor  # [N, 3] robot position on the grasped node, zeros elsewhere
+    edge_index: torch.Tensor  # [2, E] long (source, target), both directions
+    edge_attr: torch.Tensor  # [E, 8]
+    member_node: torch.Tensor  # [M] long: node of each (node, region) pair
+    member_region: torch.Tensor  # [M] long: region of each pair (0..R-1)
+    num_regions: int
+    node_ids: list[int]
+    graph_of_node: torch.Tensor  # [N] long
+
+    @property
+    def num_nodes(self) -> int:
+        return int(self.x.shape[0])
+
+    def positions(self) -> torch.Tensor:
+        return self.x[:, 0:3]
+
+
+def to_tensors(graph: TopoGraph, action: RobotAction | None) -> GraphTensors:
+    ids = [n.id for n in graph.nodes]
+    index = {nid: k for k, nid in enumerate(ids)}
+    x = np.zeros((len(ids), NODE_FEATURES), dtype=np.float32)
+    node_type = np.zeros(len(ids), dtype=np.int64)
+    for k, n in enumerate(graph.nodes):
+        t = NODE_TYPES.index(n.type)
+        x[k, 0:3], x[k, 3:6], x[k, 6] = n.p, n.velocity, n.h
+        x[k, 7 + t] = 1.0
+        x[k, 10:13] = n.p_c
+        node_type[k] = t
+    src, dst, attr = [], [], []
+    for e in graph.edges:
+        i, j = index[e.source], index[e.target]
+        mid = (np.asarray(graph.nodes[i].p) + np.asarray(graph.nodes[j].p)) / 2
+        feat = [e.length, e.stretch, *(np.asarray(e.p_ij) - mid), *e.r_ij]
+        for a, b in ((i, j), (j, i)):
+            src.append(a)
+            dst.append(b)
+            attr.append(feat)
+    regions = {r.id: k for k, r in enumerate(graph.regions)}
+    mn, mr = [], []
+    for r in graph.regions:
+        for nid in r.nodes:
+            mn.append(index[nid])
+            mr.append(regions[r.id])
+    grasped = np.zeros(len(ids), dtype=np.int64)
+    robot = np.zeros((len(ids), 3), dtype=np.float32)
+    if action is not None and action.gripper and action.grasped_node in index:
+        k = index[action.grasped_node]
+        grasped[k] = 1
+        robot[k] = action.p_robot
+    return GraphTensors(
+        x=torch.from_numpy(x), node_type=torch.from_numpy(node_type),
+        grasped=torch.from_numpy(grasped), robot=torch.from_numpy(robot),
+        edge_index=torch.tensor([src, dst], dtype=torch.long).reshape(2, -1),
+        edge_attr=torch.tensor(attr, dtype=torch.float32).reshape(-1, EDGE_FEATURES),
+        member_node=torch.tensor(mn, dtype=torch.long),
+        member_region=torch.tensor(mr, dtype=torch.long), num_regions=len(regions),
+        node_ids=ids, graph_of_node=torch.zeros(len(ids), dtype=torch.long))
+
+
+def batch(graphs: list[GraphTensors]) -> GraphTensors:
+    """Disjoint union of graphs (node, edge and region indices offset)."""
+    xs, types, gr, rob, ei, ea, mn, mr, gon, ids = [], [], [], [], [], [], [], [], [], []
+    n_off = r_off = 0
+    for g_idx, g in enumerate(graphs):
+        xs.append(g.x)
+        types.append(g.node_type)
+        gr.append(g.grasped)
+        rob.append(g.robot)
+        ei.append(g.edge_index + n_off)
+        ea.append(g.edge_attr)
+        mn.append(g.member_node + n_off)
+        mr.append(g.member_region + r_off)
+        gon.append(torch.full((g.num_nodes,), g_idx, dtype=torch.long))
+        ids += g.node_ids
+        n_off += g.num_nodes
+        r_off += g.num_regions
+    return GraphTensors(x=torch.cat(xs), node_type=torch.cat(types), grasped=torch.cat(gr),
+                        robot=torch.cat(rob), edge_index=torch.cat(ei, dim=1),
+                        edge_attr=torch.cat(ea), member_node=torch.cat(mn),
+                        member_region=torch.cat(mr), num_regions=r_off, node_ids=ids,
+                        graph_of_node=torch.cat(gon))
