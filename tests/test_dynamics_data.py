@@ -5,13 +5,20 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from msgs_json import GarmentTruth, RobotAction, decode
 from topofold_dynamics.data import generate, read_episode, split_of
 
 
-def test_one_episode_records_graphs_and_actions_at_the_control_rate(tmp_path) -> None:
-    card = generate(tmp_path, episodes=1, seed=3, workers=1, max_folds=1, progress=False)
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("folds")
+    return out, generate(out, episodes=1, seed=3, workers=1, max_folds=1, progress=False)
+
+
+def test_one_episode_records_graphs_and_actions_at_the_control_rate(dataset) -> None:
+    tmp_path, card = dataset
     assert card["episodes"] == 1 and card["transitions"] > 100
     files = sorted((tmp_path / "episodes").glob("*.jsonl.gz"))
     assert len(files) == 1
@@ -38,3 +45,27 @@ def test_wide_jackets_are_held_out_for_test() -> None:
     assert split_of(1, 0.339) == "test"
     splits = {split_of(s, 0.28) for s in range(200)}
     assert splits == {"train", "val", "test"}
+
+
+def test_training_lowers_the_loss_and_the_model_beats_zero_motion(dataset, tmp_path) -> None:
+    """A tiny seeded training run on the episode (its split is train): the checkpoint loads
+    with weights_only=True and its one-step error is below the zero-motion baseline's."""
+    from topofold_dynamics.evaluate import evaluate
+    from topofold_dynamics.model import ModelConfig
+    from topofold_dynamics.train import TrainConfig, train
+
+    data, card = dataset
+    split = next(k for k, v in card["splits"].items() if v)
+    card_path = data / "card.json"
+    c = json.loads(card_path.read_text())
+    c["splits"] = {"train": c["splits"][split], "val": c["splits"][split], "test": []}
+    card_path.write_text(json.dumps(c))
+    result = train(data, tmp_path / "m.pt", ModelConfig(steps=2),
+                   TrainConfig(epochs=6, batch_size=32, max_samples_per_split=400),
+                   progress=False)
+    history = __import__("torch").load(tmp_path / "m.pt", weights_only=True)["history"]
+    assert history[-1][0] < history[0][0]
+    rows = {r["model"]: r for r in evaluate(data, {"f": tmp_path / "m.pt"}, "train",
+                                            400).as_json()["tables"].popitem()[1]}
+    assert rows["f"]["rmse_mm"] < rows["zero motion"]["rmse_mm"]
+    assert (tmp_path / "m.curve.png").exists() and 100 < result["train_samples"] <= 400

@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("topofold_sim.cli", "the simulated bench: seeded flings and the scripted fold"),
     "data": ("topofold.datacli", "generate datasets in the sim (progress, seeds, cards)"),
     "train": ("topofold_dynamics.cli", "train the learned models (seeded, progress, curves)"),
+    "eval": ("topofold.evalcli", "evaluate the learned models against baselines"),
     "control": ("topofold_control.cli", "the fold controller in the sim, in one process"),
     "bench": ("topofold.benchcli", "measured benchmarks (--json for one JSON object)"),
 }

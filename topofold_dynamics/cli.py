@@ -34,3 +34,29 @@ def run(args: argparse.Namespace) -> int:
           f"{result['epochs']} epochs on {result['train_samples']} transitions, "
           f"{result['wall_s']:.0f} s -> {args.out} and {args.out.with_suffix('.curve.png')}")
     return 0
+
+
+def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
+    from topofold.measure import add_json_flag
+
+    verbs = parser.add_subparsers(dest="verb", metavar="MODEL", required=True)
+    p = verbs.add_parser("dynamics", help="one-step error of f_forward against baselines")
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--model", action="append", default=[], metavar="NAME=PATH",
+                   help="a checkpoint to evaluate (repeatable)")
+    p.add_argument("--split", default="test", choices=["train", "val", "test"])
+    p.add_argument("--max-samples", type=int, default=0)
+    add_json_flag(p)
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    from topofold_dynamics.evaluate import evaluate
+
+    models = {}
+    for item in args.model:
+        name, _, path = item.partition("=")
+        if not path:
+            raise SystemExit(f"--model {item!r}: use NAME=PATH")
+        models[name] = Path(path)
+    evaluate(args.data, models, args.split, args.max_samples).emit(args.json)
+    return 0

@@ -105,7 +105,7 @@ def train(data_dir: Path, out: Path, model_cfg: ModelConfig | None = None,
             opt.zero_grad()
             loss.backward()
             opt.step()
-            losses.append(float(loss))
+            losses.append(float(loss.detach()))
         model.eval()
         with torch.no_grad():
             val = float(np.mean([float(loss_of(model, val_s[k:k + 256]))
