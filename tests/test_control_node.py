@@ -71,8 +71,10 @@ def test_controller_folds_from_truth_in_lockstep(ros_env) -> None:
             rclpy.spin_once(node, timeout_sec=0.05)
         assert _spin_until(node, lambda: "lift" in stages, 120), \
             f"no lift: stages {sorted(set(stages))}"
-        assert _spin_until(node, lambda: diags and int(diags[-1]["dropped_graphs"]) >= 10
-                           and int(diags[-1]["dropped_jacobians"]) >= 10, 15), diags[-1:]
+        # Counted as dropped (the subscriptions keep the last two, so a busy controller may
+        # never see some of a burst: at least a few of each must have arrived and been dropped).
+        assert _spin_until(node, lambda: diags and int(diags[-1]["dropped_graphs"]) >= 3
+                           and int(diags[-1]["dropped_jacobians"]) >= 3, 15), diags[-1:]
         # Lockstep: one command per frame; every command inside the limits.
         assert len(commands) > 30
         ik = DiffIK()
