@@ -6,23 +6,13 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 
+from tests.helpers.ros_wait import spin_until
+
 pytestmark = pytest.mark.ros
-
-
-def _spin_until(node, predicate, timeout_s: float) -> bool:
-    import rclpy
-
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        rclpy.spin_once(node, timeout_sec=0.05)
-        if predicate():
-            return True
-    return False
 
 
 def test_controller_folds_from_truth_in_lockstep(ros_env) -> None:
@@ -63,17 +53,17 @@ def test_controller_folds_from_truth_in_lockstep(ros_env) -> None:
     bad_graph = node.create_publisher(String, "/sim/garment_truth", reliable)
     bad_jac = node.create_publisher(String, "/topofold/jacobian", reliable)
     try:
-        assert _spin_until(node, lambda: "approach" in stages, 120), \
+        assert spin_until(node, lambda: "approach" in stages, 120), \
             f"the controller did not start a fold: stages {sorted(set(stages))}"
         for k in range(10):  # malformed inputs while it works (paced: the queues are short)
             bad_graph.publish(String(data='{"schema": "topofold/TopoGraph", "version": 1}'))
             bad_jac.publish(String(data="not json" if k % 2 else '{"nodes": []}'))
             rclpy.spin_once(node, timeout_sec=0.05)
-        assert _spin_until(node, lambda: "lift" in stages, 120), \
+        assert spin_until(node, lambda: "lift" in stages, 120), \
             f"no lift: stages {sorted(set(stages))}"
         # Counted as dropped (the subscriptions keep the last two, so a busy controller may
         # never see some of a burst: at least a few of each must have arrived and been dropped).
-        assert _spin_until(node, lambda: diags and int(diags[-1]["dropped_graphs"]) >= 3
+        assert spin_until(node, lambda: diags and int(diags[-1]["dropped_graphs"]) >= 3
                            and int(diags[-1]["dropped_jacobians"]) >= 3, 15), diags[-1:]
         # Lockstep: one command per frame; every command inside the limits.
         assert len(commands) > 30

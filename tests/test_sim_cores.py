@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from msgs_json import decode, encode
+from tests.helpers.truth_checks import truth_problems
 from topofold_sim.camera import CameraConfig
 from topofold_sim.errors import SimError
 from topofold_sim.garment import (
@@ -79,17 +80,7 @@ def test_flat_truth_graph_is_valid_connected_and_covers_the_garment() -> None:
     _, (graph, labels) = _flat_truth()
     assert decode(encode(graph)) == graph
     assert graph.count_by_type() == {"vertex": 8, "crease": 0, "sleeve": 8}
-    adjacency: dict[int, set[int]] = {n.id: set() for n in graph.nodes}
-    for e in graph.edges:
-        adjacency[e.source].add(e.target)
-        adjacency[e.target].add(e.source)
-    seen, todo = set(), [graph.nodes[0].id]
-    while todo:
-        n = todo.pop()
-        if n not in seen:
-            seen.add(n)
-            todo.extend(adjacency[n] - seen)
-    assert seen == set(adjacency), "graph is not connected"
+    assert truth_problems(graph, labels.layers) == []
     assert edge_rest_lengths_ok(graph)
     assert graph.area_m2 == pytest.approx(graph.flat_area_m2, rel=0.03)
     assert all(n.visible for n in graph.nodes)

@@ -5,24 +5,14 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import time
 
 import pytest
+
+from tests.helpers.ros_wait import spin_until
 
 pytestmark = pytest.mark.ros
 
 PERIOD_NS = 33_333_333  # 1/30 s, rounded as the sim rounds
-
-
-def _spin_until(node, predicate, timeout_s: float) -> bool:
-    import rclpy
-
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        rclpy.spin_once(node, timeout_sec=0.05)
-        if predicate():
-            return True
-    return False
 
 
 def test_sim_node_lockstep(ros_env) -> None:
@@ -57,7 +47,7 @@ def test_sim_node_lockstep(ros_env) -> None:
         lambda m: diags.append({kv.key: kv.value for kv in m.status[0].values}), 10)
     cmd = node.create_publisher(Float64MultiArray, "/velocity_controller/commands", 10)
     try:
-        assert _spin_until(node, lambda: cmd.get_subscription_count() > 0 and images, 120), \
+        assert spin_until(node, lambda: cmd.get_subscription_count() > 0 and images, 120), \
             "the sim node did not come up"
         start_image = images[-1]
         # A burst of malformed commands: none may advance the sim.
@@ -66,14 +56,14 @@ def test_sim_node_lockstep(ros_env) -> None:
             cmd.publish(Float64MultiArray(data=bad))
             if k % 5 == 4:  # bursts of five, within the subscription's queue depth
                 rclpy.spin_once(node, timeout_sec=0.02)
-        assert _spin_until(node, lambda: diags and int(diags[-1]["rejected_commands"]) >= 30,
+        assert spin_until(node, lambda: diags and int(diags[-1]["rejected_commands"]) >= 30,
                            10), diags[-1:] if diags else "no diagnostics"
         assert images[-1] == start_image and int(diags[-1]["ticks"]) == 0
         # Five valid commands: five ticks of exactly one control period each.
         for k in range(1, 6):
             n = len(images)
             cmd.publish(Float64MultiArray(data=[0.0] * 7))
-            assert _spin_until(node, lambda n=n: len(images) > n, 30), f"no frame for tick {k}"
+            assert spin_until(node, lambda n=n: len(images) > n, 30), f"no frame for tick {k}"
             assert images[-1] - start_image == pytest.approx(k * PERIOD_NS, abs=2)
             assert images[-1] in clocks  # the image is stamped with the sim clock
         assert proc.poll() is None, "the sim node died"

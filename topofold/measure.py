@@ -23,6 +23,18 @@ import numpy as np
 _NAME = re.compile(r"^[a-z][a-z0-9_]*$")
 
 
+def seed_range(text: str) -> list[int]:
+    """argparse type of ``--seeds``: ``A..B`` (inclusive) or one number."""
+    if ".." in text:
+        lo, hi = text.split("..", 1)
+        if not (lo.isdigit() and hi.isdigit()) or int(hi) < int(lo):
+            raise argparse.ArgumentTypeError(f"--seeds {text!r}: use A..B with A <= B")
+        return list(range(int(lo), int(hi) + 1))
+    if not text.isdigit():
+        raise argparse.ArgumentTypeError(f"--seeds {text!r}: use A..B or one number")
+    return [int(text)]
+
+
 def add_json_flag(parser: argparse.ArgumentParser) -> None:
     """Add the standard ``--json`` flag to a measuring command."""
     parser.add_argument("--json", action="store_true",

@@ -18,27 +18,16 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from topofold.errors import TopofoldError
-from topofold.measure import Report, add_json_flag
+from topofold.measure import Report, add_json_flag, seed_range
 
 PLACE_TOLERANCE_M = 0.02
-
-
-def _seed_range(text: str) -> list[int]:
-    a, _, b = text.partition("..")
-    try:
-        lo, hi = int(a), int(b or a)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"--seeds {text!r}: use A..B or one number") from exc
-    if hi < lo:
-        raise argparse.ArgumentTypeError(f"--seeds {text!r}: use A..B with A <= B")
-    return list(range(lo, hi + 1))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     verbs = parser.add_subparsers(dest="verb", metavar="VERB", required=True)
     p = verbs.add_parser("fold", help="fold seeded jackets under the controller (truth graph)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--seeds", type=_seed_range, help="A..B: one process per seed")
+    p.add_argument("--seeds", type=seed_range, help="A..B: one process per seed")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--jacobian", choices=["sim_fd", "none"], default="sim_fd")
     p.add_argument("--max-folds", type=int, default=4)

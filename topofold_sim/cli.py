@@ -19,19 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from topofold.measure import Report, add_json_flag
+from topofold.measure import Report, add_json_flag, seed_range
 from topofold_sim.errors import SimError
-
-
-def _seed_range(text: str) -> list[int]:
-    if ".." in text:
-        lo, hi = text.split("..", 1)
-        if not (lo.isdigit() and hi.isdigit()) or int(hi) < int(lo):
-            raise argparse.ArgumentTypeError(f"--seeds {text!r}: use A..B with A <= B")
-        return list(range(int(lo), int(hi) + 1))
-    if not text.isdigit():
-        raise argparse.ArgumentTypeError(f"--seeds {text!r}: use A..B or one number")
-    return [int(text)]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,7 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=Path("runs/fling.png"))
     p = verbs.add_parser("fold-demo", help="scripted fold from ground-truth keypoints")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--seeds", type=_seed_range, help="A..B: one process per seed")
+    p.add_argument("--seeds", type=seed_range, help="A..B: one process per seed")
     p.add_argument("--workers", type=int, default=2, help="seeds run at once (default 2)")
     p.add_argument("--out", type=Path, default=Path("runs/fold_demo"),
                    help="folder for the PNG strips (default %(default)s)")
