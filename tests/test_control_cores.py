@@ -198,6 +198,11 @@ def test_sleeve_plan_mirrors_the_sleeve_about_its_root_line() -> None:
     plan = plans[0]
     assert plan.grasp_node == 6 and plan.feature_nodes == (5, 6)
     assert np.allclose(plan.targets[:, :2], [[0.05, 0.0], [0.0, 0.0]])
+    from topofold_control.planner import plan_next
+
+    given_up = plan_next(g, PlannerConfig(done_diameter_m=0.0), BASE_XY, 0,
+                         given_up=frozenset({plans[0].kind}))
+    assert given_up is not None and given_up.kind == "body"  # the sleeve was tried enough
     # Folded already (cuff over the body): nothing to do.
     pts[5], pts[6] = (0.05, 0.0), (0.0, 0.0)
     assert sleeve_plans(_graph(pts, [("body", [0, 1, 2, 3, 4]), ("sleeve", [2, 5, 6])]),

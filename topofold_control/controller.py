@@ -44,6 +44,7 @@ class ControllerConfig:
     max_lag_m: float = 0.03  # the stage clock waits while the grasp lags more than this
     close_ticks: int = 3
     approach_timeout_s: float = 20.0
+    max_sleeve_attempts: int = 2  # a sleeve still out after this many folds is left (seed 4)
     release_ticks: int = 3
     settle_s: float = 0.5  # after reaching home, before planning from a new graph
     home_tolerance_rad: float = 0.02
@@ -114,6 +115,7 @@ class FoldController:
         self._first_area: float | None = None
         self.slips = 0
         self.body_folded = False
+        self.sleeve_attempts: dict[str, int] = {}  # by fold kind: a split sleeve changes cuff
         self._posture = np.asarray(POSTURE_Q_RAD, dtype=float)
         self._to_posture = False
         self._rise_goal: np.ndarray | None = None
@@ -178,8 +180,10 @@ class FoldController:
         if self.done:
             return self.home
         try:
+            given_up = frozenset(n for n, k in self.sleeve_attempts.items()
+                                 if k >= self.cfg.max_sleeve_attempts)
             plan = plan_next(g, self.cfg.planner, self.base_xy, self.folds_done,
-                             self.body_folded)
+                             self.body_folded, given_up)
         except ValueError as exc:
             self.message = f"no plan from this graph ({exc}); waiting for the next one"
             return self.home
@@ -189,6 +193,8 @@ class FoldController:
             self.message = "done: the garment is small enough" if self.folds_done < \
                 self.cfg.planner.max_folds else "done: out of folds"
             return self.home
+        if plan.kind != "body":
+            self.sleeve_attempts[plan.kind] = self.sleeve_attempts.get(plan.kind, 0) + 1
         self._start(plan, g)
         return None
 

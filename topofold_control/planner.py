@@ -215,12 +215,15 @@ def _adjacent(graph: TopoGraph, a: int, b: int) -> bool:
 
 
 def plan_next(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
-              folds_done: int, body_folded: bool = False) -> FoldPlan | None:
+              folds_done: int, body_folded: bool = False,
+              given_up: frozenset[str] = frozenset()) -> FoldPlan | None:
     """The next fold, or None when the garment is done (small enough, or out of folds).
-    Once the body has been folded the sleeves went over with it: no sleeve folds after."""
+    Once the body has been folded the sleeves went over with it: no sleeve folds after.
+    Sleeve folds whose kind is in ``given_up`` (tried too often) are not planned again."""
     if folds_done >= cfg.max_folds:
         return None
-    sleeves = [] if body_folded else sleeve_plans(graph, cfg, base_xy)
+    sleeves = [] if body_folded else [s for s in sleeve_plans(graph, cfg, base_xy)
+                                      if s.kind not in given_up]
     if sleeves:
         return sleeves[0]
     pts = np.array([n.p for n in graph.nodes])
