@@ -127,6 +127,9 @@ class SimNode(Node):
         self.get_logger().info(f"reset to seed {seed} (attempt {scenario.attempt}) in "
                                f"{time.monotonic() - t0:.1f} s")
         self._publish(self.session.observe())
+        # The lockstep wait starts when the frame is out, not before a (slow) reset.
+        self._waiting_since = time.monotonic()
+        self._command_fresh = False
 
     # --- stepping ---------------------------------------------------------------------------
 
