@@ -3,7 +3,8 @@
 Publishes ``/clock``, ``/camera/color/image_raw`` (rgb8, reliable), ``/camera/color/camera_info``,
 ``/camera/depth/image_raw`` (32FC1, m), ``/joint_states``, ``/sim/garment_truth`` (GarmentTruth
 JSON) and ``/diagnostics``; takes ``/velocity_controller/commands`` (7 joint velocities, rad/s),
-``/gripper/command`` (true = close) and ``/sim/reset`` (JSON ``{"seed": N}``).
+``/gripper/command`` (true = close) and ``/sim/reset`` (JSON ``{"seed": N}``, optionally with
+``"garment": {JacketParams fields}`` to fix the jacket's shape instead of sampling it).
 
 Lockstep (default): after publishing the frame of tick k the sim waits for the next velocity
 command, then advances one control period, so the same seed gives the same run on a busy or an
@@ -30,6 +31,7 @@ from msgs_json import encode
 from topofold.ros.common import run_node
 from topofold_sim import panda
 from topofold_sim.errors import SimError
+from topofold_sim.garment import JacketParams
 from topofold_sim.scenarios import FlingConfig
 from topofold_sim.session import Observation, SessionConfig, SimSession
 
@@ -112,16 +114,21 @@ class SimNode(Node):
 
     def _on_reset(self, msg: String) -> None:
         try:
-            seed = int(json.loads(msg.data)["seed"])
-        except (ValueError, KeyError, TypeError) as err:
-            self.get_logger().warning(f"bad /sim/reset {msg.data!r}: {err}; want "
-                                      '{"seed": N}')
+            request = json.loads(msg.data)
+            seed = int(request["seed"])
+            garment = request.get("garment")
+            params = None if garment is None else JacketParams(**garment)
+        except (ValueError, KeyError, TypeError, SimError) as err:
+            self.get_logger().warning(
+                f"bad /sim/reset {msg.data!r}: {err}; want "
+                '{"seed": N} or {"seed": N, "garment": {"body_width_m": 0.3, ...}} with '
+                f"fields of JacketParams: {', '.join(f.name for f in fields(JacketParams))}")
             return
-        self._reset(seed)
+        self._reset(seed, params)
 
-    def _reset(self, seed: int) -> None:
+    def _reset(self, seed: int, params: JacketParams | None = None) -> None:
         t0 = time.monotonic()
-        scenario = self.session.reset(seed)
+        scenario = self.session.reset(seed, params)
         self._qd = np.zeros(panda.NUM_JOINTS)
         self._close = False
         self.get_logger().info(f"reset to seed {seed} (attempt {scenario.attempt}) in "
