@@ -24,7 +24,6 @@ def test_controller_folds_from_truth_in_lockstep(ros_env) -> None:
     from std_msgs.msg import Float64MultiArray, String
 
     from msgs_json import decode
-    from topofold_control.arm import DiffIK
     from topofold_sim import panda
 
     launch = subprocess.Popen(
@@ -67,7 +66,6 @@ def test_controller_folds_from_truth_in_lockstep(ros_env) -> None:
                            and int(diags[-1]["dropped_jacobians"]) >= 3, 15), diags[-1:]
         # Lockstep: one command per frame; every command inside the limits.
         assert len(commands) > 30
-        ik = DiffIK()
         for qd in commands:
             assert qd.shape == (7,) and np.all(np.isfinite(qd))
             assert np.all(np.abs(qd) <= panda.QD_MAX_RAD_S)
@@ -75,15 +73,10 @@ def test_controller_folds_from_truth_in_lockstep(ros_env) -> None:
         assert np.all(np.diff(stamps) > 0)
         for _, q in joints:
             assert np.all(q >= panda.Q_MIN_RAD - 1e-9) and np.all(q <= panda.Q_MAX_RAD + 1e-9)
-        assert ik is not None and launch.poll() is None, "a node died"
+        assert launch.poll() is None, "a node died"
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
-        import os
-        import signal
+        from topofold.ros.common import stop_process_group
 
-        os.killpg(launch.pid, signal.SIGINT)
-        try:
-            launch.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            os.killpg(launch.pid, signal.SIGKILL)
+        stop_process_group(launch, timeout_s=20)

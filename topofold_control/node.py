@@ -15,7 +15,7 @@ Jacobians are dropped with a logged reason and counted in the diagnostics.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -28,7 +28,7 @@ from std_msgs.msg import Bool, ColorRGBA, Float64MultiArray, String
 from visualization_msgs.msg import Marker, MarkerArray
 
 from msgs_json import DecodeError, DeformationJacobian, TopoGraph, decode, encode
-from topofold.ros.common import run_node
+from topofold.ros.common import declare_config, run_node
 from topofold_control.controller import (
     ControllerConfig,
     ControllerInput,
@@ -55,12 +55,7 @@ class ControllerNode(Node):
 
     def __init__(self) -> None:
         super().__init__("controller")
-        defaults = ControllerNodeConfig()
-        for f in fields(ControllerNodeConfig):
-            self.declare_parameter(f.name, getattr(defaults, f.name))
-        cfg = ControllerNodeConfig(**{f.name: self.get_parameter(f.name).value
-                                      for f in fields(ControllerNodeConfig)})
-        self.cfg = cfg
+        self.cfg = cfg = declare_config(self, ControllerNodeConfig)
         self.core = FoldController(ControllerConfig(
             rate_hz=float(cfg.rate_hz), max_input_age_s=float(cfg.max_input_age_s),
             planner=PlannerConfig(max_folds=int(cfg.max_folds))))
@@ -108,34 +103,33 @@ class ControllerNode(Node):
             self._gripper_closed = float(np.mean(fingers)) < panda.FINGER_OPEN_M / 2
 
     def _on_graph(self, msg: String) -> None:
-        try:
-            graph = decode(msg.data)
-        except DecodeError as err:
-            self._counts["dropped_graphs"] += 1
-            self._drop("graph", str(err))
-            return
-        if not isinstance(graph, TopoGraph):
-            self._counts["dropped_graphs"] += 1
-            self._drop("graph", f"a {type(graph).__name__} on the graph topic")
-            return
-        if not all(np.all(np.isfinite(n.p)) for n in graph.nodes):
-            self._counts["dropped_graphs"] += 1
-            self._drop("graph", "non-finite node position")
-            return
-        self._graph = graph
+        graph = self._decode(msg, "graph", TopoGraph,
+                             lambda g: all(np.all(np.isfinite(n.p)) for n in g.nodes))
+        if graph is not None:
+            self._graph = graph
 
     def _on_jacobian(self, msg: String) -> None:
+        jac = self._decode(msg, "jacobian", DeformationJacobian,
+                           lambda j: bool(np.all(np.isfinite(j.jacobian))))
+        if jac is not None:
+            self._jacobian = jac
+
+    def _decode(self, msg: String, what: str, kind: type, finite):
+        """The payload as ``kind`` if it decodes, is one and is finite; else dropped and
+        counted in ``dropped_<what>s`` with the reason logged."""
         try:
-            jac = decode(msg.data)
+            value = decode(msg.data)
+            reason = "" if isinstance(value, kind) else \
+                f"a {type(value).__name__} where a {kind.__name__} belongs"
+            if not reason and not finite(value):
+                reason = "non-finite values"
         except DecodeError as err:
-            self._counts["dropped_jacobians"] += 1
-            self._drop("jacobian", str(err))
-            return
-        if not isinstance(jac, DeformationJacobian) or not np.all(np.isfinite(jac.jacobian)):
-            self._counts["dropped_jacobians"] += 1
-            self._drop("jacobian", "not a finite DeformationJacobian")
-            return
-        self._jacobian = jac
+            reason = str(err)
+        if reason:
+            self._counts[f"dropped_{what}s"] += 1
+            self._drop(what, reason)
+            return None
+        return value
 
     def _drop(self, what: str, reason: str) -> None:
         self._last_reason = f"dropped a {what}: {reason}"

@@ -80,6 +80,7 @@ class FoldTrajectory:
         self._angle_from = angle.copy()
         self._place_from: np.ndarray | None = None
         self._tau1 = 0.0
+        self._lengths: tuple[float, float] | None = None
 
     # -- lift --------------------------------------------------------------------------
     def lift(self, tau: float) -> np.ndarray:
@@ -97,6 +98,7 @@ class FoldTrajectory:
         along, radius, angle = self.arc.coords(observed)
         self._tau0 = float(np.clip(tau0, 0.0, 1.0))
         self._along, self._radius, self._angle_from = along, radius, angle
+        self._lengths = None
 
     # -- place -------------------------------------------------------------------------
     def place(self, tau: float) -> np.ndarray:
@@ -116,7 +118,13 @@ class FoldTrajectory:
         self._place_from = np.atleast_2d(np.asarray(observed, dtype=float)).copy()
 
     def path_length_m(self) -> tuple[float, float]:
-        """(lift, place) path length of the farthest-travelling node (m)."""
+        """(lift, place) path length of the farthest-travelling node (m); the controller asks
+        every tick, so it is kept until a lift refinement changes the radii."""
+        if self._lengths is None:
+            self._lengths = self._path_lengths()
+        return self._lengths
+
+    def _path_lengths(self) -> tuple[float, float]:
         lift = float((self._radius * np.abs(self.theta_top - self._angle0)).max())
         top = self.lift(1.0)
         place = float(np.linalg.norm(self.targets - top, axis=1).max())

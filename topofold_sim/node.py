@@ -28,7 +28,7 @@ from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_msgs.msg import Bool, Float64MultiArray, String
 
 from msgs_json import encode
-from topofold.ros.common import run_node
+from topofold.ros.common import declare_config, run_node
 from topofold_sim import panda
 from topofold_sim.errors import SimError
 from topofold_sim.garment import JacketParams
@@ -60,11 +60,7 @@ class SimNode(Node):
 
     def __init__(self) -> None:
         super().__init__("sim")
-        defaults = SimNodeConfig()
-        for f in fields(SimNodeConfig):
-            self.declare_parameter(f.name, getattr(defaults, f.name))
-        self.config = SimNodeConfig(**{f.name: self.get_parameter(f.name).value
-                                       for f in fields(SimNodeConfig)})
+        self.config = declare_config(self, SimNodeConfig)
         fling = FlingConfig() if self.config.arrange else FlingConfig(
             max_drags=0, sleeve_across_probability=0.0)
         self.session = SimSession(SessionConfig(fling=fling))

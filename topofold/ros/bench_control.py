@@ -8,7 +8,6 @@ in this process, when each ``/topofold/fold_status`` arrives (wall) and what it 
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -18,6 +17,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import String
 
 from msgs_json import decode
+from topofold.ros.common import stop_process_group
 
 
 def record_status_times(seconds: float, seed: int, lockstep: bool, domain_id: int,
@@ -49,9 +49,5 @@ def record_status_times(seconds: float, seed: int, lockstep: bool, domain_id: in
         node.destroy_node()
     finally:
         rclpy.try_shutdown()
-        os.killpg(proc.pid, signal.SIGINT)
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
+        stop_process_group(proc)
     return samples

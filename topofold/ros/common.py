@@ -117,6 +117,33 @@ def message_to_plain(msg: Any, truncate: int | None = 128) -> Any:
     return msg
 
 
+def declare_config(node: Node, config_type: type) -> Any:
+    """Declare one ROS parameter per field of the dataclass ``config_type`` (its defaults) and
+    return the instance built from the parameters' values."""
+    from dataclasses import fields
+
+    defaults = config_type()
+    for f in fields(config_type):
+        node.declare_parameter(f.name, getattr(defaults, f.name))
+    return config_type(**{f.name: node.get_parameter(f.name).value
+                          for f in fields(config_type)})
+
+
+def stop_process_group(proc, timeout_s: float = 15.0) -> None:
+    """SIGINT a child started with ``start_new_session=True`` and its children (what Ctrl-C
+    does to ``topofold launch``); SIGKILL them if they do not exit in time."""
+    import os
+    import signal
+    import subprocess
+
+    os.killpg(proc.pid, signal.SIGINT)
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=timeout_s)
+
+
 def run_node(make_node: Callable[[], Node], args: list[str] | None = None,
              finished: Callable[[Node], Future] | None = None) -> None:
     """The Jazzy ``main()`` idiom, once: init, build the node, spin (until ``finished(node)``
