@@ -13,19 +13,25 @@ import sys
 from topofold import __version__
 from topofold.errors import TopofoldError
 
-# command -> (module, one-line help)
+# command -> (module or module:attribute with add_arguments/run, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "fold": ("topofold.mainjob", "the main job: run the node graph, write a run folder"),
     "launch": ("topofold.launch.cli", "start a node graph profile from ros_ws/launch"),
     "topic": ("topofold.ros.topic", "list, echo and measure topics (like ros2 topic)"),
     "bag": ("topofold.bag.cli", "record, play and inspect rosbag2 MCAP bags (like ros2 bag)"),
     "sim": ("topofold_sim.cli", "the simulated bench: seeded flings and the scripted fold"),
-    "data": ("topofold.datacli", "generate datasets in the sim (progress, seeds, cards)"),
-    "train": ("topofold_dynamics.cli", "train the learned models (seeded, progress, curves)"),
-    "eval": ("topofold.evalcli", "evaluate the learned models against baselines"),
+    "data": ("topofold.modelcli:data", "generate datasets in the sim (progress, seeds, cards)"),
+    "train": ("topofold.modelcli:train", "train the learned models (seeded, progress, curves)"),
+    "eval": ("topofold.modelcli:eval", "evaluate the learned models against baselines"),
     "control": ("topofold_control.cli", "the fold controller in the sim, in one process"),
     "bench": ("topofold.benchcli", "measured benchmarks (--json for one JSON object)"),
 }
+
+
+def _load(spec: str):
+    module, _, attribute = spec.partition(":")
+    loaded = importlib.import_module(module)
+    return getattr(loaded, attribute) if attribute else loaded
 
 
 def _parser(command: str | None) -> argparse.ArgumentParser:
@@ -35,7 +41,7 @@ def _parser(command: str | None) -> argparse.ArgumentParser:
     for name, (module, help_text) in COMMANDS.items():
         sp = sub.add_parser(name, help=help_text, description=help_text)
         if name == command:
-            importlib.import_module(module).add_arguments(sp)
+            _load(module).add_arguments(sp)
     return parser
 
 
@@ -47,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
-    module = importlib.import_module(COMMANDS[args.command][0])
+    module = _load(COMMANDS[args.command][0])
     try:
         return int(module.run(args))
     except TopofoldError as err:

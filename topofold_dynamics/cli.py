@@ -1,7 +1,8 @@
-"""``topofold train dynamics``: train f_forward on a fold dataset (see topofold_dynamics.train).
+"""The dynamics package's verbs for ``topofold data | train | eval`` (see topofold.modelcli).
 
     topofold data folds --episodes 200 --seed 1 --out data/folds
     topofold train dynamics --data data/folds --out topofold_dynamics/weights/forward.pt
+    topofold eval dynamics --data data/folds
 """
 
 from __future__ import annotations
@@ -10,8 +11,28 @@ import argparse
 from pathlib import Path
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    verbs = parser.add_subparsers(dest="verb", metavar="MODEL", required=True)
+def add_data_arguments(verbs: argparse._SubParsersAction) -> None:
+    p = verbs.add_parser("folds", help="simulated pick-and-place folds at the control rate")
+    p.add_argument("--episodes", type=int, required=True)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--max-folds", type=int, default=3, help="folds per episode, at most")
+    p.set_defaults(func=run_data)
+
+
+def run_data(args: argparse.Namespace) -> int:
+    from topofold_dynamics.data import generate
+
+    if args.episodes < 1:
+        raise SystemExit("topofold data folds: --episodes must be at least 1")
+    card = generate(args.out, args.episodes, args.seed, args.workers, args.max_folds)
+    print(f"{card['episodes']} episodes, {card['transitions']} transitions in "
+          f"{card['generation_wall_s']:.0f} s -> {args.out} (card: {args.out / 'CARD.md'})")
+    return 0
+
+
+def add_train_arguments(verbs: argparse._SubParsersAction) -> None:
     p = verbs.add_parser("dynamics", help="the predictive GNN f_forward")
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--out", type=Path, default=Path("runs/train/forward.pt"))
@@ -20,9 +41,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=3, help="message-passing steps K")
     p.add_argument("--no-regions", action="store_true", help="the ablation without f_R")
     p.add_argument("--max-samples", type=int, default=0, help="per split, 0 = all")
+    p.set_defaults(func=run_train)
 
 
-def run(args: argparse.Namespace) -> int:
+def run_train(args: argparse.Namespace) -> int:
     from topofold_dynamics.model import ModelConfig
     from topofold_dynamics.train import TrainConfig, train
 
@@ -36,10 +58,9 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
+def add_eval_arguments(verbs: argparse._SubParsersAction) -> None:
     from topofold.measure import add_json_flag
 
-    verbs = parser.add_subparsers(dest="verb", metavar="MODEL", required=True)
     p = verbs.add_parser("dynamics", help="one-step error of f_forward against baselines")
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--model", action="append", default=[], metavar="NAME=PATH",
@@ -47,6 +68,7 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--split", default="test", choices=["train", "val", "test"])
     p.add_argument("--max-samples", type=int, default=0)
     add_json_flag(p)
+    p.set_defaults(func=run_eval)
 
 
 def run_eval(args: argparse.Namespace) -> int:
