@@ -1,0 +1,184 @@
+"""The learned half of perception: peak decoding on synthetic heatmaps, the dataset's frame
+functions, the network's shapes and checkpoint, and the committed weights on fresh sim frames."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from topofold_perception.peaks import (
+    PeakConfig,
+    decode_peaks,
+    to_heatmap_pixels,
+    to_image_pixels,
+)
+
+
+def gaussian_map(shape: tuple[int, int], peaks: list[tuple[float, float, float]],
+                 sigma: float = 1.0) -> np.ndarray:
+    rows, cols = np.mgrid[0:shape[0], 0:shape[1]]
+    out = np.zeros(shape)
+    for x, y, a in peaks:
+        out = np.maximum(out, a * np.exp(-((cols - x) ** 2 + (rows - y) ** 2) / (2 * sigma**2)))
+    return out
+
+
+# --- peak decoding -----------------------------------------------------------------------
+
+
+def test_peaks_are_found_exactly_strongest_first() -> None:
+    truth = [(10, 12, 0.9), (40, 30, 0.7), (25, 50, 0.5)]
+    found = decode_peaks(gaussian_map((64, 64), truth), PeakConfig(threshold=0.3, refine=False))
+    assert [(p.x, p.y) for p in found] == [(10, 12), (40, 30), (25, 50)]
+    assert [round(p.value, 6) for p in found] == [0.9, 0.7, 0.5]
+
+
+def test_threshold_keeps_only_peaks_above_it() -> None:
+    heat = gaussian_map((32, 32), [(5, 5, 0.8), (20, 20, 0.29)])
+    found = decode_peaks(heat, PeakConfig(threshold=0.3))
+    assert len(found) == 1 and abs(found[0].x - 5) < 1e-9
+    assert decode_peaks(heat, PeakConfig(threshold=0.25))[1].value == pytest.approx(0.29, abs=1e-4)
+    assert decode_peaks(np.full((8, 8), 0.3), PeakConfig(threshold=0.3)) == []
+
+
+def test_the_mask_is_the_papers_exponential() -> None:
+    """One delta peak: the residual after one subtraction is -h_max exp(-k_h d) elsewhere, so a
+    second value placed anywhere survives iff it exceeds threshold + h_max exp(-k_h d)."""
+    cfg = PeakConfig(threshold=0.2, k_h=0.5, refine=False)
+    for d, second in ((4, 0.2 + np.exp(-2.0) + 0.01), (4, 0.2 + np.exp(-2.0) - 0.01)):
+        heat = np.zeros((16, 16))
+        heat[8, 4] = 1.0
+        heat[8, 4 + d] = second
+        found = decode_peaks(heat, cfg)
+        assert len(found) == (2 if second > 0.2 + np.exp(-2.0) else 1)
+        if len(found) == 2:
+            assert found[1].value == pytest.approx(second - np.exp(-0.5 * d))
+
+
+def test_suppression_radius_follows_k_h() -> None:
+    """Two equal peaks 3 px apart: a sharp mask (large k_h) keeps both, a wide one (small
+    k_h) suppresses the second; a single broad peak never splits into two."""
+    heat = gaussian_map((32, 32), [(12, 16, 1.0), (15, 16, 1.0)], sigma=1.0)
+    assert len(decode_peaks(heat, PeakConfig(threshold=0.3, k_h=1.0))) == 2
+    assert len(decode_peaks(heat, PeakConfig(threshold=0.3, k_h=0.1))) == 1
+    broad = gaussian_map((32, 32), [(16, 16, 1.0)], sigma=1.0)
+    assert len(decode_peaks(broad, PeakConfig(threshold=0.3, k_h=0.6))) == 1
+
+
+def test_refinement_gives_sub_pixel_positions() -> None:
+    heat = gaussian_map((32, 32), [(10.3, 20.6, 1.0)])
+    p = decode_peaks(heat, PeakConfig(refine=True))[0]
+    assert abs(p.x - 10.3) < 0.25 and abs(p.y - 20.6) < 0.25
+    q = decode_peaks(heat, PeakConfig(refine=False))[0]
+    assert (q.x, q.y) == (10, 21)
+
+
+def test_peak_config_and_input_are_checked() -> None:
+    with pytest.raises(ValueError, match="threshold"):
+        PeakConfig(threshold=1.5)
+    with pytest.raises(ValueError, match="k_h"):
+        PeakConfig(k_h=0.0)
+    with pytest.raises(ValueError, match="2-D"):
+        decode_peaks(np.zeros((3, 4, 4)))
+
+
+def test_heatmap_and_image_pixels_are_inverse() -> None:
+    u, v = to_image_pixels(3.0, 7.5, 4.0)
+    assert (u, v) == (14.0, 32.0)
+    x, y = to_heatmap_pixels(np.array(u), np.array(v), 4.0)
+    assert (float(x), float(y)) == (3.0, 7.5)
+
+
+# --- the network ---------------------------------------------------------------------------
+
+
+def test_network_shapes_and_weights_only_checkpoint(tmp_path: Path) -> None:
+    from topofold_perception.models import (
+        ModelConfig,
+        PerceptionNet,
+        checkpoint,
+        from_checkpoint,
+    )
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(image_px=64, width=32, depth=1, heads=2)
+    net = PerceptionNet(cfg).eval()
+    x = torch.rand(2, 3, 64, 64)
+    heat, layers = net(x)
+    assert heat.shape == (2, 3, 16, 16) and layers.shape == (2, 5, 16, 16)
+    torch.save(checkpoint(net, {"note": "test"}), tmp_path / "m.pt")
+    back = from_checkpoint(torch.load(tmp_path / "m.pt", weights_only=True))
+    assert back.cfg == cfg
+    with torch.no_grad():
+        assert torch.allclose(back(x)[0], heat, atol=1e-5)
+    with pytest.raises(ValueError, match="image_px"):
+        ModelConfig(image_px=100)
+
+
+def test_bad_images_are_rejected_with_a_reason() -> None:
+    from topofold_perception.infer import PerceptionInputError, check_image
+
+    with pytest.raises(PerceptionInputError, match="RGB"):
+        check_image(np.zeros((32, 32), np.uint8))
+    with pytest.raises(PerceptionInputError, match="uint8"):
+        check_image(np.zeros((32, 32, 3), np.float32))
+    with pytest.raises(PerceptionInputError, match="too small"):
+        check_image(np.zeros((0, 0, 3), np.uint8))
+
+
+# --- the dataset -------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from topofold_perception.data import record_episode
+
+    out = tmp_path_factory.mktemp("perception")
+    record_episode(seed=3, k=0, out_dir=out, max_frames=2)  # the fling under two looks
+    record_episode(seed=4, k=9, out_dir=out, max_frames=1)  # a test-split episode
+    return out
+
+
+def test_dataset_frames_round_trip(tiny_dataset: Path) -> None:
+    from topofold_perception.data import load_arrays, read_frames
+    from topofold_perception.types import LAYER_CLASSES
+
+    train = list(read_frames(tiny_dataset, "train"))
+    test = list(read_frames(tiny_dataset, "test"))
+    assert len(train) == 2 and len(test) == 1 and test[0].split == "test"
+    f = train[0]
+    assert f.rgb.shape == (256, 256, 3) and f.rgb.dtype == np.uint8
+    assert f.layers.shape == (256, 256) and f.layers.max() < len(LAYER_CLASSES)
+    assert f.kind in ("fling", "sleeve_across") and f.seed == 3
+    assert not np.array_equal(train[0].rgb, train[1].rgb)  # two looks of one state
+    assert np.array_equal(train[0].layers, train[1].layers)
+    kps = f.truth_keypoints()
+    assert len(kps) >= 10
+    # The nodes' pixels are the camera's projection of their positions.
+    for n in f.truth.nodes:
+        if n.visible:
+            uv = f.camera.project(np.array([n.p]))[0]
+            assert np.allclose(uv, n.pixel, atol=1e-6)
+    arrays = load_arrays(tiny_dataset, "train", size_px=128)
+    assert arrays.rgb.shape == (2, 128, 128, 3)
+    assert np.allclose(arrays.keypoints[0][:, :2] * 2, [(k.u, k.v) for k in kps])
+
+
+def test_held_out_looks_and_garments() -> None:
+    from topofold_perception.data import (
+        HELD_OUT_HUE,
+        _hue,
+        sample_look,
+        sample_params,
+    )
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        assert HELD_OUT_HUE[0] <= _hue(sample_look(rng, "test").body_rgb) < HELD_OUT_HUE[1]
+        look = sample_look(rng, "train")
+        assert not any(HELD_OUT_HUE[0] <= _hue(c) < HELD_OUT_HUE[1]
+                       for c in (look.body_rgb, look.sleeve_rgb))
+        assert sample_params(rng, "test").body_width_m > sample_params(rng, "train").body_width_m

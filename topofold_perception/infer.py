@@ -1,0 +1,111 @@
+"""The learned half at run time: one RGB image -> decoded keypoints, the layer image, heatmaps.
+
+    perceiver = Perceiver.load()            # the committed weights
+    out = perceiver.run(rgb)                # rgb [H, W, 3] uint8 -> PerceptionOutput
+
+Keypoints are in full-resolution image pixels (u right, v down, origin at the top-left corner);
+an image of another size than the network's input is resized to it and the keypoints scaled
+back. The segmentation is the argmax of the layer logits upsampled (bilinear) to H x W.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.nn import functional
+
+from msgs_json import Keypoint
+from topofold_perception.models import PerceptionNet, from_checkpoint
+from topofold_perception.peaks import PeakConfig, decode_peaks, to_image_pixels
+from topofold_perception.types import KEYPOINT_TYPES, PerceptionOutput
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+WEIGHTS_FILE = "perception.pt"
+
+
+class PerceptionInputError(ValueError):
+    """An image the networks cannot take (wrong shape, dtype or size)."""
+
+
+def check_image(rgb: np.ndarray) -> np.ndarray:
+    """``rgb`` as a contiguous [H, W, 3] uint8 array, or PerceptionInputError saying why."""
+    arr = np.asarray(rgb)
+    if arr.ndim != 3 or arr.shape[2] != 3:
+        raise PerceptionInputError(f"expected an [H, W, 3] RGB image, got shape {arr.shape}")
+    if arr.shape[0] < 16 or arr.shape[1] < 16:
+        raise PerceptionInputError(f"image {arr.shape[1]}x{arr.shape[0]} is too small "
+                                   "(at least 16x16)")
+    if arr.dtype != np.uint8:
+        raise PerceptionInputError(f"expected uint8 RGB (rgb8), got dtype {arr.dtype}")
+    return np.ascontiguousarray(arr)
+
+
+class Perceiver:
+    """The keypoint + segmentation network with its peak decoder."""
+
+    def __init__(self, model: PerceptionNet, peaks: PeakConfig | None = None,
+                 threads: int | None = None) -> None:
+        self.model = model.eval()
+        self.peaks = peaks or PeakConfig()
+        if threads is not None:
+            torch.set_num_threads(threads)
+
+    @staticmethod
+    def load(weights_dir: Path | None = None, peaks: PeakConfig | None = None,
+             threads: int | None = None) -> Perceiver:
+        """The network from ``weights_dir/perception.pt`` (default: the committed weights);
+        the decoder settings stored with it unless ``peaks`` is given."""
+        path = Path(weights_dir or WEIGHTS_DIR) / WEIGHTS_FILE
+        if not path.is_file():
+            raise FileNotFoundError(f"no perception weights at {path}; train them with "
+                                    "`topofold train perception --data DIR`")
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        stored = ckpt.get("extra", {}).get("peaks")
+        if peaks is None and stored:
+            peaks = PeakConfig(**stored)
+        return Perceiver(from_checkpoint(ckpt), peaks, threads)
+
+    @property
+    def image_px(self) -> int:
+        return self.model.cfg.image_px
+
+    @torch.no_grad()
+    def forward(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(heatmaps [3, S/4, S/4] in [0, 1], layer logits [5, H, W]) for one image."""
+        arr = check_image(rgb)
+        h, w = arr.shape[:2]
+        x = torch.from_numpy(arr).permute(2, 0, 1)[None].float() / 255.0
+        if (h, w) != (self.image_px, self.image_px):
+            x = functional.interpolate(x, size=(self.image_px, self.image_px), mode="bilinear",
+                              antialias=True, align_corners=False)
+        heat, layers = self.model(x)
+        layers = functional.interpolate(layers, size=(h, w), mode="bilinear", align_corners=False)
+        return torch.sigmoid(heat)[0].numpy(), layers[0].numpy()
+
+    def run(self, rgb: np.ndarray) -> PerceptionOutput:
+        """Keypoints (full-resolution pixels), segmentation [H, W] uint8, heatmaps, timings."""
+        t0 = time.perf_counter()
+        heat, logits = self.forward(rgb)
+        t1 = time.perf_counter()
+        h, w = np.asarray(rgb).shape[:2]
+        su, sv = w / heat.shape[2], h / heat.shape[1]
+        keypoints = []
+        for k, kind in enumerate(KEYPOINT_TYPES):
+            for peak in decode_peaks(heat[k], self.peaks):
+                u, _ = to_image_pixels(peak.x, peak.y, su)
+                _, v = to_image_pixels(peak.x, peak.y, sv)
+                keypoints.append(Keypoint(type=kind, u=float(u), v=float(v),
+                                          score=float(min(max(peak.value, 0.0), 1.0)),
+                                          visible=True))
+        t2 = time.perf_counter()
+        segmentation = logits.argmax(axis=0).astype(np.uint8)
+        t3 = time.perf_counter()
+        return PerceptionOutput(keypoints=tuple(keypoints), segmentation=segmentation,
+                                heatmaps=heat.astype(np.float32),
+                                timings_ms={"network": (t1 - t0) * 1e3,
+                                            "peaks": (t2 - t1) * 1e3,
+                                            "segmentation": (t3 - t2) * 1e3,
+                                            "total": (t3 - t0) * 1e3})

@@ -1,0 +1,189 @@
+"""The learned half's networks (pure torch): keypoint heatmaps and occlusion-layer segmentation.
+
+**Keypoints, ViTPose-style.** A plain ViT encoder (pre-norm transformer blocks over patch
+tokens, learned position embeddings, global attention) with a light deconvolution head (two
+4x4 stride-2 transposed convolutions, then a 1x1 convolution to one heatmap per node type:
+vertex, crease, sleeve), as ViTPose (Xu et al., 2022) and the paper use.
+
+**Segmentation** into the five ``LAYER_CLASSES`` from the same tokens. The paper used
+Mask2Former; its multi-scale deformable attention is a CUDA op (the pure-PyTorch fallback is
+slow and memory-hungry) and its smallest model is ~45 M parameters: out of reach on two CPU
+cores. What decides the layer classes is global (which fabric lies over which: a fold line, the
+garment's outline) with sharp boundaries, so the compact choice is the ViT's global context
+plus a small U-Net-style decoder that mixes the stem's high-resolution features back in (the
+SETR/"plain ViT + progressive upsampling" family, with skips), and a last refinement at half
+the input resolution for the boundaries.
+
+**One backbone, two heads.** Both tasks read the same image structure (outline, fold lines,
+sleeves over the body), the paper's pipeline runs both on every extraction, and the encoder is
+most of the cost: sharing it halves inference and training time here, which is what lets the
+model train in ~30 min on one CPU thread. The heads only share the first upsampling stage.
+
+**The stem.** A patch-16 ViT at 256x256 costs ~2.6 s per training step of 16 here (issue 5).
+Three strided 3x3 convolutions (256 -> 32 px) followed by a 2x2 patch embedding give 16x16
+tokens of a small-width ViT at a fraction of the cost, and keep fine detail for the skips
+("early convolutions help transformers see better", Xiao et al., 2021).
+
+Shapes: input ``rgb`` [B, 3, S, S] float in [0, 1] (S = ``image_px``, default 256), outputs
+``heatmaps`` [B, 3, S/4, S/4] (logits; sigmoid gives the heatmap in [0, 1]) and ``layers``
+[B, 5, S/2, S/2] (logits). The input normalisation lives in buffers, and the configuration is
+a plain dict, so ``torch.load(weights_only=True)`` restores a checkpoint.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+from topofold_perception.types import KEYPOINT_TYPES, LAYER_CLASSES
+
+# ImageNet statistics: a convention, not fitted here (our images are synthetic).
+RGB_MEAN = (0.485, 0.456, 0.406)
+RGB_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Sizes of :class:`PerceptionNet` (pixels at the network's input)."""
+
+    image_px: int = 256
+    stem_channels: tuple[int, int] = (32, 64)  # at S/4 (a 4x4 stride-4 patchify), S/8
+    width: int = 96  # ViT token width
+    depth: int = 4
+    heads: int = 3
+    mlp_ratio: float = 2.0
+    decoder_channels: tuple[int, int] = (48, 32)  # at S/8, S/4
+
+    def __post_init__(self) -> None:
+        if self.image_px % 16 or self.image_px < 64:
+            raise ValueError(f"image_px {self.image_px} must be a multiple of 16, >= 64")
+        if self.width % self.heads:
+            raise ValueError(f"width {self.width} must be divisible by heads {self.heads}")
+        if self.depth < 1 or self.mlp_ratio <= 0:
+            raise ValueError("depth must be >= 1 and mlp_ratio > 0")
+
+    @property
+    def tokens_per_side(self) -> int:
+        return self.image_px // 16
+
+    def as_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @staticmethod
+    def from_dict(d: dict) -> ModelConfig:
+        return ModelConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
+def _conv_bn(cin: int, cout: int, k: int = 3, stride: int = 1) -> nn.Sequential:
+    pad = k // 2 if stride == 1 or k % 2 else 0
+    return nn.Sequential(nn.Conv2d(cin, cout, k, stride, pad, bias=False),
+                         nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+def _deconv_bn(cin: int, cout: int) -> nn.Sequential:
+    """ViTPose's upsampling block: 4x4 transposed convolution, stride 2, BN, ReLU."""
+    return nn.Sequential(nn.ConvTranspose2d(cin, cout, 4, 2, 1, bias=False),
+                         nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+class Block(nn.Module):
+    """A pre-norm transformer block: x + MHSA(LN(x)), then x + MLP(LN(x)). [B, N, D]."""
+
+    def __init__(self, width: int, heads: int, mlp_ratio: float) -> None:
+        super().__init__()
+        self.norm1 = nn.LayerNorm(width)
+        self.attn = nn.MultiheadAttention(width, heads, batch_first=True)
+        self.norm2 = nn.LayerNorm(width)
+        hidden = int(round(width * mlp_ratio))
+        self.mlp = nn.Sequential(nn.Linear(width, hidden), nn.GELU(), nn.Linear(hidden, width))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.norm1(x)
+        x = x + self.attn(h, h, h, need_weights=False)[0]
+        return x + self.mlp(self.norm2(x))
+
+
+class ViTEncoder(nn.Module):
+    """Conv stem + 2x2 patch embedding + plain ViT. [B, 3, S, S] -> tokens [B, D, S/16, S/16]
+    and the stem's features at S/4 and S/8 (for the decoder's skips)."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        c1, c2 = cfg.stem_channels
+        self.stem4 = _conv_bn(3, c1, k=4, stride=4)
+        self.stem8 = _conv_bn(c1, c2, stride=2)
+        self.patch = nn.Conv2d(c2, cfg.width, 2, 2)
+        n = cfg.tokens_per_side
+        self.pos = nn.Parameter(torch.zeros(1, n * n, cfg.width))
+        nn.init.trunc_normal_(self.pos, std=0.02)
+        self.blocks = nn.ModuleList([Block(cfg.width, cfg.heads, cfg.mlp_ratio)
+                                     for _ in range(cfg.depth)])
+        self.norm = nn.LayerNorm(cfg.width)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        s4 = self.stem4(x)
+        s8 = self.stem8(s4)
+        t = self.patch(s8)  # [B, D, n, n]
+        b, d, n, _ = t.shape
+        t = t.flatten(2).transpose(1, 2) + self.pos  # [B, N, D]
+        for block in self.blocks:
+            t = block(t)
+        t = self.norm(t).transpose(1, 2).reshape(b, d, n, n)
+        return t, s4, s8
+
+
+class PerceptionNet(nn.Module):
+    """The shared encoder and upsampling with the keypoint heatmap head and the segmentation
+    head; see the module docstring for shapes."""
+
+    def __init__(self, cfg: ModelConfig | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg or ModelConfig()
+        c1, c2 = self.cfg.stem_channels
+        d1, d2 = self.cfg.decoder_channels
+        self.register_buffer("rgb_mean", torch.tensor(RGB_MEAN).view(1, 3, 1, 1))
+        self.register_buffer("rgb_std", torch.tensor(RGB_STD).view(1, 3, 1, 1))
+        self.encoder = ViTEncoder(self.cfg)
+        # ViTPose's two deconvolutions (S/16 -> S/8 -> S/4), each fused with the stem's
+        # features at its scale by a 1x1 convolution (the skips keep boundaries sharp).
+        self.up1 = _deconv_bn(self.cfg.width, d1)
+        self.fuse1 = _conv_bn(d1 + c2, d1, k=1)
+        self.up2 = _deconv_bn(d1, d2)
+        self.fuse2 = _conv_bn(d2 + c1, d2, k=1)
+        # One private 1x1 layer per task, then the outputs.
+        self.kp_head = nn.Sequential(_conv_bn(d2, d2, k=1),
+                                     nn.Conv2d(d2, len(KEYPOINT_TYPES), 1))
+        self.seg_head = nn.Sequential(_conv_bn(d2, d2, k=1),
+                                      nn.Conv2d(d2, len(LAYER_CLASSES), 1))
+        # Start the heatmaps near zero (sigmoid ~0.01): most pixels are background.
+        nn.init.constant_(self.kp_head[-1].bias, -4.6)
+
+    def forward(self, rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """[B, 3, S, S] in [0, 1] -> (heatmap logits [B, 3, S/4, S/4],
+        layer logits [B, 5, S/4, S/4])."""
+        x = (rgb - self.rgb_mean) / self.rgb_std
+        tokens, s4, s8 = self.encoder(x)
+        f8 = self.fuse1(torch.cat([self.up1(tokens), s8], 1))
+        f4 = self.fuse2(torch.cat([self.up2(f8), s4], 1))
+        return self.kp_head(f4), self.seg_head(f4)
+
+
+def parameter_count(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+def checkpoint(model: PerceptionNet, extra: dict | None = None) -> dict:
+    """A ``torch.load(weights_only=True)``-safe checkpoint: state dict + plain config."""
+    return {"format": "topofold_perception/PerceptionNet", "version": 1,
+            "config": model.cfg.as_dict(), "state_dict": model.state_dict(),
+            "extra": dict(extra or {})}
+
+
+def from_checkpoint(ckpt: dict) -> PerceptionNet:
+    if ckpt.get("format") != "topofold_perception/PerceptionNet":
+        raise ValueError(f"not a PerceptionNet checkpoint (format {ckpt.get('format')!r})")
+    model = PerceptionNet(ModelConfig.from_dict(ckpt["config"]))
+    model.load_state_dict(ckpt["state_dict"])
+    return model.eval()
