@@ -65,7 +65,9 @@ def test_training_lowers_the_loss_and_the_model_beats_zero_motion(dataset, tmp_p
                    progress=False)
     history = __import__("torch").load(tmp_path / "m.pt", weights_only=True)["history"]
     assert history[-1][0] < history[0][0]
-    rows = {r["model"]: r for r in evaluate(data, {"f": tmp_path / "m.pt"}, "train",
-                                            400).as_json()["tables"].popitem()[1]}
+    tables = evaluate(data, {"f": tmp_path / "m.pt"}, "train", 1, (),
+                      progress=False).as_json()["tables"]
+    one_step = next(v for k, v in tables.items() if k.startswith("one-step"))
+    rows = {r["model"]: r for r in one_step}
     assert rows["f"]["rmse_mm"] < rows["zero motion"]["rmse_mm"]
     assert (tmp_path / "m.curve.png").exists() and 100 < result["train_samples"] <= 400

@@ -32,14 +32,25 @@ def run_data(args: argparse.Namespace) -> int:
     return 0
 
 
+WEIGHTS_DIR = Path(__file__).parent / "weights"
+# name -> (model kind, region step on): the models one training run writes
+MODELS = {"forward": ("forward", True), "forward_no_regions": ("forward", False),
+          "feedback": ("feedback", True)}
+
+
 def add_train_arguments(verbs: argparse._SubParsersAction) -> None:
-    p = verbs.add_parser("dynamics", help="the predictive GNN f_forward")
-    p.add_argument("--data", type=Path, required=True)
-    p.add_argument("--out", type=Path, default=Path("runs/train/forward.pt"))
-    p.add_argument("--epochs", type=int, default=30)
+    p = verbs.add_parser("dynamics", help="f_forward, its no-region ablation and f_feedback")
+    p.add_argument("--data", type=Path, action="append", required=True,
+                   help="a fold dataset folder (repeatable)")
+    p.add_argument("--out-dir", type=Path, default=Path("runs/train"),
+                   help=f"where NAME.pt goes (the committed ones: {WEIGHTS_DIR})")
+    p.add_argument("--only", choices=list(MODELS), action="append",
+                   help="train only these (repeatable; default all)")
+    p.add_argument("--epochs", type=int, default=40)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=3, help="message-passing steps K")
-    p.add_argument("--no-regions", action="store_true", help="the ablation without f_R")
+    p.add_argument("--latent", type=int, default=32)
+    p.add_argument("--history", type=int, default=4, help="f_feedback's history length l")
     p.add_argument("--max-samples", type=int, default=0, help="per split, 0 = all")
     p.set_defaults(func=run_train)
 
@@ -48,25 +59,37 @@ def run_train(args: argparse.Namespace) -> int:
     from topofold_dynamics.model import ModelConfig
     from topofold_dynamics.train import TrainConfig, train
 
-    result = train(args.data, args.out, ModelConfig(steps=args.steps,
-                                                    regions=not args.no_regions),
-                   TrainConfig(epochs=args.epochs, seed=args.seed,
-                               max_samples_per_split=args.max_samples))
-    print(f"best val MSE {result['best_val_mse']:.4f} (normalised displacement) after "
-          f"{result['epochs']} epochs on {result['train_samples']} transitions, "
-          f"{result['wall_s']:.0f} s -> {args.out} and {args.out.with_suffix('.curve.png')}")
+    for name in args.only or list(MODELS):
+        kind, regions = MODELS[name]
+        out = args.out_dir / f"{name}.pt"
+        result = train(args.data, out, ModelConfig(steps=args.steps, latent=args.latent,
+                                                   regions=regions, history=args.history),
+                       TrainConfig(epochs=args.epochs, seed=args.seed,
+                                   max_samples_per_split=args.max_samples), kind=kind)
+        print(f"{name}: best val loss {result['best_val_mse']:.4f} (normalised) after "
+              f"{result['epochs']} epochs on {result['train_samples']} samples, "
+              f"{result['wall_s']:.0f} s -> {out} and {out.with_suffix('.curve.png')}",
+              flush=True)
     return 0
 
 
 def add_eval_arguments(verbs: argparse._SubParsersAction) -> None:
-    from topofold.measure import add_json_flag
+    from topofold.measure import add_json_flag, seed_range
 
-    p = verbs.add_parser("dynamics", help="one-step error of f_forward against baselines")
-    p.add_argument("--data", type=Path, required=True)
+    p = verbs.add_parser("dynamics", help="f_forward, its ablation and f_feedback against "
+                         "baselines: one-step, rollouts, correction, Jacobian")
+    p.add_argument("--data", type=Path, action="append", required=True,
+                   help="a fold dataset folder (repeatable)")
     p.add_argument("--model", action="append", default=[], metavar="NAME=PATH",
-                   help="a checkpoint to evaluate (repeatable)")
+                   help="a checkpoint to evaluate (repeatable; default: the committed "
+                        f"{', '.join(MODELS)} in {WEIGHTS_DIR})")
     p.add_argument("--split", default="test", choices=["train", "val", "test"])
-    p.add_argument("--max-samples", type=int, default=0)
+    p.add_argument("--max-episodes", type=int, default=0)
+    p.add_argument("--sim-seeds", type=seed_range, default=None,
+                   help="seeds A..B of fresh sim folds for the Jacobian check against the "
+                        "simulator (default 900..901)")
+    p.add_argument("--no-sim-jacobian", action="store_true",
+                   help="skip the Jacobian check against the simulator")
     add_json_flag(p)
     p.set_defaults(func=run_eval)
 
@@ -80,5 +103,13 @@ def run_eval(args: argparse.Namespace) -> int:
         if not path:
             raise SystemExit(f"--model {item!r}: use NAME=PATH")
         models[name] = Path(path)
-    evaluate(args.data, models, args.split, args.max_samples).emit(args.json)
+    if not models:
+        models = {name: WEIGHTS_DIR / f"{name}.pt" for name in MODELS}
+        missing = [str(p) for p in models.values() if not p.exists()]
+        if missing:
+            raise SystemExit(f"committed weights missing: {missing}; train them with "
+                             f"`topofold train dynamics --data DIR --out-dir {WEIGHTS_DIR}`")
+    seeds = () if args.no_sim_jacobian else tuple(args.sim_seeds or (900, 901))
+    evaluate(args.data, models, args.split, args.max_episodes, seeds,
+             progress=not args.json).emit(args.json)
     return 0

@@ -145,12 +145,41 @@ def record_episode(seed: int, out_dir: Path, max_folds: int = 3) -> EpisodeSumma
     finally:
         session.close()
     split = split_of(seed, width)
-    path = out_dir / "episodes" / f"ep_{seed:06d}.jsonl.gz"
+    path = episode_path(out_dir, seed)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with gzip.open(path, "wt", compresslevel=6) as f:
+    tmp = path.with_name(path.name + ".part")
+    with gzip.open(tmp, "wt", compresslevel=6) as f:
         f.write("\n".join(lines) + "\n")
-    return EpisodeSummary(seed=seed, ticks=len(lines), folds=tuple(done), slips=slips,
-                          body_width_m=width, split=split, wall_s=time.monotonic() - t0)
+    summary = EpisodeSummary(seed=seed, ticks=len(lines), folds=tuple(done), slips=slips,
+                             body_width_m=width, split=split, wall_s=time.monotonic() - t0)
+    path.with_suffix("").with_suffix(".json").write_text(json.dumps(asdict(summary)))
+    tmp.replace(path)  # the episode counts as recorded only once complete
+    return summary
+
+
+def episode_path(out_dir: Path, seed: int) -> Path:
+    return out_dir / "episodes" / f"ep_{seed:06d}.jsonl.gz"
+
+
+def recorded_summary(out_dir: Path, seed: int) -> EpisodeSummary | None:
+    """The summary of an episode already on disk (resuming), or None if not recorded. An
+    episode file without its summary sidecar (written before sidecars existed) is summarised
+    from its ticks and the seed's garment parameters; its fold names and slips are unknown."""
+    path = episode_path(out_dir, seed)
+    if not path.exists():
+        return None
+    side = path.with_suffix("").with_suffix(".json")
+    if side.exists():
+        d = json.loads(side.read_text())
+        return EpisodeSummary(**{**d, "folds": tuple(d["folds"])})
+    from topofold_sim.garment import sample_jacket_params
+
+    ticks = read_episode(path)
+    closed = [t["action"]["gripper"] for t in ticks]
+    grasps = sum(1 for a, b in zip(closed, closed[1:], strict=False) if b and not a)
+    width = sample_jacket_params(np.random.default_rng(seed)).body_width_m
+    return EpisodeSummary(seed=seed, ticks=len(ticks), folds=("unknown",) * grasps, slips=-1,
+                          body_width_m=width, split=split_of(seed, width), wall_s=float("nan"))
 
 
 def _worker(args: tuple[int, str, int]) -> EpisodeSummary:
@@ -160,18 +189,21 @@ def _worker(args: tuple[int, str, int]) -> EpisodeSummary:
 
 def generate(out_dir: Path, episodes: int, seed: int, workers: int = 2, max_folds: int = 3,
              progress: bool = True) -> dict:
-    """Record ``episodes`` episodes (seeds seed*100000 + k) in parallel; write the card."""
+    """Record ``episodes`` episodes (seeds seed*100000 + k) in parallel; write the card.
+    Episodes already recorded in ``out_dir`` are kept (an interrupted run resumes)."""
     from tqdm import tqdm
 
     out_dir.mkdir(parents=True, exist_ok=True)
     seeds = [seed * 100_000 + k for k in range(episodes)]
     t0 = time.monotonic()
-    jobs = [(s, str(out_dir), max_folds) for s in seeds]
-    summaries: list[EpisodeSummary] = []
+    summaries = [s for s in (recorded_summary(out_dir, seed) for seed in seeds) if s]
+    done = {s.seed for s in summaries}
+    jobs = [(s, str(out_dir), max_folds) for s in seeds if s not in done]
     ctx = mp.get_context("spawn")  # a fresh interpreter per worker: no shared sim state
     with ctx.Pool(processes=max(1, workers)) as pool:
-        for summary in tqdm(pool.imap_unordered(_worker, jobs), total=len(jobs),
-                            desc="fold episodes", unit="ep", disable=not progress):
+        for summary in tqdm(pool.imap_unordered(_worker, jobs), total=len(seeds),
+                            initial=len(done), desc="fold episodes", unit="ep",
+                            disable=not progress):
             summaries.append(summary)
     summaries.sort(key=lambda s: s.seed)
     wall = time.monotonic() - t0
@@ -182,13 +214,15 @@ def generate(out_dir: Path, episodes: int, seed: int, workers: int = 2, max_fold
         "control_hz": 30,
         "folds": {k: sum(k in s.folds for s in summaries)
                   for k in ("sleeve_left", "sleeve_right", "body")},
-        "slips": sum(s.slips for s in summaries),
+        "slips": sum(s.slips for s in summaries if s.slips >= 0),
+        "resumed_without_summary": sum(s.slips < 0 for s in summaries),
         "garment_ranges": {k: list(v) for k, v in JACKET_RANGES.items()},
         "held_out": f"body_width_m in the widest {HELD_OUT_WIDTH_FRACTION:.0%} of its range: "
                     "test only",
         "splits": {sp: [s.seed for s in summaries if s.split == sp]
                    for sp in ("train", "val", "test")},
         "generation_wall_s": wall,
+        "episode_wall_s_total": float(np.nansum([s.wall_s for s in summaries])),
         "workers": workers,
         "episodes_detail": [asdict(s) for s in summaries],
     }
@@ -202,7 +236,8 @@ def _card_markdown(card: dict) -> str:
     return "\n".join([
         "# Fold dataset card", "",
         f"Made by `{card['command']}` in {card['generation_wall_s']:.0f} s "
-        f"({card['workers']} workers).", "",
+        f"({card['workers']} workers; {card.get('episode_wall_s_total', float('nan')):.0f} s "
+        "of episode time in all, counting resumed runs).", "",
         f"- episodes: {card['episodes']}, transitions (G_t, a_t, G_t+1): "
         f"{card['transitions']} at {card['control_hz']} Hz",
         f"- folds: {card['folds']}; slips: {card['slips']}",

@@ -1,11 +1,26 @@
-"""One-step evaluation of f_forward on a split, against the baselines, in one run.
+"""``topofold eval dynamics``: the learned models on a held-out split, against baselines, in
+one run and one report.
 
-Rows: the trained model(s); **zero motion** (p_{t+1} = p_t); **kinematic** (the grasped node
-and the nodes of its regions move rigidly with the gripper's last displacement, the rest stay;
-a body grasp moves the whole body region, which is why this baseline is poor on body folds).
-Figures: MSE of the displacement normalised by the model's training statistics (the paper's
-0.017 was on its own normalisation, which its text does not give: compare the rows here, not
-the number with the paper's), and node position RMSE in millimetres.
+Tables:
+1. **One-step prediction**: f_forward, f_forward without the region step, **zero motion**
+   (p_{t+1} = p_t) and **kinematic** (the grasped node's regions move rigidly by the gripper's
+   displacement over the step, the rest stay). MSE of the displacement normalised by the full
+   model's training statistics (the paper's 0.017 was on its own normalisation, which its text
+   does not give: compare rows here, not the number with the paper's), node position RMSE in mm
+   (all nodes, and the nodes that moved more than 1 mm in the step).
+2. **Open-loop rollout over whole folds**: from the first tick of each fold segment (constant
+   topology: approach, grasp, lift, place, release, settle), every model is fed its own
+   predictions and the recorded actions; node features are rebuilt from the predicted positions
+   (velocity, h, region centres shifted with their nodes, edge lengths and stretch against the
+   running d_ij, p_ij carried with the edge midpoint). Mean and final position error (mm).
+3. **Corrective model**: on the same split's simulated camera inputs (observe.py), position
+   error of occluded nodes, of visible nodes, and of h, and d_ij error, before correction (the
+   tracker's estimates: occluded nodes keep their last estimate; d_ij = the longest length
+   observed) and after f_feedback.
+4. **Deformation Jacobian**: the batched-tangent J_f against autograd and against central
+   finite differences of the model (max abs difference), and against the simulator's own
+   finite-difference response to a small gripper displacement on fresh sim folds (cosine
+   similarity of the columns and relative error, on feature nodes that move with the grasp).
 """
 
 from __future__ import annotations
@@ -16,57 +31,333 @@ import numpy as np
 import torch
 
 from topofold.measure import Report
-from topofold_dynamics.graphs import GraphTensors, batch
-from topofold_dynamics.train import load_model, load_samples
+from topofold_dynamics.graphs import GraphTensors, batch, batch_observed, to_tensors
+from topofold_dynamics.model import FeedbackModel, ForwardModel, deformation_jacobian
+from topofold_dynamics.train import (
+    Episode,
+    feedback_samples,
+    forward_samples,
+    load_episodes,
+    load_model,
+    reached_action,
+)
+
+MOVED_MM = 1.0
 
 
-def _kinematic(g: GraphTensors, dt: float = 1.0 / 30.0) -> torch.Tensor:
-    """The grasped node's regions move rigidly by the gripper's last displacement (the
-    grasped node's velocity over one period); everything else stays."""
+def kinematic_step(g: GraphTensors, robot_next: torch.Tensor | None) -> torch.Tensor:
+    """The grasped node's regions move rigidly with the gripper (to ``robot_next`` from the
+    grasped node's position); everything else stays."""
     pred = g.positions().clone()
     rows = torch.nonzero(g.grasped).flatten()
-    if rows.numel() != 1:
+    if rows.numel() != 1 or robot_next is None:
         return pred
     k = int(rows[0])
-    shift = g.x[k, 3:6] * dt
+    shift = robot_next - pred[k]
     regions = set(g.member_region[g.member_node == k].tolist())
-    moving = {int(n) for n, r in zip(g.member_node.tolist(), g.member_region.tolist(),
-                                     strict=True) if r in regions}
-    for n in moving:
-        pred[n] = pred[n] + shift
+    moving = sorted({int(n) for n, r in zip(g.member_node.tolist(), g.member_region.tolist(),
+                                            strict=True) if r in regions})
+    pred[moving] = pred[moving] + shift
     return pred
 
 
-def evaluate(data_dir: Path, models: dict[str, Path], split: str = "test",
-             limit: int = 0) -> Report:
-    samples = load_samples(data_dir, split, limit)
-    if not samples:
-        raise ValueError(f"no {split} transitions in {data_dir}")
-    report = Report(command=f"topofold eval dynamics --data {data_dir} --split {split}")
-    table = report.table(f"one-step prediction on {split} ({len(samples)} transitions)",
-                         ["model", "mse_normalised", "rmse_mm", "grasped_rmse_mm"])
+def rebuild_features(g: GraphTensors, new: torch.Tensor, old: torch.Tensor,
+                     d_running: torch.Tensor, pij_offset: torch.Tensor) -> GraphTensors:
+    """G_t's tensors with node positions ``new`` (previous ``old``), see the module doc."""
+    x = g.x.clone()
+    x[:, 0:3] = new
+    x[:, 3:6] = (new - old) * 30.0
+    x[:, 6] = new[:, 2].clamp(min=0.0)
+    disp = new - old
+    sums = torch.zeros(g.num_regions, 3).index_add(0, g.member_region, disp[g.member_node])
+    cnt = torch.zeros(g.num_regions).index_add(0, g.member_region,
+                                               torch.ones(len(g.member_region)))
+    region_shift = sums / cnt.clamp(min=1).unsqueeze(1)
+    node_shift = torch.zeros_like(new).index_add(0, g.member_node,
+                                                 region_shift[g.member_region])
+    per_node = torch.zeros(len(new)).index_add(0, g.member_node,
+                                               torch.ones(len(g.member_node)))
+    x[:, 10:13] = x[:, 10:13] + node_shift / per_node.clamp(min=1).unsqueeze(1)
+    src, dst = g.edge_index
+    length = (new[dst] - new[src]).norm(dim=1)
+    torch.maximum(d_running, length, out=d_running)
+    e = g.edge_attr.clone()
+    e[:, 0] = length
+    e[:, 1] = length / d_running.clamp(min=1e-6)
+    e[:, 2:5] = pij_offset
+    return GraphTensors(x=x, node_type=g.node_type, grasped=g.grasped, robot=g.robot,
+                        edge_index=g.edge_index, edge_attr=e, member_node=g.member_node,
+                        member_region=g.member_region, num_regions=g.num_regions,
+                        node_ids=g.node_ids, graph_of_node=g.graph_of_node)
+
+
+def rollout(episode: Episode, seg: range, step) -> tuple[np.ndarray, np.ndarray]:
+    """(predicted [T, N, 3], true [T, N, 3]) over the segment, open loop; ``step(g) ->
+    next positions`` with g carrying a_t."""
+    ticks = list(seg)
+    true = np.array([[n.p for n in episode.graphs[t].nodes] for t in ticks])
+    g0 = to_tensors(episode.graphs[ticks[0]], None)
+    d_running = torch.tensor([e.d_ij for e in episode.graphs[ticks[0]].edges]
+                             ).repeat_interleave(2).float()
+    pij_offset = g0.edge_attr[:, 2:5].clone()
+    pos = g0.positions().clone()
+    prev = pos - g0.x[:, 3:6] / 30.0
+    preds = [pos.numpy().copy()]
+    for t in ticks[:-1]:
+        a_g = to_tensors(episode.graphs[t], reached_action(episode.actions, t))
+        g = rebuild_features(g0, pos, prev, d_running, pij_offset)
+        g.grasped, g.robot = a_g.grasped, a_g.robot
+        with torch.no_grad():
+            nxt = step(g)
+        prev, pos = pos, nxt
+        preds.append(pos.numpy().copy())
+    return np.array(preds), true
+
+
+def _fold_segments(episode: Episode) -> list[range]:
+    return [s for s in episode.segments()
+            if len(s) > 10 and any(episode.actions[t].gripper for t in s)]
+
+
+def evaluate(data_dirs: Path | list[Path], models: dict[str, Path], split: str = "test",
+             limit_episodes: int = 0, sim_seeds: tuple[int, ...] = (),
+             progress: bool = True) -> Report:
+    from tqdm import tqdm
+
+    dirs = [data_dirs] if isinstance(data_dirs, Path) else list(data_dirs)
+    episodes = list(load_episodes(dirs, split))
+    if limit_episodes:
+        episodes = episodes[:limit_episodes]
+    if not episodes:
+        raise ValueError(f"no {split} episodes in {dirs}")
     loaded = {name: load_model(path) for name, path in models.items()}
-    scale = next(iter(loaded.values())).dp_scale if loaded else torch.ones(3)
+    forwards = {k: m for k, m in loaded.items() if isinstance(m, ForwardModel)}
+    feedbacks = {k: m for k, m in loaded.items() if isinstance(m, FeedbackModel)}
+    report = Report(command="topofold eval dynamics --data " + " --data ".join(map(str, dirs))
+                    + f" --split {split}")
+    report.figure("episodes", len(episodes))
+    _one_step(report, episodes, forwards, split)
+    _rollouts(report, episodes, forwards, progress)
+    for name, model in feedbacks.items():
+        _feedback(report, episodes, name, model)
+    if forwards:
+        name, model = next(iter(forwards.items()))
+        _jacobian_model(report, episodes, name, model)
+        if sim_seeds:
+            _jacobian_sim(report, name, model, sim_seeds, tqdm if progress else None)
+    return report
+
+
+def _one_step(report: Report, episodes: list[Episode], models: dict[str, ForwardModel],
+              split: str) -> None:
+    samples = [s for ep in episodes for s in forward_samples(ep)]
+    table = report.table(f"one-step prediction on {split} ({len(samples)} transitions)",
+                         ["model", "mse_normalised", "rmse_mm", "moving_rmse_mm",
+                          "ratio_to_zero_motion"])
+    scale = next(iter(models.values())).dp_scale if models else torch.ones(3)
     target = torch.cat([s[1] for s in samples])
     current = torch.cat([s[0].positions() for s in samples])
-    grasped = torch.cat([s[0].grasped for s in samples]) == 1
+    moving = (target - current).norm(dim=1) * 1e3 > MOVED_MM
+    zero_rmse = float((current - target).pow(2).sum(1).mean().sqrt() * 1e3)
 
     def row(name: str, pred: torch.Tensor) -> None:
         err = pred - target
-        table.add(model=name, mse_normalised=float(((err / scale) ** 2).mean()),
-                  rmse_mm=float(err.pow(2).sum(1).mean().sqrt() * 1e3),
-                  grasped_rmse_mm=float(err[grasped].pow(2).sum(1).mean().sqrt() * 1e3)
-                  if grasped.any() else float("nan"))
+        rmse = float(err.pow(2).sum(1).mean().sqrt() * 1e3)
+        table.add(model=name, mse_normalised=float(((err / scale) ** 2).mean()), rmse_mm=rmse,
+                  moving_rmse_mm=float(err[moving].pow(2).sum(1).mean().sqrt() * 1e3),
+                  ratio_to_zero_motion=zero_rmse / max(rmse, 1e-12))
 
     with torch.no_grad():
-        for name, model in loaded.items():
-            preds = [model(batch([s[0] for s in samples[k:k + 512]]))
-                     for k in range(0, len(samples), 512)]
-            row(name, torch.cat(preds))
+        for name, model in models.items():
+            row(name, torch.cat([model(batch([s[0] for s in samples[k:k + 512]]))
+                                 for k in range(0, len(samples), 512)]))
     row("zero motion", current)
-    kin = [_kinematic(s[0]) for s in samples]
-    row("kinematic (grasped regions rigid)", torch.cat(kin))
-    report.figure("transitions", len(samples))
-    report.figure("grasped_fraction", float(np.mean([bool(s[0].grasped.any())
-                                                     for s in samples])))
-    return report
+    row("kinematic (grasped regions rigid)",
+        torch.cat([kinematic_step(g, g.robot[g.grasped == 1][0] if g.grasped.any() else None)
+                   for g, _ in samples]))
+    report.figure("moving_node_fraction", float(moving.float().mean()))
+
+
+def _rollouts(report: Report, episodes: list[Episode], models: dict[str, ForwardModel],
+              progress: bool) -> None:
+    steps = {name: model for name, model in models.items()}
+    steps_fn = {name: (lambda g, m=m: m(g)) for name, m in steps.items()}
+    steps_fn["zero motion"] = lambda g: g.positions().clone()
+    steps_fn["kinematic (grasped regions rigid)"] = lambda g: kinematic_step(
+        g, g.robot[g.grasped == 1][0] if g.grasped.any() else None)
+    segs = [(ep, s) for ep in episodes for s in _fold_segments(ep)]
+    table = report.table(f"open-loop rollout over whole folds ({len(segs)} folds, "
+                         f"{sum(len(s) for _, s in segs)} ticks)",
+                         ["model", "mean_error_mm", "final_error_mm", "worst_fold_mean_mm",
+                          "grasped_final_mm"])
+    for name, fn in steps_fn.items():
+        means, finals, grasped_final = [], [], []
+        for ep, seg in segs:
+            pred, true = rollout(ep, seg, fn)
+            err = np.linalg.norm(pred - true, axis=2) * 1e3
+            means.append(float(err.mean()))
+            finals.append(float(err[-1].mean()))
+            ids = [n.id for n in ep.graphs[seg[0]].nodes]
+            held = {ep.actions[t].grasped_node for t in seg if ep.actions[t].grasped_node}
+            rows = [ids.index(h) for h in held if h in ids]
+            if rows:
+                grasped_final.append(float(err[-1, rows].mean()))
+        table.add(model=name, mean_error_mm=float(np.mean(means)),
+                  final_error_mm=float(np.mean(finals)), worst_fold_mean_mm=float(np.max(means)),
+                  grasped_final_mm=float(np.mean(grasped_final)) if grasped_final else None)
+
+
+def _feedback(report: Report, episodes: list[Episode], name: str, model: FeedbackModel
+              ) -> None:
+    samples = [s for ep in episodes for s in feedback_samples(ep, model.cfg.history)]
+    before_p, after_p, true_p, vis, before_d, after_d, true_d = [], [], [], [], [], [], []
+    with torch.no_grad():
+        for k in range(0, len(samples), 256):
+            chunk = samples[k:k + 256]
+            o = batch_observed([s[0] for s in chunk])
+            p, d, _ = model(o)
+            before_p.append(o.current_estimate)
+            after_p.append(p)
+            true_p.append(torch.cat([s[1] for s in chunk]))
+            vis.append(o.graph.x[:, 6] > 0.5)
+            before_d.append(o.observed_max_length[::2])
+            after_d.append(d[::2])
+            true_d.append(torch.cat([s[2] for s in chunk])[::2])
+    bp, ap, tp, v = (torch.cat(x) for x in (before_p, after_p, true_p, vis))
+    bd, ad, td = (torch.cat(x) for x in (before_d, after_d, true_d))
+
+    def rmse(a: torch.Tensor, b: torch.Tensor) -> float:
+        return float((a - b).pow(2).sum(-1).mean().sqrt() * 1e3) if len(a) else float("nan")
+
+    table = report.table(f"corrective model {name} ({len(samples)} frames; occluded nodes: "
+                         f"{int((~v).sum())} of {len(v)})",
+                         ["quantity", "before_mm", "after_mm"])
+    table.add(quantity="occluded node position", before_mm=rmse(bp[~v], tp[~v]),
+              after_mm=rmse(ap[~v], tp[~v]))
+    table.add(quantity="visible node position", before_mm=rmse(bp[v], tp[v]),
+              after_mm=rmse(ap[v], tp[v]))
+    table.add(quantity="h (height)", before_mm=rmse(bp[:, 2:3], tp[:, 2:3]),
+              after_mm=rmse(ap[:, 2:3], tp[:, 2:3]))
+    table.add(quantity="d_ij", before_mm=rmse(bd.unsqueeze(1), td.unsqueeze(1)),
+              after_mm=rmse(ad.unsqueeze(1), td.unsqueeze(1)))
+
+
+def _grasped_samples(episodes: list[Episode], count: int) -> list[GraphTensors]:
+    gs = [g for ep in episodes for g, _ in forward_samples(ep) if int(g.grasped.sum()) == 1]
+    idx = np.linspace(0, len(gs) - 1, min(count, len(gs))).astype(int) if gs else []
+    return [gs[i] for i in idx]
+
+
+def _jacobian_model(report: Report, episodes: list[Episode], name: str,
+                    model: ForwardModel) -> None:
+    table = report.table(f"Jacobian of {name}: batched tangents vs autograd and vs model "
+                         "finite differences (float64)", ["graphs", "max_abs_vs_autograd",
+                                                          "max_abs_vs_finite_diff"])
+    m64 = ForwardModel(model.cfg).double()
+    m64.load_state_dict(model.state_dict())
+    worst_a = worst_f = 0.0
+    graphs = _grasped_samples(episodes, 20)
+    for g in graphs:
+        g = _double(g)
+        rows = list(range(g.num_nodes))
+        _, jac = m64.predict_with_jacobian(g, rows)
+        auto = deformation_jacobian(m64, g, rows)
+        k = int(torch.nonzero(g.grasped)[0])
+        num = torch.zeros_like(jac)
+        with torch.no_grad():
+            for axis in range(3):
+                for sign in (1.0, -1.0):
+                    robot = g.robot.clone()
+                    robot[k, axis] += sign * 1e-6
+                    num[:, axis] += sign * m64(g, robot)[rows].reshape(-1) / 2e-6
+        worst_a = max(worst_a, float((jac - auto).abs().max()))
+        worst_f = max(worst_f, float((jac - num).abs().max()))
+    table.add(graphs=len(graphs), max_abs_vs_autograd=worst_a, max_abs_vs_finite_diff=worst_f)
+
+
+def _double(g: GraphTensors) -> GraphTensors:
+    return GraphTensors(x=g.x.double(), node_type=g.node_type, grasped=g.grasped,
+                        robot=g.robot.double(), edge_index=g.edge_index,
+                        edge_attr=g.edge_attr.double(), member_node=g.member_node,
+                        member_region=g.member_region, num_regions=g.num_regions,
+                        node_ids=g.node_ids, graph_of_node=g.graph_of_node)
+
+
+def jacobian_agreement(model: ForwardModel, seed: int, every: int = 10, progress=None
+                       ) -> list[dict]:
+    """On a fresh scripted fold of ``seed`` in the sim: at every ``every``-th tick with a grasp,
+    the model's J_f on the truth graph vs the simulator's central-difference response. Rows per
+    probe: the nodes that move with the grasp (sim column norm > 0.05), cosine similarity of
+    each column (x, y, z of the grasp) over those nodes, and the relative Frobenius error."""
+    from msgs_json import RobotAction
+    from topofold_sim.probe import finite_difference_jacobian
+    from topofold_sim.scripted import ArmFollower, ScriptedFoldConfig, plan_jacket_folds, run_fold
+    from topofold_sim.session import SimSession
+
+    session = SimSession()
+    out: list[dict] = []
+    tick = {"n": 0}
+    try:
+        session.reset(seed)
+
+        def probe() -> None:
+            tick["n"] += 1
+            bench = session.bench
+            if tick["n"] % every or not bench.grasp.closed:
+                return
+            obs = session.observe(render=False)
+            truth = obs.truth
+            verts = session.truth.node_vertices()
+            ids = [n.id for n in truth.nodes]
+            pos = bench.cloth_positions()
+            grasped = ids[int(np.argmin([np.linalg.norm(pos[verts[i]] - obs.grasp_point_m)
+                                         for i in ids]))]
+            sim_j = finite_difference_jacobian(bench, np.array([verts[i] for i in ids]),
+                                               central=True)
+            if sim_j is None:
+                return
+            action = RobotAction(stamp_ns=0, frame_id="table", seq=0,
+                                 p_robot=tuple(float(v) for v in obs.grasp_point_m),
+                                 gripper=1, grasped_node=grasped)
+            _, model_j = model.predict_with_jacobian(to_tensors(truth, action),
+                                                     list(range(len(ids))))
+            mj = model_j.numpy().reshape(len(ids), 3, 3)
+            sj = sim_j.reshape(len(ids), 3, 3)
+            moving = np.linalg.norm(sj, axis=(1, 2)) > 0.05
+            if not moving.any():
+                return
+            a, b = mj[moving].reshape(-1, 3), sj[moving].reshape(-1, 3)
+            cos = [float(a[:, c] @ b[:, c] / max(np.linalg.norm(a[:, c]) *
+                                                  np.linalg.norm(b[:, c]), 1e-12))
+                   for c in range(3)]
+            out.append({"seed": seed, "tick": tick["n"], "nodes": int(moving.sum()),
+                        "cos_x": cos[0], "cos_y": cos[1], "cos_z": cos[2],
+                        "rel_error": float(np.linalg.norm(a - b) / max(np.linalg.norm(b),
+                                                                       1e-12))})
+
+        cfg = ScriptedFoldConfig()
+        follower = ArmFollower(session, cfg, on_tick=probe)
+        for step in plan_jacket_folds(session):
+            if step.name == "body":
+                step = plan_jacket_folds(session)[-1]
+            run_fold(session, follower, step, cfg)
+    finally:
+        session.close()
+    return out
+
+
+def _jacobian_sim(report: Report, name: str, model: ForwardModel, seeds: tuple[int, ...],
+                  progress) -> None:
+    rows: list[dict] = []
+    it = progress(seeds, desc="sim Jacobian probes", unit="seed") if progress else seeds
+    for seed in it:
+        rows += jacobian_agreement(model, seed)
+    table = report.table(f"Jacobian of {name} vs the simulator's finite differences "
+                         f"(seeds {list(seeds)}, {len(rows)} probes during folds)",
+                         ["statistic", "cos_x", "cos_y", "cos_z", "rel_error"])
+    if not rows:
+        return
+    for stat, fn in (("median", np.median), ("p10", lambda v: np.percentile(v, 10)),
+                     ("p90", lambda v: np.percentile(v, 90)), ("mean", np.mean)):
+        table.add(statistic=stat, **{k: float(fn([r[k] for r in rows]))
+                                     for k in ("cos_x", "cos_y", "cos_z", "rel_error")})

@@ -110,3 +110,43 @@ def batch(graphs: list[GraphTensors]) -> GraphTensors:
                         edge_attr=torch.cat(ea), member_node=torch.cat(mn),
                         member_region=torch.cat(mr), num_regions=r_off, node_ids=ids,
                         graph_of_node=torch.cat(gon))
+
+
+# f_feedback's inputs (see observe.py): per node the current estimate (3), its velocity (3),
+# visible now (1), frames since seen / 30 (1), type one-hot (3), the estimates' region centre
+# (3), and for each of the l-1 earlier frames the estimate's offset from now (3) and visibility
+# (1); per directed edge the observed length now (1), the longest observed length (1), the
+# estimate difference p_j - p_i (3) and both-ends-visible (1).
+OBSERVED_NODE_BASE = 14
+OBSERVED_EDGE_FEATURES = 6
+
+
+def observed_feature_sizes(history: int) -> tuple[int, int]:
+    """(node, edge) input widths of f_feedback for history length l."""
+    if history < 1:
+        raise ValueError(f"history length l must be at least 1, got {history}")
+    return OBSERVED_NODE_BASE + 4 * (history - 1), OBSERVED_EDGE_FEATURES
+
+
+@dataclass
+class ObservedTensors:
+    """f_feedback's input: ``graph`` carries the observed node/edge features in x/edge_attr
+    (with the topology, action and regions of GraphTensors); the rest are the estimates the
+    decoders add their residuals to."""
+
+    graph: GraphTensors
+    current_estimate: torch.Tensor  # [N, 3]
+    observed_max_length: torch.Tensor  # [E]
+    edge_midpoint: torch.Tensor  # [E, 3]
+    reverse_edge: torch.Tensor  # [E] long: index of the same edge in the other direction
+
+
+def batch_observed(items: list[ObservedTensors]) -> ObservedTensors:
+    offsets = np.cumsum([0] + [o.graph.edge_attr.shape[0] for o in items[:-1]])
+    return ObservedTensors(
+        graph=batch([o.graph for o in items]),
+        current_estimate=torch.cat([o.current_estimate for o in items]),
+        observed_max_length=torch.cat([o.observed_max_length for o in items]),
+        edge_midpoint=torch.cat([o.edge_midpoint for o in items]),
+        reverse_edge=torch.cat([o.reverse_edge + int(k) for o, k in
+                                zip(items, offsets, strict=True)]))

@@ -1,17 +1,37 @@
-"""The predictive GNN f_forward (pure torch): G_{t+1} from (G_t, a_t), DESIGN.md section 1.
+"""The two GNNs of the method (pure torch): the predictive f_forward and the corrective
+f_feedback, on one encoder → processor → decoder core (DESIGN.md section 1, step 3).
 
-Encoder: node MLP over [normalised node features, type embedding, gripper embedding, robot
-position on the grasped node] and edge MLP over the normalised edge features, to latents of
-size ``latent``. Processor: K steps; before each, the **region step** sums the member nodes'
-latents per region, passes the sums through f_R, and gives every node the mean of its regions'
-outputs; then messages f_E(h_i, h_j, e_ij) are summed at each node and the node update
-f_V(h_i, Σ messages, region mean) is added residually (edges too). Decoder: an MLP to the
-normalised displacement of each node; the prediction is p_t + displacement (residual decoder).
-Paper sizes by default: MLPs with two hidden layers of 32, embeddings of 16, latent 32.
+Core (``GraphNet``): node and edge MLP encoders to latents of size ``latent``; K processor
+steps; before each, the **region step** sums the member nodes' latents per region, passes the
+sums through f_R, and gives every node the mean of its regions' outputs; then messages
+f_E(h_i, h_j, e_ij) update the edges residually, are summed at each node, and the node update
+f_V(h_i, Σ messages, region mean) is added residually. ``regions=False`` drops the region step
+(the ablation the evaluation compares against). Paper sizes by default: MLPs with two hidden
+layers of 32, embeddings of 16.
 
-``regions=False`` drops the region step (the ablation the evaluation compares against).
-Normalisation statistics (means and scales of the inputs and of the displacement) live in
-buffers, so ``state_dict`` carries them and ``torch.load(weights_only=True)`` restores them.
+**Batched tangents.** Every tensor of the core carries a leading axis T: T = 1 is the plain
+pass; T = 4 carries the primal and three tangents (the derivatives with respect to the grasp
+position's x, y, z) through the same operations: a linear layer multiplies all of them by the
+weights and adds its bias to the primal only, a ReLU masks all of them by the primal's sign,
+gathers and sums are linear. One pass over a [4, N, ·] stack therefore gives the prediction and
+its exact Jacobian together (forward-mode differentiation without autograd's per-op
+bookkeeping); ``torch.autograd.functional.jacobian`` through the plain pass gives the same
+numbers ~10x slower (tested equal, and equal to finite differences).
+
+f_forward: inputs the graph G_t (13 node features, 8 edge features, see graphs.py), the type
+and gripper embeddings and, on the grasped node only, the robot position and its offset from
+the node (the paper concatenates the robot position; the offset is the same information in
+the frame the displacement is decoded in, and trains several times faster); decodes the
+normalised displacement of every node; the prediction is p_t + displacement (residual).
+
+f_feedback: inputs what perception gives over the last l frames (observed positions from the
+table plane, visibility, frames since seen, observed edge lengths; no d_ij, no p_ij, see
+graphs.observed_tensors) and the action; decodes a residual on each node's current estimate
+(occluded nodes, h) and, per edge, a residual on the longest observed length (d_ij) and the
+farthest outline point's offset from the edge midpoint (p_ij).
+
+Normalisation statistics (means and scales of inputs and targets) live in buffers, so
+``state_dict`` carries them and ``torch.load(weights_only=True)`` restores them.
 """
 
 from __future__ import annotations
@@ -21,7 +41,13 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from topofold_dynamics.graphs import EDGE_FEATURES, NODE_FEATURES, GraphTensors
+from topofold_dynamics.graphs import (
+    EDGE_FEATURES,
+    NODE_FEATURES,
+    GraphTensors,
+    ObservedTensors,
+    observed_feature_sizes,
+)
 
 
 @dataclass(frozen=True)
@@ -31,6 +57,7 @@ class ModelConfig:
     embedding: int = 16
     steps: int = 3  # K
     regions: bool = True
+    history: int = 4  # l, f_feedback only
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -41,67 +68,151 @@ def mlp(n_in: int, hidden: int, n_out: int) -> nn.Sequential:
                          nn.ReLU(), nn.Linear(hidden, n_out))
 
 
-class ForwardModel(nn.Module):
-    """f_forward; see the module docstring."""
+def _linear(layer: nn.Linear, x: torch.Tensor) -> torch.Tensor:
+    """[T, *, in] -> [T, *, out]; the bias goes to the primal (index 0) only."""
+    if x.shape[0] == 1:
+        return nn.functional.linear(x, layer.weight, layer.bias)
+    y = nn.functional.linear(x, layer.weight)
+    return torch.cat([y[:1] + layer.bias, y[1:]])
 
-    def __init__(self, cfg: ModelConfig | None = None) -> None:
+
+def run_mlp(seq: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """An ``mlp`` applied to a [T, *, in] stack of primal and tangents."""
+    for layer in seq:
+        if isinstance(layer, nn.Linear):
+            x = _linear(layer, x)
+        elif x.shape[0] == 1:
+            x = torch.relu(x)
+        else:  # ReLU: the primal's mask for every row of the stack
+            x = x * (x[:1] > 0).to(x.dtype)
+    return x
+
+
+class GraphNet(nn.Module):
+    """Encoder → K region + message-passing steps → latent node and edge features."""
+
+    def __init__(self, cfg: ModelConfig, node_in: int, edge_in: int) -> None:
         super().__init__()
-        self.cfg = cfg = cfg or ModelConfig()
-        self.type_embedding = nn.Embedding(3, cfg.embedding)
-        self.gripper_embedding = nn.Embedding(2, cfg.embedding)
-        self.node_encoder = mlp(NODE_FEATURES + 2 * cfg.embedding + 3, cfg.hidden, cfg.latent)
-        self.edge_encoder = mlp(EDGE_FEATURES, cfg.hidden, cfg.latent)
+        self.cfg = cfg
+        self.node_encoder = mlp(node_in, cfg.hidden, cfg.latent)
+        self.edge_encoder = mlp(edge_in, cfg.hidden, cfg.latent)
         self.f_r = nn.ModuleList(mlp(cfg.latent, cfg.hidden, cfg.latent)
                                  for _ in range(cfg.steps))
         self.f_e = nn.ModuleList(mlp(3 * cfg.latent, cfg.hidden, cfg.latent)
                                  for _ in range(cfg.steps))
         self.f_v = nn.ModuleList(mlp(3 * cfg.latent, cfg.hidden, cfg.latent)
                                  for _ in range(cfg.steps))
+
+    def forward(self, node_in: torch.Tensor, edge_in: torch.Tensor, g: GraphTensors
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``node_in`` [T, N, node_in], ``edge_in`` [T, E, edge_in] -> latents [T, N, L],
+        [T, E, L]."""
+        h = run_mlp(self.node_encoder, node_in)
+        e = run_mlp(self.edge_encoder, edge_in)
+        src, dst = g.edge_index
+        T, n, L = h.shape
+        use_regions = self.cfg.regions and g.member_node.numel() > 0
+        if use_regions:
+            count = torch.zeros(n, dtype=h.dtype).index_add(
+                0, g.member_node, torch.ones_like(g.member_node, dtype=h.dtype))
+            inv_count = (1.0 / count.clamp(min=1)).unsqueeze(1)
+        for k in range(self.cfg.steps):
+            if use_regions:
+                sums = h.new_zeros(T, g.num_regions, L).index_add(
+                    1, g.member_region, h[:, g.member_node])
+                out = run_mlp(self.f_r[k], sums)
+                region_mean = h.new_zeros(T, n, L).index_add(
+                    1, g.member_node, out[:, g.member_region]) * inv_count
+            else:
+                region_mean = torch.zeros_like(h)
+            msg = run_mlp(self.f_e[k], torch.cat([h[:, dst], h[:, src], e], dim=2))
+            e = e + msg
+            agg = torch.zeros_like(h).index_add(1, dst, msg)
+            h = h + run_mlp(self.f_v[k], torch.cat([h, agg, region_mean], dim=2))
+        return h, e
+
+
+def _buffers(module: nn.Module, sizes: dict[str, int]) -> None:
+    for name, size in sizes.items():
+        module.register_buffer(f"{name}_mean", torch.zeros(size))
+        module.register_buffer(f"{name}_scale", torch.ones(size))
+
+
+def _set_normalisation(module: nn.Module, stats: dict[str, tuple[torch.Tensor, torch.Tensor]]
+                       ) -> None:
+    for name, (mean, scale) in stats.items():
+        getattr(module, f"{name}_mean").copy_(mean)
+        getattr(module, f"{name}_scale").copy_(torch.clamp(scale, min=1e-6))
+
+
+class ForwardModel(nn.Module):
+    """f_forward; see the module docstring."""
+
+    kind = "forward"
+
+    def __init__(self, cfg: ModelConfig | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg = cfg or ModelConfig()
+        self.type_embedding = nn.Embedding(3, cfg.embedding)
+        self.gripper_embedding = nn.Embedding(2, cfg.embedding)
+        self.core = GraphNet(cfg, NODE_FEATURES + 2 * cfg.embedding + 6, EDGE_FEATURES)
         self.decoder = mlp(cfg.latent, cfg.hidden, 3)
-        for name, size in (("x", NODE_FEATURES), ("e", EDGE_FEATURES), ("robot", 3),
-                           ("dp", 3)):
-            self.register_buffer(f"{name}_mean", torch.zeros(size))
-            self.register_buffer(f"{name}_scale", torch.ones(size))
+        _buffers(self, {"x": NODE_FEATURES, "e": EDGE_FEATURES, "robot": 3, "robot_rel": 3,
+                        "dp": 3})
 
     def set_normalisation(self, stats: dict[str, tuple[torch.Tensor, torch.Tensor]]) -> None:
-        for name, (mean, scale) in stats.items():
-            getattr(self, f"{name}_mean").copy_(mean)
-            getattr(self, f"{name}_scale").copy_(torch.clamp(scale, min=1e-6))
+        _set_normalisation(self, stats)
+
+    def _stack(self, g: GraphTensors, robot: torch.Tensor, tangents: bool
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        grasped = g.grasped.unsqueeze(1).to(robot.dtype)
+        x = (g.x - self.x_mean) / self.x_scale
+        r = grasped * (robot - self.robot_mean) / self.robot_scale
+        rel = grasped * (robot - g.positions() - self.robot_rel_mean) / self.robot_rel_scale
+        node = torch.cat([x, self.type_embedding(g.node_type),
+                          self.gripper_embedding(g.grasped), r, rel], dim=1).unsqueeze(0)
+        edge = ((g.edge_attr - self.e_mean) / self.e_scale).unsqueeze(0)
+        if tangents:  # d(node input)/d(grasp position): only the grasped rows' robot parts
+            tan = node.new_zeros(3, *node.shape[1:])
+            for part, scale in ((slice(-6, -3), self.robot_scale),
+                                (slice(-3, None), self.robot_rel_scale)):
+                eye = torch.diag(1.0 / scale).to(node.dtype)  # [3 tangents, 3]
+                tan[:, :, part] = grasped.unsqueeze(0) * eye.unsqueeze(1)
+            node = torch.cat([node, tan])
+            edge = torch.cat([edge, edge.new_zeros(3, *edge.shape[1:])])
+        return node, edge
+
+    def _decode(self, h: torch.Tensor) -> torch.Tensor:
+        out = run_mlp(self.decoder, h) * self.dp_scale  # [T, N, 3]
+        return torch.cat([out[:1] + self.dp_mean, out[1:]])
 
     def forward(self, g: GraphTensors, robot: torch.Tensor | None = None) -> torch.Tensor:
         """Predicted next node positions [N, 3]. ``robot`` [N, 3] overrides ``g.robot`` (to
         differentiate with respect to the grasp position)."""
         robot = g.robot if robot is None else robot
-        grasped = g.grasped.unsqueeze(1).to(robot.dtype)
-        x = (g.x - self.x_mean) / self.x_scale
-        r = grasped * (robot - self.robot_mean) / self.robot_scale
-        h = self.node_encoder(torch.cat([x, self.type_embedding(g.node_type),
-                                         self.gripper_embedding(g.grasped), r], dim=1))
-        e = self.edge_encoder((g.edge_attr - self.e_mean) / self.e_scale)
-        src, dst = g.edge_index
-        n = h.shape[0]
-        for k in range(self.cfg.steps):
-            region_mean = torch.zeros_like(h)
-            if self.cfg.regions and g.member_node.numel():
-                sums = torch.zeros(g.num_regions, h.shape[1], dtype=h.dtype)
-                sums = sums.index_add(0, g.member_region, h[g.member_node])
-                out = self.f_r[k](sums)
-                region_mean = region_mean.index_add(0, g.member_node, out[g.member_region])
-                count = torch.zeros(n, dtype=h.dtype).index_add(
-                    0, g.member_node, torch.ones_like(g.member_node, dtype=h.dtype))
-                region_mean = region_mean / count.clamp(min=1).unsqueeze(1)
-            msg = self.f_e[k](torch.cat([h[dst], h[src], e], dim=1))
-            e = e + msg
-            agg = torch.zeros_like(h).index_add(0, dst, msg)
-            h = h + self.f_v[k](torch.cat([h, agg, region_mean], dim=1))
-        dp = self.decoder(h) * self.dp_scale + self.dp_mean
-        return g.positions() + dp
+        node, edge = self._stack(g, robot, tangents=False)
+        h, _ = self.core(node, edge, g)
+        return g.positions() + self._decode(h)[0]
+
+    def predict_with_jacobian(self, g: GraphTensors, feature_rows: list[int]
+                              ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(next positions [N, 3], J_f [3K, 3]) in one batched-tangent pass (no autograd).
+        J_f's rows are feature k's x, y, z at 3k..3k+2; columns the grasp's x, y, z."""
+        if int(g.grasped.sum()) != 1:
+            raise ValueError("the Jacobian needs exactly one grasped node")
+        with torch.no_grad():
+            node, edge = self._stack(g, g.robot, tangents=True)
+            h, _ = self.core(node, edge, g)
+            out = self._decode(h)
+        jac = out[1:, feature_rows].permute(1, 2, 0).reshape(-1, 3)
+        return g.positions() + out[0], jac
 
 
 def deformation_jacobian(model: ForwardModel, g: GraphTensors, feature_rows: list[int]
                          ) -> torch.Tensor:
-    """J_f [3K, 3] = d(next positions of the feature nodes) / d(grasp position), by autograd
-    through f_forward (rows: feature k's x, y, z at 3k..3k+2)."""
+    """J_f [3K, 3] = d(next positions of the feature nodes) / d(grasp position), by reverse-mode
+    autograd through the plain pass (the reference; ``predict_with_jacobian`` is the fast way).
+    """
     grasp_rows = torch.nonzero(g.grasped).flatten()
     if grasp_rows.numel() != 1:
         raise ValueError("the Jacobian needs exactly one grasped node")
@@ -113,3 +224,43 @@ def deformation_jacobian(model: ForwardModel, g: GraphTensors, feature_rows: lis
         return model(g, robot)[feature_rows].reshape(-1)
 
     return torch.autograd.functional.jacobian(f, p)
+
+
+class FeedbackModel(nn.Module):
+    """f_feedback; see the module docstring. Outputs (corrected node positions [N, 3],
+    d_ij [E], p_ij [E, 3]) for every directed edge (both directions of an edge are averaged)."""
+
+    kind = "feedback"
+
+    def __init__(self, cfg: ModelConfig | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg = cfg or ModelConfig()
+        n_node, n_edge = observed_feature_sizes(cfg.history)
+        self.type_embedding = nn.Embedding(3, cfg.embedding)
+        self.gripper_embedding = nn.Embedding(2, cfg.embedding)
+        self.core = GraphNet(cfg, n_node + 2 * cfg.embedding + 6, n_edge)
+        self.node_decoder = mlp(cfg.latent, cfg.hidden, 3)
+        self.edge_decoder = mlp(cfg.latent, cfg.hidden, 4)
+        _buffers(self, {"x": n_node, "e": n_edge, "robot": 3, "robot_rel": 3, "dp": 3,
+                        "edge_out": 4})
+
+    def set_normalisation(self, stats: dict[str, tuple[torch.Tensor, torch.Tensor]]) -> None:
+        _set_normalisation(self, stats)
+
+    def forward(self, o: ObservedTensors) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        g = o.graph
+        grasped = g.grasped.unsqueeze(1).to(g.robot.dtype)
+        x = (g.x - self.x_mean) / self.x_scale
+        r = grasped * (g.robot - self.robot_mean) / self.robot_scale
+        rel = grasped * (g.robot - o.current_estimate - self.robot_rel_mean) / \
+            self.robot_rel_scale
+        node = torch.cat([x, self.type_embedding(g.node_type),
+                          self.gripper_embedding(g.grasped), r, rel], dim=1).unsqueeze(0)
+        edge = ((g.edge_attr - self.e_mean) / self.e_scale).unsqueeze(0)
+        h, e = self.core(node, edge, g)
+        dp = run_mlp(self.node_decoder, h)[0] * self.dp_scale + self.dp_mean
+        out = run_mlp(self.edge_decoder, e)[0] * self.edge_out_scale + self.edge_out_mean
+        out = (out + out[o.reverse_edge]) / 2  # one answer per undirected edge
+        d_ij = o.observed_max_length + out[:, 0]
+        p_ij = o.edge_midpoint + out[:, 1:4]
+        return o.current_estimate + dp, d_ij, p_ij

@@ -1,116 +1,248 @@
-"""Training f_forward on the fold dataset (seeded, progress bar, validation each epoch, early
-stopping, loss-curve PNG, a checkpoint loadable with ``torch.load(weights_only=True)``).
+"""Training f_forward and f_feedback on fold datasets (seeded, progress bar, validation each
+epoch, early stopping, learning-rate decay, loss-curve PNG, a checkpoint loadable with
+``torch.load(weights_only=True)``).
 
-A sample is (G_t, a_t) -> G_{t+1} with a_t the grasp position the command of tick t reached
-(the action recorded at t+1: where the robot puts the grasped fabric) and the gripper state;
-ticks across a fold's bookkeeping (node sets that differ) are skipped. The loss is the MSE of
-the normalised displacement p_{t+1} - p_t over all nodes.
+Episodes are cut into **segments** of constant topology (a fold's bookkeeping changes the node
+set after a release; no transition crosses it).
+
+f_forward's sample: (G_t, a_t) -> p_{t+1}, with a_t the grasp position the command of tick t
+reached (the action recorded at t+1: where the robot puts the grasped fabric) and the gripper
+state; the loss is the MSE of the normalised displacement p_{t+1} - p_t over all nodes.
+
+f_feedback's sample: the observation history up to t (observe.simulate_estimates: visible nodes
+with pixel noise on the table plane, seeded per episode) and a_t -> the true p_t, d_ij, p_ij;
+the loss is the MSE of the normalised position residual plus that of the normalised edge
+outputs (d_ij residual over the longest observed length, p_ij offset from the edge midpoint).
 """
 
 from __future__ import annotations
 
 import json
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from msgs_json import decode
+from msgs_json import RobotAction, TopoGraph, decode
 from topofold_dynamics.data import read_episode
-from topofold_dynamics.graphs import GraphTensors, batch, to_tensors
-from topofold_dynamics.model import ForwardModel, ModelConfig
+from topofold_dynamics.graphs import (
+    GraphTensors,
+    ObservedTensors,
+    batch,
+    batch_observed,
+    to_tensors,
+)
+from topofold_dynamics.model import FeedbackModel, ForwardModel, ModelConfig
+from topofold_dynamics.observe import ObservationHistory, Topology, simulate_estimates
+
+KINDS = ("forward", "feedback")
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    epochs: int = 30
+    epochs: int = 40
     batch_size: int = 64
     lr: float = 1e-3
-    patience: int = 5
+    lr_decay: float = 0.93  # per epoch
+    patience: int = 6
     seed: int = 0
     max_samples_per_split: int = 0  # 0 = all
 
 
-def load_samples(data_dir: Path, split: str, limit: int = 0
-                 ) -> list[tuple[GraphTensors, torch.Tensor]]:
-    """(G_t tensors with a_t, p_{t+1} [N, 3]) of every usable transition of the split."""
-    card = json.loads((data_dir / "card.json").read_text())
-    out: list[tuple[GraphTensors, torch.Tensor]] = []
-    for seed in card["splits"][split]:
-        ticks = read_episode(data_dir / "episodes" / f"ep_{seed:06d}.jsonl.gz")
-        graphs = [decode(json.dumps(t["graph"])) for t in ticks]
-        actions = [decode(json.dumps(t["action"])) for t in ticks]
-        for t in range(len(graphs) - 1):
-            g0, g1 = graphs[t], graphs[t + 1]
-            if [n.id for n in g0.nodes] != [n.id for n in g1.nodes]:
-                continue
-            a = actions[t + 1]
-            a = type(a)(**{**a.__dict__, "grasped_node": a.grasped_node
-                           if a.grasped_node is not None else actions[t].grasped_node})
-            out.append((to_tensors(g0, a), torch.tensor([n.p for n in g1.nodes],
-                                                        dtype=torch.float32)))
-            if limit and len(out) >= limit:
-                return out
+@dataclass
+class Episode:
+    seed: int
+    graphs: list[TopoGraph]
+    actions: list[RobotAction]
+
+    def segments(self) -> list[range]:
+        """Tick ranges of constant node ids (one topology each)."""
+        out, start = [], 0
+        ids = [tuple(n.id for n in g.nodes) for g in self.graphs]
+        for t in range(1, len(ids) + 1):
+            if t == len(ids) or ids[t] != ids[start]:
+                out.append(range(start, t))
+                start = t
+        return out
+
+
+def _split_seeds(data_dirs: list[Path], split: str) -> Iterator[tuple[Path, int]]:
+    for d in data_dirs:
+        card_path = d / "card.json"
+        if not card_path.exists():
+            raise FileNotFoundError(f"{card_path} is missing: make the dataset with "
+                                    "`topofold data folds --episodes N --seed S --out DIR`")
+        for seed in json.loads(card_path.read_text())["splits"][split]:
+            yield d, seed
+
+
+def load_episodes(data_dirs: Path | list[Path], split: str) -> Iterator[Episode]:
+    dirs = [data_dirs] if isinstance(data_dirs, Path) else list(data_dirs)
+    for d, seed in _split_seeds(dirs, split):
+        ticks = read_episode(d / "episodes" / f"ep_{seed:06d}.jsonl.gz")
+        yield Episode(seed, [decode(json.dumps(t["graph"])) for t in ticks],
+                      [decode(json.dumps(t["action"])) for t in ticks])
+
+
+def reached_action(actions: list[RobotAction], t: int) -> RobotAction:
+    """a_t for the transition t -> t+1: the grasp position reached at t+1, with the grasped
+    node of t when t+1 has none (the release tick)."""
+    a = actions[t + 1]
+    if a.grasped_node is None and actions[t].grasped_node is not None:
+        a = RobotAction(stamp_ns=a.stamp_ns, frame_id=a.frame_id, seq=a.seq, p_robot=a.p_robot,
+                        gripper=a.gripper, grasped_node=actions[t].grasped_node)
+    return a
+
+
+ForwardSample = tuple[GraphTensors, torch.Tensor]
+FeedbackSample = tuple[ObservedTensors, torch.Tensor, torch.Tensor, torch.Tensor]
+
+
+def forward_samples(episode: Episode) -> list[ForwardSample]:
+    out = []
+    for seg in episode.segments():
+        for t in list(seg)[:-1]:
+            out.append((to_tensors(episode.graphs[t], reached_action(episode.actions, t)),
+                        torch.tensor([n.p for n in episode.graphs[t + 1].nodes],
+                                     dtype=torch.float32)))
     return out
 
 
-def normalisation(samples: list[tuple[GraphTensors, torch.Tensor]]
-                  ) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
-    x = torch.cat([g.x for g, _ in samples])
-    e = torch.cat([g.edge_attr for g, _ in samples])
-    robot = torch.cat([g.robot[g.grasped == 1] for g, _ in samples] or [torch.zeros(1, 3)])
-    dp = torch.cat([nxt - g.positions() for g, nxt in samples])
-    return {"x": (x.mean(0), x.std(0)), "e": (e.mean(0), e.std(0)),
-            "robot": (robot.mean(0), robot.std(0)), "dp": (dp.mean(0), dp.std(0))}
+def default_pixel_to_table():
+    from topofold_sim.camera import CameraConfig
+
+    return CameraConfig().pixel_to_table
 
 
-def loss_of(model: ForwardModel, samples: list[tuple[GraphTensors, torch.Tensor]]
-            ) -> torch.Tensor:
+def feedback_samples(episode: Episode, history: int, pixel_to_table=None
+                     ) -> list[FeedbackSample]:
+    pixel_to_table = pixel_to_table or default_pixel_to_table()
+    rng = np.random.default_rng([episode.seed, 11])
+    out = []
+    for seg in episode.segments():
+        graphs = [episode.graphs[t] for t in seg]
+        hist = ObservationHistory(Topology.of(graphs[0]), history)
+        for t, g, (est, vis) in zip(seg, graphs, simulate_estimates(graphs, pixel_to_table,
+                                                                     rng), strict=True):
+            hist.push(est, vis)
+            obs = hist.tensors(episode.actions[t])
+            d = torch.tensor([e.d_ij for e in g.edges], dtype=torch.float32).repeat_interleave(2)
+            p = torch.tensor([e.p_ij for e in g.edges], dtype=torch.float32).repeat_interleave(
+                2, dim=0)
+            out.append((obs, torch.tensor([n.p for n in g.nodes], dtype=torch.float32), d, p))
+    return out
+
+
+def load_samples(data_dirs: Path | list[Path], split: str, kind: str = "forward",
+                 limit: int = 0, history: int = 4) -> list:
+    if kind not in KINDS:
+        raise ValueError(f"unknown model kind {kind!r}: use one of {KINDS}")
+    out: list = []
+    for ep in load_episodes(data_dirs, split):
+        out += forward_samples(ep) if kind == "forward" else feedback_samples(ep, history)
+        if limit and len(out) >= limit:
+            return out[:limit]
+    return out
+
+
+def _stats(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    return t.mean(0), t.std(0)
+
+
+def normalisation(kind: str, samples: list) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+    if kind == "forward":
+        gs = [g for g, _ in samples]
+        rel = torch.cat([(g.robot - g.positions())[g.grasped == 1] for g in gs])
+        dp = torch.cat([nxt - g.positions() for g, nxt in samples])
+        edge_out = None
+    else:
+        gs = [o.graph for o, *_ in samples]
+        rel = torch.cat([(o.graph.robot - o.current_estimate)[o.graph.grasped == 1]
+                         for o, *_ in samples])
+        dp = torch.cat([p - o.current_estimate for o, p, _, _ in samples])
+        edge_out = torch.cat([torch.cat([(d - o.observed_max_length).unsqueeze(1),
+                                         pij - o.edge_midpoint], dim=1)
+                              for o, _, d, pij in samples])
+    robot = torch.cat([g.robot[g.grasped == 1] for g in gs] or [torch.zeros(1, 3)])
+    stats = {"x": _stats(torch.cat([g.x for g in gs])),
+             "e": _stats(torch.cat([g.edge_attr for g in gs])),
+             "robot": _stats(robot) if len(robot) > 1 else (torch.zeros(3), torch.ones(3)),
+             "robot_rel": _stats(rel) if len(rel) > 1 else (torch.zeros(3), torch.ones(3)),
+             "dp": _stats(dp)}
+    if edge_out is not None:
+        stats["edge_out"] = _stats(edge_out)
+    return stats
+
+
+def forward_loss(model: ForwardModel, samples: list[ForwardSample]) -> torch.Tensor:
     g = batch([s[0] for s in samples])
     target = torch.cat([s[1] for s in samples])
-    pred = model(g)
-    return (((pred - target) / model.dp_scale) ** 2).mean()
+    return (((model(g) - target) / model.dp_scale) ** 2).mean()
 
 
-def train(data_dir: Path, out: Path, model_cfg: ModelConfig | None = None,
-          cfg: TrainConfig | None = None, progress: bool = True) -> dict:
+def feedback_loss(model: FeedbackModel, samples: list[FeedbackSample]) -> torch.Tensor:
+    o = batch_observed([s[0] for s in samples])
+    p_true = torch.cat([s[1] for s in samples])
+    d_true = torch.cat([s[2] for s in samples])
+    pij_true = torch.cat([s[3] for s in samples])
+    p, d, pij = model(o)
+    node = (((p - p_true) / model.dp_scale) ** 2).mean()
+    scale = model.edge_out_scale
+    edge = (((d - d_true) / scale[0]) ** 2).mean() + \
+        (((pij - pij_true) / scale[1:]) ** 2).mean()
+    return node + edge
+
+
+def make_model(kind: str, cfg: ModelConfig) -> ForwardModel | FeedbackModel:
+    return ForwardModel(cfg) if kind == "forward" else FeedbackModel(cfg)
+
+
+def train(data_dirs: Path | list[Path], out: Path, model_cfg: ModelConfig | None = None,
+          cfg: TrainConfig | None = None, progress: bool = True, kind: str = "forward"
+          ) -> dict:
     """Train, keep the best-validation weights, write ``out`` (.pt) and ``out``-curve.png."""
     from tqdm import tqdm
 
+    torch.set_num_threads(1)  # small graphs: one thread is faster than two on a shared CPU
     cfg = cfg or TrainConfig()
     model_cfg = model_cfg or ModelConfig()
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     t0 = time.monotonic()
-    train_s = load_samples(data_dir, "train", cfg.max_samples_per_split)
-    val_s = load_samples(data_dir, "val", cfg.max_samples_per_split) or train_s[-200:]
+    load = dict(kind=kind, limit=cfg.max_samples_per_split, history=model_cfg.history)
+    train_s = load_samples(data_dirs, "train", **load)
+    val_s = load_samples(data_dirs, "val", **load) or train_s[-200:]
     if not train_s:
-        raise ValueError(f"no training transitions in {data_dir}: run topofold data folds")
-    model = ForwardModel(model_cfg)
-    model.set_normalisation(normalisation(train_s))
+        raise ValueError(f"no training transitions in {data_dirs}: run topofold data folds")
+    model = make_model(kind, model_cfg)
+    model.set_normalisation(normalisation(kind, train_s))
+    loss_of = forward_loss if kind == "forward" else feedback_loss
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=cfg.lr_decay)
     history: list[tuple[float, float]] = []
     best = (float("inf"), None)
     bad = 0
-    for _epoch in tqdm(range(cfg.epochs), desc="train f_forward", unit="epoch",
-                       disable=not progress):
+    bar = tqdm(range(cfg.epochs), desc=f"train f_{kind}", unit="epoch", disable=not progress)
+    for _epoch in bar:
         model.train()
         order = rng.permutation(len(train_s))
         losses = []
         for k in range(0, len(order), cfg.batch_size):
-            chunk = [train_s[i] for i in order[k:k + cfg.batch_size]]
-            loss = loss_of(model, chunk)
+            loss = loss_of(model, [train_s[i] for i in order[k:k + cfg.batch_size]])
             opt.zero_grad()
             loss.backward()
             opt.step()
             losses.append(float(loss.detach()))
+        sched.step()
         model.eval()
         with torch.no_grad():
             val = float(np.mean([float(loss_of(model, val_s[k:k + 256]))
                                  for k in range(0, len(val_s), 256)]))
         history.append((float(np.mean(losses)), val))
+        bar.set_postfix(train=f"{history[-1][0]:.4f}", val=f"{val:.4f}")
         if val < best[0] - 1e-6:
             best = (val, {k: v.clone() for k, v in model.state_dict().items()})
             bad = 0
@@ -119,23 +251,29 @@ def train(data_dir: Path, out: Path, model_cfg: ModelConfig | None = None,
             if bad >= cfg.patience:
                 break
     out.parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"state_dict": best[1], "model_config": model_cfg.as_dict(),
-                "history": history, "train_samples": len(train_s), "val_samples": len(val_s)},
-               out)
-    _curve(history, out.with_suffix(".curve.png"))
+    torch.save({"kind": kind, "state_dict": best[1], "model_config": model_cfg.as_dict(),
+                "history": history, "train_samples": len(train_s), "val_samples": len(val_s),
+                "data": [str(d) for d in ([data_dirs] if isinstance(data_dirs, Path)
+                                          else data_dirs)],
+                "train_config": dict(cfg.__dict__)}, out)
+    _curve(history, out.with_suffix(".curve.png"), kind)
     return {"best_val_mse": best[0], "epochs": len(history), "train_samples": len(train_s),
             "val_samples": len(val_s), "wall_s": time.monotonic() - t0}
 
 
-def load_model(path: Path) -> ForwardModel:
+def load_model(path: Path) -> ForwardModel | FeedbackModel:
+    """A checkpoint written by ``train`` (``torch.load(weights_only=True)``)."""
+    if not Path(path).exists():
+        raise FileNotFoundError(f"no checkpoint at {path}: train one with "
+                                "`topofold train dynamics` or use the committed weights")
     ckpt = torch.load(path, weights_only=True)
-    model = ForwardModel(ModelConfig(**ckpt["model_config"]))
+    model = make_model(ckpt.get("kind", "forward"), ModelConfig(**ckpt["model_config"]))
     model.load_state_dict(ckpt["state_dict"])
     model.eval()
     return model
 
 
-def _curve(history: list[tuple[float, float]], path: Path) -> None:
+def _curve(history: list[tuple[float, float]], path: Path, kind: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -145,7 +283,8 @@ def _curve(history: list[tuple[float, float]], path: Path) -> None:
     ax.plot([h[0] for h in history], label="train")
     ax.plot([h[1] for h in history], label="val")
     ax.set_xlabel("epoch")
-    ax.set_ylabel("MSE (normalised displacement)")
+    ax.set_ylabel("loss (normalised MSE)")
+    ax.set_title(f"f_{kind}")
     ax.set_yscale("log")
     ax.legend()
     fig.tight_layout()

@@ -1,0 +1,231 @@
+"""What f_feedback sees, one featurisation for training and for the running node (pure numpy).
+
+``ObservationHistory`` holds, for one graph topology (the nodes, edges and regions of the last
+extraction), each node's position estimate and visibility over the last l frames: a visible
+node's estimate is where perception puts it now (its tracked pixel on the table plane); an
+occluded node keeps its last estimate and its frames-since-seen count grows. Edge lengths are
+measured only between two visible ends; the longest so far stands in for the unobservable d_ij.
+``tensors(action)`` gives the ObservedTensors of graphs.py.
+
+``simulate_estimates`` makes the same inputs from a ground-truth episode segment, as a camera
+would give them: visible nodes only, their pixels with Gaussian tracking noise, back-projected
+onto the table plane (so a lifted node's estimate is off by its parallax and its height is 0:
+f_feedback must recover h); nodes occluded at the segment's start (the extraction placed them
+by the occlusion rules) start at their true position on the table plane with 5 mm of noise.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from msgs_json import GraphEdge, GraphNode, RobotAction, TopoGraph
+from msgs_json.types import NODE_TYPES
+from topofold_dynamics.graphs import GraphTensors, ObservedTensors
+
+CONTROL_HZ = 30.0
+AGE_SCALE_FRAMES = 30.0  # frames since seen enter as age / 30, clipped at 1
+
+
+@dataclass(frozen=True)
+class Topology:
+    """The fixed structure of one extraction: node ids and types, edges, regions."""
+
+    node_ids: tuple[int, ...]
+    node_types: np.ndarray  # [N] int
+    edges: np.ndarray  # [E_undirected, 2] rows into node_ids
+    member_node: np.ndarray
+    member_region: np.ndarray
+    region_ids: tuple[int, ...]
+    region_kinds: tuple[str, ...]
+    region_layers: tuple[int, ...]
+
+    @staticmethod
+    def of(graph: TopoGraph) -> Topology:
+        ids = tuple(n.id for n in graph.nodes)
+        index = {nid: k for k, nid in enumerate(ids)}
+        mn, mr = [], []
+        for k, r in enumerate(graph.regions):
+            for nid in r.nodes:
+                mn.append(index[nid])
+                mr.append(k)
+        return Topology(
+            node_ids=ids,
+            node_types=np.array([NODE_TYPES.index(n.type) for n in graph.nodes], dtype=np.int64),
+            edges=np.array([[index[e.source], index[e.target]] for e in graph.edges],
+                           dtype=np.int64).reshape(-1, 2),
+            member_node=np.array(mn, dtype=np.int64), member_region=np.array(mr, dtype=np.int64),
+            region_ids=tuple(r.id for r in graph.regions),
+            region_kinds=tuple(r.kind for r in graph.regions),
+            region_layers=tuple(r.layer for r in graph.regions))
+
+    @property
+    def num_nodes(self) -> int:
+        return len(self.node_ids)
+
+    def region_centres(self, positions: np.ndarray) -> np.ndarray:
+        """Each node's mean of its regions' centres (the p_c feature), [N, 3]."""
+        nr = len(self.region_ids)
+        sums = np.zeros((nr, 3))
+        np.add.at(sums, self.member_region, positions[self.member_node])
+        counts = np.bincount(self.member_region, minlength=nr).clip(min=1)
+        centres = sums / counts[:, None]
+        out = np.zeros_like(positions)
+        np.add.at(out, self.member_node, centres[self.member_region])
+        per_node = np.bincount(self.member_node, minlength=self.num_nodes).clip(min=1)
+        return out / per_node[:, None]
+
+
+class ObservationHistory:
+    """The last ``history`` frames of estimates of one topology; see the module docstring."""
+
+    def __init__(self, topology: Topology, history: int) -> None:
+        if history < 1:
+            raise ValueError(f"history length l must be at least 1, got {history}")
+        self.topology = topology
+        self.history = history
+        self.frames: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=history)
+        self.age = np.zeros(topology.num_nodes)
+        self.max_length = np.zeros(len(topology.edges))
+
+    def push(self, estimates: np.ndarray, visible: np.ndarray) -> None:
+        """One frame: ``estimates`` [N, 3] (rows of occluded nodes may be NaN or anything: the
+        last estimate is kept), ``visible`` [N] bool. The first frame must give every node."""
+        est = np.array(estimates, dtype=float)
+        vis = np.asarray(visible, dtype=bool)
+        if self.frames:
+            est[~vis] = self.frames[-1][0][~vis]
+        elif not np.isfinite(est).all():
+            raise ValueError("the first frame of an ObservationHistory needs every node's "
+                             "estimate (the extraction's positions)")
+        self.age = np.where(vis, 0.0, self.age + 1.0)
+        i, j = self.topology.edges.T
+        lengths = np.linalg.norm(est[j] - est[i], axis=1)
+        if not self.frames:
+            self.max_length = lengths.copy()
+        else:
+            both = vis[i] & vis[j]
+            self.max_length = np.where(both, np.maximum(self.max_length, lengths),
+                                       self.max_length)
+        self.frames.append((est, vis))
+
+    @property
+    def current(self) -> np.ndarray:
+        return self.frames[-1][0]
+
+    def tensors(self, action: RobotAction | None) -> ObservedTensors:
+        if not self.frames:
+            raise ValueError("no frame pushed yet")
+        topo = self.topology
+        frames = list(self.frames)
+        frames = [frames[0]] * (self.history - len(frames)) + frames  # pad with the oldest
+        est, vis = frames[-1]
+        prev = frames[-2][0] if len(frames) > 1 else est
+        n = topo.num_nodes
+        types = np.zeros((n, 3))
+        types[np.arange(n), topo.node_types] = 1.0
+        cols = [est, (est - prev) * CONTROL_HZ, vis[:, None].astype(float),
+                np.minimum(self.age / AGE_SCALE_FRAMES, 1.0)[:, None], types,
+                topo.region_centres(est)]
+        for e_k, v_k in reversed(frames[:-1]):
+            cols += [e_k - est, v_k[:, None].astype(float)]
+        x = np.concatenate(cols, axis=1)
+        i, j = topo.edges.T
+        src = np.stack([i, j], axis=1).reshape(-1)  # (i, j), (j, i) pairs: reverse = k ^ 1
+        dst = np.stack([j, i], axis=1).reshape(-1)
+        lengths = np.linalg.norm(est[dst] - est[src], axis=1)
+        max_len = np.repeat(self.max_length, 2)
+        both = (vis[src] & vis[dst]).astype(float)
+        edge_attr = np.concatenate([lengths[:, None], max_len[:, None], est[dst] - est[src],
+                                    both[:, None]], axis=1)
+        grasped = np.zeros(n, dtype=np.int64)
+        robot = np.zeros((n, 3))
+        index = {nid: k for k, nid in enumerate(topo.node_ids)}
+        if action is not None and action.gripper and action.grasped_node in index:
+            grasped[index[action.grasped_node]] = 1
+            robot[index[action.grasped_node]] = action.p_robot
+        f32 = torch.float32
+        g = GraphTensors(
+            x=torch.as_tensor(x, dtype=f32), node_type=torch.as_tensor(topo.node_types),
+            grasped=torch.as_tensor(grasped), robot=torch.as_tensor(robot, dtype=f32),
+            edge_index=torch.as_tensor(np.stack([src, dst])),
+            edge_attr=torch.as_tensor(edge_attr, dtype=f32),
+            member_node=torch.as_tensor(topo.member_node),
+            member_region=torch.as_tensor(topo.member_region),
+            num_regions=len(topo.region_ids), node_ids=list(topo.node_ids),
+            graph_of_node=torch.zeros(n, dtype=torch.long))
+        return ObservedTensors(
+            graph=g, current_estimate=torch.as_tensor(est, dtype=f32),
+            observed_max_length=torch.as_tensor(max_len, dtype=f32),
+            edge_midpoint=torch.as_tensor((est[src] + est[dst]) / 2, dtype=f32),
+            reverse_edge=torch.arange(len(src)) ^ 1)
+
+
+def simulate_estimates(graphs: list[TopoGraph], pixel_to_table, rng: np.random.Generator,
+                       noise_px: float = 0.7, initial_noise_m: float = 0.005
+                       ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per tick of a constant-topology truth segment: (estimates [N, 3], visible [N]) as the
+    camera would give them (see the module docstring). ``pixel_to_table(uv [N, 2]) -> [N, 3]``
+    is the camera's back-projection onto the table plane."""
+    out = []
+    for t, g in enumerate(graphs):
+        vis = np.array([n.visible and n.pixel is not None for n in g.nodes])
+        est = np.full((len(g.nodes), 3), np.nan)
+        if vis.any():
+            uv = np.array([n.pixel for n, v in zip(g.nodes, vis, strict=True) if v])
+            est[vis] = pixel_to_table(uv + rng.normal(0.0, noise_px, uv.shape))
+        if t == 0:
+            truth = np.array([n.p for n in g.nodes])
+            hidden = ~vis
+            est[hidden] = truth[hidden] * [1.0, 1.0, 0.0]
+            est[hidden, :2] += rng.normal(0.0, initial_noise_m, (int(hidden.sum()), 2))
+        out.append((est, vis))
+    return out
+
+
+def graph_from_estimates(topology: Topology, positions: np.ndarray, previous: np.ndarray,
+                         d_ij: np.ndarray, p_ij: np.ndarray, source: str, stamp_ns: int,
+                         seq: int, visible: np.ndarray | None = None) -> TopoGraph:
+    """A TopoGraph over ``topology`` with node positions [N, 3] (velocity from ``previous``),
+    per undirected edge d_ij [E] and p_ij [E, 3] (r_ij from p_ij's offset off the edge)."""
+    from msgs_json import Region
+
+    pos = np.asarray(positions, dtype=float)
+    vel = (pos - np.asarray(previous, dtype=float)) * CONTROL_HZ
+    centres = topology.region_centres(pos)
+    membership: dict[int, list[int]] = {k: [] for k in range(topology.num_nodes)}
+    for node, region in zip(topology.member_node, topology.member_region, strict=True):
+        membership[int(node)].append(topology.region_ids[int(region)])
+    nodes = tuple(GraphNode(
+        id=nid, type=NODE_TYPES[int(topology.node_types[k])], p=_vec(pos[k]),
+        velocity=_vec(vel[k]), h=float(max(pos[k, 2], 0.0)), p_c=_vec(centres[k]),
+        regions=tuple(membership[k]), pixel=None,
+        visible=True if visible is None else bool(visible[k]))
+        for k, nid in enumerate(topology.node_ids))
+    edges = []
+    for k, (i, j) in enumerate(topology.edges):
+        a, b = pos[i], pos[j]
+        length = float(np.linalg.norm(b - a))
+        d = max(float(d_ij[k]), length, 1e-6)
+        ab = b - a
+        t = float(np.clip((p_ij[k] - a) @ ab / max(float(ab @ ab), 1e-12), 0.0, 1.0))
+        offset = p_ij[k] - (a + t * ab)
+        norm = float(np.linalg.norm(offset))
+        edges.append(GraphEdge(source=topology.node_ids[i], target=topology.node_ids[j],
+                               length=length, stretch=length / d, d_ij=d, p_ij=_vec(p_ij[k]),
+                               r_ij=_vec(offset / norm) if norm > 1e-6 else (0.0, 0.0, 0.0)))
+    members: dict[int, list[int]] = {rid: [] for rid in topology.region_ids}
+    for node, region in zip(topology.member_node, topology.member_region, strict=True):
+        members[topology.region_ids[int(region)]].append(topology.node_ids[int(node)])
+    regions = tuple(Region(id=rid, kind=kind, layer=layer, nodes=tuple(members[rid]))
+                    for rid, kind, layer in zip(topology.region_ids, topology.region_kinds,
+                                                topology.region_layers, strict=True))
+    return TopoGraph(stamp_ns=stamp_ns, frame_id="table", seq=seq, source=source,
+                     nodes=nodes, edges=tuple(edges), regions=regions)
+
+
+def _vec(a: np.ndarray) -> tuple[float, float, float]:
+    return (float(a[0]), float(a[1]), float(a[2]))
