@@ -1,0 +1,344 @@
+"""The geometric half of perception: occlusion rules, graph assembly, the template baseline, the
+tracker and the camera bridge's core, on hand-made label images, synthetic images and frames
+rendered by the sim (ground-truth keypoints and segmentation)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from msgs_json import Keypoint, TopoGraph, decode, encode
+from topofold_perception.assembly import (
+    AssemblyConfig,
+    assemble,
+    assemble_output,
+    draw_graph,
+    find_pieces,
+    occluded_pieces_join,
+)
+from topofold_perception.bridge import (
+    BridgeError,
+    FrameSource,
+    calibration_yaml,
+    decode_image,
+    load_calibration,
+)
+from topofold_perception.evaluate_graph import (
+    TrackedFrame,
+    TruthNoise,
+    compare,
+    observed_from_truth,
+    sim_frames,
+    track_episode,
+    truth_output,
+)
+from topofold_perception.template import default_template, fit_template
+from topofold_perception.tracker import NodeTracker, TrackerConfig, tracked_graph
+from topofold_perception.types import CameraModel
+from topofold_sim.camera import CameraConfig
+
+SLEEVE, BODY_0, BODY_1 = 1, 2, 3
+CAMERA = CameraModel.from_sim(CameraConfig())
+
+
+def kp(t: str, u: float, v: float) -> Keypoint:
+    return Keypoint(type=t, u=float(u), v=float(v), score=1.0, visible=True)
+
+
+# --- sim frames (one seeded fling, folded by the sim's scripted folds) --------------------
+
+
+@pytest.fixture(scope="module")
+def sim_run():
+    from topofold_sim.session import SimSession
+
+    session = SimSession()
+    ticks: list[TrackedFrame] = []
+    frames = sim_frames(0, session, on_tick=ticks.append, max_ticks=240)
+    session.close()
+    return {f.kind: f for f in frames}, ticks
+
+
+@pytest.mark.parametrize("kind", ["fling", "sleeve_folded", "body_folded"])
+def test_assembly_on_sim_frames_has_the_truth_structure(sim_run, kind: str) -> None:
+    frame = sim_run[0][kind]
+    ex = assemble_output(truth_output(frame), frame.camera)
+    assert ex.ok, ex.failure
+    m = compare(ex, frame.truth)
+    assert m.counts_equal and m.connected, (ex.graph.count_by_type(), m)
+    assert ex.graph.source == "observed" and not ex.graph.invariant_errors()
+    assert decode(encode(ex.graph)) == ex.graph
+    if kind == "fling":  # the flat jacket: the exact ground-truth graph, edge for edge
+        assert m.edge_precision == 1.0 and m.edge_recall == 1.0
+        assert sorted(r.kind for r in ex.graph.regions) == ["body", "sleeve", "sleeve"]
+    if kind == "body_folded":  # the fold's crease nodes are shared by two body regions
+        creases = [n for n in ex.graph.nodes if n.type == "crease"]
+        assert creases and all(len(n.regions) == 2 for n in creases)
+        assert m.edge_recall > 0.3
+
+
+def test_assembly_geometry_is_on_the_table(sim_run) -> None:
+    frame = sim_run[0]["fling"]
+    ex = assemble_output(truth_output(frame), frame.camera)
+    truth = {tuple(np.round(n.pixel, 3)): n for n in frame.truth.nodes}
+    errors = [np.linalg.norm(np.subtract(n.p[:2], truth[tuple(np.round(n.pixel, 3))].p[:2]))
+              for n in ex.graph.nodes]
+    assert max(errors) < 0.01  # a flat garment: the table plane is right to a centimetre
+    for e in ex.graph.edges:
+        assert e.stretch == pytest.approx(1.0) and e.d_ij == pytest.approx(e.length)
+        assert np.linalg.norm(e.r_ij) in (pytest.approx(0.0), pytest.approx(1.0))
+
+
+def test_noisy_truth_inputs_and_dropout(sim_run) -> None:
+    frame = sim_run[0]["fling"]
+    rng = np.random.default_rng(3)
+    noisy = truth_output(frame, TruthNoise(keypoint_std_px=1.0, border_flip=0.2), rng)
+    m = compare(assemble_output(noisy, frame.camera), frame.truth)
+    assert m.success and m.edge_f1 > 0.9
+    # a dropped keypoint: the counts no longer equal the truth's, so the extraction is judged
+    # failed (the metric can fail)
+    out = truth_output(frame)
+    fewer = type(out)(keypoints=out.keypoints[1:], segmentation=out.segmentation)
+    assert not compare(assemble_output(fewer, frame.camera), frame.truth).success
+
+
+def test_template_fits_flat_but_cannot_fold(sim_run) -> None:
+    flat, folded = sim_run[0]["fling"], sim_run[0]["body_folded"]
+    ex = fit_template(flat.truth_keypoints(), flat.camera)
+    assert ex.ok and len(ex.graph.nodes) == 16 and not ex.graph.invariant_errors()
+    assert compare(ex, flat.truth).success
+    ex_f = fit_template(folded.truth_keypoints(), folded.camera)
+    assert ex_f.graph is None or ex_f.graph.count_by_type()["crease"] == 0
+    assert not compare(ex_f, folded.truth).success
+
+
+def test_template_recovers_a_known_similarity() -> None:
+    tpl = default_template()
+    pts = tpl.points_m - tpl.points_m.mean(axis=0)
+    angle, scale, shift = 0.6, 250.0, np.array([120.0, 130.0])
+    for mirror in (False, True):
+        r = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]]) * scale
+        m = r @ np.diag([-1.0 if mirror else 1.0, -1.0])
+        uv = pts @ m.T + shift
+        ex = fit_template([kp(t, u, v) for t, (u, v) in zip(tpl.types, uv, strict=True)],
+                          CAMERA)
+        got = np.array([n.pixel for n in ex.graph.nodes])
+        # the jacket is left-right symmetric: a node may take its mirror twin's place
+        nearest = np.linalg.norm(got[:, None] - uv[None], axis=2).min(axis=1)
+        assert nearest.max() < 1e-6 and all(n.visible for n in ex.graph.nodes)
+
+
+# --- occlusion rules on hand-made label images --------------------------------------------
+
+
+def _canvas() -> np.ndarray:
+    return np.zeros((CAMERA.height, CAMERA.width), np.uint8)
+
+
+def test_rule1_occluded_pieces_join_only_through_upper_fabric() -> None:
+    seg = _canvas()
+    seg[60:120, 60:180] = BODY_0
+    seg[120:140, 40:200] = SLEEVE  # a sleeve across the body
+    seg[140:200, 60:180] = BODY_0
+    pieces = [p for p in find_pieces(seg, 12) if p.cls == BODY_0]
+    assert len(pieces) == 2
+    upper = (seg > 0) & (seg != BODY_0)
+    assert occluded_pieces_join(pieces[0].mask, pieces[1].mask, upper)
+    gap = seg.copy()
+    gap[120:140] = 0  # background between them: two garments, not one occluded
+    assert not occluded_pieces_join(pieces[0].mask, pieces[1].mask, (gap > 0) & (gap != BODY_0))
+    # assembled: one body region around both pieces, the sleeve's root on it
+    kps = [kp("vertex", 61, 61), kp("vertex", 179, 61), kp("vertex", 179, 199),
+           kp("vertex", 61, 199), kp("sleeve", 60, 130), kp("sleeve", 45, 130)]
+    ex = assemble(kps, seg, CAMERA)
+    assert ex.ok, ex.failure
+    body = [r for r in ex.graph.regions if r.kind == "body"]
+    assert len(body) == 1 and set(body[0].nodes) >= {0, 1, 2, 3}
+    assert [r.nodes for r in ex.graph.regions if r.kind == "sleeve"] == [(4, 5)]
+
+
+def _folded_canvas() -> np.ndarray:
+    seg = _canvas()
+    seg[60:200, 60:180] = BODY_0  # the body...
+    seg[130:200, 60:180] = BODY_1  # ...its lower half with a flap folded over it
+    return seg
+
+
+def test_rule2_crease_in_the_band_keeps_two_regions_joined() -> None:
+    seg = _folded_canvas()
+    corners = [kp("vertex", 61, 61), kp("vertex", 179, 61), kp("vertex", 179, 199),
+               kp("vertex", 61, 199)]
+    creases = [kp("crease", 60.5, 130.5), kp("crease", 179.5, 130.5)]
+    ex = assemble(corners + creases, seg, CAMERA)
+    assert ex.ok, ex.failure
+    body = sorted((r for r in ex.graph.regions if r.kind == "body"), key=lambda r: r.nodes)
+    assert len(body) == 2
+    assert {4, 5} <= set(body[0].nodes) and {4, 5} <= set(body[1].nodes)
+    assert {n.id: len(n.regions) for n in ex.graph.nodes if n.type == "crease"} == {4: 2, 5: 2}
+    flap = next(r for r in body if 2 in r.nodes)
+    assert flap.layer == 1 and set(flap.nodes) == {2, 3, 4, 5}
+    # the flap's fabric lies one layer up
+    assert ex.graph.node(2).h > ex.graph.node(0).h
+    # no crease near the band: one top fabric over more layers, one region
+    ex1 = assemble(corners, seg, CAMERA)
+    assert ex1.ok and len([r for r in ex1.graph.regions if r.kind == "body"]) == 1
+    # a crease far from the upper fabric is not a fold of this pair
+    far = assemble(corners + [kp("crease", 120, 80)], seg, CAMERA,
+                   AssemblyConfig(lower_reach_px=40.0))
+    assert not far.ok and far.failure.reason == "unassigned_keypoint"
+
+
+def test_failures_say_why() -> None:
+    ex = assemble([kp("vertex", 10, 10)], _canvas(), CAMERA)
+    assert ex.failure.reason == "no_garment" and "no garment" in ex.failure.message
+    bad = assemble([], np.zeros((10, 10), np.uint8), CAMERA)
+    assert bad.failure.reason == "bad_input" and "calibration" in bad.failure.message
+    seg = _canvas()
+    seg[60:200, 60:180] = BODY_0
+    few = assemble([kp("vertex", 61, 61)], seg, CAMERA)
+    assert few.failure.reason == "too_few_keypoints" and "retry" in few.failure.message
+    seg[100:110, 200:250] = SLEEVE  # a sleeve lying apart, its keypoints unjoinable
+    apart = assemble([kp("vertex", 61, 61), kp("vertex", 179, 61), kp("vertex", 179, 199),
+                      kp("sleeve", 230, 105), kp("sleeve", 245, 105)], seg, CAMERA)
+    assert apart.failure.reason == "disconnected" and "2 parts" in apart.failure.message
+    off = assemble([kp("vertex", 61, 61), kp("vertex", 179, 61), kp("vertex", 5, 5)], seg,
+                   CAMERA)
+    assert off.ok and len(off.dropped) == 1 and "off the garment" in off.dropped[0]
+
+
+def test_overlay_draws_the_graph(sim_run) -> None:
+    frame = sim_run[0]["fling"]
+    ex = assemble_output(truth_output(frame), frame.camera)
+    img = draw_graph(frame.rgb, ex.graph, frame.layers, scale=2)
+    assert img.shape == (2 * frame.rgb.shape[0], 2 * frame.rgb.shape[1], 3)
+    plain = cv2.resize(frame.rgb, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST)
+    assert (img != plain).any(axis=2).mean() > 0.02
+
+
+# --- tracker ---------------------------------------------------------------------------
+
+
+def _texture(seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    noise = rng.integers(0, 255, (64, 64, 3), dtype=np.uint8)
+    return cv2.GaussianBlur(cv2.resize(noise, (256, 256), interpolation=cv2.INTER_LINEAR),
+                            (5, 5), 0)
+
+
+def _graph(points: list[tuple[float, float]]) -> TopoGraph:
+    from msgs_json import GraphNode
+
+    nodes = tuple(GraphNode(id=i, type="vertex", p=(0.0, 0.0, 0.0), velocity=(0.0, 0.0, 0.0),
+                            h=0.0, p_c=(0.0, 0.0, 0.0), regions=(), pixel=p, visible=True)
+                  for i, p in enumerate(points))
+    return TopoGraph(stamp_ns=0, frame_id="table", seq=7, source="observed", nodes=nodes,
+                     edges=(), regions=())
+
+
+def test_tracker_follows_a_moving_texture() -> None:
+    base = _texture()
+    points = [(80.0, 90.0), (150.5, 120.25), (170.0, 60.0)]
+    tracker = NodeTracker(CAMERA)
+    tracker.seed(_graph(points), base)
+    step = np.array([1.7, -1.1])
+    for k in range(1, 11):
+        shift = np.float32([[1, 0, step[0] * k], [0, 1, step[1] * k]])
+        tracks = tracker.update(cv2.warpAffine(base, shift, (256, 256),
+                                               borderMode=cv2.BORDER_REFLECT), stamp_ns=k)
+    assert tracks.graph_seq == 7 and not tracks.invariant_errors()
+    for t, p in zip(tracks.tracks, points, strict=True):
+        assert t.visible and t.confidence > 0.5
+        assert np.linalg.norm(np.subtract(t.pixel, np.add(p, 10 * step))) < 0.3
+
+
+def test_forward_backward_rejects_an_occluded_node() -> None:
+    base = _texture(1)
+    points = [(80.0, 90.0), (170.0, 170.0)]
+    tracker = NodeTracker(CAMERA)
+    tracker.seed(_graph(points), base)
+    occluded = base.copy()
+    occluded[150:195, 150:195] = _texture(2)[150:195, 150:195]  # something else on top
+    t = tracker.update(occluded).tracks
+    assert t[0].visible and not t[1].visible and t[1].confidence == 0.0
+    assert t[1].pixel == pytest.approx(points[1])  # held where it was last seen
+    t = tracker.update(base).tracks  # the occluder leaves: the node is found again
+    assert t[1].visible and np.linalg.norm(np.subtract(t[1].pixel, points[1])) < 0.3
+
+
+def test_tracker_on_a_sim_fold(sim_run) -> None:
+    _, ticks = sim_run
+    stats = track_episode(ticks, CAMERA)
+    assert stats.frames >= 200
+    errors = np.asarray(stats.errors_px)
+    assert np.median(errors) < 1.0 and np.percentile(errors, 90) < 5.0
+    assert stats.kept_visible / stats.truth_visible > 0.4  # a node lost by a fold stays lost
+
+
+def test_tracked_graph_moves_the_observed_graph(sim_run) -> None:
+    frame = sim_run[0]["fling"]
+    graph = assemble_output(truth_output(frame), frame.camera).graph
+    tracker = NodeTracker(frame.camera)
+    tracker.seed(graph, frame.rgb)
+    shifted = cv2.warpAffine(frame.rgb, np.float32([[1, 0, 2], [0, 1, 0]]), (256, 256),
+                             borderMode=cv2.BORDER_REPLICATE)
+    tracks = tracker.update(shifted, stamp_ns=graph.stamp_ns + 33_000_000)
+    moved = tracked_graph(graph, tracks, frame.camera, previous=graph)
+    assert moved.source == "tracked" and not moved.invariant_errors()
+    seen = [n for n in moved.nodes if n.visible]
+    assert len(seen) > len(moved.nodes) // 2
+    for n in seen:  # 2 px right = table +x
+        assert n.velocity[0] > 0
+    with pytest.raises(ValueError, match="cannot move graph"):
+        other = observed_from_truth(frame.truth)
+        tracked_graph(type(other)(**{**other.__dict__, "seq": graph.seq + 1}), tracks,
+                      frame.camera)
+
+
+def test_tracker_config_and_inputs_are_checked() -> None:
+    with pytest.raises(ValueError, match="odd"):
+        TrackerConfig(window_px=20)
+    tracker = NodeTracker(CAMERA)
+    with pytest.raises(RuntimeError, match="before seed"):
+        tracker.update(_texture())
+    with pytest.raises(ValueError, match="uint8"):
+        tracker.seed(_graph([(1.0, 1.0)]), np.zeros((256, 256, 3), np.float32))
+
+
+# --- bridge core -------------------------------------------------------------------------
+
+
+def test_calibration_round_trip_and_errors(tmp_path) -> None:
+    path = tmp_path / "cam.yaml"
+    path.write_text(calibration_yaml(CAMERA))
+    calib = load_calibration(path)
+    model = calib.camera_model()
+    assert np.allclose(model.K, CAMERA.K) and np.allclose(model.t_cam_table, CAMERA.t_cam_table)
+    uv = np.array([[30.0, 200.0]])
+    assert np.allclose(model.pixel_to_table(uv), CAMERA.pixel_to_table(uv))
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("image_width: 256\nimage_height: 256\ncamera_matrix: {data: [1, 2]}\n")
+    with pytest.raises(BridgeError, match="camera_matrix must hold 9"):
+        load_calibration(bad)
+
+
+def test_frame_source_reads_an_image_folder(tmp_path) -> None:
+    for k in range(3):
+        cv2.imwrite(str(tmp_path / f"f{k:02d}.png"), np.full((8, 10, 3), 10 * k, np.uint8))
+    src = FrameSource.open(str(tmp_path))
+    frames = list(src)
+    assert len(frames) == 3 and frames[2].shape == (8, 10, 3) and frames[2][0, 0, 0] == 20
+    with pytest.raises(BridgeError, match="no such"):
+        FrameSource.open(str(tmp_path / "missing"))
+
+
+def test_decode_image_rejects_malformed_payloads() -> None:
+    rgb = np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3)
+    assert (decode_image("rgb8", 2, 3, 9, rgb.tobytes()) == rgb).all()
+    assert (decode_image("bgr8", 2, 3, 9, rgb.tobytes()) == rgb[..., ::-1]).all()
+    with pytest.raises(BridgeError, match="encoding"):
+        decode_image("16UC1", 2, 3, 6, b"\0" * 12)
+    with pytest.raises(BridgeError, match="bytes"):
+        decode_image("rgb8", 2, 3, 9, b"\0" * 10)
+    with pytest.raises(BridgeError, match="empty"):
+        decode_image("rgb8", 0, 3, 9, b"")

@@ -1,0 +1,487 @@
+"""Perception's ROS 2 nodes (DESIGN.md section 3): the extractor, the tracker and the camera
+bridge, thin shells over ``assembly``, ``tracker`` and ``bridge``.
+
+- **extractor** subscribes ``/camera/color/image_raw`` (rgb8/bgr8) and
+  ``/camera/color/camera_info``; publishes ``/topofold/keypoints`` (KeypointSet JSON),
+  ``/topofold/segmentation`` (mono8 class ids), ``/topofold/graph/observed`` (TopoGraph JSON,
+  when the extraction succeeds; a failure is logged with its reason and counted) and
+  ``/topofold/debug/image`` (rgb8 overlay). ``perception:=model`` (default) runs the learned
+  half (``topofold_perception.infer.Perceiver``; a clear error if it or its weights are
+  missing). ``perception:=truth`` is the explicit ground-truth mode: keypoints from
+  ``/sim/garment_truth`` and the layer image from ``truth_layers_topic`` (mono8), for tests and
+  for measuring the geometric half alone.
+- **tracker** subscribes the image, the camera info and ``/topofold/graph/observed``; tracks
+  every node on every image and publishes ``/topofold/tracks`` (NodeTracks JSON).
+- **camera_bridge** publishes the camera topics from a video file, an image folder or a V4L2
+  device with a calibration YAML (``bridge.py``).
+
+Every node publishes ``/diagnostics`` once a second; a malformed input is dropped with a logged
+(throttled) reason and counted. One module, three nodes: ``role:=extractor|tracker|
+camera_bridge`` picks one (``python -m topofold_perception.node --ros-args -p role:=tracker``);
+the colcon executables ``extractor``, ``tracker`` and ``camera_bridge`` do the same.
+
+The table pose (``R_cam_table``, ``t_cam_table``: p_cam = R p_table + t) is a parameter of the
+extractor and tracker (CameraInfo has none); the defaults are the sim's overhead camera.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import CameraInfo, Image
+from std_msgs.msg import String
+
+from msgs_json import DecodeError, KeypointSet, TopoGraph, decode, encode
+from topofold.ros.common import declare_config, run_node
+from topofold_perception.assembly import AssemblyConfig, assemble, draw_graph
+from topofold_perception.bridge import (
+    BridgeError,
+    FrameSource,
+    decode_image,
+    fit_to_calibration,
+    load_calibration,
+)
+from topofold_perception.tracker import NodeTracker, TrackerConfig
+from topofold_perception.types import CameraModel, PerceptionOutput
+
+CAMERA_FRAME = "camera_color_optical"
+IMAGE_TOPIC = "/camera/color/image_raw"
+INFO_TOPIC = "/camera/color/camera_info"
+# The sim's overhead camera looking straight down from 1.1 m (topofold_sim.camera).
+SIM_R_CAM_TABLE = (1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0)
+SIM_T_CAM_TABLE = (0.0, 0.0, 1.1)
+
+
+def _stamp_ns(header) -> int:
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
+def _time_msg(ns: int):
+    from builtin_interfaces.msg import Time
+
+    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def image_msg(array: np.ndarray, stamp_ns: int, encoding: str = "rgb8") -> Image:
+    """An rgb8 [H, W, 3] or mono8 [H, W] array as a sensor_msgs/Image."""
+    h, w = array.shape[:2]
+    channels = 1 if array.ndim == 2 else 3
+    msg = Image(height=h, width=w, encoding=encoding, is_bigendian=0, step=channels * w,
+                data=np.ascontiguousarray(array, np.uint8).tobytes())
+    msg.header.stamp, msg.header.frame_id = _time_msg(stamp_ns), CAMERA_FRAME
+    return msg
+
+
+def camera_info_msg(width: int, height: int, K: np.ndarray, D: np.ndarray, R: np.ndarray,
+                    P: np.ndarray, model: str, stamp_ns: int) -> CameraInfo:
+    info = CameraInfo(height=height, width=width, distortion_model=model,
+                      d=[float(x) for x in D], k=np.asarray(K, float).ravel().tolist(),
+                      r=np.asarray(R, float).ravel().tolist(),
+                      p=np.asarray(P, float).ravel().tolist())
+    info.header.stamp, info.header.frame_id = _time_msg(stamp_ns), CAMERA_FRAME
+    return info
+
+
+class _PerceptionNode(Node):
+    """Shared plumbing: counters, dropping with a reason, image + camera info, diagnostics."""
+
+    def __init__(self, name: str, counters: tuple[str, ...]) -> None:
+        super().__init__(name)
+        self._diag_name = name
+        self._counts = dict.fromkeys(("images", "dropped_images", *counters), 0)
+        self._last_reason = ""
+        self._camera: CameraModel | None = None
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_timer(1.0, self._publish_diagnostics)
+
+    def _drop(self, counter: str, reason: str) -> None:
+        self._counts[counter] = self._counts.get(counter, 0) + 1
+        self._last_reason = reason
+        self.get_logger().warning(reason, throttle_duration_sec=1.0)
+
+    def _table_pose(self, cfg) -> tuple[np.ndarray, np.ndarray]:
+        R = np.asarray(cfg.R_cam_table, float)
+        t = np.asarray(cfg.t_cam_table, float)
+        if R.size != 9 or t.size != 3:
+            raise ValueError(f"R_cam_table needs 9 numbers and t_cam_table 3, got {R.size} "
+                             f"and {t.size}")
+        return R.reshape(3, 3), t
+
+    def _on_info(self, msg: CameraInfo) -> None:
+        K = np.asarray(msg.k, float).reshape(3, 3)
+        if msg.width <= 0 or msg.height <= 0 or K[0, 0] <= 0 or K[1, 1] <= 0:
+            self._drop("dropped_infos", f"dropped a camera_info: size {msg.width}x"
+                                        f"{msg.height}, fx {K[0, 0]}, fy {K[1, 1]}")
+            return
+        R, t = self._pose
+        self._camera = CameraModel(int(msg.width), int(msg.height), K, R, t)
+
+    def _image(self, msg: Image) -> np.ndarray | None:
+        """The message as an rgb array matching the camera info, or None (dropped)."""
+        self._counts["images"] += 1
+        try:
+            rgb = decode_image(msg.encoding, msg.height, msg.width, msg.step, bytes(msg.data))
+        except BridgeError as err:
+            self._drop("dropped_images", f"dropped an image: {err}")
+            return None
+        if rgb.ndim != 3:
+            self._drop("dropped_images", f"dropped an image: {msg.encoding} where rgb8 or bgr8 "
+                                         f"belongs")
+            return None
+        if self._camera is None:
+            self._drop("dropped_images", "dropped an image: no camera_info received yet")
+            return None
+        if (self._camera.width, self._camera.height) != (rgb.shape[1], rgb.shape[0]):
+            self._drop("dropped_images", f"dropped a {rgb.shape[1]}x{rgb.shape[0]} image: the "
+                                         f"camera_info is {self._camera.width}x"
+                                         f"{self._camera.height}")
+            return None
+        return rgb
+
+    def _publish_diagnostics(self) -> None:
+        status = DiagnosticStatus(name=self._diag_name, hardware_id="topofold",
+                                  level=DiagnosticStatus.OK if not self._last_reason
+                                  else DiagnosticStatus.WARN,
+                                  message=self._last_reason or "ok")
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in self._counts.items()]
+        status.values += [KeyValue(key=k, value=v) for k, v in self._extra_diagnostics()]
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self._diag_pub.publish(msg)
+
+    def _extra_diagnostics(self) -> list[tuple[str, str]]:
+        return []
+
+
+# --- extractor ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ExtractorNodeConfig:
+    perception: str = "model"  # "model" (the learned half) or "truth" (ground truth, explicit)
+    weights: str = ""  # the Perceiver's weights ("" = its committed default)
+    truth_layers_topic: str = "/sim/layers"
+    extract_period_s: float = 0.0  # at most one extraction per this much ROS time (0 = all)
+    publish_debug: bool = True
+    R_cam_table: tuple[float, ...] = SIM_R_CAM_TABLE
+    t_cam_table: tuple[float, ...] = SIM_T_CAM_TABLE
+    fabric_thickness_m: float = AssemblyConfig.fabric_thickness_m
+
+
+class ExtractorNode(_PerceptionNode):
+    """Image -> keypoints, segmentation, observed graph, debug overlay."""
+
+    def __init__(self) -> None:
+        super().__init__("extractor", ("dropped_infos", "dropped_truths", "extractions",
+                                       "failed_extractions"))
+        self.cfg = cfg = declare_config(self, ExtractorNodeConfig)
+        self._pose = self._table_pose(cfg)
+        self._assembly = AssemblyConfig(fabric_thickness_m=float(cfg.fabric_thickness_m))
+        self._perceiver = None
+        self._truth = None
+        self._layers: tuple[int, np.ndarray] | None = None
+        self._last_extract_ns: int | None = None
+        self._seq = 0
+        self._extract_ms: deque[float] = deque(maxlen=300)
+        if cfg.perception == "model":
+            self._perceiver = _load_perceiver(cfg.weights)
+        elif cfg.perception != "truth":
+            raise ValueError(f"perception:={cfg.perception!r}: use 'model' or 'truth'")
+        reliable = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
+        self._kp_pub = self.create_publisher(String, "/topofold/keypoints", reliable)
+        self._seg_pub = self.create_publisher(Image, "/topofold/segmentation", reliable)
+        self._graph_pub = self.create_publisher(String, "/topofold/graph/observed", reliable)
+        self._debug_pub = self.create_publisher(Image, "/topofold/debug/image", reliable)
+        self.create_subscription(CameraInfo, INFO_TOPIC, self._on_info, reliable)
+        self.create_subscription(Image, IMAGE_TOPIC, self._on_image, reliable)
+        if cfg.perception == "truth":
+            self.create_subscription(String, "/sim/garment_truth", self._on_truth, reliable)
+            self.create_subscription(Image, cfg.truth_layers_topic, self._on_layers, reliable)
+            self.get_logger().info(f"ground-truth perception: keypoints from "
+                                   f"/sim/garment_truth, layers from {cfg.truth_layers_topic}")
+
+    def _on_truth(self, msg: String) -> None:
+        try:
+            truth = decode(msg.data)
+        except DecodeError as err:
+            self._drop("dropped_truths", f"dropped a garment truth: {err}")
+            return
+        if not isinstance(truth, TopoGraph):
+            self._drop("dropped_truths", f"dropped a {type(truth).__name__} on "
+                                         f"/sim/garment_truth")
+            return
+        self._truth = truth
+
+    def _on_layers(self, msg: Image) -> None:
+        try:
+            layers = decode_image(msg.encoding, msg.height, msg.width, msg.step,
+                                  bytes(msg.data))
+        except BridgeError as err:
+            self._drop("dropped_truths", f"dropped a layer image: {err}")
+            return
+        if layers.ndim != 2 or layers.max(initial=0) > 4:
+            self._drop("dropped_truths", "dropped a layer image: mono8 class ids 0..4 needed")
+            return
+        self._layers = (_stamp_ns(msg.header), layers)
+
+    def _perceive(self, rgb: np.ndarray) -> PerceptionOutput | None:
+        if self._perceiver is not None:
+            return self._perceiver.run(rgb)
+        from msgs_json import Keypoint
+
+        if self._truth is None or self._layers is None:
+            self._drop("dropped_images", "truth perception: no /sim/garment_truth or layer "
+                                         "image received yet")
+            return None
+        kps = tuple(Keypoint(type=n.type, u=float(n.pixel[0]), v=float(n.pixel[1]), score=1.0,
+                             visible=True)
+                    for n in self._truth.nodes if n.visible and n.pixel is not None)
+        return PerceptionOutput(keypoints=kps, segmentation=self._layers[1])
+
+    def _on_image(self, msg: Image) -> None:
+        rgb = self._image(msg)
+        if rgb is None:
+            return
+        stamp = _stamp_ns(msg.header)
+        period_ns = int(self.cfg.extract_period_s * 1e9)
+        if self._last_extract_ns is not None and 0 <= stamp - self._last_extract_ns < period_ns:
+            return
+        t0 = time.perf_counter()
+        out = self._perceive(rgb)
+        if out is None:
+            return
+        if out.segmentation.shape != rgb.shape[:2]:
+            self._drop("dropped_images", f"segmentation {out.segmentation.shape} does not match "
+                                         f"the image {rgb.shape[:2]}")
+            return
+        h, w = rgb.shape[:2]
+        ex = assemble(out.keypoints, out.segmentation, self._camera, self._assembly, stamp,
+                      self._seq)
+        self._extract_ms.append((time.perf_counter() - t0) * 1e3)
+        self._last_extract_ns = stamp
+        kps = tuple(k for k in out.keypoints if 0 <= k.u <= w and 0 <= k.v <= h)
+        self._kp_pub.publish(String(data=encode(KeypointSet(
+            stamp_ns=stamp, frame_id=CAMERA_FRAME, seq=self._seq, image_width=w,
+            image_height=h, keypoints=kps))))
+        self._seg_pub.publish(image_msg(out.segmentation, stamp, "mono8"))
+        if ex.graph is not None:
+            self._counts["extractions"] += 1
+            self._graph_pub.publish(String(data=encode(ex.graph)))
+        else:
+            self._drop("failed_extractions", f"extraction failed ({ex.failure.reason}): "
+                                             f"{ex.failure.message}")
+        if self.cfg.publish_debug:
+            label = "ok" if ex.graph is not None else f"failed: {ex.failure.reason}"
+            self._debug_pub.publish(image_msg(draw_graph(rgb, ex.graph, out.segmentation,
+                                                         label=label), stamp))
+        self._seq += 1
+
+    def _extra_diagnostics(self) -> list[tuple[str, str]]:
+        ms = list(self._extract_ms)
+        return [("perception", self.cfg.perception),
+                ("extract_ms_p99", f"{np.percentile(ms, 99):.1f}" if ms else "n/a")]
+
+
+def _load_perceiver(weights: str):
+    """The learned half, or a clear error saying what is missing and what to do."""
+    try:
+        from topofold_perception.infer import Perceiver
+    except ImportError as err:
+        raise RuntimeError(f"the learned perception (topofold_perception.infer.Perceiver) is "
+                           f"not available ({err}); train it with `topofold train perception`"
+                           f", or run the extractor with -p perception:=truth on the sim's "
+                           f"ground truth") from err
+    try:
+        return Perceiver.load(weights) if weights else Perceiver.load()
+    except (OSError, ValueError, RuntimeError) as err:
+        raise RuntimeError(f"cannot load the perception weights {weights or '(default)'}: "
+                           f"{err}") from err
+
+
+# --- tracker -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TrackerNodeConfig:
+    window_px: int = TrackerConfig.window_px
+    pyramid_levels: int = TrackerConfig.pyramid_levels
+    fb_max_px: float = TrackerConfig.fb_max_px
+    image_buffer: int = 30  # recent images kept to seed a graph at its own image
+    R_cam_table: tuple[float, ...] = SIM_R_CAM_TABLE
+    t_cam_table: tuple[float, ...] = SIM_T_CAM_TABLE
+
+
+class TrackerNode(_PerceptionNode):
+    """Image + observed graph -> tracks of every node, every image."""
+
+    def __init__(self) -> None:
+        super().__init__("tracker", ("dropped_infos", "dropped_graphs", "seeds", "tracks"))
+        self.cfg = cfg = declare_config(self, TrackerNodeConfig)
+        self._pose = self._table_pose(cfg)
+        self._tracker_cfg = TrackerConfig(window_px=int(cfg.window_px),
+                                          pyramid_levels=int(cfg.pyramid_levels),
+                                          fb_max_px=float(cfg.fb_max_px))
+        self._tracker: NodeTracker | None = None
+        self._images: deque[tuple[int, np.ndarray]] = deque(maxlen=max(1, cfg.image_buffer))
+        self._seq = 0
+        self._step_ms: deque[float] = deque(maxlen=300)
+        reliable = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
+        self._tracks_pub = self.create_publisher(String, "/topofold/tracks", reliable)
+        self.create_subscription(CameraInfo, INFO_TOPIC, self._on_info, reliable)
+        self.create_subscription(Image, IMAGE_TOPIC, self._on_image, reliable)
+        self.create_subscription(String, "/topofold/graph/observed", self._on_graph, reliable)
+
+    def _on_graph(self, msg: String) -> None:
+        try:
+            graph = decode(msg.data)
+        except DecodeError as err:
+            self._drop("dropped_graphs", f"dropped a graph: {err}")
+            return
+        if not isinstance(graph, TopoGraph):
+            self._drop("dropped_graphs", f"dropped a {type(graph).__name__} where a TopoGraph "
+                                         f"belongs")
+            return
+        if self._camera is None or not self._images:
+            self._drop("dropped_graphs", "dropped a graph: no image or camera_info yet")
+            return
+        # seed at the graph's own image when it is still buffered, else the latest
+        image = next((im for s, im in self._images if s == graph.stamp_ns), self._images[-1][1])
+        self._tracker = NodeTracker(self._camera, self._tracker_cfg)
+        self._tracker.seed(graph, image)
+        self._counts["seeds"] += 1
+
+    def _on_image(self, msg: Image) -> None:
+        rgb = self._image(msg)
+        if rgb is None:
+            return
+        stamp = _stamp_ns(msg.header)
+        self._images.append((stamp, rgb))
+        if self._tracker is None:
+            return
+        t0 = time.perf_counter()
+        tracks = self._tracker.update(rgb, stamp_ns=stamp, seq=self._seq)
+        self._step_ms.append((time.perf_counter() - t0) * 1e3)
+        self._tracks_pub.publish(String(data=encode(tracks)))
+        self._counts["tracks"] += 1
+        self._seq += 1
+
+    def _extra_diagnostics(self) -> list[tuple[str, str]]:
+        ms = list(self._step_ms)
+        return [("track_ms_p99", f"{np.percentile(ms, 99):.2f}" if ms else "n/a")]
+
+
+# --- camera bridge -----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BridgeNodeConfig:
+    source: str = ""  # an image folder, a video file, /dev/videoN or N
+    calibration: str = ""  # a camera_calibration YAML (see bridge.py)
+    rate_hz: float = 30.0  # publishing rate (a video's own rate when 0)
+    loop: bool = False  # start the folder or video over at its end
+
+
+class CameraBridgeNode(_PerceptionNode):
+    """Frames from a folder, video or V4L2 device -> the camera topics."""
+
+    def __init__(self) -> None:
+        super().__init__("camera_bridge", ("published",))
+        self.cfg = cfg = declare_config(self, BridgeNodeConfig)
+        if not cfg.source or not cfg.calibration:
+            raise ValueError("camera_bridge needs -p source:=FOLDER|VIDEO|/dev/videoN and "
+                             "-p calibration:=CAMERA.yaml")
+        self._calib = load_calibration(cfg.calibration)
+        self._source = FrameSource.open(cfg.source, loop=bool(cfg.loop))
+        rate = float(cfg.rate_hz) or (self._source.rate_hz or 30.0)
+        reliable = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
+        self._image_pub = self.create_publisher(Image, IMAGE_TOPIC, reliable)
+        self._info_pub = self.create_publisher(CameraInfo, INFO_TOPIC, reliable)
+        self._ended = False
+        self.create_timer(1.0 / rate, self._publish_frame)
+        self.get_logger().info(f"publishing {self._source.description} at {rate:g} Hz")
+
+    def _publish_frame(self) -> None:
+        if self._ended:
+            return
+        try:
+            frame = self._source.read()
+            if frame is not None:
+                frame = fit_to_calibration(frame, self._calib)
+        except BridgeError as err:
+            self._drop("dropped_images", f"skipped a frame: {err}")
+            return
+        if frame is None:
+            self._ended = True
+            self._last_reason = f"end of {self._source.description}"
+            self.get_logger().info(self._last_reason)
+            return
+        stamp = self.get_clock().now().nanoseconds
+        c = self._calib
+        self._info_pub.publish(camera_info_msg(c.width, c.height, c.K, c.D, c.R, c.P,
+                                               c.distortion_model, stamp))
+        self._image_pub.publish(image_msg(frame, stamp))
+        self._counts["published"] += 1
+
+    def destroy_node(self) -> None:
+        self._source.close()
+        super().destroy_node()
+
+
+# --- entry points ------------------------------------------------------------------------
+
+ROLES = {"extractor": ExtractorNode, "tracker": TrackerNode, "camera_bridge": CameraBridgeNode}
+
+
+def role_from_args(argv: list[str]) -> str:
+    """The ``role`` parameter given as ``-p role:=NAME`` among the ROS arguments."""
+    for k, arg in enumerate(argv):
+        if arg in ("-p", "--param") and k + 1 < len(argv) and argv[k + 1].startswith("role:="):
+            return argv[k + 1].split(":=", 1)[1]
+    raise SystemExit(f"topofold_perception.node: pass --ros-args -p role:=NAME with NAME one "
+                     f"of {', '.join(ROLES)}")
+
+
+def _drop_role(argv: list[str]) -> list[str]:
+    out: list[str] = []
+    skip = False
+    for k, arg in enumerate(argv):
+        if skip:
+            skip = False
+            continue
+        if arg in ("-p", "--param") and k + 1 < len(argv) and argv[k + 1].startswith("role:="):
+            skip = True
+            continue
+        out.append(arg)
+    return out
+
+
+def main(args: list[str] | None = None) -> None:
+    argv = list(sys.argv if args is None else args)
+    role = role_from_args(argv)
+    if role not in ROLES:
+        raise SystemExit(f"role:={role}: use one of {', '.join(ROLES)}")
+    run_node(ROLES[role], _drop_role(argv))
+
+
+def extractor_main(args: list[str] | None = None) -> None:
+    run_node(ExtractorNode, args)
+
+
+def tracker_main(args: list[str] | None = None) -> None:
+    run_node(TrackerNode, args)
+
+
+def camera_bridge_main(args: list[str] | None = None) -> None:
+    run_node(CameraBridgeNode, args)
+
+
+if __name__ == "__main__":
+    main()
+
