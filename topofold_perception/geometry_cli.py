@@ -57,26 +57,38 @@ def run(args: argparse.Namespace) -> int:
     seeds = args.seeds
     session = SimSession()
     camera = CameraModel.from_sim(session.cfg.sim.camera)
-    frames = []
-    episodes = []
-    log = sys.stderr
-    for seed in seeds:
-        ticks: list = []
-        made = sim_frames(seed, session, on_tick=None if args.no_tracking else ticks.append)
-        frames += made
-        if ticks:
-            episodes.append((f"seed {seed}", ticks, camera))
-        log.write(f"seed {seed}: {len(made)} frames, {len(ticks)} tracked ticks\n")
-    session.close()
+    frames: list = []
     report = Report(command="topofold eval perception-geometry --seeds "
                             f"{seeds[0]}..{seeds[-1]} --keypoint-noise-px "
                             f"{args.keypoint_noise_px} --dropout {args.dropout} "
-                            f"--border-flip {args.border_flip}")
+                            f"--border-flip {args.border_flip}"
+                            + (" --no-tracking" if args.no_tracking else ""))
+
+    def episodes():
+        """One seed at a time (a fold's ticks are ~200 MB of images): frames kept, ticks
+        handed to the tracking table and dropped."""
+        for seed in seeds:
+            ticks: list = []
+            made = sim_frames(seed, session,
+                              on_tick=None if args.no_tracking else ticks.append)
+            frames.extend(made)
+            print(f"seed {seed}: {len(made)} frames, {len(ticks)} tracked ticks",
+                  file=sys.stderr)
+            if ticks:
+                yield f"seed {seed}", ticks, camera
+
+    try:
+        if args.no_tracking:
+            for _ in episodes():
+                pass
+        else:
+            tracking_table(report, episodes())
+    finally:
+        session.close()
     rng = np.random.default_rng(seeds[0])
     extraction_table(report, frames, lambda f: truth_output(f, noise, rng),
                      title="graph extraction on truth keypoints/segmentation")
-    if episodes:
-        tracking_table(report, episodes)
+    report.tables = report.tables[-1:] + report.tables[:-1]  # extraction first
     report.figure("frames", len(frames))
     report.emit(args.json)
     return 0

@@ -12,7 +12,7 @@ nodes:
                  rate_hz: 30.0, loop: false}
   - name: extractor
     module: topofold_perception.node
-    parameters: {role: extractor, perception: model, extract_period_s: 0.0}
+    parameters: {role: extractor, perception: model, extract_period_s: 1.0}
   - name: tracker
     module: topofold_perception.node
     parameters: {role: tracker}
