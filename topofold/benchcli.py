@@ -20,6 +20,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="also measure the period through the ROS graph for this long (wall)")
     p.add_argument("--domain-id", type=int, default=91)
     add_json_flag(p)
+    p = verbs.add_parser("dynamics", help="time per frame of correct + predict + Jacobian")
+    p.add_argument("--frames", type=int, default=200, help="frames timed per graph size")
+    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    add_json_flag(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -31,4 +35,8 @@ def run(args: argparse.Namespace) -> int:
         from topofold_control.bench import bench_control
 
         bench_control(args.seed, args.sim_s, args.ros, args.domain_id).emit(args.json)
+    elif args.verb == "dynamics":
+        from topofold_dynamics.bench import bench_dynamics
+
+        bench_dynamics(args.frames, threads=args.threads).emit(args.json)
     return 0

@@ -11,8 +11,8 @@ Tables:
 2. **Open-loop rollout over whole folds**: from the first tick of each fold segment (constant
    topology: approach, grasp, lift, place, release, settle), every model is fed its own
    predictions and the recorded actions; node features are rebuilt from the predicted positions
-   (velocity, h, region centres shifted with their nodes, edge lengths and stretch against the
-   running d_ij, p_ij carried with the edge midpoint). Mean and final position error (mm).
+   (velocity, h, region centres, edge lengths and stretch against the running d_ij, p_ij
+   carried with the edge midpoint). Mean and final position error (mm).
 3. **Corrective model**: on the same split's simulated camera inputs (observe.py), position
    error of occluded nodes, of visible nodes, and of h, and d_ij error, before correction (the
    tracker's estimates: occluded nodes keep their last estimate; d_ij = the longest length
@@ -31,7 +31,13 @@ import numpy as np
 import torch
 
 from topofold.measure import Report
-from topofold_dynamics.graphs import GraphTensors, batch, batch_observed, to_tensors
+from topofold_dynamics.graphs import (
+    GraphTensors,
+    batch,
+    batch_observed,
+    region_centres,
+    to_tensors,
+)
 from topofold_dynamics.model import FeedbackModel, ForwardModel, deformation_jacobian
 from topofold_dynamics.train import (
     Episode,
@@ -68,16 +74,9 @@ def rebuild_features(g: GraphTensors, new: torch.Tensor, old: torch.Tensor,
     x[:, 0:3] = new
     x[:, 3:6] = (new - old) * 30.0
     x[:, 6] = new[:, 2].clamp(min=0.0)
-    disp = new - old
-    sums = torch.zeros(g.num_regions, 3).index_add(0, g.member_region, disp[g.member_node])
-    cnt = torch.zeros(g.num_regions).index_add(0, g.member_region,
-                                               torch.ones(len(g.member_region)))
-    region_shift = sums / cnt.clamp(min=1).unsqueeze(1)
-    node_shift = torch.zeros_like(new).index_add(0, g.member_node,
-                                                 region_shift[g.member_region])
-    per_node = torch.zeros(len(new)).index_add(0, g.member_node,
-                                               torch.ones(len(g.member_node)))
-    x[:, 10:13] = x[:, 10:13] + node_shift / per_node.clamp(min=1).unsqueeze(1)
+    x[:, 10:13] = torch.as_tensor(region_centres(new.numpy(), g.member_node.numpy(),
+                                                 g.member_region.numpy(), g.num_regions),
+                                  dtype=x.dtype)
     src, dst = g.edge_index
     length = (new[dst] - new[src]).norm(dim=1)
     torch.maximum(d_running, length, out=d_running)

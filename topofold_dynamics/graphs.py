@@ -2,7 +2,10 @@
 eat, and batches of them.
 
 Node features (13): p (3), velocity (3), h (1), type one-hot (vertex, crease, sleeve: 3), p_c
-(3). Edge features (8), both directions of every edge: length, stretch = length / d_ij,
+(3: the mean of the node's regions' centres, a region's centre being the mean of its nodes'
+positions, computed here from the positions so that a graph from perception, the corrected
+graph and a rollout all get the same feature as training). Edge features (8), both
+directions of every edge: length, stretch = length / d_ij,
 p_ij - midpoint (3), r_ij (3). Regions: (node, region) membership pairs. The action enters as
 the grasped-node flag (gripper embedding) and the robot position, concatenated to the grasped
 node only (zeros elsewhere), as the paper does.
@@ -46,6 +49,22 @@ class GraphTensors:
         return self.x[:, 0:3]
 
 
+def region_centres(positions: np.ndarray, member_node: np.ndarray, member_region: np.ndarray,
+                   num_regions: int) -> np.ndarray:
+    """Each node's mean of its regions' centres (region centre = mean of its nodes), [N, 3];
+    a node in no region gets its own position."""
+    positions = np.asarray(positions, dtype=float)
+    sums = np.zeros((num_regions, 3))
+    np.add.at(sums, member_region, positions[member_node])
+    counts = np.bincount(member_region, minlength=num_regions).clip(min=1)
+    centres = sums / counts[:, None]
+    out = np.zeros_like(positions)
+    np.add.at(out, member_node, centres[member_region])
+    per_node = np.bincount(member_node, minlength=len(positions))
+    out[per_node == 0] = positions[per_node == 0]
+    return out / per_node.clip(min=1)[:, None]
+
+
 def to_tensors(graph: TopoGraph, action: RobotAction | None) -> GraphTensors:
     ids = [n.id for n in graph.nodes]
     index = {nid: k for k, nid in enumerate(ids)}
@@ -55,7 +74,6 @@ def to_tensors(graph: TopoGraph, action: RobotAction | None) -> GraphTensors:
         t = NODE_TYPES.index(n.type)
         x[k, 0:3], x[k, 3:6], x[k, 6] = n.p, n.velocity, n.h
         x[k, 7 + t] = 1.0
-        x[k, 10:13] = n.p_c
         node_type[k] = t
     src, dst, attr = [], [], []
     for e in graph.edges:
@@ -72,6 +90,8 @@ def to_tensors(graph: TopoGraph, action: RobotAction | None) -> GraphTensors:
         for nid in r.nodes:
             mn.append(index[nid])
             mr.append(regions[r.id])
+    x[:, 10:13] = region_centres(x[:, 0:3], np.array(mn, dtype=np.int64),
+                                 np.array(mr, dtype=np.int64), len(regions))
     grasped = np.zeros(len(ids), dtype=np.int64)
     robot = np.zeros((len(ids), 3), dtype=np.float32)
     if action is not None and action.gripper and action.grasped_node in index:

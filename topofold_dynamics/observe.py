@@ -24,13 +24,13 @@ import torch
 
 from msgs_json import GraphEdge, GraphNode, RobotAction, TopoGraph
 from msgs_json.types import NODE_TYPES
-from topofold_dynamics.graphs import GraphTensors, ObservedTensors
+from topofold_dynamics.graphs import GraphTensors, ObservedTensors, region_centres
 
 CONTROL_HZ = 30.0
 AGE_SCALE_FRAMES = 30.0  # frames since seen enter as age / 30, clipped at 1
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Topology:
     """The fixed structure of one extraction: node ids and types, edges, regions."""
 
@@ -66,17 +66,15 @@ class Topology:
     def num_nodes(self) -> int:
         return len(self.node_ids)
 
+    def key(self) -> tuple:
+        """Equal for equal topologies (node ids and types, edges, region membership)."""
+        return (self.node_ids, self.node_types.tobytes(), self.edges.tobytes(),
+                self.member_node.tobytes(), self.member_region.tobytes(), self.region_ids)
+
     def region_centres(self, positions: np.ndarray) -> np.ndarray:
         """Each node's mean of its regions' centres (the p_c feature), [N, 3]."""
-        nr = len(self.region_ids)
-        sums = np.zeros((nr, 3))
-        np.add.at(sums, self.member_region, positions[self.member_node])
-        counts = np.bincount(self.member_region, minlength=nr).clip(min=1)
-        centres = sums / counts[:, None]
-        out = np.zeros_like(positions)
-        np.add.at(out, self.member_node, centres[self.member_region])
-        per_node = np.bincount(self.member_node, minlength=self.num_nodes).clip(min=1)
-        return out / per_node[:, None]
+        return region_centres(positions, self.member_node, self.member_region,
+                              len(self.region_ids))
 
 
 class ObservationHistory:

@@ -1,0 +1,161 @@
+"""The dynamics cores on hand-made graphs: permutation invariance, the batched-tangent Jacobian
+against autograd and finite differences, f_feedback's shapes and symmetry, the fast tensor path
+equal to the message path, and the per-frame pipeline (outputs valid, Jacobian only while
+grasping, inconsistent inputs and NaNs refused with reasons)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from msgs_json import NodeTrack, NodeTracks, RobotAction
+from msgs_json.examples import flat_jacket_graph
+from topofold_dynamics.bench import synthetic_graph
+from topofold_dynamics.graphs import to_tensors
+from topofold_dynamics.model import FeedbackModel, ForwardModel, ModelConfig, deformation_jacobian
+from topofold_dynamics.observe import ObservationHistory, Topology, graph_from_estimates
+from topofold_dynamics.pipeline import (
+    DynamicsPipeline,
+    InputError,
+    ModelError,
+    forward_tensors,
+)
+
+
+def _action(node: int, p=(0.1, 0.05, 0.04), gripper: int = 1) -> RobotAction:
+    return RobotAction(stamp_ns=0, frame_id="table", seq=0, p_robot=p, gripper=gripper,
+                       grasped_node=node)
+
+
+def _model(seed: int = 0, **kw) -> ForwardModel:
+    torch.manual_seed(seed)
+    return ForwardModel(ModelConfig(**kw)).eval()
+
+
+def test_renumbering_nodes_permutes_the_prediction() -> None:
+    g = flat_jacket_graph()
+    a = _action(g.nodes[-1].id)
+    model = _model()
+    rng = np.random.default_rng(0)
+    order = rng.permutation(len(g.nodes))
+    shuffled = dataclasses.replace(g, nodes=tuple(g.nodes[k] for k in order),
+                                   edges=tuple(g.edges[k] for k in
+                                               rng.permutation(len(g.edges))))
+    with torch.no_grad():
+        p = dict(zip([n.id for n in g.nodes], model(to_tensors(g, a)).numpy(), strict=True))
+        q = dict(zip([n.id for n in shuffled.nodes], model(to_tensors(shuffled, a)).numpy(),
+                     strict=True))
+    for nid in p:
+        assert np.allclose(p[nid], q[nid], atol=1e-5)
+
+
+def test_batched_tangent_jacobian_equals_autograd_and_finite_differences() -> None:
+    g = flat_jacket_graph()
+    t = to_tensors(g, _action(g.nodes[-1].id))
+    model = _model(1, steps=4).double()
+    t.x, t.robot, t.edge_attr = t.x.double(), t.robot.double(), t.edge_attr.double()
+    rows = [0, 2, 5, 7, len(g.nodes) - 1]  # the grasped node's own row too
+    pred, jac = model.predict_with_jacobian(t, rows)
+    with torch.no_grad():
+        assert torch.allclose(pred, model(t), atol=1e-12)
+    assert torch.allclose(jac, deformation_jacobian(model, t, rows), atol=1e-12)
+    k = int(torch.nonzero(t.grasped)[0])
+    num = torch.zeros_like(jac)
+    with torch.no_grad():
+        for axis in range(3):
+            robot = t.robot.clone()
+            robot[k, axis] += 1e-6
+            up = model(t, robot)[rows].reshape(-1)
+            robot[k, axis] -= 2e-6
+            num[:, axis] = (up - model(t, robot)[rows].reshape(-1)) / 2e-6
+    assert torch.allclose(jac, num, atol=1e-7)
+    assert float(jac.abs().max()) > 1e-4  # the grasp moves something
+    with pytest.raises(ValueError, match="exactly one grasped node"):
+        model.predict_with_jacobian(to_tensors(g, None), rows)
+
+
+def test_feedback_outputs_one_answer_per_edge_and_use_the_history() -> None:
+    g = synthetic_graph(16)
+    topo = Topology.of(g)
+    hist = ObservationHistory(topo, history=3)
+    pos = np.array([n.p for n in g.nodes])
+    hist.push(pos, np.ones(16, bool))
+    vis = np.ones(16, bool)
+    vis[3] = False
+    hist.push(pos + [0.01, 0, 0], vis)
+    assert np.allclose(hist.current[3], pos[3])  # an occluded node keeps its last estimate
+    assert hist.age[3] == 1 and hist.age[0] == 0
+    torch.manual_seed(0)
+    model = FeedbackModel(ModelConfig(history=3)).eval()
+    o = hist.tensors(_action(15))
+    with torch.no_grad():
+        p, d, pij = model(o)
+    assert p.shape == (16, 3) and d.shape == (2 * len(g.edges),) and pij.shape == d.shape + (3,)
+    assert torch.allclose(d[0::2], d[1::2]) and torch.allclose(pij[0::2], pij[1::2])
+    hist.push(pos + [0.03, 0, 0], np.ones(16, bool))
+    with torch.no_grad():
+        assert not torch.allclose(model(hist.tensors(_action(15)))[0], p)
+
+
+def test_fast_tensor_path_equals_the_message_path() -> None:
+    g = synthetic_graph(32, seed=2)
+    topo = Topology.of(g)
+    rng = np.random.default_rng(1)
+    pos = np.array([n.p for n in g.nodes]) + rng.normal(0, 0.01, (32, 3))
+    prev = pos - rng.normal(0, 0.002, (32, 3))
+    d = np.array([e.length for e in g.edges]) * 1.1
+    i, j = topo.edges.T
+    pij = (pos[i] + pos[j]) / 2 + rng.normal(0, 0.01, (len(d), 3))
+    a = _action(31)
+    fast = forward_tensors(topo, pos, prev, d, pij, a)
+    slow = to_tensors(graph_from_estimates(topo, pos, prev, d, pij, "corrected", 0, 0), a)
+    assert torch.allclose(fast.x, slow.x, atol=1e-5)
+    assert torch.equal(fast.edge_index, slow.edge_index)
+    assert torch.allclose(fast.edge_attr, slow.edge_attr, atol=1e-5)
+    assert torch.equal(fast.grasped, slow.grasped) and torch.allclose(fast.robot, slow.robot)
+
+
+def _tracks(g, seq: int, graph_seq: int = 0, shift=(0.0, 0.0, 0.0), hidden=()) -> NodeTracks:
+    return NodeTracks(stamp_ns=seq, frame_id="table", seq=seq, graph_seq=graph_seq, tracks=tuple(
+        NodeTrack(node_id=n.id, pixel=(0.0, 0.0), p=tuple(np.add(n.p, shift)),
+                  visible=n.id not in hidden, confidence=1.0) for n in g.nodes))
+
+
+def test_pipeline_publishes_valid_graphs_and_a_jacobian_only_while_grasping() -> None:
+    g = synthetic_graph(16)
+    torch.manual_seed(0)
+    pipe = DynamicsPipeline(ForwardModel().eval(), FeedbackModel().eval())
+    with pytest.raises(InputError, match="no observed graph"):
+        pipe.frame(None, 0)
+    pipe.on_observed(g)
+    out = pipe.frame(_tracks(g, 1), 1)
+    assert out.jacobian is None  # the gripper holds nothing
+    assert not out.corrected.invariant_errors() and not out.predicted.invariant_errors()
+    assert out.corrected.source == "corrected" and out.predicted.source == "predicted"
+    pipe.on_action(_action(15, p=tuple(g.nodes[-1].p)))
+    out = pipe.frame(_tracks(g, 2, shift=(0.001, 0, 0), hidden=(3,)), 2)
+    assert out.jacobian is not None and out.jacobian.grasp_node == 15
+    assert len(out.jacobian.jacobian) == 3 * 16 and np.isfinite(out.jacobian.jacobian).all()
+    assert not out.corrected.node(3).visible
+    with pytest.raises(InputError, match="graph seq 7"):
+        pipe.frame(_tracks(g, 3, graph_seq=7), 3)
+    bad = dataclasses.replace(_tracks(g, 4), tracks=(NodeTrack(
+        node_id=99, pixel=(0.0, 0.0), p=(0.0, 0.0, 0.0), visible=True, confidence=1.0),))
+    with pytest.raises(InputError, match="node 99"):
+        pipe.frame(bad, 4)
+    with pytest.raises(InputError, match="non-finite"):
+        pipe.on_action(_action(15, p=(float("nan"), 0.0, 0.0)))
+
+
+def test_a_nan_from_the_model_is_refused() -> None:
+    g = synthetic_graph(16)
+    model = ForwardModel().eval()
+    with torch.no_grad():
+        model.decoder[-1].bias.fill_(float("nan"))
+    pipe = DynamicsPipeline(model, None)
+    pipe.on_observed(g)
+    with pytest.raises(ModelError, match="non-finite"):
+        pipe.frame(_tracks(g, 1), 1)

@@ -1,0 +1,146 @@
+"""dynamics node: f_feedback + f_forward + the deformation Jacobian per frame (DESIGN.md 3).
+
+Subscribes ``/topofold/graph/observed`` (a new extraction resets the topology; an observed graph
+of the same topology as the current one counts as one more frame, so a stream of graphs, e.g.
+``/sim/garment_truth`` via ``observed_topic``, works without a tracker), ``/topofold/tracks``
+(one frame each), ``/topofold/action`` and ``/topofold/fold_status`` (the feature nodes the
+Jacobian is for). For every frame it receives it publishes ``/topofold/graph`` (Ĝ_t),
+``/topofold/graph/predicted`` (G_{t+1}) and, while the gripper holds a node,
+``/topofold/jacobian``, all stamped with the frame's stamp. Malformed or inconsistent inputs
+and non-finite model outputs are dropped with a logged reason and counted in ``/diagnostics``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from std_msgs.msg import String
+
+from msgs_json import DecodeError, FoldStatus, NodeTracks, RobotAction, TopoGraph, decode, encode
+from topofold.ros.common import declare_config, run_node
+from topofold_dynamics.pipeline import DynamicsPipeline, InputError, ModelError
+
+
+@dataclass(frozen=True)
+class DynamicsNodeConfig:
+    weights_dir: str = ""  # empty: the committed weights
+    use_feedback: bool = True
+    observed_topic: str = "/topofold/graph/observed"
+
+
+class DynamicsNode(Node):
+    """Thin ROS shell over :class:`~topofold_dynamics.pipeline.DynamicsPipeline`."""
+
+    def __init__(self) -> None:
+        super().__init__("dynamics")
+        self.cfg = cfg = declare_config(self, DynamicsNodeConfig)
+        from topofold_dynamics.cli import WEIGHTS_DIR
+        from topofold_dynamics.train import load_model
+
+        weights = Path(cfg.weights_dir) if cfg.weights_dir else WEIGHTS_DIR
+        feedback = load_model(weights / "feedback.pt") if cfg.use_feedback else None
+        self.core = DynamicsPipeline(load_model(weights / "forward.pt"), feedback)
+        self._counts = {"frames": 0, "dropped_inputs": 0, "dropped_outputs": 0}
+        self._last_reason = ""
+        self.frame_ms: list[float] = []
+        reliable = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
+        self._graph_pub = self.create_publisher(String, "/topofold/graph", reliable)
+        self._pred_pub = self.create_publisher(String, "/topofold/graph/predicted", reliable)
+        self._jac_pub = self.create_publisher(String, "/topofold/jacobian", reliable)
+        self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_subscription(String, cfg.observed_topic, self._on_observed, reliable)
+        self.create_subscription(String, "/topofold/tracks", self._on_tracks, reliable)
+        self.create_subscription(String, "/topofold/action", self._on_action, reliable)
+        self.create_subscription(String, "/topofold/fold_status", self._on_status, reliable)
+        self.create_timer(1.0, self._publish_diagnostics)
+
+    def _decode(self, msg: String, kind: type):
+        try:
+            value = decode(msg.data)
+        except DecodeError as err:
+            return self._drop(f"a {kind.__name__} that does not decode: {err}")
+        if not isinstance(value, kind):
+            return self._drop(f"a {type(value).__name__} where a {kind.__name__} belongs")
+        return value
+
+    def _drop(self, reason: str, counter: str = "dropped_inputs") -> None:
+        self._counts[counter] += 1
+        self._last_reason = reason
+        self.get_logger().warning(f"dropped {reason}", throttle_duration_sec=1.0)
+        return None
+
+    def _on_observed(self, msg: String) -> None:
+        graph = self._decode(msg, TopoGraph)
+        if graph is None:
+            return
+        try:
+            if self.core.same_topology(graph):
+                self.core.on_graph_frame(graph)
+            else:
+                self.core.on_observed(graph)
+        except InputError as err:
+            self._drop(str(err))
+            return
+        self._frame(None, graph.stamp_ns)
+
+    def _on_tracks(self, msg: String) -> None:
+        tracks = self._decode(msg, NodeTracks)
+        if tracks is not None:
+            self._frame(tracks, tracks.stamp_ns)
+
+    def _on_action(self, msg: String) -> None:
+        action = self._decode(msg, RobotAction)
+        if action is not None:
+            try:
+                self.core.on_action(action)
+            except InputError as err:
+                self._drop(str(err))
+
+    def _on_status(self, msg: String) -> None:
+        status = self._decode(msg, FoldStatus)
+        if status is not None:
+            self.core.on_status(status)
+
+    def _frame(self, tracks: NodeTracks | None, stamp_ns: int) -> None:
+        try:
+            result = self.core.frame(tracks, stamp_ns)
+        except InputError as err:
+            self._drop(str(err))
+            return
+        except ModelError as err:
+            self._drop(str(err), "dropped_outputs")
+            self.get_logger().error(str(err))
+            return
+        self._counts["frames"] += 1
+        self.frame_ms.append(sum(v for k, v in result.timings_ms.items() if k != "messages"))
+        self._graph_pub.publish(String(data=encode(result.corrected)))
+        self._pred_pub.publish(String(data=encode(result.predicted)))
+        if result.jacobian is not None:
+            self._jac_pub.publish(String(data=encode(result.jacobian)))
+
+    def _publish_diagnostics(self) -> None:
+        ms = self.frame_ms[-300:]
+        self.frame_ms = ms
+        status = DiagnosticStatus(name="dynamics", hardware_id="topofold",
+                                  level=DiagnosticStatus.OK if not self._last_reason
+                                  else DiagnosticStatus.WARN,
+                                  message=self._last_reason or "ok")
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in self._counts.items()]
+        status.values.append(KeyValue(key="frame_ms_p99",
+                                      value=f"{np.percentile(ms, 99):.3f}" if ms else "n/a"))
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self._diag_pub.publish(msg)
+
+
+def main(args: list[str] | None = None) -> None:
+    run_node(DynamicsNode, args)
+
+
+if __name__ == "__main__":
+    main()

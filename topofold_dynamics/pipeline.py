@@ -1,0 +1,233 @@
+"""The per-frame dynamics core the node runs (pure, no ROS): correct, predict, Jacobian.
+
+Inputs, in any order: an observed graph (a new extraction: its nodes, edges and regions become
+the topology, its positions the first estimates), node tracks (one frame: the visible nodes'
+table-plane positions; the others keep their estimate), actions (the last one is a_t) and,
+optionally, the controller's fold status (which feature nodes the Jacobian is for; all nodes
+otherwise). ``frame(tracks)`` runs, for that frame:
+
+1. f_feedback on the last l frames → the corrected graph Ĝ_t (positions with occluded nodes
+   and heights recovered, d_ij and p_ij); without a feedback model, Ĝ_t is the tracked graph
+   with d_ij the longest length seen and p_ij at the edge midpoints.
+2. f_forward on (Ĝ_t, a_t) → the predicted graph G_{t+1} and, in the same batched-tangent pass,
+   the deformation Jacobian J_f of the feature nodes with respect to the grasp position (only
+   while the gripper holds a node of the graph: otherwise the prediction carries no action
+   and there is no Jacobian).
+
+Inconsistent inputs raise ``InputError`` with the reason (the node drops and reports them); a
+non-finite model output raises ``ModelError`` and nothing of that frame is returned.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from msgs_json import DeformationJacobian, FoldStatus, NodeTracks, RobotAction, TopoGraph
+from topofold_dynamics.graphs import GraphTensors, region_centres
+from topofold_dynamics.model import FeedbackModel, ForwardModel
+from topofold_dynamics.observe import ObservationHistory, Topology, graph_from_estimates
+
+
+class InputError(ValueError):
+    """An input that does not fit the current graph (named in the message)."""
+
+
+class ModelError(RuntimeError):
+    """The model produced a non-finite output."""
+
+
+@dataclass
+class FrameResult:
+    corrected: TopoGraph
+    predicted: TopoGraph
+    jacobian: DeformationJacobian | None
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+def forward_tensors(topo: Topology, pos: np.ndarray, prev: np.ndarray, d_ij: np.ndarray,
+                    p_ij: np.ndarray, action: RobotAction | None) -> GraphTensors:
+    """f_forward's input for positions [N, 3] (previous [N, 3]) and per-edge d_ij, p_ij over
+    ``topo``, equal to ``to_tensors(graph_from_estimates(...), action)`` without building the
+    message (tested)."""
+    n = topo.num_nodes
+    x = np.zeros((n, 13))
+    x[:, 0:3] = pos
+    x[:, 3:6] = (pos - prev) * 30.0
+    x[:, 6] = np.maximum(pos[:, 2], 0.0)
+    x[np.arange(n), 7 + topo.node_types] = 1.0
+    x[:, 10:13] = region_centres(pos, topo.member_node, topo.member_region,
+                                 len(topo.region_ids))
+    i, j = topo.edges.T
+    a, b = pos[i], pos[j]
+    ab = b - a
+    length = np.linalg.norm(ab, axis=1)
+    d = np.maximum(np.maximum(d_ij, length), 1e-6)
+    t = np.clip(np.einsum("ek,ek->e", p_ij - a, ab) / np.maximum((ab * ab).sum(1), 1e-12),
+                0.0, 1.0)
+    off = p_ij - (a + t[:, None] * ab)
+    norm = np.linalg.norm(off, axis=1, keepdims=True)
+    r = np.where(norm > 1e-6, off / np.maximum(norm, 1e-12), 0.0)
+    feat = np.concatenate([length[:, None], (length / d)[:, None], p_ij - (a + b) / 2, r],
+                          axis=1)
+    src = np.stack([i, j], axis=1).reshape(-1)
+    dst = np.stack([j, i], axis=1).reshape(-1)
+    grasped = np.zeros(n, dtype=np.int64)
+    robot = np.zeros((n, 3))
+    if action is not None and action.gripper and action.grasped_node in topo.node_ids:
+        k = topo.node_ids.index(action.grasped_node)
+        grasped[k] = 1
+        robot[k] = action.p_robot
+    f32 = torch.float32
+    return GraphTensors(
+        x=torch.as_tensor(x, dtype=f32), node_type=torch.as_tensor(topo.node_types),
+        grasped=torch.as_tensor(grasped), robot=torch.as_tensor(robot, dtype=f32),
+        edge_index=torch.as_tensor(np.stack([src, dst])),
+        edge_attr=torch.as_tensor(np.repeat(feat, 2, axis=0), dtype=f32),
+        member_node=torch.as_tensor(topo.member_node),
+        member_region=torch.as_tensor(topo.member_region), num_regions=len(topo.region_ids),
+        node_ids=list(topo.node_ids), graph_of_node=torch.zeros(n, dtype=torch.long))
+
+
+class DynamicsPipeline:
+    """See the module docstring."""
+
+    def __init__(self, forward: ForwardModel, feedback: FeedbackModel | None = None,
+                 history: int | None = None) -> None:
+        self.forward = forward.eval()
+        self.feedback = None if feedback is None else feedback.eval()
+        self.history_len = history or (feedback.cfg.history if feedback else 1)
+        self.topology: Topology | None = None
+        self.graph_seq: int | None = None
+        self.history: ObservationHistory | None = None
+        self.action: RobotAction | None = None
+        self.status: FoldStatus | None = None
+        self._prev_corrected: np.ndarray | None = None
+        self._seq = 0
+
+    # -- inputs ------------------------------------------------------------------------------
+    def on_observed(self, graph: TopoGraph) -> None:
+        errors = graph.invariant_errors()
+        if errors:
+            raise InputError(f"observed graph seq {graph.seq} is inconsistent: {errors[0]}")
+        if not graph.nodes:
+            raise InputError(f"observed graph seq {graph.seq} has no nodes")
+        pos = np.array([n.p for n in graph.nodes], dtype=float)
+        if not np.isfinite(pos).all():
+            raise InputError(f"observed graph seq {graph.seq} has non-finite positions")
+        self.topology = Topology.of(graph)
+        self.graph_seq = graph.seq
+        self.history = ObservationHistory(self.topology, self.history_len)
+        self.history.push(pos, np.array([n.visible for n in graph.nodes]))
+        self._prev_corrected = None
+
+    def same_topology(self, graph: TopoGraph) -> bool:
+        """Whether ``graph`` has the current topology's nodes, edges and regions."""
+        return self.topology is not None and Topology.of(graph).key() == self.topology.key()
+
+    def on_graph_frame(self, graph: TopoGraph) -> None:
+        """One frame from a whole graph of the current topology (its visible nodes count)."""
+        if not self.same_topology(graph):
+            raise InputError(f"graph seq {graph.seq} does not have the current topology")
+        pos = np.array([n.p for n in graph.nodes], dtype=float)
+        vis = np.array([n.visible for n in graph.nodes]) & np.isfinite(pos).all(axis=1)
+        self.history.push(pos, vis)
+
+    def on_action(self, action: RobotAction) -> None:
+        if not np.isfinite(action.p_robot).all():
+            raise InputError(f"action seq {action.seq} has a non-finite p_robot")
+        self.action = action
+
+    def on_status(self, status: FoldStatus) -> None:
+        self.status = status
+
+    def _push_tracks(self, tracks: NodeTracks) -> None:
+        if self.topology is None or self.history is None:
+            raise InputError("tracks before any observed graph: waiting for "
+                             "/topofold/graph/observed")
+        if tracks.graph_seq != self.graph_seq:
+            raise InputError(f"tracks of graph seq {tracks.graph_seq}, but the current "
+                             f"observed graph is seq {self.graph_seq}")
+        index = {nid: k for k, nid in enumerate(self.topology.node_ids)}
+        n = self.topology.num_nodes
+        est = np.full((n, 3), np.nan)
+        vis = np.zeros(n, dtype=bool)
+        for t in tracks.tracks:
+            k = index.get(t.node_id)
+            if k is None:
+                raise InputError(f"track of node {t.node_id}, not in observed graph seq "
+                                 f"{self.graph_seq}")
+            if t.visible and t.p is not None and np.isfinite(t.p).all():
+                est[k], vis[k] = t.p, True
+        self.history.push(est, vis)
+
+    # -- one frame ---------------------------------------------------------------------------
+    def frame(self, tracks: NodeTracks | None, stamp_ns: int) -> FrameResult:
+        """Correct, predict and differentiate for this frame (``tracks`` None: the observed
+        graph's own frame)."""
+        t0 = time.perf_counter()
+        if tracks is not None:
+            self._push_tracks(tracks)
+        if self.history is None or self.topology is None:
+            raise InputError("no observed graph yet: waiting for /topofold/graph/observed")
+        topo, hist = self.topology, self.history
+        t1 = time.perf_counter()
+        if self.feedback is not None:
+            with torch.no_grad():
+                p, d, pij = self.feedback(hist.tensors(self.action))
+            pos, d_ij, p_ij = p.double().numpy(), d[::2].double().numpy(), \
+                pij[::2].double().numpy()
+        else:
+            pos = hist.current
+            d_ij = hist.max_length
+            i, j = topo.edges.T
+            p_ij = (pos[i] + pos[j]) / 2
+        if not (np.isfinite(pos).all() and np.isfinite(d_ij).all() and np.isfinite(p_ij).all()):
+            raise ModelError("f_feedback gave a non-finite output: frame dropped")
+        t2 = time.perf_counter()
+        prev = pos if self._prev_corrected is None else self._prev_corrected
+        g = forward_tensors(topo, pos, prev, d_ij, p_ij, self.action)
+        grasped = int(g.grasped.sum()) == 1
+        feature_ids = self._feature_ids()
+        rows = [topo.node_ids.index(i) for i in feature_ids]
+        if grasped:
+            nxt, jac = self.forward.predict_with_jacobian(g, rows)
+        else:
+            with torch.no_grad():
+                nxt, jac = self.forward(g), None
+        nxt = nxt.double().numpy()
+        if not np.isfinite(nxt).all() or (jac is not None and not torch.isfinite(jac).all()):
+            raise ModelError("f_forward gave a non-finite output: frame dropped")
+        t3 = time.perf_counter()
+        self._prev_corrected = pos
+        seq = self._seq
+        self._seq += 1
+        vis = hist.frames[-1][1]
+        corrected = graph_from_estimates(topo, pos, prev, d_ij, p_ij, "corrected", stamp_ns, seq,
+                                         vis)
+        predicted = graph_from_estimates(topo, nxt, pos, d_ij, p_ij, "predicted",
+                                         stamp_ns + int(1e9 / 30), seq)
+        jmsg = None
+        if jac is not None:
+            j = jac.double().numpy()
+            sv = np.linalg.svd(j, compute_uv=False)
+            cond = float(sv[0] / sv[-1]) if sv[-1] > 1e-12 else float("inf")
+            jmsg = DeformationJacobian(
+                stamp_ns=stamp_ns, frame_id="table", seq=seq, graph_seq=seq,
+                grasp_node=int(self.action.grasped_node), feature_nodes=tuple(feature_ids),
+                jacobian=tuple(tuple(float(v) for v in row) for row in j),
+                condition_number=min(cond, 1e12))
+        t4 = time.perf_counter()
+        return FrameResult(corrected, predicted, jmsg, {
+            "inputs": (t1 - t0) * 1e3, "correct": (t2 - t1) * 1e3,
+            "predict_jacobian": (t3 - t2) * 1e3, "messages": (t4 - t3) * 1e3})
+
+    def _feature_ids(self) -> list[int]:
+        ids = list(self.topology.node_ids)
+        s = self.status
+        if s is not None and s.feature_nodes and all(f in ids for f in s.feature_nodes):
+            return list(s.feature_nodes)
+        return ids
