@@ -76,6 +76,7 @@ class AssemblyConfig:
     min_region_nodes: int = 2  # a body outline needs at least this many keypoints
     fabric_thickness_m: float = 0.004  # one fabric layer (for h)
     outline_on_edge_px: float = 1.0  # an outline this close to its edge gives r_ij = 0
+    on_outline_px: float = 6.0  # a node this close to a region's outline is on it
 
     def __post_init__(self) -> None:
         if self.max_run_nodes < 2 or not 2 <= self.max_cover_nodes <= 16:
@@ -84,7 +85,7 @@ class AssemblyConfig:
             raise ValueError("min_piece_px, adjacency_px >= 1 and min_region_nodes >= 2 needed")
         for name in ("band_px", "lower_reach_px", "attach_px", "max_turn_deg", "turn_cost_px",
                      "run_cost_px", "sleeve_gap_px", "off_garment_px",
-                     "fabric_thickness_m", "outline_on_edge_px"):
+                     "fabric_thickness_m", "outline_on_edge_px", "on_outline_px"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"AssemblyConfig.{name} must be > 0, got {getattr(self, name)}")
         if not 0 < self.fabric_fraction <= 1:
@@ -412,7 +413,7 @@ def _build(ctx: _Ctx, groups: list[list[Piece]], links: dict[int, tuple[int, int
         for hi in above:
             joint |= masks[hi]
         outline = outer_contour(joint)
-        order = sorted(set(nodes), key=lambda i: _nearest_index(outline, uv[i])[0])
+        order = ring_order(sorted(set(nodes)), uv, outline, cfg.on_outline_px)
         if len(order) < cfg.min_region_nodes:
             if all(types[i] == "crease" for i in order):
                 continue  # the other side of a fold whose own fabric is hidden
@@ -432,6 +433,25 @@ def _build(ctx: _Ctx, groups: list[list[Piece]], links: dict[int, tuple[int, int
     if isinstance(graph_or_fail, ExtractionFailure):
         return Extraction(None, graph_or_fail, tuple(parts), tuple(kept), tuple(dropped))
     return Extraction(graph_or_fail, None, tuple(parts), tuple(kept), tuple(dropped))
+
+
+def ring_order(nodes: list[int], uv: np.ndarray, outline: np.ndarray, on_outline_px: float
+               ) -> list[int]:
+    """A body region's nodes in ring order: those on its outline in the outline's order, then
+    each node inside (a sleeve's end lying on the body) where it lengthens the ring least."""
+    if len(outline) == 0:
+        return nodes
+    near = {i: _nearest_index(outline, uv[i]) for i in nodes}
+    ring = sorted((i for i in nodes if near[i][1] <= on_outline_px), key=lambda i: near[i][0])
+    inside = sorted((i for i in nodes if near[i][1] > on_outline_px), key=lambda i: near[i][1])
+    for i in inside:
+        if len(ring) < 2:
+            ring.append(i)
+            continue
+        cost = [np.linalg.norm(uv[ring[k]] - uv[i]) + np.linalg.norm(uv[i] - uv[ring[k - 1]])
+                - np.linalg.norm(uv[ring[k]] - uv[ring[k - 1]]) for k in range(len(ring))]
+        ring.insert(int(np.argmin(cost)), i)
+    return ring
 
 
 def _on_fabric(garment: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
