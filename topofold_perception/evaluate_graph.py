@@ -19,6 +19,7 @@ Frames and fold episodes can be made in-process from a :class:`~topofold_sim.ses
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 
@@ -279,20 +280,24 @@ def extraction_table(report: Report, frames: Iterable[PerceptionFrame],
     half, or :func:`truth_output`). Returns {method: {group: success rate}}."""
     results: dict[str, dict[str, list[StructureMatch]]] = {m: {} for m in METHODS}
     failures: dict[str, dict[str, int]] = {m: {} for m in METHODS}
+    timings_ms: dict[str, list[float]] = {}
     n_frames = 0
     for frame in frames:
         n_frames += 1
         output = make_output(frame)
         group = KIND_GROUPS.get(frame.kind, frame.kind)
         for name, method in METHODS.items():
-            m = compare(method(output, frame), frame.truth)
+            t0 = time.perf_counter()
+            extraction = method(output, frame)
+            timings_ms.setdefault(name, []).append((time.perf_counter() - t0) * 1e3)
+            m = compare(extraction, frame.truth)
             results[name].setdefault(group, []).append(m)
             if m.failure:
                 failures[name][m.failure] = failures[name].get(m.failure, 0) + 1
     table = report.table(f"{title} ({n_frames} frames): success = node counts per type and "
                          f"connectivity equal to the truth's visible graph",
                          ["method", "frames", "kind", "success_rate", "counts_equal",
-                          "connected", "edge_f1", "failures"])
+                          "connected", "edge_f1", "ms_mean", "failures"])
     rates: dict[str, dict[str, float]] = {}
     order = [*dict.fromkeys([*KIND_GROUPS.values(), *[g for r in results.values()
                                                        for g in r]])]
@@ -311,8 +316,11 @@ def extraction_table(report: Report, frames: Iterable[PerceptionFrame],
                       counts_equal=float(np.mean([m.counts_equal for m in ms])),
                       connected=float(np.mean([m.connected for m in ms])),
                       edge_f1=float(np.mean([m.edge_f1 for m in ms])),
+                      ms_mean=float(np.mean(timings_ms[name])) if group == "all" else math.nan,
                       failures=", ".join(f"{k} {v}" for k, v in sorted(fails.items())) or "-")
         slug = "assembly" if name.startswith("assembly") else "template"
+        report.figure(f"extraction_ms_mean_{slug}",
+                      float(np.mean(timings_ms.get(name, [math.nan]))))
         for group, rate in rates[name].items():
             key = group.replace("/", "_").replace(" ", "_")
             report.figure(f"extraction_success_{slug}_{key}", rate)
@@ -342,8 +350,6 @@ def track_episode(frames: Iterable[TrackedFrame], camera: CameraModel,
     """Run the tracker over one episode: re-seeded on the frames marked ``reseed`` from
     ``seed_graph(frame)`` (default: the truth's visible nodes, so tracking is measured apart
     from extraction), compared with the truth on every other frame."""
-    import time
-
     stats = stats or TrackingStats(errors_px=[], step_ms=[])
     tracker = NodeTracker(camera, cfg)
     seeded = False

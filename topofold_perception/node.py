@@ -168,7 +168,9 @@ class ExtractorNodeConfig:
     perception: str = "model"  # "model" (the learned half) or "truth" (ground truth, explicit)
     weights: str = ""  # the Perceiver's weights ("" = its committed default)
     truth_layers_topic: str = "/sim/layers"
-    extract_period_s: float = 0.0  # at most one extraction per this much ROS time (0 = all)
+    # at most one successful extraction per this much ROS time (0 = every image); a failed
+    # one is retried on the next image
+    extract_period_s: float = 0.0
     publish_debug: bool = True
     R_cam_table: tuple[float, ...] = SIM_R_CAM_TABLE
     t_cam_table: tuple[float, ...] = SIM_T_CAM_TABLE
@@ -265,7 +267,8 @@ class ExtractorNode(_PerceptionNode):
         ex = assemble(out.keypoints, out.segmentation, self._camera, self._assembly, stamp,
                       self._seq)
         self._extract_ms.append((time.perf_counter() - t0) * 1e3)
-        self._last_extract_ns = stamp
+        if ex.graph is not None:  # a failed extraction is retried on the next image
+            self._last_extract_ns = stamp
         kps = tuple(k for k in out.keypoints if 0 <= k.u <= w and 0 <= k.v <= h)
         self._kp_pub.publish(String(data=encode(KeypointSet(
             stamp_ns=stamp, frame_id=CAMERA_FRAME, seq=self._seq, image_width=w,
