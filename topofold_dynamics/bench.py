@@ -40,8 +40,9 @@ def synthetic_graph(num_nodes: int, seed: int = 0) -> TopoGraph:
             member[n].append(r)
     pos = np.array([[0.02 * (i // 2), 0.1 * (i % 2), 0.0] for i in range(num_nodes)])
     pos += rng.normal(0, 0.002, pos.shape) * [1, 1, 0]
-    nodes = tuple(GraphNode(id=i, type=types[(i // 2) % 3], p=tuple(pos[i]),
-                            velocity=(0.0, 0.0, 0.0), h=0.0, p_c=tuple(pos[i]),
+    pl = pos.tolist()
+    nodes = tuple(GraphNode(id=i, type=types[(i // 2) % 3], p=tuple(pl[i]),
+                            velocity=(0.0, 0.0, 0.0), h=0.0, p_c=tuple(pl[i]),
                             regions=tuple(member[i]), pixel=None, visible=True)
                   for i in range(num_nodes))
     pairs = {(2 * k, 2 * k + 1) for k in range(rungs)}
@@ -49,7 +50,7 @@ def synthetic_graph(num_nodes: int, seed: int = 0) -> TopoGraph:
     edges = []
     for a, b in sorted(pairs):
         length = float(np.linalg.norm(pos[a] - pos[b]))
-        mid = (pos[a] + pos[b]) / 2
+        mid = ((pos[a] + pos[b]) / 2).tolist()
         edges.append(GraphEdge(source=a, target=b, length=length, stretch=1.0, d_ij=length,
                                p_ij=tuple(mid), r_ij=(0.0, 0.0, 0.0)))
     return TopoGraph(stamp_ns=0, frame_id="table", seq=0, source="observed", nodes=nodes,

@@ -52,6 +52,10 @@ def add_train_arguments(verbs: argparse._SubParsersAction) -> None:
     p.add_argument("--latent", type=int, default=32)
     p.add_argument("--history", type=int, default=4, help="f_feedback's history length l")
     p.add_argument("--max-samples", type=int, default=0, help="per split, 0 = all")
+    p.add_argument("--stride", type=int, default=1,
+                   help="train on every N-th transition (validation uses all)")
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--lr", type=float, default=1e-3)
     p.set_defaults(func=run_train)
 
 
@@ -64,7 +68,8 @@ def run_train(args: argparse.Namespace) -> int:
         out = args.out_dir / f"{name}.pt"
         result = train(args.data, out, ModelConfig(steps=args.steps, latent=args.latent,
                                                    regions=regions, history=args.history),
-                       TrainConfig(epochs=args.epochs, seed=args.seed,
+                       TrainConfig(epochs=args.epochs, seed=args.seed, lr=args.lr,
+                                   batch_size=args.batch_size, stride=args.stride,
                                    max_samples_per_split=args.max_samples), kind=kind)
         print(f"{name}: best val loss {result['best_val_mse']:.4f} (normalised) after "
               f"{result['epochs']} epochs on {result['train_samples']} samples, "

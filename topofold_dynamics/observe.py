@@ -197,24 +197,29 @@ def graph_from_estimates(topology: Topology, positions: np.ndarray, previous: np
     membership: dict[int, list[int]] = {k: [] for k in range(topology.num_nodes)}
     for node, region in zip(topology.member_node, topology.member_region, strict=True):
         membership[int(node)].append(topology.region_ids[int(region)])
+    vis = [True] * topology.num_nodes if visible is None else [bool(v) for v in visible]
+    p_l, v_l, c_l, h_l = pos.tolist(), vel.tolist(), centres.tolist(), \
+        np.maximum(pos[:, 2], 0.0).tolist()
     nodes = tuple(GraphNode(
-        id=nid, type=NODE_TYPES[int(topology.node_types[k])], p=_vec(pos[k]),
-        velocity=_vec(vel[k]), h=float(max(pos[k, 2], 0.0)), p_c=_vec(centres[k]),
-        regions=tuple(membership[k]), pixel=None,
-        visible=True if visible is None else bool(visible[k]))
-        for k, nid in enumerate(topology.node_ids))
-    edges = []
-    for k, (i, j) in enumerate(topology.edges):
-        a, b = pos[i], pos[j]
-        length = float(np.linalg.norm(b - a))
-        d = max(float(d_ij[k]), length, 1e-6)
-        ab = b - a
-        t = float(np.clip((p_ij[k] - a) @ ab / max(float(ab @ ab), 1e-12), 0.0, 1.0))
-        offset = p_ij[k] - (a + t * ab)
-        norm = float(np.linalg.norm(offset))
-        edges.append(GraphEdge(source=topology.node_ids[i], target=topology.node_ids[j],
-                               length=length, stretch=length / d, d_ij=d, p_ij=_vec(p_ij[k]),
-                               r_ij=_vec(offset / norm) if norm > 1e-6 else (0.0, 0.0, 0.0)))
+        id=nid, type=NODE_TYPES[int(topology.node_types[k])], p=tuple(p_l[k]),
+        velocity=tuple(v_l[k]), h=h_l[k], p_c=tuple(c_l[k]), regions=tuple(membership[k]),
+        pixel=None, visible=vis[k]) for k, nid in enumerate(topology.node_ids))
+    i, j = topology.edges.T
+    a, b = pos[i], pos[j]
+    ab = b - a
+    length = np.linalg.norm(ab, axis=1)
+    d = np.maximum(np.maximum(np.asarray(d_ij, dtype=float), length), 1e-6)
+    p_ij = np.asarray(p_ij, dtype=float)
+    t = np.clip(np.einsum("ek,ek->e", p_ij - a, ab) / np.maximum((ab * ab).sum(1), 1e-12),
+                0.0, 1.0)
+    off = p_ij - (a + t[:, None] * ab)
+    norm = np.linalg.norm(off, axis=1, keepdims=True)
+    r = np.where(norm > 1e-6, off / np.maximum(norm, 1e-12), 0.0)
+    ids = topology.node_ids
+    edges = [GraphEdge(source=ids[int(ii)], target=ids[int(jj)], length=ln, stretch=ln / dd,
+                       d_ij=dd, p_ij=tuple(pp), r_ij=tuple(rr))
+             for ii, jj, ln, dd, pp, rr in zip(i, j, length.tolist(), d.tolist(),
+                                               p_ij.tolist(), r.tolist(), strict=True)]
     members: dict[int, list[int]] = {rid: [] for rid in topology.region_ids}
     for node, region in zip(topology.member_node, topology.member_region, strict=True):
         members[topology.region_ids[int(region)]].append(topology.node_ids[int(node)])

@@ -50,6 +50,7 @@ class TrainConfig:
     patience: int = 6
     seed: int = 0
     max_samples_per_split: int = 0  # 0 = all
+    stride: int = 1  # training samples: every stride-th tick (neighbouring ticks are alike)
 
 
 @dataclass
@@ -213,7 +214,7 @@ def train(data_dirs: Path | list[Path], out: Path, model_cfg: ModelConfig | None
     rng = np.random.default_rng(cfg.seed)
     t0 = time.monotonic()
     load = dict(kind=kind, limit=cfg.max_samples_per_split, history=model_cfg.history)
-    train_s = load_samples(data_dirs, "train", **load)
+    train_s = load_samples(data_dirs, "train", **load)[::max(1, cfg.stride)]
     val_s = load_samples(data_dirs, "val", **load) or train_s[-200:]
     if not train_s:
         raise ValueError(f"no training transitions in {data_dirs}: run topofold data folds")
