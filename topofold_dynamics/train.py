@@ -18,6 +18,8 @@ outputs (d_ij residual over the longest observed length, p_ij offset from the ed
 from __future__ import annotations
 
 import json
+import os
+import pickle
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -80,12 +82,30 @@ def _split_seeds(data_dirs: list[Path], split: str) -> Iterator[tuple[Path, int]
             yield d, seed
 
 
+def load_episode(data_dir: Path, seed: int) -> Episode:
+    """One episode, decoded and validated; the decoded form is cached next to the dataset
+    (``DIR/cache/ep_SEED.pkl``, ours, rebuilt when the episode file is newer): decoding the
+    JSON with schema validation is most of the loading time."""
+    path = data_dir / "episodes" / f"ep_{seed:06d}.jsonl.gz"
+    cache = data_dir / "cache" / f"ep_{seed:06d}.pkl"
+    if cache.exists() and cache.stat().st_mtime >= path.stat().st_mtime:
+        with cache.open("rb") as f:
+            return pickle.load(f)  # noqa: S301 - written by load_episode itself
+    ticks = read_episode(path)
+    ep = Episode(seed, [decode(json.dumps(t["graph"])) for t in ticks],
+                 [decode(json.dumps(t["action"])) for t in ticks])
+    cache.parent.mkdir(exist_ok=True)
+    tmp = cache.with_suffix(f".{os.getpid()}.tmp")
+    with tmp.open("wb") as f:
+        pickle.dump(ep, f, protocol=pickle.HIGHEST_PROTOCOL)
+    tmp.replace(cache)
+    return ep
+
+
 def load_episodes(data_dirs: Path | list[Path], split: str) -> Iterator[Episode]:
     dirs = [data_dirs] if isinstance(data_dirs, Path) else list(data_dirs)
     for d, seed in _split_seeds(dirs, split):
-        ticks = read_episode(d / "episodes" / f"ep_{seed:06d}.jsonl.gz")
-        yield Episode(seed, [decode(json.dumps(t["graph"])) for t in ticks],
-                      [decode(json.dumps(t["action"])) for t in ticks])
+        yield load_episode(d, seed)
 
 
 def reached_action(actions: list[RobotAction], t: int) -> RobotAction:
