@@ -32,3 +32,74 @@ def run_data(args: argparse.Namespace) -> int:
     print(f"{card['frames']} frames from {card['episodes']} episodes in "
           f"{card['generation_wall_s']:.0f} s -> {args.out} (card: {args.out / 'CARD.md'})")
     return 0
+
+
+def add_train_arguments(verbs: argparse._SubParsersAction) -> None:
+    from topofold_perception.train import TrainConfig
+
+    d = TrainConfig()
+    p = verbs.add_parser("perception", help="the shared keypoint + segmentation network")
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--out", type=Path, default=Path("runs/perception/weights"),
+                   help="folder for perception.pt, train.json and the curves (the committed "
+                        "weights live in topofold_perception/weights)")
+    p.add_argument("--steps", type=int, default=d.steps)
+    p.add_argument("--batch", type=int, default=d.batch)
+    p.add_argument("--lr", type=float, default=d.lr)
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--threads", type=int, default=d.threads,
+                   help="torch threads (1 leaves the other core to the rest of the machine)")
+    p.add_argument("--max-train-frames", type=int, default=0, help="0 = all")
+    p.add_argument("--work-dir", type=Path, default=Path("runs/perception/train"),
+                   help="where the resumable checkpoint is kept")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from WORK_DIR/last.pt (same data and settings)")
+    p.set_defaults(func=run_train)
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from topofold_perception.data import PerceptionDataError
+    from topofold_perception.train import TrainConfig, train
+
+    try:
+        cfg = TrainConfig(steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
+                          threads=args.threads, max_train_frames=args.max_train_frames)
+        result = train(args.data, args.out, cfg=cfg, work_dir=args.work_dir,
+                       resume=args.resume)
+    except (PerceptionDataError, ValueError) as err:
+        raise SystemExit(f"topofold train perception: {err}") from err
+    print(f"{result['parameters']} parameters, {result['train_frames']} training frames, "
+          f"{result['train_wall_s'] / 60:.1f} min; val mean F1@8px "
+          f"{result['val_mean_f1_8px']:.3f}, mean IoU {result['val_mean_iou']:.3f}; decoder "
+          f"{result['peaks']} -> {args.out / 'perception.pt'}")
+    return 0
+
+
+def add_eval_arguments(verbs: argparse._SubParsersAction) -> None:
+    from topofold.measure import add_json_flag
+
+    p = verbs.add_parser("perception", help="keypoint P/R/F1 and layer IoU on a split")
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--weights", type=Path, default=None,
+                   help="folder with perception.pt (default: the committed weights)")
+    p.add_argument("--split", default="test", choices=["train", "val", "test"])
+    p.add_argument("--limit", type=int, default=0, help="frames, 0 = all")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--figure", type=Path, default=None,
+                   help="also write an overlay strip of predictions vs truth (PNG)")
+    add_json_flag(p)
+    p.set_defaults(func=run_eval)
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    from topofold_perception.data import PerceptionDataError
+    from topofold_perception.evaluate import evaluate, overlay_strip
+
+    try:
+        report = evaluate(args.data, args.weights, args.split, args.limit, args.threads)
+        if args.figure is not None:
+            overlay_strip(args.data, args.figure, args.weights, args.split)
+    except (PerceptionDataError, FileNotFoundError, ValueError) as err:
+        raise SystemExit(f"topofold eval perception: {err}") from err
+    report.emit(args.json)
+    return 0
