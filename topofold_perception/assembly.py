@@ -9,12 +9,13 @@ Steps (pixels are full-resolution image pixels, ``topofold_perception.types``):
    - *occluded, non-adjacent* pieces of one class are one region when the upper fabric (every
      other garment class) inside their joint convex hull connects them (a sleeve lying across
      the body cuts the body's label into two pieces);
-   - *adjacent* pieces on different layers are two regions joined at a fold when a crease
-     keypoint lies in their banding area: within ``band_px`` of the upper (higher-layer) piece and
-     no farther from the lower piece than ``lower_reach_px`` (the lower fabric next to a fold is
-     hidden under the flap, so the crease sits on the upper fabric's edge, away from the visible
-     lower fabric); without a crease they are one region (one top fabric over a varying number
-     of layers, e.g. a flap over a sleeve shows body_2plus beside body_1).
+   - pieces on different layers are two regions joined at a fold when a crease keypoint lies
+     in their banding area: within ``band_px`` of the upper (higher-layer) piece and no farther
+     from the lower piece than ``lower_reach_px`` (the lower fabric next to a fold is hidden
+     under the flap, so the crease sits on the upper fabric's edge, away from the visible lower
+     fabric, which need not even touch the flap); *adjacent* pieces on different layers without
+     a crease are one region (one top fabric over a varying number of layers, e.g. a flap over
+     a sleeve shows body_2plus beside body_1). No union may join the two sides of a fold.
 3. **Assignment**: crease keypoints to the two regions of their band; vertex keypoints to the
    region with the nearest outline; sleeve keypoints by distance into runs (a run's root is the
    node on a body outline, and the next node is the nearest one joined to the run's tip over
@@ -63,7 +64,7 @@ class AssemblyConfig:
     min_piece_px: int = 12  # smaller label components are noise
     adjacency_px: int = 2  # pieces this close touch
     band_px: float = 5.0  # a crease keypoint this close to the upper piece is on its edge
-    lower_reach_px: float = 40.0  # ... and at most this far from the lower piece
+    lower_reach_px: float = 80.0  # ... and at most this far from the lower piece
     attach_px: float = 40.0  # a sleeve run's root end this close to a body outline joins it
     max_turn_deg: float = 50.0  # a sleeve run bends at most this much at a sleeve node
     turn_cost_px: float = 30.0  # cost of turning a run by one radian, as path length
@@ -300,15 +301,18 @@ def _body_regions(ctx: _Ctx, body: list[Piece], uv: np.ndarray, types: list[str]
     cfg = ctx.cfg
     uf = _UnionFind(len(ctx.pieces))
     creases = [i for i, t in enumerate(types) if t == "crease"]
-    # rule 2 candidates: adjacent pieces on different layers with a crease in their band; a
-    # crease folds the pair with the least-covered lower piece (a flap over body_0, rather
-    # than the body_1 / body_2plus parts of one flap), then the nearest
+    # rule 2: pieces on different layers with a crease in their band are two regions joined
+    # at the fold; a crease folds the pair with the least-covered lower piece (a flap over
+    # body_0, rather than the body_1 / body_2plus parts of one flap), then the nearest
     pairs = [(a, b) for a in body for b in body
              if a.cls < b.cls and adjacent(a.mask, b.mask, cfg.adjacency_px)]
     crease_pair: dict[int, tuple[int, int]] = {}
+    # the lower fabric beside a fold may be hidden right up to the crease (the flap covers
+    # it): a fold pairs an upper piece with any lower piece within reach, adjacent or not
+    layered = [(a, b) for a in body for b in body if a.cls < b.cls]
     for i in creases:
         best: tuple[int, float, int, int] | None = None
-        for a, b in pairs:
+        for a, b in layered:
             lower, upper = ctx.body_dist[a.index], ctx.body_dist[b.index]
             if not crease_in_band(uv[i], upper, lower, cfg.band_px, cfg.lower_reach_px):
                 continue

@@ -3,8 +3,9 @@
 Every node of the last observed graph is tracked from the previous image to the current one
 (``cv2.calcOpticalFlowPyrLK``) and back again; a node whose backward track does not return to
 within ``fb_max_px`` of where it started, whose LK status fails, or whose patch no longer looks
-like the node's patch when it was last seen (normalised cross-correlation, or the mean colour
-of a flat patch: an occluder moving coherently passes the forward-backward check), is occluded:
+like the node's patch when it was last seen and when it was seeded (normalised
+cross-correlation, or the mean colour of a flat patch: an occluder moving coherently, like the
+arm, passes the forward-backward check), is occluded:
 it keeps its last position, is marked not visible, and is tracked on the next frames from the
 image it was last seen in (re-acquired when the checks pass again). Confidence is
 ``exp(-fb_error / fb_max_px)`` (0 when occluded). :meth:`NodeTracker.seed` starts over from a new
