@@ -10,7 +10,7 @@ lie face down) alternated with a Hungarian assignment per node type; the transfo
 re-estimated robustly from the matched pairs (``cv2.estimateAffinePartial2D``, RANSAC).
 
 The template cannot represent folds: it has no crease nodes and no way to split a region, which
-is the point of the comparison. Template nodes with no detection within ``match_px`` keep the
+is the point of the comparison. Template nodes with no detection within ``assign_px`` keep the
 template's predicted pixel and are marked not visible.
 """
 
@@ -37,14 +37,16 @@ SLEEVE_SAMPLES = 4  # along each sleeve, armhole first (the sim's SLEEVE_AXIS_NO
 class TemplateConfig:
     """Fitting settings (pixels are full-resolution image pixels)."""
 
-    match_px: float = 10.0  # a detection this close to a template node is that node
+    match_px: float = 10.0  # a detection this close to a template node fits the transform
+    assign_px: float = 30.0  # ... and this close, after the fit, names it (garments vary)
     iterations: int = 8  # assignment / transform alternations per start
     start_angles: int = 8  # initial rotations tried (and each mirrored)
     ransac_px: float = 6.0
     min_matches: int = 3
 
     def __post_init__(self) -> None:
-        if self.match_px <= 0 or self.ransac_px <= 0 or self.iterations < 1 or \
+        if self.match_px <= 0 or self.assign_px < self.match_px or self.ransac_px <= 0 or \
+                self.iterations < 1 or \
                 self.start_angles < 1 or self.min_matches < 2:
             raise ValueError(f"TemplateConfig out of range: {self}")
 
@@ -158,6 +160,7 @@ def fit_template(keypoints: Sequence[Keypoint], camera: CameraModel,
                                  f"keypoints, {cfg.min_matches} needed"),
             keypoints=tuple(keypoints))
     pred = _apply(affine, tpl_pts)
+    pairs = _assign(pred, tpl.types, det, det_types, cfg.assign_px)
     matched = dict(pairs)
     uv = np.array([det[matched[i]] if i in matched else pred[i]
                    for i in range(len(tpl.names))])
