@@ -211,10 +211,26 @@ def test_sleeve_plan_mirrors_the_sleeve_about_its_root_line() -> None:
 
 # --- trajectory ------------------------------------------------------------------------------
 
-def _trajectory() -> tuple[FoldTrajectory, np.ndarray]:
+def _trajectory(place_path: str = "line") -> tuple[FoldTrajectory, np.ndarray]:
     crease = Crease(point=np.array([0.0, 0.0, 0.0]), direction=np.array([0.0, 1.0, 0.0]))
     start = np.array([[0.1, 0.0, 0.0], [0.2, 0.05, 0.0]])
-    return FoldTrajectory(crease, start, crease.mirror(start)), start
+    return FoldTrajectory(crease, start, crease.mirror(start), place_path=place_path), start
+
+
+def test_place_arc_keeps_the_nodes_on_their_circles_to_the_targets() -> None:
+    traj, start = _trajectory("arc")
+    assert np.allclose(traj.place(0.0), traj.lift(1.0)) and np.allclose(traj.place(1.0),
+                                                                          traj.targets)
+    for tau in np.linspace(0, 1, 9):
+        p = traj.place(tau)
+        assert np.allclose(np.hypot(p[:, 0], p[:, 2]), [0.1, 0.2])  # radius kept
+        assert np.all(p[:, 2] >= -1e-12)  # never below the table
+    # Path length: a quarter circle of the outer node (the line would be its chord).
+    assert traj.path_length_m()[1] == pytest.approx(0.2 * math.pi / 2, rel=0.01)
+    line, _ = _trajectory("line")
+    assert line.path_length_m()[1] == pytest.approx(0.2 * math.sqrt(2), rel=1e-6)
+    with pytest.raises(ValueError, match="place_path"):
+        _trajectory("spline")
 
 
 def test_lift_is_a_quarter_circle_about_the_crease_and_place_ends_on_the_targets() -> None:
@@ -227,9 +243,10 @@ def test_lift_is_a_quarter_circle_about_the_crease_and_place_ends_on_the_targets
     assert np.allclose(traj.place(0.0), top) and np.allclose(traj.place(1.0), traj.targets)
 
 
-def test_refinement_without_slip_equals_the_initial_trajectory() -> None:
-    traj, _ = _trajectory()
-    ref, _ = _trajectory()
+@pytest.mark.parametrize("place_path", ["line", "arc"])
+def test_refinement_without_slip_equals_the_initial_trajectory(place_path: str) -> None:
+    traj, _ = _trajectory(place_path)
+    ref, _ = _trajectory(place_path)
     ref.refine_lift(0.4, traj.lift(0.4))
     for tau in np.linspace(0.4, 1.0, 7):
         assert np.allclose(ref.lift(tau), traj.lift(tau))
@@ -238,8 +255,9 @@ def test_refinement_without_slip_equals_the_initial_trajectory() -> None:
         assert np.allclose(ref.place(tau), traj.place(tau))
 
 
-def test_refinement_after_a_slip_is_continuous_and_reaches_the_goal() -> None:
-    traj, _ = _trajectory()
+@pytest.mark.parametrize("place_path", ["line", "arc"])
+def test_refinement_after_a_slip_is_continuous_and_reaches_the_goal(place_path: str) -> None:
+    traj, _ = _trajectory(place_path)
     slipped = traj.lift(0.5) + [0.0, 0.0, -0.02]
     traj.refine_lift(0.5, slipped)
     assert np.allclose(traj.lift(0.5), slipped)  # continuous at tau_0
@@ -249,8 +267,9 @@ def test_refinement_after_a_slip_is_continuous_and_reaches_the_goal() -> None:
     assert np.allclose(traj.place(0.6), slipped) and np.allclose(traj.place(1.0), traj.targets)
 
 
-def test_refinement_limits_of_tau() -> None:
-    traj, start = _trajectory()
+@pytest.mark.parametrize("place_path", ["line", "arc"])
+def test_refinement_limits_of_tau(place_path: str) -> None:
+    traj, start = _trajectory(place_path)
     slipped = start + [0.0, 0.0, 0.01]
     traj.refine_lift(0.0, slipped)  # tau_0 = 0: the whole arc again, from the slipped start
     assert np.allclose(traj.lift(0.0), slipped)

@@ -29,6 +29,8 @@ class FoldRecord:
     feature_nodes: tuple[int, ...]
     placed_error_m: float = float("nan")  # max feature-target distance at release
     settled_error_m: float = float("nan")  # the same once the cloth settled, arm home
+    placed_errors_m: tuple[float, ...] = ()  # per feature node, in feature_nodes order
+    settled_errors_m: tuple[float, ...] = ()
     slips: int = 0
     modes: dict[str, int] = field(default_factory=dict)
 
@@ -85,6 +87,7 @@ def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
                     current.modes.get(out.status.control_mode, 0) + 1
                 if last_stage == "place" and ctrl.stage == "leave" and ctrl.place_errors_m:
                     current.placed_error_m = float(ctrl.place_errors_m[-1].max())
+                    current.placed_errors_m = tuple(float(e) for e in ctrl.place_errors_m[-1])
                     current.slips = ctrl.slips
             last_stage = ctrl.stage
             if on_tick is not None:
@@ -111,9 +114,11 @@ def _settled(record: FoldRecord, graph, ctrl: FoldController) -> None:
         return
     pos = {n.id: np.asarray(n.p) for n in graph.nodes}
     ids, targets = plan_targets
-    err = [np.linalg.norm(pos[i] - t) for i, t in zip(ids, targets, strict=True) if i in pos]
-    if err:
-        record.settled_error_m = float(max(err))
+    err = [float(np.linalg.norm(pos[i] - t)) if i in pos else float("nan")
+           for i, t in zip(ids, targets, strict=True)]
+    record.settled_errors_m = tuple(err)
+    if any(np.isfinite(err)):
+        record.settled_error_m = float(np.nanmax(err))
 
 
 def _sim_jacobian(session: SimSession, ctrl: FoldController, stamp_ns: int

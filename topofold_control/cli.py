@@ -34,6 +34,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--max-sim-s", type=float, default=150.0)
     p.add_argument("--lift-top-deg", type=float, default=90.0,
                    help="where the lift arc ends round the crease (default 90: the L-shape)")
+    p.add_argument("--place-path", choices=["arc", "line"], default="arc",
+                   help="place stage: the nodes' circles about the crease (default) or the "
+                        "paper's straight lines")
+    p.add_argument("--place-drag-m", type=float, default=None,
+                   help="drag on past the targets before release (default: the config's)")
+    p.add_argument("--place-dwell-s", type=float, default=None,
+                   help="hold still before release (default: the config's)")
     add_json_flag(p)
 
 
@@ -49,19 +56,23 @@ def _one(args: argparse.Namespace) -> int:
     from topofold_control.planner import PlannerConfig
 
     cfg = ControllerConfig(planner=PlannerConfig(max_folds=args.max_folds),
-                           lift_top_deg=args.lift_top_deg)
+                           lift_top_deg=args.lift_top_deg, place_path=args.place_path,
+                           **_finish_overrides(args))
     r = run_fold(args.seed, jacobian=args.jacobian, max_sim_s=args.max_sim_s,
                  controller_cfg=cfg,
                  log=lambda m: print(f"[control] {m}", file=sys.stderr, flush=True))
     report = Report(command=f"topofold control fold --seed {args.seed} "
                             f"--jacobian {args.jacobian}")
     table = report.table("folds", ["fold", "kind", "features", "placed_error_m",
-                                   "settled_error_m", "within_2cm", "jacobian_share", "slips"])
+                                   "settled_error_m", "within_2cm", "placed_within_2cm",
+                                   "settled_node_errors_cm", "jacobian_share", "slips"])
     for k, f in enumerate(r.folds):
         ticks = sum(f.modes.values()) or 1
         table.add(fold=k + 1, kind=f.kind, features=len(f.feature_nodes),
                   placed_error_m=f.placed_error_m, settled_error_m=f.settled_error_m,
-                  within_2cm=bool(f.placed_error_m <= PLACE_TOLERANCE_M),
+                  within_2cm=bool(f.settled_error_m <= PLACE_TOLERANCE_M),
+                  placed_within_2cm=bool(f.placed_error_m <= PLACE_TOLERANCE_M),
+                  settled_node_errors_cm=_node_errors_cm(f.feature_nodes, f.settled_errors_m),
                   jacobian_share=f.modes.get("jacobian", 0) / ticks, slips=f.slips)
     report.figure("seed", args.seed)
     report.figure("folds", len(r.folds))
@@ -77,6 +88,17 @@ def _one(args: argparse.Namespace) -> int:
     return 0
 
 
+def _node_errors_cm(nodes: tuple[int, ...], errors_m: tuple[float, ...]) -> str:
+    """``node:cm`` per feature node, e.g. ``10:1.2 11:0.8``."""
+    return " ".join(f"{n}:{100 * e:.1f}" for n, e in zip(nodes, errors_m, strict=False))
+
+
+def _finish_overrides(args: argparse.Namespace) -> dict[str, float]:
+    """The place-finish options given on the command line (others keep the config's)."""
+    names = ("place_drag_m", "place_dwell_s")
+    return {n: getattr(args, n) for n in names if getattr(args, n) is not None}
+
+
 def _many(args: argparse.Namespace) -> int:
     report = Report(command=f"topofold control fold --seeds {args.seeds[0]}..{args.seeds[-1]}"
                             f" --jacobian {args.jacobian}")
@@ -85,7 +107,9 @@ def _many(args: argparse.Namespace) -> int:
         cmd = [sys.executable, "-m", "topofold.cli", "control", "fold", "--seed", str(seed),
                "--jacobian", args.jacobian, "--max-folds", str(args.max_folds),
                "--max-sim-s", str(args.max_sim_s), "--lift-top-deg", str(args.lift_top_deg),
-               "--json"]
+               "--place-path", args.place_path, "--json"]
+        for name, value in _finish_overrides(args).items():
+            cmd += [f"--{name.replace('_', '-')}", str(value)]
         out = subprocess.run(cmd, capture_output=True, text=True)
         if out.returncode != 0:
             raise TopofoldError(f"seed {seed} failed: {out.stderr.strip().splitlines()[-1:]}")
@@ -98,23 +122,37 @@ def _many(args: argparse.Namespace) -> int:
         results = list(pool.map(one, args.seeds))
     table = report.table("folds per seed", ["seed", "fold", "kind", "placed_error_m",
                                             "settled_error_m", "within_2cm",
-                                            "jacobian_share"])
-    kinds: dict[str, list[bool]] = {}
+                                            "settled_node_errors_cm", "jacobian_share"])
+    kinds: dict[str, list[tuple[bool, bool]]] = {}
     for seed, res in zip(args.seeds, results, strict=True):
         for row in res["tables"]["folds"]:
             table.add(seed=seed, fold=row["fold"], kind=row["kind"],
                       placed_error_m=row["placed_error_m"],
                       settled_error_m=row["settled_error_m"], within_2cm=row["within_2cm"],
+                      settled_node_errors_cm=row["settled_node_errors_cm"],
                       jacobian_share=row["jacobian_share"])
             kinds.setdefault("sleeve" if row["kind"].startswith("sleeve") else "body",
-                             []).append(bool(row["within_2cm"]))
-    summary = report.table("per fold kind", ["kind", "folds", "within_2cm", "share"])
+                             []).append((bool(row["within_2cm"]),
+                                         bool(row["placed_within_2cm"])))
+    summary = report.table("per fold kind (within 2 cm: every feature node, once settled; "
+                           "placed: at release)",
+                           ["kind", "folds", "within_2cm", "share", "placed_within_2cm"])
     for kind, ok in sorted(kinds.items()):
-        summary.add(kind=kind, folds=len(ok), within_2cm=sum(ok), share=sum(ok) / len(ok))
+        settled = sum(o[0] for o in ok)
+        summary.add(kind=kind, folds=len(ok), within_2cm=settled, share=settled / len(ok),
+                    placed_within_2cm=sum(o[1] for o in ok))
+    trials = report.table("per seed", ["seed", "folds", "area_ratio", "max_diameter_m",
+                                       "success", "message"])
+    for seed, res in zip(args.seeds, results, strict=True):
+        fig = res["figures"]
+        trials.add(seed=seed, folds=fig["folds"], area_ratio=fig["area_ratio"],
+                   max_diameter_m=fig["max_diameter_m"], success=fig["success"],
+                   message=fig["message"])
     success = [r["figures"]["success"] for r in results]
     report.figure("seeds", len(args.seeds))
     report.figure("trial_success_rate", float(np.mean(success)))
     report.figure("area_ratio_mean", float(np.mean([r["figures"]["area_ratio"]
                                                     for r in results])))
+    report.figure("folds_mean", float(np.mean([r["figures"]["folds"] for r in results])))
     report.emit(args.json)
     return 0

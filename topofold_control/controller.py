@@ -24,7 +24,7 @@ from msgs_json.types import ControlMode, FoldStage
 from topofold_control.arm import POSTURE_Q_RAD, DiffIK
 from topofold_control.law import LawConfig, jacobian_velocity
 from topofold_control.planner import FoldPlan, PlannerConfig, max_diameter, plan_next
-from topofold_control.trajectory import FoldTrajectory
+from topofold_control.trajectory import PLACE_PATHS, FoldTrajectory
 from topofold_sim import panda
 
 
@@ -39,6 +39,15 @@ class ControllerConfig:
     grasp_inset_m: float = 0.015  # body grasps: this far inside the edge (the mesh is 2.5 cm)
     position_gain_per_s: float = 6.0
     lift_top_deg: float = 90.0  # the lift arc ends this far round the crease (90: L-shape)
+    # "arc": the place stage carries the nodes on round their circles to the targets; "line":
+    # the paper's straight lines (measured: the flap lands bunched and slides back, see
+    # topofold_control.trajectory).
+    place_path: str = "arc"
+    # After the place path: drag the grasp this far on, low, away from the crease, then hold
+    # still this long before opening (the scripted fold's 3 cm drag pulls the flap flat; 0, 0:
+    # release at the targets, the paper's place).
+    place_drag_m: float = 0.0
+    place_dwell_s: float = 0.0
     slip_threshold_m: float = 0.015
     lag_gain: float = 1.0  # of the grasp point's lag behind its path, removed per tick
     max_lag_m: float = 0.03  # the stage clock waits while the grasp lags more than this
@@ -51,6 +60,14 @@ class ControllerConfig:
     joint_gain_per_s: float = 3.0
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     law: LawConfig = field(default_factory=LawConfig)
+
+    def __post_init__(self) -> None:
+        if self.place_path not in PLACE_PATHS:
+            raise ValueError(f"ControllerConfig.place_path = {self.place_path!r}: use one of "
+                             f"{PLACE_PATHS}")
+        if not 0.0 < self.lift_top_deg <= 180.0:
+            raise ValueError(f"ControllerConfig.lift_top_deg = {self.lift_top_deg}: the lift "
+                             "arc must end in (0, 180] degrees round the crease")
 
 
 @dataclass(frozen=True)
@@ -124,6 +141,8 @@ class FoldController:
         self._grasp_row = 0
         self._grasp_offset = np.zeros(3)
         self.place_errors_m: list[np.ndarray] = []
+        self._finish_goal: np.ndarray | None = None  # the drag's end, once the place path ends
+        self._finish_ticks = 0
 
     # ------------------------------------------------------------------------------------
     def tick(self, inp: ControllerInput) -> ControllerOutput:
@@ -213,7 +232,8 @@ class FoldController:
         self._grasp_row = rows.index(grasp_id)
         self.plan = plan
         self.traj = FoldTrajectory(plan.crease, np.array(feature), np.array(targets),
-                                   theta_top=math.radians(self.cfg.lift_top_deg))
+                                   theta_top=math.radians(self.cfg.lift_top_deg),
+                                   place_path=self.cfg.place_path)
         g = pos[grasp_id].copy()
         if plan.kind == "body":  # pinch a little inside the edge, towards the crease
             inward = -plan.crease.normal() * np.sign(plan.crease.signed_distance(g)[0])
@@ -259,6 +279,11 @@ class FoldController:
             return np.zeros(3)
         graph = inp.graph
         pos = _positions(graph, self.plan)
+        k = len(self.plan.feature_nodes)
+        if self._finish_goal is not None:
+            observed = np.array([pos.get(i, self.traj.targets[j])
+                                 for j, i in enumerate(self._rows)])
+            return self._finish_place(grasp_now, observed, k)
         lift = self.stage == "lift"
         lift_len, place_len = self.traj.path_length_m()
         duration = max(1.0, (lift_len if lift else place_len) / self.cfg.fold_speed_m_s)
@@ -275,7 +300,6 @@ class FoldController:
         if np.linalg.norm(grasp_want - grasp_now) <= self.cfg.max_lag_m:
             self.tau = min(1.0, self.tau + self.dt / duration)
         nxt = self.traj.lift(self.tau) if lift else self.traj.place(self.tau)
-        k = len(self.plan.feature_nodes)
         # The law's ds_f/dτ: the (refined) trajectory's own increment; the observations enter
         # through the refinement, which restarts the trajectory where the nodes are.
         ds_f = (nxt[:k] - want[:k]).ravel()
@@ -303,12 +327,36 @@ class FoldController:
                 self._enter("lift_done")
                 self._enter("place")
             else:
-                self.place_errors_m.append(np.linalg.norm(observed[:k] - self.traj.targets[:k],
-                                                          axis=1))
-                self.last_fold_targets = (self.plan.feature_nodes, self.traj.targets[:k].copy())
-                self._closed = False
-                self._enter("leave")
+                self._finish_goal = grasp_now + self._drag_vector()
+                self._finish_ticks = 0
+                return self._finish_place(grasp_now, observed, k)
         return v
+
+    def _drag_vector(self) -> np.ndarray:
+        """The place drag: horizontal, away from the crease on the side the flap lands."""
+        assert self.plan is not None and self.traj is not None
+        grasp_target = self.traj.targets[self._grasp_row]
+        away = self.plan.crease.normal() * np.sign(
+            self.plan.crease.signed_distance(grasp_target)[0])
+        return self.cfg.place_drag_m * away
+
+    def _finish_place(self, grasp_now: np.ndarray, observed: np.ndarray, k: int
+                      ) -> np.ndarray:
+        """Drag on (if configured), dwell, then release and measure the placement."""
+        assert self._finish_goal is not None and self.traj is not None
+        self.mode = "fallback"
+        if np.linalg.norm(self._finish_goal - grasp_now) > 0.003:
+            self._finish_ticks = 0
+            return self._towards(self._finish_goal, grasp_now, self.cfg.fold_speed_m_s)
+        self._finish_ticks += 1
+        if self._finish_ticks <= round(self.cfg.place_dwell_s * self.cfg.rate_hz):
+            return np.zeros(3)
+        self.place_errors_m.append(np.linalg.norm(observed[:k] - self.traj.targets[:k], axis=1))
+        self.last_fold_targets = (self.plan.feature_nodes, self.traj.targets[:k].copy())
+        self._finish_goal = None
+        self._closed = False
+        self._enter("leave")
+        return np.zeros(3)
 
     def _usable_jacobian(self, inp: ControllerInput) -> np.ndarray | None | bool:
         """J_f [3K, 3] if usable; None (fallback) if absent or for another plan; False if it
@@ -350,6 +398,7 @@ class FoldController:
     def _enter(self, stage: str) -> None:
         if stage != "lift_done":
             self.stage = stage  # type: ignore[assignment]
+        self._finish_goal = None
         self._ticks_in_stage = 0
         self.tau = 0.0
 

@@ -7,7 +7,8 @@ where, from a topological graph alone (DESIGN.md section 1, step 5).
   targets are their mirror images about the line. A sleeve whose cuff would land beyond the
   body (too long for one fold) is folded twice: first at a new crease halfway along the sleeve,
   then at the root. A sleeve whose cuff already lies on the body's side of its line is done.
-- **Then the body**: the crease, among lines through the body, that minimises the garment's
+- **Then the body**: the crease, among lines through the body (a grid of directions plus those
+  of the body's contour edges), that minimises the garment's
   maximum diameter after folding (nodes on the folded side mirrored); grasp the node farthest
   from it on that side (the middle of the edge between two adjacent nodes that are equally far,
   such as a hem's corners); feature nodes are that side's vertex nodes, targets their mirrors.
@@ -30,13 +31,15 @@ from msgs_json.types import FoldKind
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    done_diameter_m: float = 0.40
+    done_diameter_m: float = 0.30
     success_area_ratio: float = 0.40
     max_folds: int = 4
     place_height_m: float = 0.012  # targets: the folded fabric lies this high
     crease_angles: int = 24  # body crease directions tried over 180 degrees
     crease_offsets: int = 21  # positions tried across the body per direction
     crease_tie_m: float = 0.008  # creases this close to the best diameter count as ties
+    contour_creases: bool = True  # also try creases parallel to the body's contour edges
+    contour_edge_min_m: float = 0.08
     grasp_tie_m: float = 0.04  # two farthest nodes this close: grasp between them
     long_sleeve_margin_m: float = 0.02  # a cuff landing this far past the body: two folds
     reach_m: float = 0.80  # grasp-point reach from the base axis (horizontal)
@@ -165,9 +168,7 @@ def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray) -> Fold
     centre = body_pts.mean(axis=0)
     rings = [np.array([pos[i] for i in r.nodes]) for r in _body(graph)]
     candidates: list[tuple[float, float, Crease, np.ndarray]] = []
-    for k in range(cfg.crease_angles):
-        th = math.pi * k / cfg.crease_angles
-        direction = np.array([math.cos(th), math.sin(th), 0.0])
+    for direction in _crease_directions(graph, pos, cfg):
         normal = np.array([-direction[1], direction[0], 0.0])
         span = (body_pts - centre)[:, :2] @ normal[:2]
         for off in np.linspace(span.min(), span.max(), cfg.crease_offsets)[1:-1]:
@@ -208,6 +209,25 @@ def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray) -> Fold
     targets = _targets(crease, np.array([pos[i] for i in feature]), cfg)
     return FoldPlan("body", grasp, crease, feature, targets, _reachable(targets, base_xy, cfg),
                     grasp_between=between)
+
+
+def _crease_directions(graph: TopoGraph, pos: dict[int, np.ndarray], cfg: PlannerConfig
+                       ) -> list[np.ndarray]:
+    """Unit horizontal directions [3] tried for the body crease: ``crease_angles`` over 180
+    degrees, plus (``contour_creases``) the direction of every body contour edge longer than
+    ``contour_edge_min_m``: a crease parallel to the hem lays the hem's corners on their mirror
+    images together, which a grid of angles misses when the garment lies turned (seed 0's body
+    fold: the chosen line 10 degrees off the hem left one corner 20 cm short)."""
+    out = [np.array([math.cos(th), math.sin(th), 0.0])
+           for th in (math.pi * k / cfg.crease_angles for k in range(cfg.crease_angles))]
+    if cfg.contour_creases:
+        for r in _body(graph):
+            ring = list(r.nodes)
+            for a, b in zip(ring, ring[1:] + ring[:1], strict=True):
+                edge = pos[b] - pos[a]
+                if float(np.linalg.norm(edge[:2])) >= cfg.contour_edge_min_m:
+                    out.append(_unit(edge))
+    return out
 
 
 def _adjacent(graph: TopoGraph, a: int, b: int) -> bool:

@@ -6,13 +6,23 @@ that the folded side rises). With the node's radial vector r = p - c - ((p - c)�
 
 - **lift**, τ ∈ [0, 1]: ``s_f(τ) = c + a + ρ (cos θ(τ) n + sin θ(τ) z)``, θ(τ) = θ_top τ
   (θ_top = 90°: the lifted part hangs from the grasp, the garment an L seen from the side);
-- **place**, τ ∈ [0, 1]: ``s_pf(τ) = s_f(1) + τ (T - s_f(1))``: straight lines to the targets T.
+- **place**, τ ∈ [0, 1]: ``s_pf(τ) = s_f(1) + τ (T - s_f(1))``: straight lines to the targets T
+  (``place_path="line"``, the paper's), or (``place_path="arc"``) the rest of each node's circle
+  about the crease: its cylindrical coordinates (along, ρ, θ) go linearly from s_f(1) to the
+  target's, so every node keeps its distance from the crease and is laid down from above.
+
+Why the arc is offered (measured in the sim, ground-truth graph, finite-difference J_f): from
+the top of the L the straight line lowers the grasp towards the crease, the hanging fabric
+lands bunched, and once released it slides back towards the crease: seed 0's right sleeve was
+placed within 2.5 cm but settled 7-15 cm away (cuff still creeping after 4 s); the same fold
+with the nodes on their circles to the end settled within 2 cm (1.6-1.9 cm).
 
 Slip refinement (our reading of the paper's s_f(τ) with τ_0 and s_pf(τ) with τ_1; the paper's
 text is not available here, so this is the reconstruction, with its properties tested): when
 the tracked nodes Ŝ leave the plan at τ_0 during the lift, each node's remaining arc restarts
 from where it is, θ_k(τ) = θ̂_k + (θ_top - θ̂_k)(τ - τ_0)/(1 - τ_0) at its observed radius;
-during the place at τ_1, ``s_pf(τ) = Ŝ(τ_1) + (τ - τ_1)/(1 - τ_1) (T - Ŝ(τ_1))``. With no slip
+during the place at τ_1, ``s_pf(τ) = Ŝ(τ_1) + (τ - τ_1)/(1 - τ_1) (T - Ŝ(τ_1))`` (on the arc the
+same interpolation in cylindrical coordinates, from Ŝ(τ_1)'s to T's). With no slip
 both equal the initial trajectory; both are continuous at τ_0, τ_1 (they start at Ŝ); as
 τ_0, τ_1 → 1 they hold the observed positions (no time left to move).
 """
@@ -27,7 +37,9 @@ import numpy as np
 from topofold_control.planner import Crease
 
 THETA_TOP_RAD = math.pi / 2
+PLACE_PATHS = ("line", "arc")
 _EPS_TAU = 1e-6
+_LENGTH_SAMPLES = 24  # points along a place arc when its length is measured
 
 
 @dataclass(frozen=True)
@@ -49,13 +61,16 @@ class Arc:
         return cls(centre=c, axis=np.cross(n, [0.0, 0.0, 1.0]), normal=n)
 
     def coords(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(along [K], radius [K], angle [K]) of points [K, 3]."""
+        """(along [K], radius [K], angle [K]) of points [K, 3]; angle in (-π/2, 3π/2], so
+        that a point folded over (near π) never wraps round to -π."""
         rel = np.atleast_2d(p) - self.centre
         along = rel @ self.axis
         radial = rel - along[:, None] * self.axis
         x = radial @ self.normal
         z = radial[:, 2]
-        return along, np.hypot(x, z), np.arctan2(z, x)
+        angle = np.arctan2(z, x)
+        angle = np.where(angle <= -math.pi / 2, angle + 2 * math.pi, angle)
+        return along, np.hypot(x, z), angle
 
     def point(self, along: np.ndarray, radius: np.ndarray, angle: np.ndarray) -> np.ndarray:
         z = np.array([0.0, 0.0, 1.0])
@@ -68,11 +83,15 @@ class FoldTrajectory:
     """The lift arc and place lines of the feature nodes, refined on slip."""
 
     def __init__(self, crease: Crease, start: np.ndarray, targets: np.ndarray,
-                 theta_top: float = THETA_TOP_RAD) -> None:
+                 theta_top: float = THETA_TOP_RAD, place_path: str = "line") -> None:
+        if place_path not in PLACE_PATHS:
+            raise ValueError(f"place_path {place_path!r}: use one of {PLACE_PATHS}")
         start = np.atleast_2d(np.asarray(start, dtype=float))
         self.targets = np.atleast_2d(np.asarray(targets, dtype=float))
         self.arc = Arc.about(crease, start[np.argmax(np.abs(crease.signed_distance(start)))])
         self.theta_top = theta_top
+        self.place_path = place_path
+        self._target_coords = self.arc.coords(self.targets)
         along, radius, angle = self.arc.coords(start)
         self._along, self._radius = along, radius
         self._angle0 = angle  # ~0 on the table
@@ -106,14 +125,26 @@ class FoldTrajectory:
         tau = float(np.clip(tau, 0.0, 1.0))
         start = self.lift(1.0) if self._place_from is None else self._place_from
         if self._place_from is None:
-            return start + tau * (self.targets - start)
-        if self._tau1 >= 1.0 - _EPS_TAU:
+            frac = tau
+        elif self._tau1 >= 1.0 - _EPS_TAU:
             return start.copy()
-        frac = max(tau - self._tau1, 0.0) / (1.0 - self._tau1)
-        return start + frac * (self.targets - start)
+        else:
+            frac = max(tau - self._tau1, 0.0) / (1.0 - self._tau1)
+        return self._place_from_to(start, frac)
+
+    def _place_from_to(self, start: np.ndarray, frac: float) -> np.ndarray:
+        if self.place_path == "line":
+            return start + frac * (self.targets - start)
+        if frac >= 1.0:
+            return self.targets.copy()
+        a0, r0, t0 = self.arc.coords(start)
+        a1, r1, t1 = self._target_coords
+        return self.arc.point(a0 + frac * (a1 - a0), r0 + frac * (r1 - r0),
+                              t0 + frac * (t1 - t0))
 
     def refine_place(self, tau1: float, observed: np.ndarray) -> None:
-        """Straight lines from the observed positions at τ_1 to the targets."""
+        """Paths (lines, or arcs in cylindrical coordinates) from the observed positions at
+        τ_1 to the targets."""
         self._tau1 = float(np.clip(tau1, 0.0, 1.0))
         self._place_from = np.atleast_2d(np.asarray(observed, dtype=float)).copy()
 
@@ -127,5 +158,7 @@ class FoldTrajectory:
     def _path_lengths(self) -> tuple[float, float]:
         lift = float((self._radius * np.abs(self.theta_top - self._angle0)).max())
         top = self.lift(1.0)
-        place = float(np.linalg.norm(self.targets - top, axis=1).max())
+        pts = np.stack([self._place_from_to(top, t)
+                        for t in np.linspace(0.0, 1.0, _LENGTH_SAMPLES)])
+        place = float(np.linalg.norm(np.diff(pts, axis=0), axis=2).sum(axis=0).max())
         return lift, place
