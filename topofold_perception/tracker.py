@@ -6,8 +6,9 @@ within ``fb_max_px`` of where it started, whose LK status fails, or whose patch 
 like the node's patch when it was last seen and when it was seeded (normalised
 cross-correlation, or the mean colour of a flat patch: an occluder moving coherently, like the
 arm, passes the forward-backward check), is occluded:
-it keeps its last position, is marked not visible, and is tracked on the next frames from the
-image it was last seen in (re-acquired when the checks pass again). Confidence is
+it keeps its last position, is marked not visible, and on the next frames is tracked from the
+image it was last seen in, or found again by matching its last-seen patch within
+``search_px`` of where it was held (re-acquired when the checks pass again). Confidence is
 ``exp(-fb_error / fb_max_px)`` (0 when occluded). :meth:`NodeTracker.seed` starts over from a new
 observed graph (after every extraction).
 
@@ -41,6 +42,9 @@ class TrackerConfig:
     min_eigen: float = 1e-4  # LK's minimum eigenvalue threshold (textureless windows fail)
     # Appearance check against the node's patch when it was last seen: an occluder that moves
     # coherently (the arm) passes the forward-backward check and would carry the node away.
+    patch_px: int = 21  # side of the compared patch (odd)
+    search_px: int = 0  # a lost node is looked for this far around where it was held (0: there;
+    # wider finds the arm or a neighbouring fold as often as the node: measured on sim folds)
     min_ncc: float = 0.8  # normalised cross-correlation of a textured patch
     max_colour_diff: float = 15.0  # mean absolute rgb difference (0..255) of a flat patch
     flat_patch_std: float = 3.0  # a reference patch below this grey std counts as flat
@@ -48,10 +52,13 @@ class TrackerConfig:
     max_seed_colour_diff: float = 20.0
 
     def __post_init__(self) -> None:
-        if self.window_px < 3 or self.window_px % 2 == 0:
-            raise ValueError(f"window_px must be odd and >= 3, got {self.window_px}")
+        for name in ("window_px", "patch_px"):
+            if getattr(self, name) < 3 or getattr(self, name) % 2 == 0:
+                raise ValueError(f"{name} must be odd and >= 3, got {getattr(self, name)}")
         if not 0 <= self.pyramid_levels <= 6 or self.max_iterations < 1:
             raise ValueError("pyramid_levels must be in 0..6 and max_iterations >= 1")
+        if self.search_px < 0:
+            raise ValueError(f"search_px must be >= 0, got {self.search_px}")
         if self.fb_max_px <= 0 or self.epsilon_px <= 0 or self.min_eigen <= 0:
             raise ValueError("fb_max_px, epsilon_px and min_eigen must be > 0")
         if not (-1 <= self.min_ncc <= 1 and -1 <= self.min_seed_ncc <= 1) or \
@@ -93,8 +100,35 @@ class NodeTracker:
         self._last_seen: list[np.ndarray] = []  # per node, the last image it was visible in
 
     def _patch(self, rgb: np.ndarray, uv: np.ndarray) -> np.ndarray:
-        w = self.cfg.window_px
+        w = self.cfg.patch_px
         return cv2.getRectSubPix(rgb, (w, w), (float(uv[0]), float(uv[1]))).astype(np.float32)
+
+    def _reacquire(self, k: int, rgb: np.ndarray) -> np.ndarray | None:
+        """Where node k's last-seen patch matches best within ``search_px`` of its held
+        position (normalised cross-correlation, subpixel by a parabola), if it matches; a
+        flat patch cannot be told from its surroundings and is left to Lucas-Kanade."""
+        ref = self._reference[k].mean(axis=2)
+        if ref.std() < self.cfg.flat_patch_std:
+            return None
+        r, half = self.cfg.search_px, self.cfg.patch_px // 2
+        centre = self._uv[k]
+        side = 2 * (r + half) + 1
+        area = cv2.getRectSubPix(rgb, (side, side), (float(centre[0]), float(centre[1])))
+        score = cv2.matchTemplate(area.astype(np.float32).mean(axis=2), ref.astype(np.float32),
+                                  cv2.TM_CCOEFF_NORMED)
+        y, x = np.unravel_index(int(np.argmax(score)), score.shape)
+        if score[y, x] < self.cfg.min_ncc:
+            return None
+
+        def offset(lo: float, mid: float, hi: float) -> float:
+            den = lo - 2 * mid + hi
+            return 0.0 if abs(den) < 1e-9 else float(np.clip(0.5 * (lo - hi) / den, -0.5, 0.5))
+
+        dx = offset(score[y, x - 1], score[y, x], score[y, x + 1]) \
+            if 0 < x < score.shape[1] - 1 else 0.0
+        dy = offset(score[y - 1, x], score[y, x], score[y + 1, x]) \
+            if 0 < y < score.shape[0] - 1 else 0.0
+        return (centre + np.array([x + dx - r, y + dy - r])).astype(np.float32)
 
     def _looks_like_last(self, k: int, patch: np.ndarray) -> bool:
         """Whether ``patch`` shows node k's fabric as it was when last seen, and not too
@@ -178,6 +212,11 @@ class NodeTracker:
             for k in np.nonzero(good)[0]:
                 patches[k] = self._patch(rgb, fwd[k])
                 good[k] = self._looks_like_last(k, patches[k])
+            for k in np.nonzero(~good & ~self._visible)[0]:  # lost: look for it nearby
+                found = self._reacquire(k, rgb)
+                if found is not None:
+                    fwd[k], patches[k], fb[k] = found, self._patch(rgb, found), 0.0
+                    good[k] = self._looks_like_last(k, patches[k])
             self._uv = np.where(good[:, None], fwd, self._uv).astype(np.float32)
             self._visible = good
             self._confidence = np.where(good, np.exp(-fb / self.cfg.fb_max_px), 0.0)
