@@ -63,7 +63,7 @@ class AssemblyConfig:
 
     min_piece_px: int = 12  # smaller label components are noise
     adjacency_px: int = 2  # pieces this close touch
-    band_px: float = 5.0  # a crease keypoint this close to the upper piece is on its edge
+    band_px: float = 8.0  # a crease keypoint this close to the upper piece is on its edge
     lower_reach_px: float = 80.0  # ... and at most this far from the lower piece
     attach_px: float = 40.0  # a sleeve run's root end this close to a body outline joins it
     max_turn_deg: float = 50.0  # a sleeve run bends at most this much at a sleeve node
@@ -73,7 +73,7 @@ class AssemblyConfig:
     max_cover_nodes: int = 12  # exact run cover up to this many sleeve keypoints
     sleeve_gap_px: float = 60.0  # the longest step between two nodes of one sleeve run
     fabric_fraction: float = 0.6  # of a sleeve step's segment that must lie on sleeve fabric
-    off_garment_px: float = 4.0  # keypoints farther than this from the garment are dropped
+    off_garment_px: float = 8.0  # keypoints farther than this from the garment are dropped
     min_region_nodes: int = 2  # a body outline needs at least this many keypoints
     fabric_thickness_m: float = 0.004  # one fabric layer (for h)
     outline_on_edge_px: float = 1.0  # an outline this close to its edge gives r_ij = 0
