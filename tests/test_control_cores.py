@@ -167,12 +167,13 @@ def _folded_diameter(poly: np.ndarray, point: np.ndarray, direction: np.ndarray)
 
 
 def test_planner_picks_the_diameter_minimising_crease_of_an_l_shape() -> None:
-    """An L of two 0.3 x 0.1 arms, against a brute-force oracle over a finer grid of lines."""
+    """An L of two 0.3 x 0.1 arms, against a brute-force oracle over a finer grid of lines
+    (the preference for contour-parallel creases off: pure diameter minimisation)."""
     pts = {0: (0.0, 0.0), 1: (0.3, 0.0), 2: (0.3, 0.1), 3: (0.1, 0.1), 4: (0.1, 0.3),
            5: (0.0, 0.3)}
     poly = np.array(list(pts.values()))
-    plan = body_plan(_graph(pts, [("body", list(pts))]), PlannerConfig(crease_angles=48,
-                                                                       crease_offsets=41),
+    plan = body_plan(_graph(pts, [("body", list(pts))]),
+                     PlannerConfig(crease_angles=48, crease_offsets=41, contour_tie_m=0.0),
                      BASE_XY)
     chosen = _folded_diameter(poly, plan.crease.point[:2], plan.crease.direction[:2])
     centre = poly.mean(axis=0)
@@ -185,6 +186,25 @@ def test_planner_picks_the_diameter_minimising_crease_of_an_l_shape() -> None:
             oracle = min(oracle, _folded_diameter(poly, centre + off * n, d))
     before = max_diameter(np.c_[poly, np.zeros(len(poly))])
     assert chosen <= oracle * 1.03 and chosen < 0.8 * before
+
+
+def test_planner_prefers_a_hem_parallel_crease_and_grasps_between_the_hem_corners() -> None:
+    """A body turned by 20 degrees (0.30 wide, 0.34 long, a sleeve node lying across it): the
+    crease runs parallel to the hem, the grasp is between the hem's corners (never the sleeve
+    node, though it lies farther out), and the corners' targets are their mirror images."""
+    th = math.radians(20.0)
+    rot = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+    body = {0: (0.15, -0.17), 1: (0.15, 0.17), 2: (-0.15, 0.17), 3: (-0.15, -0.17)}
+    pts = {i: tuple(rot @ np.array(p)) for i, p in body.items()}
+    pts[4] = tuple(rot @ np.array([0.0, -0.19]))  # a cuff lying just past the hem
+    g = _graph(pts, [("body", [0, 1, 2, 3]), ("sleeve", [4])], types={4: "sleeve"})
+    plan = body_plan(g, PlannerConfig(), BASE_XY)
+    hem = (rot @ np.array([1.0, 0.0]))
+    assert abs(abs(float(plan.crease.direction[:2] @ hem)) - 1.0) < 1e-6
+    assert plan.grasp_between is not None and set(plan.grasp_between) in ({0, 3}, {1, 2})
+    assert plan.grasp_node != 4
+    folded = np.array([pts[i] + (0.0,) for i in plan.feature_nodes])
+    assert np.allclose(plan.targets[:, :2], plan.crease.mirror(folded)[:, :2])
 
 
 def test_sleeve_plan_mirrors_the_sleeve_about_its_root_line() -> None:

@@ -47,6 +47,7 @@ class ControllerConfig:
     # still this long before opening (the scripted fold's 3 cm drag pulls the flap flat; 0, 0:
     # release at the targets, the paper's place).
     place_drag_m: float = 0.0
+    body_place_drag_m: float = 0.03  # body flaps released standing fell back open (seed 0)
     place_dwell_s: float = 0.0
     slip_threshold_m: float = 0.015
     lag_gain: float = 1.0  # of the grasp point's lag behind its path, removed per tick
@@ -338,7 +339,9 @@ class FoldController:
         grasp_target = self.traj.targets[self._grasp_row]
         away = self.plan.crease.normal() * np.sign(
             self.plan.crease.signed_distance(grasp_target)[0])
-        return self.cfg.place_drag_m * away
+        drag = self.cfg.body_place_drag_m if self.plan.kind == "body" else \
+            self.cfg.place_drag_m
+        return drag * away
 
     def _finish_place(self, grasp_now: np.ndarray, observed: np.ndarray, k: int
                       ) -> np.ndarray:

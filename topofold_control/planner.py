@@ -40,6 +40,8 @@ class PlannerConfig:
     crease_tie_m: float = 0.008  # creases this close to the best diameter count as ties
     contour_creases: bool = True  # also try creases parallel to the body's contour edges
     contour_edge_min_m: float = 0.08
+    # A contour-parallel crease this close to the best diameter is preferred (see body_plan).
+    contour_tie_m: float = 0.03
     grasp_tie_m: float = 0.04  # two farthest nodes this close: grasp between them
     long_sleeve_margin_m: float = 0.02  # a cuff landing this far past the body: two folds
     reach_m: float = 0.80  # grasp-point reach from the base axis (horizontal)
@@ -167,8 +169,8 @@ def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray) -> Fold
     body_pts = np.array([pos[i] for i in sorted(body_ids)])
     centre = body_pts.mean(axis=0)
     rings = [np.array([pos[i] for i in r.nodes]) for r in _body(graph)]
-    candidates: list[tuple[float, float, Crease, np.ndarray]] = []
-    for direction in _crease_directions(graph, pos, cfg):
+    candidates: list[tuple[float, float, Crease, np.ndarray, bool]] = []
+    for direction, along_contour in _crease_directions(graph, pos, cfg):
         normal = np.array([-direction[1], direction[0], 0.0])
         span = (body_pts - centre)[:, :2] @ normal[:2]
         for off in np.linspace(span.min(), span.max(), cfg.crease_offsets)[1:-1]:
@@ -188,22 +190,33 @@ def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray) -> Fold
                 # then holds still under it (folded towards the robot, the pull at the end of
                 # the place line slid the whole garment towards the arm: seen in seed 5).
                 near = float(np.linalg.norm(pts[folded][:, :2].mean(axis=0) - base_xy))
-                candidates.append((d, near, crease, folded))
+                candidates.append((d, near, crease, folded, along_contour))
     if not candidates:
         raise ValueError("no line through the body folds it: is the body region empty?")
     d_min = min(c[0] for c in candidates)
-    close = [c for c in candidates if c[0] <= d_min + cfg.crease_tie_m]
-    _, _, crease, folded = min(close, key=lambda c: (c[1], c[0]))
+    # A crease parallel to a contour edge (the hem) within contour_tie_m of the best diameter
+    # wins over an oblique one: it folds the flap with its edge parallel to the crease, and
+    # the grasp between the edge's two corners lifts it evenly. Oblique lines a little better
+    # on paper folded badly (seed 0: a line 20 degrees off the hem, grasped at one corner, let
+    # the flap fall back open; area unchanged).
+    close = [c for c in candidates if c[4] and c[0] <= d_min + cfg.contour_tie_m] or \
+        [c for c in candidates if c[0] <= d_min + cfg.crease_tie_m]
+    _, _, crease, folded, _ = min(close, key=lambda c: (c[1], c[0]))
     dist = np.abs(crease.signed_distance(pts))
-    folded_ids = ids[folded]
-    order = np.argsort(-dist[folded])
+    # Grasp the body: a sleeve node lying across the body lifts the sleeve alone (seed 9).
+    graspable = folded & np.isin(ids, sorted(body_ids))
+    if not graspable.any():
+        graspable = folded
+    folded_ids = ids[graspable]
+    order = np.argsort(-dist[graspable])
     grasp = int(folded_ids[order[0]])
     between = None
     if len(order) > 1:
         second = int(folded_ids[order[1]])
-        if dist[folded][order[0]] - dist[folded][order[1]] <= cfg.grasp_tie_m and \
+        if dist[graspable][order[0]] - dist[graspable][order[1]] <= cfg.grasp_tie_m and \
                 _adjacent(graph, grasp, second):
             between = (grasp, second)
+    folded_ids = ids[folded]
     vertex_ids = {n.id for n in graph.nodes if n.type == "vertex"}
     feature = tuple(int(i) for i in folded_ids if int(i) in vertex_ids) or (grasp,)
     targets = _targets(crease, np.array([pos[i] for i in feature]), cfg)
@@ -212,13 +225,14 @@ def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray) -> Fold
 
 
 def _crease_directions(graph: TopoGraph, pos: dict[int, np.ndarray], cfg: PlannerConfig
-                       ) -> list[np.ndarray]:
+                       ) -> list[tuple[np.ndarray, bool]]:
     """Unit horizontal directions [3] tried for the body crease: ``crease_angles`` over 180
     degrees, plus (``contour_creases``) the direction of every body contour edge longer than
     ``contour_edge_min_m``: a crease parallel to the hem lays the hem's corners on their mirror
     images together, which a grid of angles misses when the garment lies turned (seed 0's body
-    fold: the chosen line 10 degrees off the hem left one corner 20 cm short)."""
-    out = [np.array([math.cos(th), math.sin(th), 0.0])
+    fold: the chosen line 20 degrees off the hem left one corner 20 cm short). The flag says
+    which are contour-parallel."""
+    out = [(np.array([math.cos(th), math.sin(th), 0.0]), False)
            for th in (math.pi * k / cfg.crease_angles for k in range(cfg.crease_angles))]
     if cfg.contour_creases:
         for r in _body(graph):
@@ -226,7 +240,7 @@ def _crease_directions(graph: TopoGraph, pos: dict[int, np.ndarray], cfg: Planne
             for a, b in zip(ring, ring[1:] + ring[:1], strict=True):
                 edge = pos[b] - pos[a]
                 if float(np.linalg.norm(edge[:2])) >= cfg.contour_edge_min_m:
-                    out.append(_unit(edge))
+                    out.append((_unit(edge), True))
     return out
 
 
