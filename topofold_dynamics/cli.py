@@ -56,6 +56,8 @@ def add_train_arguments(verbs: argparse._SubParsersAction) -> None:
                    help="train on every N-th transition (validation uses all)")
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--noise-mm", type=float, default=0.5,
+                   help="f_forward's training noise on input positions (0 = off)")
     p.set_defaults(func=run_train)
 
 
@@ -70,6 +72,8 @@ def run_train(args: argparse.Namespace) -> int:
                                                    regions=regions, history=args.history),
                        TrainConfig(epochs=args.epochs, seed=args.seed, lr=args.lr,
                                    batch_size=args.batch_size, stride=args.stride,
+                                   noise_m=args.noise_mm * 1e-3,
+                                   noise_step_m=0.6 * args.noise_mm * 1e-3,
                                    max_samples_per_split=args.max_samples), kind=kind)
         print(f"{name}: best val loss {result['best_val_mse']:.4f} (normalised) after "
               f"{result['epochs']} epochs on {result['train_samples']} samples, "

@@ -3,7 +3,8 @@ one run and one report.
 
 Tables:
 1. **One-step prediction**: f_forward, f_forward without the region step, **zero motion**
-   (p_{t+1} = p_t) and **kinematic** (the grasped node's regions move rigidly by the gripper's
+   (p_{t+1} = p_t), **constant velocity** (p_{t+1} = p_t + v_t dt) and **kinematic** (the
+   grasped node's regions move rigidly by the gripper's
    displacement over the step, the rest stay). MSE of the displacement normalised by the full
    model's training statistics (the paper's 0.017 was on its own normalisation, which its text
    does not give: compare rows here, not the number with the paper's), node position RMSE in mm
@@ -35,8 +36,8 @@ from topofold_dynamics.graphs import (
     GraphTensors,
     batch,
     batch_observed,
-    region_centres,
     to_tensors,
+    with_positions,
 )
 from topofold_dynamics.model import FeedbackModel, ForwardModel, deformation_jacobian
 from topofold_dynamics.train import (
@@ -51,15 +52,14 @@ from topofold_dynamics.train import (
 MOVED_MM = 1.0
 
 
-def kinematic_step(g: GraphTensors, robot_next: torch.Tensor | None) -> torch.Tensor:
-    """The grasped node's regions move rigidly with the gripper (to ``robot_next`` from the
-    grasped node's position); everything else stays."""
+def kinematic_step(g: GraphTensors, shift: torch.Tensor | None) -> torch.Tensor:
+    """The grasped node's regions move rigidly by the gripper's displacement over the step
+    (``shift``); everything else stays."""
     pred = g.positions().clone()
     rows = torch.nonzero(g.grasped).flatten()
-    if rows.numel() != 1 or robot_next is None:
+    if rows.numel() != 1 or shift is None:
         return pred
     k = int(rows[0])
-    shift = robot_next - pred[k]
     regions = set(g.member_region[g.member_node == k].tolist())
     moving = sorted({int(n) for n, r in zip(g.member_node.tolist(), g.member_region.tolist(),
                                             strict=True) if r in regions})
@@ -67,50 +67,34 @@ def kinematic_step(g: GraphTensors, robot_next: torch.Tensor | None) -> torch.Te
     return pred
 
 
-def rebuild_features(g: GraphTensors, new: torch.Tensor, old: torch.Tensor,
-                     d_running: torch.Tensor, pij_offset: torch.Tensor) -> GraphTensors:
-    """G_t's tensors with node positions ``new`` (previous ``old``), see the module doc."""
-    x = g.x.clone()
-    x[:, 0:3] = new
-    x[:, 3:6] = (new - old) * 30.0
-    x[:, 6] = new[:, 2].clamp(min=0.0)
-    x[:, 10:13] = torch.as_tensor(region_centres(new.numpy(), g.member_node.numpy(),
-                                                 g.member_region.numpy(), g.num_regions),
-                                  dtype=x.dtype)
-    src, dst = g.edge_index
-    length = (new[dst] - new[src]).norm(dim=1)
-    torch.maximum(d_running, length, out=d_running)
-    e = g.edge_attr.clone()
-    e[:, 0] = length
-    e[:, 1] = length / d_running.clamp(min=1e-6)
-    e[:, 2:5] = pij_offset
-    return GraphTensors(x=x, node_type=g.node_type, grasped=g.grasped, robot=g.robot,
-                        edge_index=g.edge_index, edge_attr=e, member_node=g.member_node,
-                        member_region=g.member_region, num_regions=g.num_regions,
-                        node_ids=g.node_ids, graph_of_node=g.graph_of_node)
-
-
 def rollout(episode: Episode, seg: range, step) -> tuple[np.ndarray, np.ndarray]:
     """(predicted [T, N, 3], true [T, N, 3]) over the segment, open loop; ``step(g) ->
     next positions`` with g carrying a_t."""
     ticks = list(seg)
     true = np.array([[n.p for n in episode.graphs[t].nodes] for t in ticks])
-    g0 = to_tensors(episode.graphs[ticks[0]], None)
-    d_running = torch.tensor([e.d_ij for e in episode.graphs[ticks[0]].edges]
-                             ).repeat_interleave(2).float()
-    pij_offset = g0.edge_attr[:, 2:5].clone()
-    pos = g0.positions().clone()
-    prev = pos - g0.x[:, 3:6] / 30.0
-    preds = [pos.numpy().copy()]
+    g = to_tensors(episode.graphs[ticks[0]], None)
+    preds = [g.positions().numpy().copy()]
     for t in ticks[:-1]:
         a_g = to_tensors(episode.graphs[t], reached_action(episode.actions, t))
-        g = rebuild_features(g0, pos, prev, d_running, pij_offset)
         g.grasped, g.robot = a_g.grasped, a_g.robot
         with torch.no_grad():
             nxt = step(g)
-        prev, pos = pos, nxt
-        preds.append(pos.numpy().copy())
+        g = with_positions(g, nxt, g.positions())  # d_ij: the running max of the lengths
+        preds.append(nxt.numpy().copy())
     return np.array(preds), true
+
+
+def _shift(episode: Episode, t: int) -> torch.Tensor | None:
+    """The gripper's displacement from t to t+1 while it holds the fabric at both."""
+    a0, a1 = episode.actions[t], episode.actions[t + 1]
+    if not (a0.gripper and a1.gripper):
+        return None
+    return torch.tensor(np.subtract(a1.p_robot, a0.p_robot), dtype=torch.float32)
+
+
+def _gripper_shifts(episode: Episode) -> list[torch.Tensor | None]:
+    """``_shift`` for every transition ``forward_samples`` makes, in its order."""
+    return [_shift(episode, t) for seg in episode.segments() for t in list(seg)[:-1]]
 
 
 def _fold_segments(episode: Episode) -> list[range]:
@@ -171,9 +155,11 @@ def _one_step(report: Report, episodes: list[Episode], models: dict[str, Forward
             row(name, torch.cat([model(batch([s[0] for s in samples[k:k + 512]]))
                                  for k in range(0, len(samples), 512)]))
     row("zero motion", current)
+    row("constant velocity", current + torch.cat([g.x[:, 3:6] for g, _ in samples]) / 30.0)
     row("kinematic (grasped regions rigid)",
-        torch.cat([kinematic_step(g, g.robot[g.grasped == 1][0] if g.grasped.any() else None)
-                   for g, _ in samples]))
+        torch.cat([kinematic_step(g, shift) for (g, _), shift in
+                   zip(samples, [s for ep in episodes for s in _gripper_shifts(ep)],
+                       strict=True)]))
     report.figure("moving_node_fraction", float(moving.float().mean()))
 
 
@@ -182,17 +168,21 @@ def _rollouts(report: Report, episodes: list[Episode], models: dict[str, Forward
     steps = {name: model for name, model in models.items()}
     steps_fn = {name: (lambda g, m=m: m(g)) for name, m in steps.items()}
     steps_fn["zero motion"] = lambda g: g.positions().clone()
-    steps_fn["kinematic (grasped regions rigid)"] = lambda g: kinematic_step(
-        g, g.robot[g.grasped == 1][0] if g.grasped.any() else None)
+    steps_fn["constant velocity"] = lambda g: g.positions() + g.x[:, 3:6] / 30.0
     segs = [(ep, s) for ep in episodes for s in _fold_segments(ep)]
     table = report.table(f"open-loop rollout over whole folds ({len(segs)} folds, "
                          f"{sum(len(s) for _, s in segs)} ticks)",
                          ["model", "mean_error_mm", "final_error_mm", "worst_fold_mean_mm",
                           "grasped_final_mm"])
+    steps_fn["kinematic (grasped regions rigid)"] = None
     for name, fn in steps_fn.items():
         means, finals, grasped_final = [], [], []
         for ep, seg in segs:
-            pred, true = rollout(ep, seg, fn)
+            if fn is None:  # the kinematic rollout: the gripper's recorded displacements
+                shifts = iter([_shift(ep, t) for t in list(seg)[:-1]])
+                pred, true = rollout(ep, seg, lambda g, it=shifts: kinematic_step(g, next(it)))
+            else:
+                pred, true = rollout(ep, seg, fn)
             err = np.linalg.norm(pred - true, axis=2) * 1e3
             means.append(float(err.mean()))
             finals.append(float(err[-1].mean()))

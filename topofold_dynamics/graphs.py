@@ -170,3 +170,37 @@ def batch_observed(items: list[ObservedTensors]) -> ObservedTensors:
         edge_midpoint=torch.cat([o.edge_midpoint for o in items]),
         reverse_edge=torch.cat([o.reverse_edge + int(k) for o, k in
                                 zip(items, offsets, strict=True)]))
+
+
+def with_positions(g: GraphTensors, new: torch.Tensor, prev: torch.Tensor) -> GraphTensors:
+    """``g`` (a batch too) with node positions ``new`` and previous positions ``prev``: the
+    position-derived features recomputed (velocity, h, region centres; edge length, stretch
+    against the edge's d_ij = length / stretch, p_ij kept where it was), the rest kept."""
+    x = g.x.clone()
+    x[:, 0:3] = new
+    x[:, 3:6] = (new - prev) * 30.0
+    x[:, 6] = new[:, 2].clamp(min=0.0)
+    if g.member_node.numel():
+        sums = torch.zeros(g.num_regions, 3, dtype=new.dtype).index_add(
+            0, g.member_region, new[g.member_node])
+        cnt = torch.zeros(g.num_regions, dtype=new.dtype).index_add(
+            0, g.member_region, torch.ones(len(g.member_region), dtype=new.dtype))
+        centre = sums / cnt.clamp(min=1).unsqueeze(1)
+        acc = torch.zeros_like(new).index_add(0, g.member_node, centre[g.member_region])
+        per = torch.zeros(len(new), dtype=new.dtype).index_add(
+            0, g.member_node, torch.ones(len(g.member_node), dtype=new.dtype))
+        x[:, 10:13] = torch.where(per.unsqueeze(1) > 0, acc / per.clamp(min=1).unsqueeze(1),
+                                  new)
+    src, dst = g.edge_index
+    old_pos = g.x[:, 0:3]
+    e = g.edge_attr.clone()
+    d = e[:, 0] / e[:, 1].clamp(min=1e-6)
+    p_ij = (old_pos[src] + old_pos[dst]) / 2 + e[:, 2:5]
+    length = (new[dst] - new[src]).norm(dim=1)
+    e[:, 0] = length
+    e[:, 1] = length / torch.maximum(d, length).clamp(min=1e-6)
+    e[:, 2:5] = p_ij - (new[src] + new[dst]) / 2
+    return GraphTensors(x=x, node_type=g.node_type, grasped=g.grasped, robot=g.robot,
+                        edge_index=g.edge_index, edge_attr=e, member_node=g.member_node,
+                        member_region=g.member_region, num_regions=g.num_regions,
+                        node_ids=g.node_ids, graph_of_node=g.graph_of_node)

@@ -36,6 +36,7 @@ from topofold_dynamics.graphs import (
     batch,
     batch_observed,
     to_tensors,
+    with_positions,
 )
 from topofold_dynamics.model import FeedbackModel, ForwardModel, ModelConfig
 from topofold_dynamics.observe import ObservationHistory, Topology, simulate_estimates
@@ -53,6 +54,12 @@ class TrainConfig:
     seed: int = 0
     max_samples_per_split: int = 0  # 0 = all
     stride: int = 1  # training samples: every stride-th tick (neighbouring ticks are alike)
+    # f_forward: random-walk noise on the input positions (previous position sigma, then a
+    # step of sigma_step to the current one), so the model learns to correct the velocity of
+    # its own errors in a rollout (as graph network simulators are trained); the target keeps
+    # the current position's noise: p_{t+1} + n_t. 0 = off.
+    noise_m: float = 0.0005
+    noise_step_m: float = 0.0003
 
 
 @dataclass
@@ -61,10 +68,15 @@ class Episode:
     graphs: list[TopoGraph]
     actions: list[RobotAction]
 
-    def segments(self) -> list[range]:
-        """Tick ranges of constant node ids (one topology each)."""
+    def segments(self, whole_topology: bool = False) -> list[range]:
+        """Tick ranges of constant node ids (and, with ``whole_topology``, constant edges and
+        regions too: a truth region can change its members without a new node)."""
         out, start = [], 0
         ids = [tuple(n.id for n in g.nodes) for g in self.graphs]
+        if whole_topology:
+            ids = [(i, tuple((e.source, e.target) for e in g.edges),
+                    tuple((r.id, r.nodes) for r in g.regions))
+                   for i, g in zip(ids, self.graphs, strict=True)]
         for t in range(1, len(ids) + 1):
             if t == len(ids) or ids[t] != ids[start]:
                 out.append(range(start, t))
@@ -143,7 +155,7 @@ def feedback_samples(episode: Episode, history: int, pixel_to_table=None
     pixel_to_table = pixel_to_table or default_pixel_to_table()
     rng = np.random.default_rng([episode.seed, 11])
     out = []
-    for seg in episode.segments():
+    for seg in episode.segments(whole_topology=True):
         graphs = [episode.graphs[t] for t in seg]
         hist = ObservationHistory(Topology.of(graphs[0]), history)
         for t, g, (est, vis) in zip(seg, graphs, simulate_estimates(graphs, pixel_to_table,
@@ -198,9 +210,17 @@ def normalisation(kind: str, samples: list) -> dict[str, tuple[torch.Tensor, tor
     return stats
 
 
-def forward_loss(model: ForwardModel, samples: list[ForwardSample]) -> torch.Tensor:
+def forward_loss(model: ForwardModel, samples: list[ForwardSample],
+                 noise: tuple[float, float] = (0.0, 0.0),
+                 generator: torch.Generator | None = None) -> torch.Tensor:
     g = batch([s[0] for s in samples])
     target = torch.cat([s[1] for s in samples])
+    if noise[0] > 0 or noise[1] > 0:
+        p = g.positions()
+        n_prev = torch.randn(p.shape, generator=generator) * noise[0]
+        n_now = n_prev + torch.randn(p.shape, generator=generator) * noise[1]
+        g = with_positions(g, p + n_now, p - g.x[:, 3:6] / 30.0 + n_prev)
+        target = target + n_now
     return (((model(g) - target) / model.dp_scale) ** 2).mean()
 
 
@@ -241,6 +261,9 @@ def train(data_dirs: Path | list[Path], out: Path, model_cfg: ModelConfig | None
     model = make_model(kind, model_cfg)
     model.set_normalisation(normalisation(kind, train_s))
     loss_of = forward_loss if kind == "forward" else feedback_loss
+    gen = torch.Generator().manual_seed(cfg.seed)
+    noisy = (lambda m, s: forward_loss(m, s, (cfg.noise_m, cfg.noise_step_m), gen)) \
+        if kind == "forward" else feedback_loss
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=cfg.lr_decay)
     history: list[tuple[float, float]] = []
@@ -252,7 +275,7 @@ def train(data_dirs: Path | list[Path], out: Path, model_cfg: ModelConfig | None
         order = rng.permutation(len(train_s))
         losses = []
         for k in range(0, len(order), cfg.batch_size):
-            loss = loss_of(model, [train_s[i] for i in order[k:k + cfg.batch_size]])
+            loss = noisy(model, [train_s[i] for i in order[k:k + cfg.batch_size]])
             opt.zero_grad()
             loss.backward()
             opt.step()
