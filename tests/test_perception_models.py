@@ -26,6 +26,10 @@ def gaussian_map(shape: tuple[int, int], peaks: list[tuple[float, float, float]]
     return out
 
 
+FLOOR_F1_8PX = 0.5
+FLOOR_MEAN_IOU = 0.5
+
+
 # --- peak decoding -----------------------------------------------------------------------
 
 
@@ -182,3 +186,74 @@ def test_held_out_looks_and_garments() -> None:
         assert not any(HELD_OUT_HUE[0] <= _hue(c) < HELD_OUT_HUE[1]
                        for c in (look.body_rgb, look.sleeve_rgb))
         assert sample_params(rng, "test").body_width_m > sample_params(rng, "train").body_width_m
+
+
+# --- the committed weights -----------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def perceiver():
+    from topofold_perception.infer import Perceiver
+
+    torch.set_num_threads(1)
+    return Perceiver.load()
+
+
+@pytest.fixture(scope="module")
+def fresh_frames() -> list:
+    """Frames rendered now from a seed the dataset never used: the fling, and the garment
+    after its first scripted fold (creases), the arm at home."""
+    from topofold_perception.data import frame_from_observation
+    from topofold_sim.scripted import ArmFollower, ScriptedFoldConfig, plan_jacket_folds, run_fold
+    from topofold_sim.session import SimSession
+
+    seed = 777_001
+    session = SimSession()
+    try:
+        session.reset(seed)
+        cam = session.cfg.sim.camera
+        frames = [frame_from_observation(session.observe(), cam, seed, "fling", "test")]
+        cfg = ScriptedFoldConfig()
+        follower = ArmFollower(session, cfg)
+        run_fold(session, follower, plan_jacket_folds(session)[0], cfg)
+        follower.home()
+        frames.append(frame_from_observation(session.observe(), cam, seed, "folded", "test"))
+    finally:
+        session.close()
+    return frames
+
+
+def test_perceiver_output_contract(perceiver, fresh_frames) -> None:
+    from msgs_json import Keypoint
+
+    frame = fresh_frames[0]
+    out = perceiver.run(frame.rgb)
+    assert out.segmentation.shape == (256, 256) and out.segmentation.dtype == np.uint8
+    assert out.heatmaps.shape == (3, 64, 64) and out.heatmaps.dtype == np.float32
+    assert all(isinstance(k, Keypoint) and 0 <= k.score <= 1 for k in out.keypoints)
+    assert {"network", "peaks", "total"} <= set(out.timings_ms)
+    # Half the size in: the same garment, keypoints in the smaller image's pixels.
+    small = perceiver.run(frame.rgb[::2, ::2].copy())
+    assert small.segmentation.shape == (128, 128)
+    assert all(0 <= k.u <= 128 and 0 <= k.v <= 128 for k in small.keypoints)
+
+
+def test_committed_weights_meet_a_floor_on_fresh_frames(perceiver, fresh_frames) -> None:
+    """Floors well under the eval's figures (docs/perception_*.png, the model card), so a
+    broken checkpoint, decoder or pixel convention fails here."""
+    from topofold_perception.evaluate import KeypointScore, SegmentationScore
+    from topofold_perception.types import KEYPOINT_TYPES
+
+    ks, ss = KeypointScore(), SegmentationScore()
+    for frame in fresh_frames:
+        out = perceiver.run(frame.rgb)
+        pred = {t: np.array([(k.u, k.v) for k in out.keypoints if k.type == t]) for t in
+                KEYPOINT_TYPES}
+        truth = {t: np.array([(k.u, k.v) for k in frame.truth_keypoints() if k.type == t])
+                 for t in KEYPOINT_TYPES}
+        ks.add(pred, truth)
+        ss.add(out.segmentation, frame.layers)
+    assert min(ks.n_truth.values()) > 0, ks.n_truth  # every type is tested
+    f1 = {t: ks.prf(t, 8.0)[2] for t in KEYPOINT_TYPES}
+    assert min(f1.values()) >= FLOOR_F1_8PX, f1
+    assert ss.mean_iou() >= FLOOR_MEAN_IOU, ss.iou()

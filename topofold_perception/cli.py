@@ -39,7 +39,8 @@ def add_train_arguments(verbs: argparse._SubParsersAction) -> None:
 
     d = TrainConfig()
     p = verbs.add_parser("perception", help="the shared keypoint + segmentation network")
-    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--data", type=Path, nargs="+", required=True,
+                   help="perception dataset(s): their train splits train, val splits validate")
     p.add_argument("--out", type=Path, default=Path("runs/perception/weights"),
                    help="folder for perception.pt, train.json and the curves (the committed "
                         "weights live in topofold_perception/weights)")
@@ -52,6 +53,8 @@ def add_train_arguments(verbs: argparse._SubParsersAction) -> None:
     p.add_argument("--max-train-frames", type=int, default=0, help="0 = all")
     p.add_argument("--work-dir", type=Path, default=Path("runs/perception/train"),
                    help="where the resumable checkpoint is kept")
+    p.add_argument("--init", type=Path, default=None,
+                   help="start from this perception.pt (a second stage, warm restart)")
     p.add_argument("--resume", action="store_true",
                    help="continue from WORK_DIR/last.pt (same data and settings)")
     p.set_defaults(func=run_train)
@@ -65,7 +68,7 @@ def run_train(args: argparse.Namespace) -> int:
         cfg = TrainConfig(steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
                           threads=args.threads, max_train_frames=args.max_train_frames)
         result = train(args.data, args.out, cfg=cfg, work_dir=args.work_dir,
-                       resume=args.resume)
+                       resume=args.resume, init=args.init)
     except (PerceptionDataError, ValueError) as err:
         raise SystemExit(f"topofold train perception: {err}") from err
     print(f"{result['parameters']} parameters, {result['train_frames']} training frames, "

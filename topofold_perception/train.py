@@ -33,6 +33,7 @@ from topofold_perception.models import (
     ModelConfig,
     PerceptionNet,
     checkpoint,
+    from_checkpoint,
     parameter_count,
 )
 from topofold_perception.peaks import PeakConfig, decode_peaks, to_image_pixels
@@ -47,7 +48,8 @@ class TrainConfig:
     weight_decay: float = 0.05
     warmup_steps: int = 100
     heatmap_sigma_px: float = 1.0  # heatmap pixels (4 image pixels at 256 / 64)
-    peak_weight: float = 10.0  # BCE weight 1 + peak_weight * target
+    peak_weight: float = 10.0  # BCE weight (1 + peak_weight * target) * type weight
+    type_weights: tuple[float, float, float] = (1.0, 3.0, 1.0)  # vertex, crease (rare), sleeve
     seg_weight: float = 1.0
     seed: int = 0
     val_every: int = 250
@@ -131,8 +133,9 @@ def losses(model: PerceptionNet, x: torch.Tensor, layers: torch.Tensor,
     size = heat.shape[-1]
     target = torch.from_numpy(heatmap_targets(keypoints, size, x.shape[-1] / size,
                                               cfg.heatmap_sigma_px))
-    kp = functional.binary_cross_entropy_with_logits(heat, target,
-                                                     weight=1.0 + cfg.peak_weight * target)
+    per_type = torch.tensor(cfg.type_weights, dtype=heat.dtype).view(1, -1, 1, 1)
+    kp = functional.binary_cross_entropy_with_logits(
+        heat, target, weight=(1.0 + cfg.peak_weight * target) * per_type)
     # At half the image resolution: 4x cheaper than full, and still finer than the logits.
     half = layers[:, ::2, ::2]
     up = functional.interpolate(logits, size=half.shape[-2:], mode="bilinear",
@@ -179,8 +182,8 @@ def tune_peaks(heats: np.ndarray, segs: np.ndarray, data: ArraySplit, image_px: 
                ) -> tuple[PeakConfig, float]:
     """The (threshold, k_h) of a small grid with the best mean F1 at 8 px on ``data``."""
     best = (PeakConfig(), -1.0)
-    for threshold in (0.2, 0.3, 0.4, 0.5):
-        for k_h in (0.3, 0.5, 0.8, 1.2):
+    for threshold in (0.2, 0.3, 0.4, 0.5, 0.6):
+        for k_h in (0.1, 0.15, 0.2, 0.3, 0.5, 0.8):
             cfg = PeakConfig(threshold=threshold, k_h=k_h)
             f1 = mean_f1(score(heats, segs, data, cfg, image_px)[0])
             if f1 > best[1]:
@@ -195,11 +198,27 @@ def _lr(step: int, cfg: TrainConfig) -> float:
     return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(t, 1.0)))
 
 
-def train(data_dir: Path, out_dir: Path, model_cfg: ModelConfig | None = None,
+def load_splits(data_dirs: list[Path], split: str, size_px: int, limit: int = 0
+                ) -> ArraySplit:
+    """``split`` of every dataset in ``data_dirs``, concatenated (at most ``limit`` frames)."""
+    parts = [load_arrays(d, split, size_px, limit) for d in data_dirs]
+    out = ArraySplit(rgb=np.concatenate([p.rgb for p in parts]),
+                     layers=np.concatenate([p.layers for p in parts]),
+                     keypoints=[k for p in parts for k in p.keypoints],
+                     kinds=[k for p in parts for k in p.kinds])
+    if limit and len(out.rgb) > limit:
+        out = ArraySplit(out.rgb[:limit], out.layers[:limit], out.keypoints[:limit],
+                         out.kinds[:limit])
+    return out
+
+
+def train(data_dirs: Path | list[Path], out_dir: Path, model_cfg: ModelConfig | None = None,
           cfg: TrainConfig | None = None, work_dir: Path | None = None, resume: bool = False,
-          progress: bool = True) -> dict:
-    """Train, tune the decoder, save ``out_dir/perception.pt`` and the curves; returns a
-    summary. ``work_dir`` keeps the resumable checkpoint (default runs/perception/train)."""
+          init: Path | None = None, progress: bool = True) -> dict:
+    """Train on the train splits of ``data_dirs`` (validate on their val splits), tune the
+    decoder, save ``out_dir/perception.pt`` and the curves; returns a summary. ``work_dir``
+    keeps the resumable checkpoint (default runs/perception/train). ``init``: start from the
+    weights of this ``perception.pt`` (a second stage: a warm restart of the schedule)."""
     from tqdm import tqdm
 
     cfg = cfg or TrainConfig()
@@ -209,14 +228,20 @@ def train(data_dir: Path, out_dir: Path, model_cfg: ModelConfig | None = None,
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
+    previous: dict = {}
+    if init is not None:
+        ckpt = torch.load(init, map_location="cpu", weights_only=True)
+        model_cfg = from_checkpoint(ckpt).cfg
+        previous = ckpt.get("extra", {}).get("summary", {})
     t_load = time.monotonic()
     size = model_cfg.image_px
-    train_set = load_arrays(data_dir, "train", size, cfg.max_train_frames)
-    val_set = load_arrays(data_dir, "val", size, cfg.val_frames)
+    data_dirs = [Path(data_dirs)] if isinstance(data_dirs, str | Path) else list(data_dirs)
+    train_set = load_splits(data_dirs, "train", size, cfg.max_train_frames)
+    val_set = load_splits(data_dirs, "val", size, cfg.val_frames)
     load_s = time.monotonic() - t_load
     seg_w_np = class_weights(train_set.layers)
     seg_w = torch.from_numpy(seg_w_np)
-    model = PerceptionNet(model_cfg)
+    model = PerceptionNet(model_cfg) if init is None else from_checkpoint(ckpt)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng(cfg.seed)
     history = History()
@@ -271,12 +296,14 @@ def train(data_dir: Path, out_dir: Path, model_cfg: ModelConfig | None = None,
     peaks, val_f1 = tune_peaks(heats, segs, val_set, size)
     _, ss = score(heats, segs, val_set, peaks, size)
     summary = {
-        "command": f"topofold train perception --data {data_dir} --out {out_dir} "
-                   f"--steps {cfg.steps} --seed {cfg.seed}",
+        "command": f"topofold train perception --data {' '.join(map(str, data_dirs))} "
+                   f"--out {out_dir} --steps {cfg.steps} --batch {cfg.batch} --seed {cfg.seed}",
+        "data": [str(d) for d in data_dirs],
         "train_frames": n, "val_frames": len(val_set.rgb), "parameters": parameter_count(model),
         "train_wall_s": wall, "load_wall_s": load_s, "threads": cfg.threads,
         "val_mean_f1_8px": val_f1, "val_mean_iou": ss.mean_iou(),
         "train": asdict(cfg), "model": model_cfg.as_dict(), "class_weights": seg_w_np.tolist(),
+        "init": str(init) if init else None, "previous_stages": _stages(previous),
     }
     torch.save(checkpoint(model, {"peaks": asdict(peaks), "summary": _plain(summary)}),
                out_dir / "perception.pt")
@@ -284,6 +311,15 @@ def train(data_dir: Path, out_dir: Path, model_cfg: ModelConfig | None = None,
                                                    indent=1))
     plot_curves(history, out_dir / "perception_curves.png")
     return {**summary, "peaks": asdict(peaks)}
+
+
+def _stages(previous: dict) -> list[dict]:
+    """The earlier stages' commands and times (a checkpoint started from ``init``)."""
+    if not previous:
+        return []
+    return [*previous.get("previous_stages", []),
+            {"command": previous.get("command"), "train_wall_s": previous.get("train_wall_s"),
+             "steps": previous.get("train", {}).get("steps")}]
 
 
 def _plain(d: dict) -> dict:
