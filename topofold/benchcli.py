@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from topofold.measure import add_json_flag
 
@@ -24,6 +25,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", type=int, default=200, help="frames timed per graph size")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     add_json_flag(p)
+    p = verbs.add_parser("perception", help="time per frame of extraction (network, peaks, "
+                                            "assembly) and of the tracker, 256x256")
+    p.add_argument("--frames", type=int, default=50,
+                   help="timed extractions and tracked frames (each after one warm-up)")
+    p.add_argument("--seed", type=int, default=0, help="first sim seed")
+    p.add_argument("--states", type=int, default=3,
+                   help="sim flings (seeds SEED..) the extractions cycle over, without --data")
+    p.add_argument("--data", type=Path, default=None,
+                   help="time extraction on this perception dataset's frames instead")
+    p.add_argument("--split", default="test", choices=["train", "val", "test"])
+    p.add_argument("--weights", type=Path, default=None,
+                   help="folder with perception.pt (default: the committed weights)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    add_json_flag(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -39,4 +54,14 @@ def run(args: argparse.Namespace) -> int:
         from topofold_dynamics.bench import bench_dynamics
 
         bench_dynamics(args.frames, threads=args.threads).emit(args.json)
+    elif args.verb == "perception":
+        from topofold_perception.bench import BenchInputError, bench_perception
+        from topofold_perception.data import PerceptionDataError
+
+        try:
+            report = bench_perception(args.frames, args.weights, args.data, args.split,
+                                      args.seed, args.states, args.threads)
+        except (BenchInputError, PerceptionDataError, FileNotFoundError) as err:
+            raise SystemExit(f"topofold bench perception: {err}") from err
+        report.emit(args.json)
     return 0

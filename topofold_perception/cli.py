@@ -79,27 +79,48 @@ def run_train(args: argparse.Namespace) -> int:
 
 
 def add_eval_arguments(verbs: argparse._SubParsersAction) -> None:
-    from topofold.measure import add_json_flag
+    from topofold.measure import add_json_flag, seed_range
+    from topofold_perception.evaluate import TRACK_SEEDS
+    from topofold_perception.geometry_cli import add_eval_arguments_geometry
 
-    p = verbs.add_parser("perception", help="keypoint P/R/F1 and layer IoU on a split")
+    p = verbs.add_parser("perception",
+                         help="the learned perception on a split: keypoint P/R/F1, layer IoU, "
+                              "graph extraction (assembly vs template), tracking over folds")
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--weights", type=Path, default=None,
                    help="folder with perception.pt (default: the committed weights)")
     p.add_argument("--split", default="test", choices=["train", "val", "test"])
     p.add_argument("--limit", type=int, default=0, help="frames, 0 = all")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--track-seeds", type=seed_range,
+                   default=list(TRACK_SEEDS),
+                   help="fling seeds whose scripted folds the tracker runs over, A..B "
+                        f"(default {TRACK_SEEDS[0]}..{TRACK_SEEDS[-1]}: ~1 min each)")
+    p.add_argument("--no-tracking", action="store_true", help="skip the tracking table")
     p.add_argument("--figure", type=Path, default=None,
                    help="also write an overlay strip of predictions vs truth (PNG)")
+    p.add_argument("--graph-figure", type=Path, default=None,
+                   help="also write the assembled vs the template graph on one frame of each "
+                        "kind, from the network's output (PNG)")
     add_json_flag(p)
     p.set_defaults(func=run_eval)
+    add_eval_arguments_geometry(verbs)
 
 
 def run_eval(args: argparse.Namespace) -> int:
+    import sys
+
     from topofold_perception.data import PerceptionDataError
     from topofold_perception.evaluate import evaluate, overlay_strip
 
+    if args.limit < 0:
+        raise SystemExit(f"topofold eval perception: --limit {args.limit}: use 0 (all) or a "
+                         "positive frame count")
     try:
-        report = evaluate(args.data, args.weights, args.split, args.limit, args.threads)
+        report = evaluate(args.data, args.weights, args.split, args.limit, args.threads,
+                          track_seeds=() if args.no_tracking else tuple(args.track_seeds),
+                          progress=sys.stderr.isatty() or not args.json,
+                          graph_figure=args.graph_figure)
         if args.figure is not None:
             overlay_strip(args.data, args.figure, args.weights, args.split)
     except (PerceptionDataError, FileNotFoundError, ValueError) as err:

@@ -1,15 +1,31 @@
-"""Measured evaluation of the learned half: keypoint precision / recall / F1 per node type at
-4 and 8 px, segmentation IoU per class and mean, and inference time, on a dataset split.
+"""Measured evaluation of perception, one run, one report: on a dataset split (the held-out
+test split by default), from the LEARNED network's output,
+
+- keypoint precision / recall / F1 per node type at 4 and 8 px (256x256 input);
+- segmentation IoU per class and mean;
+- graph extraction success rate (node counts per type and connectivity equal to the truth's
+  visible graph, :func:`topofold_perception.evaluate_graph.compare`) of our assembly
+  (:mod:`topofold_perception.assembly`) and of the paper's baseline, the fixed template
+  (:mod:`topofold_perception.template`) fitted to the same network's keypoints, per scenario
+  kind, over the occluded states (``sleeve_across``, ``sleeve_folded``, ``body_folded``) and
+  over every state extraction runs in (the arm out of view);
+- tracking error in pixels over whole folds: the sim's scripted folds of fresh seeds rendered
+  at every control tick, the tracker (:mod:`topofold_perception.tracker`) seeded at the start
+  of each fold from the truth (the tracker alone), from our assembly of the network's output,
+  and from the template fitted to it;
+- a goals table (issue 5's targets) and inference time.
 
 A predicted keypoint matches a *visible* ground-truth node of the same type within the radius,
 one-to-one, greedily by distance (the closest pair first); precision and recall are summed over
 all frames (micro-averaged). IoU is over all pixels of the split (one confusion matrix).
 
     topofold eval perception --data data/perception            # the committed weights, test
+    topofold eval perception --data data/perception --track-seeds 90000..90004 --json
 """
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 
@@ -97,29 +113,52 @@ def truth_by_type(keypoints: np.ndarray) -> dict[str, np.ndarray]:
     return {t: kp[kp[:, 2] == i, :2] for i, t in enumerate(KEYPOINT_TYPES)}
 
 
+TRACK_SEEDS = (90_000, 90_001)  # fling seeds of the tracking folds: no dataset episode's
+# (a dataset of seed S uses S * 100000 + k for its k-th episode)
+GOAL_F1_8PX = 0.90
+GOAL_MEAN_IOU = 0.80
+GOAL_EXTRACTION = 0.90
+
+
+def _pred_by_type(out) -> dict[str, np.ndarray]:
+    return {t: np.array([(k.u, k.v) for k in out.keypoints if k.type == t]).reshape(-1, 2)
+            for t in KEYPOINT_TYPES}
+
+
 def evaluate(data_dir: Path, weights_dir: Path | None = None, split: str = "test",
-             limit: int = 0, threads: int = 1):
-    """The report of :mod:`topofold_perception.evaluate` (see the module docstring)."""
+             limit: int = 0, threads: int = 1, track_seeds: tuple[int, ...] = TRACK_SEEDS,
+             progress: bool = True, graph_figure: Path | None = None):
+    """The report of :mod:`topofold_perception.evaluate` (see the module docstring).
+    ``track_seeds`` = () skips the tracking table; ``graph_figure`` also writes a picture of
+    the assembled and the template graphs on one test frame of each kind."""
     import torch
+    from tqdm import tqdm
 
     from topofold.measure import Report, percentiles
     from topofold_perception.data import read_frames
-    from topofold_perception.infer import Perceiver
+    from topofold_perception.evaluate_graph import (
+        DATASET_AGGREGATES,
+        DATASET_KINDS,
+        ExtractionScore,
+    )
+    from topofold_perception.infer import WEIGHTS_DIR, Perceiver
 
     torch.set_num_threads(threads)
     perceiver = Perceiver.load(weights_dir)
     kp_score = KeypointScore()
     seg_score = SegmentationScore()
+    extraction = ExtractionScore()
     by_kind: dict[str, tuple[KeypointScore, SegmentationScore]] = {}
     kind_frames: dict[str, int] = {}
+    sample_frames: dict[str, object] = {}  # the first frame of each kind, for the figure
     times: list[float] = []
     frames = 0
+    bar = tqdm(desc=f"eval perception ({split})", unit="frame", disable=not progress)
     for frame in read_frames(data_dir, split):
         t0 = time.perf_counter()
         out = perceiver.run(frame.rgb)
         times.append((time.perf_counter() - t0) * 1e3)
-        pred = {t: np.array([(k.u, k.v) for k in out.keypoints if k.type == t]).reshape(-1, 2)
-                for t in KEYPOINT_TYPES}
+        pred = _pred_by_type(out)
         truth = {t: np.array([(k.u, k.v) for k in frame.truth_keypoints() if k.type == t]
                              ).reshape(-1, 2) for t in KEYPOINT_TYPES}
         kinds = by_kind.setdefault(frame.kind, (KeypointScore(), SegmentationScore()))
@@ -127,14 +166,21 @@ def evaluate(data_dir: Path, weights_dir: Path | None = None, split: str = "test
         for ks, ss in ((kp_score, seg_score), kinds):
             ks.add(pred, truth)
             ss.add(out.segmentation, frame.layers)
+        extraction.add(out, frame)
+        sample_frames.setdefault(frame.kind, frame)
         frames += 1
+        bar.update()
         if limit and frames >= limit:
             break
+    bar.close()
     if frames == 0:
         raise ValueError(f"no {split} frames in {data_dir}")
-    weights = Path(weights_dir) if weights_dir else Path("topofold_perception/weights")
+    weights = Path(weights_dir) if weights_dir else WEIGHTS_DIR
+    seeds_arg = (f"{track_seeds[0]}..{track_seeds[-1]}" if track_seeds else "none")
     report = Report(command=f"topofold eval perception --data {data_dir} --split {split}"
-                            + (f" --weights {weights_dir}" if weights_dir else ""))
+                            + (f" --weights {weights_dir}" if weights_dir else "")
+                            + (f" --limit {limit}" if limit else "")
+                            + f" --track-seeds {seeds_arg}")
     kp_table = report.table(f"keypoints on {split} ({frames} frames, visible truth nodes)",
                             ["type", "truth", "predicted", "p_4px", "r_4px", "f1_4px",
                              "p_8px", "r_8px", "f1_8px"])
@@ -152,18 +198,104 @@ def evaluate(data_dir: Path, weights_dir: Path | None = None, split: str = "test
     kind_table = report.table(f"by scenario kind on {split}",
                               ["kind", "frames", "vertex_f1_8px", "crease_f1_8px",
                                "sleeve_f1_8px", "mean_iou"])
-    for kind in sorted(by_kind):
+    for kind in [k for k in DATASET_KINDS if k in by_kind] + sorted(set(by_kind)
+                                                                     - set(DATASET_KINDS)):
         ks, ss = by_kind[kind]
         kind_table.add(kind=kind, frames=kind_frames[kind],
                        vertex_f1_8px=ks.prf("vertex", 8.0)[2],
                        crease_f1_8px=ks.prf("crease", 8.0)[2],
                        sleeve_f1_8px=ks.prf("sleeve", 8.0)[2], mean_iou=ss.mean_iou())
     report.figure("mean_iou", seg_score.mean_iou())
+    rates = extraction.add_table(report, f"graph extraction on {split}, from the network's "
+                                         "keypoints and segmentation", order=DATASET_KINDS,
+                                 aggregates=DATASET_AGGREGATES)
+    if track_seeds:
+        _tracking(report, perceiver, track_seeds, progress)
+    _goals(report, kp_score, seg_score, rates)
     report.figure("frames", frames)
     report.figures.update(percentiles(times[1:] or times, "inference", "ms"))
     report.figure("threads", threads)
     report.figure("weights", str(weights))
+    if graph_figure is not None:
+        from topofold_perception.geometry_cli import overlay_sheet
+
+        overlay_sheet(list(sample_frames.values()), lambda f: perceiver.run(f.rgb),
+                      str(graph_figure))
+        report.figure("graph_figure", str(graph_figure))
     return report
+
+
+def _tracking(report, perceiver, seeds: tuple[int, ...], progress: bool) -> None:
+    """The tracking table over the scripted folds of ``seeds`` (rendered every tick), the
+    tracker seeded from the truth, from our assembly and from the template (see
+    :func:`topofold_perception.evaluate_graph.tracking_table`)."""
+    import sys
+
+    from topofold_perception.assembly import assemble_output
+    from topofold_perception.evaluate_graph import TRUTH_SEEDS, sim_frames, tracking_table
+    from topofold_perception.template import fit_template
+    from topofold_perception.types import CameraModel
+    from topofold_sim.session import SimSession
+
+    session = SimSession()
+    camera = CameraModel.from_sim(session.cfg.sim.camera)
+    outputs: dict[int, object] = {}  # one network run per seeding frame, shared by the methods
+
+    def output_of(f):
+        if id(f) not in outputs:
+            outputs[id(f)] = perceiver.run(f.rgb)
+        return outputs[id(f)]
+
+    methods = {
+        TRUTH_SEEDS: None,
+        "assembly (ours)": lambda f: assemble_output(output_of(f), camera,
+                                                     stamp_ns=f.truth.stamp_ns),
+        "template baseline": lambda f: fit_template(output_of(f).keypoints, camera,
+                                                    stamp_ns=f.truth.stamp_ns),
+    }
+
+    def episodes():
+        for seed in seeds:  # one seed at a time: a fold's ticks are ~200 MB of images
+            ticks: list = []
+            t0 = time.perf_counter()
+            sim_frames(seed, session, on_tick=ticks.append)
+            if progress:
+                print(f"tracking: seed {seed}, {sum(t.reseed for t in ticks)} folds, "
+                      f"{len(ticks)} ticks rendered in {time.perf_counter() - t0:.0f} s",
+                      file=sys.stderr)
+            outputs.clear()
+            yield f"seed {seed}", ticks, camera
+
+    try:
+        tracking_table(report, episodes(), methods=methods)
+    finally:
+        session.close()
+    report.figure("tracking_seeds", f"{seeds[0]}..{seeds[-1]}")
+
+
+def _goals(report, kp_score: KeypointScore, seg_score: SegmentationScore,
+           rates: dict[str, dict[str, float]]) -> None:
+    """Issue 5's targets against what this run measured."""
+    table = report.table("goals (issue 5)", ["goal", "measured", "target", "met"])
+    for t in KEYPOINT_TYPES:
+        f1 = kp_score.prf(t, 8.0)[2]
+        table.add(goal=f"{t} F1@8px", measured=f1, target=f">= {GOAL_F1_8PX}",
+                  met="n/a (no such nodes)" if math.isnan(f1) else bool(f1 >= GOAL_F1_8PX))
+    miou = seg_score.mean_iou()
+    table.add(goal="mean IoU", measured=miou, target=f">= {GOAL_MEAN_IOU}",
+              met=bool(miou >= GOAL_MEAN_IOU))
+    ours, tpl = rates["assembly (ours)"], rates["template baseline"]
+    for group in ("arm_out_of_view", "all"):
+        if group in ours:
+            table.add(goal=f"extraction success ({group})", measured=ours[group],
+                      target=f">= {GOAL_EXTRACTION}", met=bool(ours[group] >= GOAL_EXTRACTION))
+    if "occluded" in ours:
+        gain = ours["occluded"] - tpl.get("occluded", 0.0)
+        table.add(goal="extraction success over the template (occluded)", measured=gain,
+                  target="> 0, clearly", met=bool(gain > 0))
+        report.figure("extraction_success_gain_occluded", gain)
+    met = [r["met"] for r in table.rows if isinstance(r["met"], bool)]
+    report.figure("goals_met", f"{sum(met)}/{len(met)}")
 
 
 PALETTE = np.array([[20, 20, 20], [255, 200, 0], [0, 120, 255], [0, 220, 120],

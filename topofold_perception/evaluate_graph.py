@@ -124,6 +124,9 @@ def compare(extraction: Extraction | TopoGraph | None, truth: GarmentTruth,
                and extraction.failure else "")
     if graph is None:
         return StructureMatch(False, False, False, 0.0, 0.0, failure or "no graph")
+    if not graph.nodes:  # a graph, but nothing in it: as good as none
+        return StructureMatch(True, visible_counts(truth) == dict.fromkeys(NODE_TYPES, 0),
+                              False, 0.0, 0.0, failure or "empty_graph")
     counts = dict.fromkeys(NODE_TYPES, 0)
     for n in graph.nodes:
         counts[n.type] += int(n.visible)
@@ -272,59 +275,120 @@ METHODS: dict[str, Callable[[PerceptionOutput, PerceptionFrame], Extraction]] = 
 }
 
 
+# Frame kinds of the perception dataset, in the order the tables list them, and the groups
+# reported beside them: the occluded states (a sleeve or a flap over the body) and every state
+# the system extracts in (the arm out of view: extraction never runs with the arm over the
+# garment, DESIGN.md section 1).
+DATASET_KINDS = ("fling", "sleeve_across", "sleeve_folded", "body_folded", "arm_in_view")
+OCCLUDED_KINDS = ("sleeve_across", "sleeve_folded", "body_folded")
+DATASET_AGGREGATES: dict[str, tuple[str, ...]] = {
+    "occluded": OCCLUDED_KINDS,
+    "arm_out_of_view": ("fling", *OCCLUDED_KINDS),
+}
+
+
+def method_slug(name: str) -> str:
+    """"assembly (ours)" -> "assembly", "template baseline" -> "template" (figure names)."""
+    return name.split()[0]
+
+
+def group_key(group: str) -> str:
+    return group.replace("/", "_").replace(" ", "_")
+
+
+class ExtractionScore:
+    """Extraction success of every method in :data:`METHODS`, accumulated frame by frame from
+    the same perception output, grouped by ``group_of(frame.kind)``."""
+
+    def __init__(self, group_of: Callable[[str], str] | None = None) -> None:
+        self.group_of = group_of or (lambda kind: kind)
+        self.results: dict[str, dict[str, list[StructureMatch]]] = {m: {} for m in METHODS}
+        self.failures: dict[str, dict[str, dict[str, int]]] = {m: {} for m in METHODS}
+        self.timings_ms: dict[str, list[float]] = {m: [] for m in METHODS}
+        self.frames = 0
+
+    def add(self, output: PerceptionOutput, frame: PerceptionFrame
+            ) -> dict[str, StructureMatch]:
+        """Extract with every method from ``output`` and compare with ``frame.truth``."""
+        self.frames += 1
+        group = self.group_of(frame.kind)
+        out: dict[str, StructureMatch] = {}
+        for name, method in METHODS.items():
+            t0 = time.perf_counter()
+            extraction = method(output, frame)
+            self.timings_ms[name].append((time.perf_counter() - t0) * 1e3)
+            m = compare(extraction, frame.truth)
+            self.results[name].setdefault(group, []).append(m)
+            if m.failure:
+                fails = self.failures[name].setdefault(group, {})
+                fails[m.failure] = fails.get(m.failure, 0) + 1
+            out[name] = m
+        return out
+
+    def rate(self, method: str, groups: Iterable[str] | None = None) -> float:
+        """Success rate of ``method`` over ``groups`` (all groups if None; NaN if no frame)."""
+        ms = self._matches(method, groups)
+        return float(np.mean([m.success for m in ms])) if ms else math.nan
+
+    def _matches(self, method: str, groups: Iterable[str] | None) -> list[StructureMatch]:
+        by_group = self.results[method]
+        keys = list(by_group) if groups is None else [g for g in groups if g in by_group]
+        return [m for g in keys for m in by_group[g]]
+
+    def add_table(self, report: Report, title: str, order: Sequence[str] = (),
+                  aggregates: dict[str, Sequence[str]] | None = None
+                  ) -> dict[str, dict[str, float]]:
+        """Add the table (one row per method and group, then the ``aggregates`` {name:
+        groups}, then ``all``) and the figures ``extraction_success_{method}_{group}`` to
+        ``report``. Returns {method: {group: success rate}}."""
+        table = report.table(f"{title} ({self.frames} frames): success = node counts per "
+                             "type and connectivity equal to the truth's visible graph",
+                             ["method", "kind", "frames", "success_rate", "counts_equal",
+                              "connected", "edge_f1", "ms_mean", "failures"])
+        rates: dict[str, dict[str, float]] = {}
+        seen = [g for r in self.results.values() for g in r]
+        groups = [*dict.fromkeys([*[g for g in order if g in seen], *seen])]
+        rows: list[tuple[str, Sequence[str] | None]] = [(g, (g,)) for g in groups]
+        rows += [(name, tuple(gs)) for name, gs in (aggregates or {}).items()]
+        rows.append(("all", None))
+        for name in METHODS:
+            rates[name] = {}
+            for label, gs in rows:
+                ms = self._matches(name, gs)
+                if not ms:
+                    continue
+                rate = float(np.mean([m.success for m in ms]))
+                rates[name][label] = rate
+                fails: dict[str, int] = {}
+                for g in (self.failures[name] if gs is None else gs):
+                    for reason, n in self.failures[name].get(g, {}).items():
+                        fails[reason] = fails.get(reason, 0) + n
+                table.add(method=name, frames=len(ms), kind=label, success_rate=rate,
+                          counts_equal=float(np.mean([m.counts_equal for m in ms])),
+                          connected=float(np.mean([m.connected for m in ms])),
+                          edge_f1=float(np.mean([m.edge_f1 for m in ms])),
+                          ms_mean=(float(np.mean(self.timings_ms[name])) if gs is None
+                                   else math.nan),
+                          failures=", ".join(f"{k} {v}" for k, v in sorted(fails.items()))
+                          or "-")
+            slug = method_slug(name)
+            report.figure(f"extraction_ms_mean_{slug}",
+                          float(np.mean(self.timings_ms[name] or [math.nan])))
+            for label, rate in rates[name].items():
+                report.figure(f"extraction_success_{slug}_{group_key(label)}", rate)
+        return rates
+
+
 def extraction_table(report: Report, frames: Iterable[PerceptionFrame],
                      make_output: Callable[[PerceptionFrame], PerceptionOutput],
                      title: str = "graph extraction") -> dict[str, dict[str, float]]:
     """Add the extraction table (success rate by frame kind, for the assembly and the template
     baseline) to ``report``; ``make_output(frame)`` is the perception under test (the learned
     half, or :func:`truth_output`). Returns {method: {group: success rate}}."""
-    results: dict[str, dict[str, list[StructureMatch]]] = {m: {} for m in METHODS}
-    failures: dict[str, dict[str, int]] = {m: {} for m in METHODS}
-    timings_ms: dict[str, list[float]] = {}
-    n_frames = 0
+    score = ExtractionScore(lambda kind: KIND_GROUPS.get(kind, kind))
     for frame in frames:
-        n_frames += 1
-        output = make_output(frame)
-        group = KIND_GROUPS.get(frame.kind, frame.kind)
-        for name, method in METHODS.items():
-            t0 = time.perf_counter()
-            extraction = method(output, frame)
-            timings_ms.setdefault(name, []).append((time.perf_counter() - t0) * 1e3)
-            m = compare(extraction, frame.truth)
-            results[name].setdefault(group, []).append(m)
-            if m.failure:
-                failures[name][m.failure] = failures[name].get(m.failure, 0) + 1
-    table = report.table(f"{title} ({n_frames} frames): success = node counts per type and "
-                         f"connectivity equal to the truth's visible graph",
-                         ["method", "frames", "kind", "success_rate", "counts_equal",
-                          "connected", "edge_f1", "ms_mean", "failures"])
-    rates: dict[str, dict[str, float]] = {}
-    order = [*dict.fromkeys([*KIND_GROUPS.values(), *[g for r in results.values()
-                                                       for g in r]])]
-    for name in METHODS:
-        rates[name] = {}
-        groups = [g for g in order if g in results[name]]
-        for group in [*groups, "all"]:
-            ms = (results[name][group] if group != "all"
-                  else [m for g in groups for m in results[name][g]])
-            if not ms:
-                continue
-            rate = float(np.mean([m.success for m in ms]))
-            rates[name][group] = rate
-            fails = ({} if group != "all" else failures[name])
-            table.add(method=name, frames=len(ms), kind=group, success_rate=rate,
-                      counts_equal=float(np.mean([m.counts_equal for m in ms])),
-                      connected=float(np.mean([m.connected for m in ms])),
-                      edge_f1=float(np.mean([m.edge_f1 for m in ms])),
-                      ms_mean=float(np.mean(timings_ms[name])) if group == "all" else math.nan,
-                      failures=", ".join(f"{k} {v}" for k, v in sorted(fails.items())) or "-")
-        slug = "assembly" if name.startswith("assembly") else "template"
-        report.figure(f"extraction_ms_mean_{slug}",
-                      float(np.mean(timings_ms.get(name, [math.nan]))))
-        for group, rate in rates[name].items():
-            key = group.replace("/", "_").replace(" ", "_")
-            report.figure(f"extraction_success_{slug}_{key}", rate)
-    return rates
+        score.add(make_output(frame), frame)
+    return score.add_table(report, title, order=tuple(KIND_GROUPS.values()))
 
 
 # --- tracking table ----------------------------------------------------------------------
@@ -332,7 +396,14 @@ def extraction_table(report: Report, frames: Iterable[PerceptionFrame],
 
 @dataclass
 class TrackingStats:
-    """Accumulated per-frame tracking errors (px) and visibility agreement."""
+    """Accumulated per-frame tracking errors (px) and visibility agreement.
+
+    Counts are over (node, frame) pairs of the frames after a seed: ``truth_visible`` of the
+    tracks on a truth node the truth shows, ``kept_visible`` of those the tracker calls visible
+    (their errors are ``errors_px``), ``tracked_on_hidden`` of the tracks it calls visible on a
+    hidden truth node; ``truth_nodes_visible`` of every truth node the truth shows and
+    ``covered`` of those with a visible track (a node the seeding graph missed is not
+    covered); ``unmatched_visible`` of visible tracks on no truth node (a spurious node)."""
 
     errors_px: list[float]
     truth_visible: int = 0
@@ -341,42 +412,83 @@ class TrackingStats:
     tracked: int = 0
     frames: int = 0
     step_ms: list[float] | None = None
+    truth_nodes_visible: int = 0
+    covered: int = 0
+    unmatched_visible: int = 0
+    seeds: int = 0
+    seed_failures: int = 0
+
+    def merge(self, other: TrackingStats) -> None:
+        """Add ``other``'s samples and counts to these."""
+        self.errors_px += other.errors_px
+        if self.step_ms is not None:
+            self.step_ms += other.step_ms or []
+        for name in ("truth_visible", "kept_visible", "tracked_on_hidden", "tracked", "frames",
+                     "truth_nodes_visible", "covered", "unmatched_visible", "seeds",
+                     "seed_failures"):
+            setattr(self, name, getattr(self, name) + getattr(other, name))
 
 
 def track_episode(frames: Iterable[TrackedFrame], camera: CameraModel,
                   cfg: TrackerConfig | None = None,
                   seed_graph: Callable[[TrackedFrame], TopoGraph] | None = None,
-                  stats: TrackingStats | None = None) -> TrackingStats:
-    """Run the tracker over one episode: re-seeded on the frames marked ``reseed`` from
-    ``seed_graph(frame)`` (default: the truth's visible nodes, so tracking is measured apart
-    from extraction), compared with the truth on every other frame."""
+                  stats: TrackingStats | None = None,
+                  extract: Callable[[TrackedFrame], Extraction] | None = None
+                  ) -> TrackingStats:
+    """Run the tracker over one episode, re-seeded on the frames marked ``reseed`` and
+    compared with the truth on every other frame.
+
+    The seeds: ``extract(frame)`` when given (an extraction from the image, its nodes matched
+    to the truth's by type and pixel, :func:`match_nodes`; a failed extraction keeps the
+    tracker on its previous graph, as the system does until an extraction succeeds), else
+    ``seed_graph(frame)`` (node ids are truth ids), else the truth's visible nodes (tracking
+    measured apart from extraction)."""
     stats = stats or TrackingStats(errors_px=[], step_ms=[])
     tracker = NodeTracker(camera, cfg)
+    to_truth: dict[int, int] | None = None  # None: track ids are truth ids
     seeded = False
     for f in frames:
-        if f.reseed or not seeded:
+        if extract is not None and f.reseed:
+            stats.seeds += 1
+            ex = extract(f)
+            if ex.graph is not None and ex.graph.nodes:
+                tracker.seed(ex.graph, f.rgb)
+                to_truth = match_nodes(ex.graph, f.truth)
+                seeded = True
+                continue
+            stats.seed_failures += 1  # tracked on with the previous graph, if any
+        elif extract is None and (f.reseed or not seeded):
             graph = seed_graph(f) if seed_graph else observed_from_truth(f.truth)
             tracker.seed(graph, f.rgb)
             seeded = True
             continue
+        if not seeded:
+            continue  # no graph yet: nothing to track (counted in seed_failures)
         t0 = time.perf_counter()
         tracks = tracker.update(f.rgb, stamp_ns=f.truth.stamp_ns)
         if stats.step_ms is not None:
             stats.step_ms.append((time.perf_counter() - t0) * 1e3)
         stats.frames += 1
         truth = {n.id: n for n in f.truth.nodes}
+        shown = {i for i, n in truth.items() if n.visible and n.pixel is not None}
+        covered: set[int] = set()
         for t in tracks.tracks:
-            n = truth.get(t.node_id)
+            tid = t.node_id if to_truth is None else to_truth.get(t.node_id)
+            n = truth.get(tid) if tid is not None else None
             if n is None or n.pixel is None:
+                stats.unmatched_visible += int(t.visible)
                 continue
             stats.tracked += 1
             if n.visible:
                 stats.truth_visible += 1
                 if t.visible:
                     stats.kept_visible += 1
+                    covered.add(n.id)
                     stats.errors_px.append(float(math.dist(t.pixel, n.pixel)))
             elif t.visible:
                 stats.tracked_on_hidden += 1
+        stats.truth_nodes_visible += len(shown)
+        stats.covered += len(covered & shown)
     return stats
 
 
@@ -390,44 +502,62 @@ def observed_from_truth(truth: GarmentTruth) -> TopoGraph:
                                                     if n.visible), edges=(), regions=())
 
 
+TRUTH_SEEDS = "tracker (truth seeds)"
+
+
 def tracking_table(report: Report, episodes: Iterable[tuple[str, Iterable[TrackedFrame],
                                                              CameraModel]],
-                   cfg: TrackerConfig | None = None) -> TrackingStats:
+                   cfg: TrackerConfig | None = None,
+                   methods: dict[str, Callable[[TrackedFrame], Extraction] | None] | None = None,
+                   ) -> dict[str, TrackingStats]:
     """Add the tracking table (error px over whole folds, visible nodes only) to ``report``;
-    ``episodes`` yields (name, frames, camera)."""
-    total = TrackingStats(errors_px=[], step_ms=[])
-    table = report.table("tracking over whole folds (truth-visible and tracked-visible nodes)",
-                         ["episode", "frames", "error_px_mean", "error_px_p50",
-                          "error_px_p95", "kept_visible", "visible_on_hidden"])
+    ``episodes`` yields (name, frames, camera). ``methods``: {name: extract} — how each fold's
+    first frame is turned into the tracker's seeds (None: the truth's visible nodes, the
+    default and only method when not given); every method tracks the same frames. The figures
+    of the truth-seeded tracker are ``tracking_*``, of another method ``tracking_*_{slug}``."""
+    methods = methods or {TRUTH_SEEDS: None}
+    totals = {m: TrackingStats(errors_px=[], step_ms=[]) for m in methods}
+    table = report.table("tracking over whole folds (pixel error of truth-visible nodes that "
+                         "the tracker calls visible)",
+                         ["seeds", "episode", "frames", "error_px_mean", "error_px_p50",
+                          "error_px_p95", "kept_visible", "covered", "visible_on_hidden",
+                          "spurious_visible", "seed_failures"])
 
-    def row(name: str, s: TrackingStats) -> None:
+    def row(method: str, name: str, s: TrackingStats) -> None:
         e = np.asarray(s.errors_px)
-        table.add(episode=name, frames=s.frames,
+        table.add(seeds=method, episode=name, frames=s.frames,
                   error_px_mean=float(e.mean()) if e.size else math.nan,
                   error_px_p50=float(np.percentile(e, 50)) if e.size else math.nan,
                   error_px_p95=float(np.percentile(e, 95)) if e.size else math.nan,
                   kept_visible=s.kept_visible / max(1, s.truth_visible),
-                  visible_on_hidden=s.tracked_on_hidden / max(1, s.tracked - s.truth_visible))
+                  covered=s.covered / max(1, s.truth_nodes_visible),
+                  visible_on_hidden=s.tracked_on_hidden / max(1, s.tracked - s.truth_visible),
+                  spurious_visible=s.unmatched_visible / max(1, s.frames),
+                  seed_failures=f"{s.seed_failures}/{s.seeds}" if s.seeds else "-")
 
     for name, frames, camera in episodes:
-        s = track_episode(frames, camera, cfg)
-        row(name, s)
-        total.errors_px += s.errors_px
-        total.step_ms += s.step_ms or []
-        total.truth_visible += s.truth_visible
-        total.kept_visible += s.kept_visible
-        total.tracked_on_hidden += s.tracked_on_hidden
-        total.tracked += s.tracked
-        total.frames += s.frames
-    row("all", total)
-    e = np.asarray(total.errors_px)
-    report.figure("tracking_error_px_mean", float(e.mean()) if e.size else math.nan)
-    report.figure("tracking_error_px_p95", float(np.percentile(e, 95)) if e.size else math.nan)
-    report.figure("tracking_kept_visible", total.kept_visible / max(1, total.truth_visible))
-    report.figure("tracking_frames", total.frames)
-    steps = np.asarray(total.step_ms or [])
-    report.figure("tracker_step_ms_mean", float(steps.mean()) if steps.size else math.nan)
-    return total
+        frames = list(frames)
+        for method, extract in methods.items():
+            s = track_episode(frames, camera, cfg, extract=extract)
+            row(method, name, s)
+            totals[method].merge(s)
+    for method, total in totals.items():
+        row(method, "all", total)
+        suffix = "" if methods[method] is None else f"_{method_slug(method)}"
+        e = np.asarray(total.errors_px)
+        report.figure(f"tracking_error_px_mean{suffix}", float(e.mean()) if e.size else math.nan)
+        report.figure(f"tracking_error_px_p95{suffix}",
+                      float(np.percentile(e, 95)) if e.size else math.nan)
+        report.figure(f"tracking_kept_visible{suffix}",
+                      total.kept_visible / max(1, total.truth_visible))
+        report.figure(f"tracking_covered{suffix}",
+                      total.covered / max(1, total.truth_nodes_visible))
+        if methods[method] is None:
+            report.figure("tracking_frames", total.frames)
+            steps = np.asarray(total.step_ms or [])
+            report.figure("tracker_step_ms_mean",
+                          float(steps.mean()) if steps.size else math.nan)
+    return totals
 
 
 def sim_fold_episode(seed: int, session=None) -> tuple[list[PerceptionFrame],

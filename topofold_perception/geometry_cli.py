@@ -62,7 +62,7 @@ def overlay_sheet(frames, make_output, path: str, per_kind: int = 1, crop_px: in
         tpl = fit_template(out.keypoints, f.camera)
         # crop both to the garment and every drawn node, at least crop_px square
         pts = [np.argwhere(f.layers > 0)[:, ::-1] + 0.5]
-        pts += [np.array([n.pixel for n in ex.graph.nodes]) for ex in (ours, tpl)
+        pts += [np.array([n.pixel for n in ex.graph.nodes]).reshape(-1, 2) for ex in (ours, tpl)
                 if ex.graph is not None]
         lo = np.clip(np.floor(np.concatenate(pts).min(axis=0)) - margin_px, 0, None)
         hi = np.ceil(np.concatenate(pts).max(axis=0)) + margin_px
