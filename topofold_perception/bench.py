@@ -20,6 +20,7 @@ The first timing of each part is a warm-up and left out. A benchmark, not a test
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -197,6 +198,7 @@ def bench_perception(frames: int = 50, weights_dir: Path | None = None,
 
     if frames < 1 or states < 1:
         raise BenchInputError(f"--frames {frames} and --states {states} must be >= 1")
+    load_start = os.getloadavg()[0]
     torch.set_num_threads(threads)
     perceiver = Perceiver.load(weights_dir)
     sim_states, ticks, camera = sim_bench_frames(seed, 1 if data_dir else states, frames + 2)
@@ -215,4 +217,8 @@ def bench_perception(frames: int = 50, weights_dir: Path | None = None,
                                     "scripted fold")
     report.figure("torch_threads", threads)
     report.figure("weights", str(Path(weights_dir) if weights_dir else WEIGHTS_DIR))
+    # other processes on the cores stretch every time: say how busy the machine was
+    report.figure("cpu_cores", os.cpu_count() or 0)
+    report.figure("load_avg_1min_at_start", load_start)
+    report.figure("load_avg_1min_at_end", os.getloadavg()[0])
     return report

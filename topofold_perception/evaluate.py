@@ -26,6 +26,7 @@ all frames (micro-averaged). IoU is over all pixels of the split (one confusion 
 from __future__ import annotations
 
 import math
+import os
 import time
 from pathlib import Path
 
@@ -215,6 +216,7 @@ def evaluate(data_dir: Path, weights_dir: Path | None = None, split: str = "test
     report.figure("frames", frames)
     report.figures.update(percentiles(times[1:] or times, "inference", "ms"))
     report.figure("threads", threads)
+    report.figure("load_avg_1min_at_end", os.getloadavg()[0])  # busy cores stretch the times
     report.figure("weights", str(weights))
     if graph_figure is not None:
         from topofold_perception.geometry_cli import overlay_sheet

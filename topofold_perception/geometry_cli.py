@@ -45,7 +45,8 @@ def overlay_sheet(frames, make_output, path: str, per_kind: int = 1, crop_px: in
                   margin_px: int = 8, scale: int = 3, cell_px: int = 420,
                   per_row: int = 3) -> None:
     """A PNG of up to ``per_kind`` frames of each kind, cropped to the garment: the assembled
-    graph over the segmentation above, the template's graph below (hollow: not visible)."""
+    graph over the segmentation it was assembled from (``make_output(frame)``'s) above, the
+    template's graph over the image below (hollow: not visible)."""
     import cv2
 
     from topofold_perception.assembly import assemble_output, draw_graph
@@ -75,7 +76,7 @@ def overlay_sheet(frames, make_output, path: str, per_kind: int = 1, crop_px: in
         for name, ex in (("assembly", ours), ("template", tpl)):
             m = compare(ex, f.truth)
             verdict = "ok" if m.success else (ex.failure.reason if ex.failure else "wrong")
-            img = draw_graph(f.rgb, ex.graph, f.layers if name == "assembly" else None,
+            img = draw_graph(f.rgb, ex.graph, out.segmentation if name == "assembly" else None,
                              scale=scale)
             img = np.ascontiguousarray(img[y0 * scale:(y0 + size) * scale,
                                            x0 * scale:(x0 + size) * scale])
