@@ -58,6 +58,9 @@ def add_train_arguments(verbs: argparse._SubParsersAction) -> None:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--noise-mm", type=float, default=0.5,
                    help="f_forward's training noise on input positions (0 = off)")
+    p.add_argument("--rollout-steps", type=int, default=0,
+                   help="f_forward: also train on open-loop rollouts of this many ticks (0 = off)")
+    p.add_argument("--rollout-weight", type=float, default=0.1)
     p.set_defaults(func=run_train)
 
 
@@ -74,6 +77,8 @@ def run_train(args: argparse.Namespace) -> int:
                                    batch_size=args.batch_size, stride=args.stride,
                                    noise_m=args.noise_mm * 1e-3,
                                    noise_step_m=0.6 * args.noise_mm * 1e-3,
+                                   rollout_steps=args.rollout_steps,
+                                   rollout_weight=args.rollout_weight,
                                    max_samples_per_split=args.max_samples), kind=kind)
         print(f"{name}: best val loss {result['best_val_mse']:.4f} (normalised) after "
               f"{result['epochs']} epochs on {result['train_samples']} samples, "

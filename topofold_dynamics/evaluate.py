@@ -75,8 +75,9 @@ def rollout(episode: Episode, seg: range, step) -> tuple[np.ndarray, np.ndarray]
     g = to_tensors(episode.graphs[ticks[0]], None)
     preds = [g.positions().numpy().copy()]
     for t in ticks[:-1]:
-        a_g = to_tensors(episode.graphs[t], reached_action(episode.actions, t))
-        g.grasped, g.robot = a_g.grasped, a_g.robot
+        a_g = to_tensors(episode.graphs[t], reached_action(episode.actions, t),
+                         episode.actions[t])
+        g.grasped, g.robot, g.robot_prev = a_g.grasped, a_g.robot, a_g.robot_prev
         with torch.no_grad():
             nxt = step(g)
         g = with_positions(g, nxt, g.positions())  # d_ij: the running max of the lengths
@@ -269,7 +270,8 @@ def _double(g: GraphTensors) -> GraphTensors:
                         robot=g.robot.double(), edge_index=g.edge_index,
                         edge_attr=g.edge_attr.double(), member_node=g.member_node,
                         member_region=g.member_region, num_regions=g.num_regions,
-                        node_ids=g.node_ids, graph_of_node=g.graph_of_node)
+                        node_ids=g.node_ids, graph_of_node=g.graph_of_node,
+                        robot_prev=None if g.robot_prev is None else g.robot_prev.double())
 
 
 def jacobian_agreement(model: ForwardModel, seed: int, every: int = 10, progress=None

@@ -40,6 +40,17 @@ class GraphTensors:
     num_regions: int
     node_ids: list[int]
     graph_of_node: torch.Tensor  # [N] long
+    # [N, 3] the gripper's position at t on the grasped node (``robot`` is where it is at
+    # t+1): the model sees the step robot - robot_prev. None: no step (robot_prev = robot).
+    robot_prev: torch.Tensor | None = None
+
+    def gripper_step(self, robot: torch.Tensor | None = None) -> torch.Tensor:
+        """[N, 3] (robot - robot_prev) on the grasped node, zeros elsewhere; ``robot``
+        overrides ``self.robot`` (robot_prev stays: the derivative is with respect to the
+        position at t+1)."""
+        robot = self.robot if robot is None else robot
+        prev = self.robot if self.robot_prev is None else self.robot_prev
+        return robot - prev.to(robot.dtype)
 
     @property
     def num_nodes(self) -> int:
@@ -65,7 +76,10 @@ def region_centres(positions: np.ndarray, member_node: np.ndarray, member_region
     return out / per_node.clip(min=1)[:, None]
 
 
-def to_tensors(graph: TopoGraph, action: RobotAction | None) -> GraphTensors:
+def to_tensors(graph: TopoGraph, action: RobotAction | None,
+               previous: RobotAction | None = None) -> GraphTensors:
+    """G_t and a_t (the grasp position at t+1) as tensors; ``previous``: the action at t (its
+    p_robot is where the gripper is at t); None: the gripper takes no step."""
     ids = [n.id for n in graph.nodes]
     index = {nid: k for k, nid in enumerate(ids)}
     x = np.zeros((len(ids), NODE_FEATURES), dtype=np.float32)
@@ -98,6 +112,9 @@ def to_tensors(graph: TopoGraph, action: RobotAction | None) -> GraphTensors:
         k = index[action.grasped_node]
         grasped[k] = 1
         robot[k] = action.p_robot
+    robot_prev = robot.copy()
+    if previous is not None and grasped.any():
+        robot_prev[grasped == 1] = previous.p_robot
     return GraphTensors(
         x=torch.from_numpy(x), node_type=torch.from_numpy(node_type),
         grasped=torch.from_numpy(grasped), robot=torch.from_numpy(robot),
@@ -105,18 +122,21 @@ def to_tensors(graph: TopoGraph, action: RobotAction | None) -> GraphTensors:
         edge_attr=torch.tensor(attr, dtype=torch.float32).reshape(-1, EDGE_FEATURES),
         member_node=torch.tensor(mn, dtype=torch.long),
         member_region=torch.tensor(mr, dtype=torch.long), num_regions=len(regions),
-        node_ids=ids, graph_of_node=torch.zeros(len(ids), dtype=torch.long))
+        node_ids=ids, graph_of_node=torch.zeros(len(ids), dtype=torch.long),
+        robot_prev=torch.from_numpy(robot_prev))
 
 
 def batch(graphs: list[GraphTensors]) -> GraphTensors:
     """Disjoint union of graphs (node, edge and region indices offset)."""
     xs, types, gr, rob, ei, ea, mn, mr, gon, ids = [], [], [], [], [], [], [], [], [], []
+    prev: list[torch.Tensor] = []
     n_off = r_off = 0
     for g_idx, g in enumerate(graphs):
         xs.append(g.x)
         types.append(g.node_type)
         gr.append(g.grasped)
         rob.append(g.robot)
+        prev.append(g.robot if g.robot_prev is None else g.robot_prev)
         ei.append(g.edge_index + n_off)
         ea.append(g.edge_attr)
         mn.append(g.member_node + n_off)
@@ -129,7 +149,7 @@ def batch(graphs: list[GraphTensors]) -> GraphTensors:
                         robot=torch.cat(rob), edge_index=torch.cat(ei, dim=1),
                         edge_attr=torch.cat(ea), member_node=torch.cat(mn),
                         member_region=torch.cat(mr), num_regions=r_off, node_ids=ids,
-                        graph_of_node=torch.cat(gon))
+                        graph_of_node=torch.cat(gon), robot_prev=torch.cat(prev))
 
 
 # f_feedback's inputs (see observe.py): per node the current estimate (3), its velocity (3),
@@ -193,14 +213,15 @@ def with_positions(g: GraphTensors, new: torch.Tensor, prev: torch.Tensor) -> Gr
                                   new)
     src, dst = g.edge_index
     old_pos = g.x[:, 0:3]
-    e = g.edge_attr.clone()
-    d = e[:, 0] / e[:, 1].clamp(min=1e-6)
-    p_ij = (old_pos[src] + old_pos[dst]) / 2 + e[:, 2:5]
+    a = g.edge_attr
+    d = a[:, 0] / a[:, 1].clamp(min=1e-6)
+    p_ij = (old_pos[src] + old_pos[dst]) / 2 + a[:, 2:5]
     length = (new[dst] - new[src]).norm(dim=1)
-    e[:, 0] = length
-    e[:, 1] = length / torch.maximum(d, length).clamp(min=1e-6)
-    e[:, 2:5] = p_ij - (new[src] + new[dst]) / 2
+    e = torch.cat([length.unsqueeze(1),
+                   (length / torch.maximum(d, length).clamp(min=1e-6)).unsqueeze(1),
+                   p_ij - (new[src] + new[dst]) / 2, a[:, 5:]], dim=1)
     return GraphTensors(x=x, node_type=g.node_type, grasped=g.grasped, robot=g.robot,
                         edge_index=g.edge_index, edge_attr=e, member_node=g.member_node,
                         member_region=g.member_region, num_regions=g.num_regions,
-                        node_ids=g.node_ids, graph_of_node=g.graph_of_node)
+                        node_ids=g.node_ids, graph_of_node=g.graph_of_node,
+                        robot_prev=g.robot_prev)

@@ -19,9 +19,12 @@ bookkeeping); ``torch.autograd.functional.jacobian`` through the plain pass give
 numbers ~10x slower (tested equal, and equal to finite differences).
 
 f_forward: inputs the graph G_t (13 node features, 8 edge features, see graphs.py), the type
-and gripper embeddings and, on the grasped node only, the robot position and its offset from
-the node (the paper concatenates the robot position; the offset is the same information in
-the frame the displacement is decoded in, and trains several times faster); decodes the
+and gripper embeddings and, on the grasped node only, the robot position at t+1, its offset
+from the node (the paper concatenates the robot position; the offset is the same information
+in the frame the displacement is decoded in, and trains several times faster) and the
+gripper's step from t to t+1 (robot - robot_prev: with the offset alone a grasp between nodes,
+the nearest node up to 15 cm from the pinch, leaves the step ambiguous, and open-loop rollouts
+fell behind the gripper; the Jacobian is with respect to the position at t+1); decodes the
 normalised displacement of every node; the prediction is p_t + displacement (residual).
 
 f_feedback: inputs what perception gives over the last l frames (observed positions from the
@@ -155,10 +158,10 @@ class ForwardModel(nn.Module):
         self.cfg = cfg = cfg or ModelConfig()
         self.type_embedding = nn.Embedding(3, cfg.embedding)
         self.gripper_embedding = nn.Embedding(2, cfg.embedding)
-        self.core = GraphNet(cfg, NODE_FEATURES + 2 * cfg.embedding + 6, EDGE_FEATURES)
+        self.core = GraphNet(cfg, NODE_FEATURES + 2 * cfg.embedding + 9, EDGE_FEATURES)
         self.decoder = mlp(cfg.latent, cfg.hidden, 3)
         _buffers(self, {"x": NODE_FEATURES, "e": EDGE_FEATURES, "robot": 3, "robot_rel": 3,
-                        "dp": 3})
+                        "robot_step": 3, "dp": 3})
 
     def set_normalisation(self, stats: dict[str, tuple[torch.Tensor, torch.Tensor]]) -> None:
         _set_normalisation(self, stats)
@@ -169,13 +172,15 @@ class ForwardModel(nn.Module):
         x = (g.x - self.x_mean) / self.x_scale
         r = grasped * (robot - self.robot_mean) / self.robot_scale
         rel = grasped * (robot - g.positions() - self.robot_rel_mean) / self.robot_rel_scale
+        step = grasped * (g.gripper_step(robot) - self.robot_step_mean) / self.robot_step_scale
         node = torch.cat([x, self.type_embedding(g.node_type),
-                          self.gripper_embedding(g.grasped), r, rel], dim=1).unsqueeze(0)
+                          self.gripper_embedding(g.grasped), r, rel, step], dim=1).unsqueeze(0)
         edge = ((g.edge_attr - self.e_mean) / self.e_scale).unsqueeze(0)
         if tangents:  # d(node input)/d(grasp position): only the grasped rows' robot parts
             tan = node.new_zeros(3, *node.shape[1:])
-            for part, scale in ((slice(-6, -3), self.robot_scale),
-                                (slice(-3, None), self.robot_rel_scale)):
+            for part, scale in ((slice(-9, -6), self.robot_scale),
+                                (slice(-6, -3), self.robot_rel_scale),
+                                (slice(-3, None), self.robot_step_scale)):
                 eye = torch.diag(1.0 / scale).to(node.dtype)  # [3 tangents, 3]
                 tan[:, :, part] = grasped.unsqueeze(0) * eye.unsqueeze(1)
             node = torch.cat([node, tan])

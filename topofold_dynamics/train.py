@@ -60,6 +60,14 @@ class TrainConfig:
     # the current position's noise: p_{t+1} + n_t. 0 = off.
     noise_m: float = 0.0005
     noise_step_m: float = 0.0003
+    # f_forward: also train on open-loop rollouts of this many ticks (the model's own
+    # predictions fed back, back-propagated through all of them), windows every
+    # rollout_every-th tick of a segment, weighted rollout_weight against the one-step loss;
+    # validation then counts the rollout loss too. 0 = one-step only.
+    rollout_steps: int = 0
+    rollout_every: int = 8
+    rollout_weight: float = 0.1
+    rollout_batch: int = 16
 
 
 @dataclass
@@ -138,10 +146,56 @@ def forward_samples(episode: Episode) -> list[ForwardSample]:
     out = []
     for seg in episode.segments():
         for t in list(seg)[:-1]:
-            out.append((to_tensors(episode.graphs[t], reached_action(episode.actions, t)),
+            out.append((to_tensors(episode.graphs[t], reached_action(episode.actions, t),
+                                   episode.actions[t]),
                         torch.tensor([n.p for n in episode.graphs[t + 1].nodes],
                                      dtype=torch.float32)))
     return out
+
+
+Window = list[ForwardSample]  # consecutive transitions t, t+1, ... of one topology
+
+
+def forward_windows(episode: Episode, steps: int, every: int) -> list[Window]:
+    """Runs of ``steps`` consecutive transitions inside one segment, starting every
+    ``every``-th tick, with the gripper closed at the start (the rollouts that matter)."""
+    out = []
+    for seg in episode.segments():
+        samples = forward_samples(Episode(episode.seed, [episode.graphs[t] for t in seg],
+                                          [episode.actions[t] for t in seg]))
+        for k in range(0, len(samples) - steps + 1, max(1, every)):
+            if int(samples[k][0].grasped.sum()) == 1:
+                out.append(samples[k:k + steps])
+    return out
+
+
+def load_windows(data_dirs: Path | list[Path], split: str, steps: int, every: int,
+                 limit: int = 0) -> list[Window]:
+    out: list[Window] = []
+    for ep in load_episodes(data_dirs, split):
+        out += forward_windows(ep, steps, every)
+        if limit and len(out) >= limit:
+            return out[:limit]
+    return out
+
+
+def rollout_loss(model: ForwardModel, windows: list[Window]) -> torch.Tensor:
+    """Mean normalised squared error over an open-loop rollout of every window (batched:
+    each step's graphs are one disjoint union; the actions come from the data, the positions
+    from the model's previous prediction)."""
+    steps = min(len(w) for w in windows)
+    truth = [batch([w[s][0] for w in windows]) for s in range(steps)]
+    targets = [torch.cat([w[s][1] for w in windows]) for s in range(steps)]
+    g = truth[0]
+    loss = torch.zeros(())
+    for s in range(steps):
+        pred = model(g)
+        loss = loss + (((pred - targets[s]) / model.dp_scale) ** 2).mean()
+        if s + 1 < steps:
+            g = with_positions(g, pred, g.positions())
+            g.grasped, g.robot, g.robot_prev = truth[s + 1].grasped, truth[s + 1].robot, \
+                truth[s + 1].robot_prev
+    return loss / steps
 
 
 def default_pixel_to_table():
@@ -190,6 +244,7 @@ def normalisation(kind: str, samples: list) -> dict[str, tuple[torch.Tensor, tor
         gs = [g for g, _ in samples]
         rel = torch.cat([(g.robot - g.positions())[g.grasped == 1] for g in gs])
         dp = torch.cat([nxt - g.positions() for g, nxt in samples])
+        step = torch.cat([g.gripper_step()[g.grasped == 1] for g in gs])
         edge_out = None
     else:
         gs = [o.graph for o, *_ in samples]
@@ -207,6 +262,8 @@ def normalisation(kind: str, samples: list) -> dict[str, tuple[torch.Tensor, tor
              "dp": _stats(dp)}
     if edge_out is not None:
         stats["edge_out"] = _stats(edge_out)
+    else:
+        stats["robot_step"] = _stats(step) if len(step) > 1 else (torch.zeros(3), torch.ones(3))
     return stats
 
 
@@ -258,6 +315,11 @@ def train(data_dirs: Path | list[Path], out: Path, model_cfg: ModelConfig | None
     val_s = load_samples(data_dirs, "val", **load) or train_s[-200:]
     if not train_s:
         raise ValueError(f"no training transitions in {data_dirs}: run topofold data folds")
+    rolls = kind == "forward" and cfg.rollout_steps > 0
+    if rolls:
+        win = dict(steps=cfg.rollout_steps, every=cfg.rollout_every)
+        train_w = load_windows(data_dirs, "train", **win)
+        val_w = load_windows(data_dirs, "val", **win) or train_w[-64:]
     model = make_model(kind, model_cfg)
     model.set_normalisation(normalisation(kind, train_s))
     loss_of = forward_loss if kind == "forward" else feedback_loss
@@ -273,9 +335,14 @@ def train(data_dirs: Path | list[Path], out: Path, model_cfg: ModelConfig | None
     for _epoch in bar:
         model.train()
         order = rng.permutation(len(train_s))
+        w_order = rng.permutation(len(train_w)) if rolls else None
         losses = []
-        for k in range(0, len(order), cfg.batch_size):
+        for b, k in enumerate(range(0, len(order), cfg.batch_size)):
             loss = noisy(model, [train_s[i] for i in order[k:k + cfg.batch_size]])
+            if rolls:
+                j = (b * cfg.rollout_batch) % max(1, len(train_w) - cfg.rollout_batch + 1)
+                loss = loss + cfg.rollout_weight * rollout_loss(
+                    model, [train_w[i] for i in w_order[j:j + cfg.rollout_batch]])
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -285,6 +352,10 @@ def train(data_dirs: Path | list[Path], out: Path, model_cfg: ModelConfig | None
         with torch.no_grad():
             val = float(np.mean([float(loss_of(model, val_s[k:k + 256]))
                                  for k in range(0, len(val_s), 256)]))
+            if rolls:
+                val += cfg.rollout_weight * float(np.mean(
+                    [float(rollout_loss(model, val_w[k:k + 64]))
+                     for k in range(0, len(val_w), 64)]))
         history.append((float(np.mean(losses)), val))
         bar.set_postfix(train=f"{history[-1][0]:.4f}", val=f"{val:.4f}")
         if val < best[0] - 1e-6:
@@ -302,6 +373,7 @@ def train(data_dirs: Path | list[Path], out: Path, model_cfg: ModelConfig | None
                 "train_config": dict(cfg.__dict__)}, out)
     _curve(history, out.with_suffix(".curve.png"), kind)
     return {"best_val_mse": best[0], "epochs": len(history), "train_samples": len(train_s),
+            "rollout_windows": len(train_w) if rolls else 0,
             "val_samples": len(val_s), "wall_s": time.monotonic() - t0}
 
 
