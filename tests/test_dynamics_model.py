@@ -73,3 +73,47 @@ def test_checkpoint_round_trip_with_weights_only(tmp_path) -> None:
     g, a = _graph_and_action()
     t = to_tensors(g, a)
     assert torch.allclose(again(t), model(t)) and float(again.dp_scale[0]) == np.float32(0.01)
+
+
+def test_renumbering_the_nodes_permutes_the_prediction() -> None:
+    """The same garment with its nodes listed in another order (ids kept): every node gets the
+    same prediction (the model is permutation-equivariant), and the Jacobian rows follow."""
+    import dataclasses
+
+    torch.manual_seed(2)
+    g, a = _graph_and_action()
+    rng = np.random.default_rng(0)
+    order = rng.permutation(len(g.nodes))
+    shuffled = dataclasses.replace(g, nodes=tuple(g.nodes[i] for i in order))
+    model = ForwardModel(ModelConfig()).double()
+    t, s = to_tensors(g, a), to_tensors(shuffled, a)
+    for x in (t, s):
+        x.x, x.robot, x.edge_attr = x.x.double(), x.robot.double(), x.edge_attr.double()
+    assert [s.node_ids[k] for k in range(len(order))] == [t.node_ids[i] for i in order]
+    p_t, p_s = model(t), model(s)
+    assert torch.allclose(p_s, p_t[torch.as_tensor(order)], atol=1e-10)
+    _, j_t = model.predict_with_jacobian(t, list(range(len(order))))
+    _, j_s = model.predict_with_jacobian(s, list(range(len(order))))
+    rows = torch.as_tensor(np.stack([3 * order + c for c in range(3)], axis=1).reshape(-1))
+    assert torch.allclose(j_s, j_t[rows], atol=1e-10)
+
+
+def test_moving_a_node_to_another_region_changes_the_prediction() -> None:
+    """Region membership is an input: the same positions and edges with one node moved from
+    its region to another give another prediction (and without the region step, the same)."""
+    import dataclasses
+
+    torch.manual_seed(3)
+    g, a = _graph_and_action()
+    first, second = g.regions[0], g.regions[1]
+    node = next(n for n in first.nodes if n not in second.nodes)
+    regions = list(g.regions)
+    regions[0] = dataclasses.replace(first, nodes=tuple(n for n in first.nodes if n != node))
+    regions[1] = dataclasses.replace(second, nodes=(*second.nodes, node))
+    moved = dataclasses.replace(g, regions=tuple(regions))
+    with_r = ForwardModel(ModelConfig(regions=True))
+    without = ForwardModel(ModelConfig(regions=False))
+    t, m = to_tensors(g, a), to_tensors(moved, a)
+    m.x[:, 10:13] = t.x[:, 10:13]  # the same region-centre features: only membership differs
+    assert not torch.allclose(with_r(t), with_r(m), atol=1e-6)
+    assert torch.allclose(without(t), without(m), atol=1e-6)
