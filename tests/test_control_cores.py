@@ -124,9 +124,11 @@ def _graph(points: dict[int, tuple[float, float]], regions: list[tuple[str, list
 def test_planner_folds_a_long_rectangle_across_its_long_axis() -> None:
     """A 0.4 x 0.2 rectangle: folding it in half across the long side gives a 0.2 x 0.2
     square (diameter 0.283); along the long side 0.4 x 0.1 (0.412): the planner must pick the
-    first, grasp a far corner and send the folded corners to their mirror images."""
+    first, grasp a far corner and send the folded corners to their mirror images (the corners
+    0.2 apart, one fold: ``split_hem_fold`` off; split, see the test below)."""
     pts = {0: (-0.2, -0.1), 1: (0.2, -0.1), 2: (0.2, 0.1), 3: (-0.2, 0.1)}
-    plan = body_plan(_graph(pts, [("body", [0, 1, 2, 3])]), PlannerConfig(), BASE_XY)
+    plan = body_plan(_graph(pts, [("body", [0, 1, 2, 3])]),
+                     PlannerConfig(split_hem_fold=False), BASE_XY)
     assert abs(plan.crease.direction[0]) < 1e-9  # a vertical line
     assert abs(plan.crease.point[0]) < 0.021  # through the middle
     after = np.array([pts[i] + (0.0,) for i in pts])
@@ -198,13 +200,38 @@ def test_planner_prefers_a_hem_parallel_crease_and_grasps_between_the_hem_corner
     pts = {i: tuple(rot @ np.array(p)) for i, p in body.items()}
     pts[4] = tuple(rot @ np.array([0.0, -0.19]))  # a cuff lying just past the hem
     g = _graph(pts, [("body", [0, 1, 2, 3]), ("sleeve", [4])], types={4: "sleeve"})
-    plan = body_plan(g, PlannerConfig(), BASE_XY)
+    plan = body_plan(g, PlannerConfig(split_hem_fold=False), BASE_XY)
     hem = (rot @ np.array([1.0, 0.0]))
     assert abs(abs(float(plan.crease.direction[:2] @ hem)) - 1.0) < 1e-6
     assert plan.grasp_between is not None and set(plan.grasp_between) in ({0, 3}, {1, 2})
-    assert plan.grasp_node != 4
+    assert plan.grasp_node != 4 and plan.then is None
     folded = np.array([pts[i] + (0.0,) for i in plan.feature_nodes])
     assert np.allclose(plan.targets[:, :2], plan.crease.mirror(folded)[:, :2])
+
+
+def test_a_wide_hem_is_folded_one_corner_after_the_other_about_one_crease() -> None:
+    """The same body with the default split: part 1 grasps one hem corner and sends it alone
+    to its mirror image; part 2 grasps the other corner, about the same crease, and is judged
+    on both corners, the first held at its target. Corners nearer than split_min_span_m: one
+    fold, grasped between them."""
+    th = math.radians(20.0)
+    rot = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+    body = {0: (0.15, -0.17), 1: (0.15, 0.17), 2: (-0.15, 0.17), 3: (-0.15, -0.17)}
+    pts = {i: tuple(rot @ np.array(p)) for i, p in body.items()}
+    g = _graph(pts, [("body", [0, 1, 2, 3])])
+    first = body_plan(g, PlannerConfig(), BASE_XY)
+    second = first.then
+    assert second is not None and second.then is None
+    corners = {first.grasp_node, second.grasp_node}
+    assert corners in ({0, 3}, {1, 2}) and first.grasp_between is None
+    assert first.feature_nodes == (first.grasp_node,)
+    assert set(second.feature_nodes) == corners and second.held_nodes == first.feature_nodes
+    assert np.allclose(second.crease.point, first.crease.point)
+    for plan in (first, second):
+        p = np.array([pts[i] + (0.0,) for i in plan.feature_nodes])
+        assert np.allclose(plan.targets[:, :2], plan.crease.mirror(p)[:, :2])
+    narrow = body_plan(g, PlannerConfig(split_min_span_m=0.31), BASE_XY)
+    assert narrow.then is None and narrow.grasp_between is not None
 
 
 def test_sleeve_plan_mirrors_the_sleeve_about_its_root_line() -> None:
@@ -261,6 +288,28 @@ def test_lift_is_a_quarter_circle_about_the_crease_and_place_ends_on_the_targets
     for tau in np.linspace(0, 1, 7):  # on the circle all the way
         assert np.allclose(np.hypot(traj.lift(tau)[:, 0], traj.lift(tau)[:, 2]), [0.1, 0.2])
     assert np.allclose(traj.place(0.0), top) and np.allclose(traj.place(1.0), traj.targets)
+
+
+@pytest.mark.parametrize("place_path", ["line", "arc"])
+def test_held_nodes_stay_during_the_lift_and_go_straight_to_their_targets(place_path: str
+                                                                         ) -> None:
+    """A node an earlier part of the fold placed (on the far side, 1 cm off its target) holds
+    still while the others lift, and takes the straight line to its target in the place;
+    the path lengths, which set the stage durations, are those of the moving nodes."""
+    crease = Crease(point=np.array([0.0, 0.0, 0.0]), direction=np.array([0.0, 1.0, 0.0]))
+    start = np.array([[0.2, 0.0, 0.0], [-0.19, 0.3, 0.0]])
+    targets = np.array([[-0.2, 0.0, 0.0], [-0.2, 0.3, 0.0]])
+    held = np.array([False, True])
+    traj = FoldTrajectory(crease, start, targets, place_path=place_path, held=held)
+    free = FoldTrajectory(crease, start[:1], targets[:1], place_path=place_path)
+    for tau in np.linspace(0, 1, 5):
+        assert np.allclose(traj.lift(tau)[1], start[1])
+        assert np.allclose(traj.lift(tau)[0], free.lift(tau)[0])
+        assert np.allclose(traj.place(tau)[1], start[1] + tau * (targets[1] - start[1]))
+        assert np.allclose(traj.place(tau)[0], free.place(tau)[0])
+    assert np.allclose(traj.path_length_m(), free.path_length_m())
+    with pytest.raises(ValueError, match="held"):
+        FoldTrajectory(crease, start, targets, held=np.array([True, True]))
 
 
 @pytest.mark.parametrize("place_path", ["line", "arc"])
@@ -359,3 +408,39 @@ def test_stale_jacobian_holds_and_a_wrong_one_falls_back() -> None:
     other = DeformationJacobian(**{**jac.__dict__, "stamp_ns": int(1e9), "grasp_node": 5})
     assert ctrl._usable_jacobian(ControllerInput(1.0, np.zeros(7), np.zeros(7), True, None,
                                                  other)) is None
+
+
+def test_the_second_part_of_a_split_fold_follows_the_first_without_replanning() -> None:
+    """A kinematic world (the grasped corner moves with the gripper, the rest lies still):
+    part 1 carries its corner to its target, part 2 (the plan's ``then``, not a new plan from
+    the changed graph) carries the other corner about the same crease, and the two parts
+    count as one fold."""
+    pts = {0: (0.15, -0.12), 1: (0.15, 0.22), 2: (-0.15, 0.22), 3: (-0.15, -0.12)}
+    world = {i: np.array(p + (0.002,)) for i, p in pts.items()}
+    ctrl = FoldController(ControllerConfig(settle_s=0.0, planner=PlannerConfig(max_folds=1)))
+    q, qd, t, closed = np.array(panda.HOME_Q_RAD), np.zeros(7), 0.0, False
+    held: int | None = None
+    parts: list = []
+    for _ in range(6000):
+        graph = _graph({i: tuple(p[:2]) for i, p in world.items()}, [("body", [0, 1, 2, 3])],
+                       stamp_ns=int(t * 1e9))
+        graph = TopoGraph(**{**graph.__dict__, "nodes": tuple(
+            GraphNode(**{**n.__dict__, "p": tuple(world[n.id])}) for n in graph.nodes)})
+        out = ctrl.tick(ControllerInput(t, q, qd, closed, graph))
+        if out.plan is not None and (not parts or parts[-1] is not out.plan):
+            parts.append(out.plan)
+        grasp = ctrl.ik.model.grasp_position(q)
+        if out.close_gripper and not closed:
+            held = min(world, key=lambda i: np.linalg.norm(world[i] - grasp))
+        closed = out.close_gripper
+        if closed and held is not None:
+            world[held] = grasp + [0.0, 0.0, ctrl.cfg.grasp_depth_m]
+        q, qd, t = q + out.qd * DT, out.qd, t + DT
+        if ctrl.done:
+            break
+    assert ctrl.done and ctrl.folds_done == 1 and len(parts) == 2
+    first, second = parts
+    assert first.then is second and second.held_nodes == first.feature_nodes
+    for plan in parts:  # each corner was carried to its target
+        for node, target in zip(plan.feature_nodes, plan.targets, strict=True):
+            assert np.linalg.norm(world[node][:2] - target[:2]) < 0.01, (node, world[node])

@@ -27,6 +27,7 @@ class FoldRecord:
     kind: str
     grasp_node: int
     feature_nodes: tuple[int, ...]
+    note: str = ""  # the plan's note, e.g. "hem corner 1 of 2"
     placed_error_m: float = float("nan")  # max feature-target distance at release
     settled_error_m: float = float("nan")  # the same once the cloth settled, arm home
     placed_errors_m: tuple[float, ...] = ()  # per feature node, in feature_nodes order
@@ -79,7 +80,7 @@ def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
                 if current is not None:
                     _settled(current, obs.truth, ctrl)
                 current = FoldRecord(ctrl.plan.kind, ctrl.plan.grasp_node,
-                                     ctrl.plan.feature_nodes)
+                                     ctrl.plan.feature_nodes, ctrl.plan.note)
                 result.folds.append(current)
                 log(f"seed {seed}: {ctrl.message} at sim {session.sim_time_s:.1f} s")
             if current is not None:

@@ -63,12 +63,12 @@ def _one(args: argparse.Namespace) -> int:
                  log=lambda m: print(f"[control] {m}", file=sys.stderr, flush=True))
     report = Report(command=f"topofold control fold --seed {args.seed} "
                             f"--jacobian {args.jacobian}")
-    table = report.table("folds", ["fold", "kind", "features", "placed_error_m",
+    table = report.table("folds", ["fold", "kind", "part", "features", "placed_error_m",
                                    "settled_error_m", "within_2cm", "placed_within_2cm",
                                    "settled_node_errors_cm", "jacobian_share", "slips"])
     for k, f in enumerate(r.folds):
         ticks = sum(f.modes.values()) or 1
-        table.add(fold=k + 1, kind=f.kind, features=len(f.feature_nodes),
+        table.add(fold=k + 1, kind=f.kind, part=f.note, features=len(f.feature_nodes),
                   placed_error_m=f.placed_error_m, settled_error_m=f.settled_error_m,
                   within_2cm=bool(f.settled_error_m <= PLACE_TOLERANCE_M),
                   placed_within_2cm=bool(f.placed_error_m <= PLACE_TOLERANCE_M),
@@ -86,6 +86,14 @@ def _one(args: argparse.Namespace) -> int:
     report.figure("message", r.message)
     report.emit(args.json)
     return 0
+
+
+def _summary_kind(kind: str, part: str) -> str:
+    """The summary's row: sleeve, body, or the first part of a two-part body fold (its
+    second part is judged on all the fold's feature nodes, so it stands for the whole fold)."""
+    if kind.startswith("sleeve"):
+        return "sleeve"
+    return "body (first corner)" if part.startswith("hem corner 1") else "body"
 
 
 def _node_errors_cm(nodes: tuple[int, ...], errors_m: tuple[float, ...]) -> str:
@@ -120,20 +128,19 @@ def _many(args: argparse.Namespace) -> int:
 
     with ThreadPoolExecutor(max_workers=max(1, args.workers)) as pool:
         results = list(pool.map(one, args.seeds))
-    table = report.table("folds per seed", ["seed", "fold", "kind", "placed_error_m",
+    table = report.table("folds per seed", ["seed", "fold", "kind", "part", "placed_error_m",
                                             "settled_error_m", "within_2cm",
                                             "settled_node_errors_cm", "jacobian_share"])
     kinds: dict[str, list[tuple[bool, bool]]] = {}
     for seed, res in zip(args.seeds, results, strict=True):
         for row in res["tables"]["folds"]:
-            table.add(seed=seed, fold=row["fold"], kind=row["kind"],
+            table.add(seed=seed, fold=row["fold"], kind=row["kind"], part=row["part"],
                       placed_error_m=row["placed_error_m"],
                       settled_error_m=row["settled_error_m"], within_2cm=row["within_2cm"],
                       settled_node_errors_cm=row["settled_node_errors_cm"],
                       jacobian_share=row["jacobian_share"])
-            kinds.setdefault("sleeve" if row["kind"].startswith("sleeve") else "body",
-                             []).append((bool(row["within_2cm"]),
-                                         bool(row["placed_within_2cm"])))
+            kinds.setdefault(_summary_kind(row["kind"], row["part"]), []).append(
+                (bool(row["within_2cm"]), bool(row["placed_within_2cm"])))
     summary = report.table("per fold kind (within 2 cm: every feature node, once settled; "
                            "placed: at release)",
                            ["kind", "folds", "within_2cm", "share", "placed_within_2cm"])

@@ -35,8 +35,13 @@ class ControllerConfig:
     transit_speed_m_s: float = 0.3
     fold_speed_m_s: float = 0.12  # of the farthest feature node along its path
     approach_height_m: float = 0.06
+    # A body grasp on a node goes down from this lower point: a hem corner near the robot's
+    # base lies at the arm's inner reach, where the elbow limit stopped it 6 cm up (seed 5).
+    body_approach_height_m: float = 0.02
     grasp_depth_m: float = 0.004  # below the grasp node
-    grasp_inset_m: float = 0.015  # body grasps: this far inside the edge (the mesh is 2.5 cm)
+    # Grasps between two nodes: this far inside the edge (the mesh is 2.5 cm); a grasp on a
+    # node takes the node itself (a corner pinched there is carried exactly).
+    grasp_inset_m: float = 0.015
     position_gain_per_s: float = 6.0
     lift_top_deg: float = 90.0  # the lift arc ends this far round the crease (90: L-shape)
     # "arc": the place stage carries the nodes on round their circles to the targets; "line":
@@ -47,7 +52,9 @@ class ControllerConfig:
     # still this long before opening (the scripted fold's 3 cm drag pulls the flap flat; 0, 0:
     # release at the targets, the paper's place).
     place_drag_m: float = 0.0
-    body_place_drag_m: float = 0.03  # body flaps released standing fell back open (seed 0)
+    # Flaps grasped between two nodes, released standing, fell back open (seed 0); a grasp on
+    # a node releases at its target.
+    body_place_drag_m: float = 0.03
     place_dwell_s: float = 0.0
     slip_threshold_m: float = 0.015
     lag_gain: float = 1.0  # of the grasp point's lag behind its path, removed per tick
@@ -144,6 +151,7 @@ class FoldController:
         self.place_errors_m: list[np.ndarray] = []
         self._finish_goal: np.ndarray | None = None  # the drag's end, once the place path ends
         self._finish_ticks = 0
+        self._then: FoldPlan | None = None  # the second part of a two-part fold, once due
 
     # ------------------------------------------------------------------------------------
     def tick(self, inp: ControllerInput) -> ControllerOutput:
@@ -199,6 +207,11 @@ class FoldController:
             return self.home
         if self.done:
             return self.home
+        then, self._then = self._then, None
+        if then is not None and set(then.feature_nodes) | {then.grasp_node} <= \
+                {n.id for n in g.nodes}:
+            self._start(then, g)  # node ids persist through the graph's update after a fold
+            return None
         try:
             given_up = frozenset(n for n, k in self.sleeve_attempts.items()
                                  if k >= self.cfg.max_sleeve_attempts)
@@ -232,15 +245,19 @@ class FoldController:
         self._rows = rows
         self._grasp_row = rows.index(grasp_id)
         self.plan = plan
+        held = np.array([i in plan.held_nodes for i in rows])
         self.traj = FoldTrajectory(plan.crease, np.array(feature), np.array(targets),
                                    theta_top=math.radians(self.cfg.lift_top_deg),
-                                   place_path=self.cfg.place_path)
+                                   place_path=self.cfg.place_path, held=held)
         g = pos[grasp_id].copy()
-        if plan.kind == "body":  # pinch a little inside the edge, towards the crease
+        height = self.cfg.approach_height_m
+        if plan.kind == "body" and plan.grasp_between:  # a little inside the edge
             inward = -plan.crease.normal() * np.sign(plan.crease.signed_distance(g)[0])
             g[:2] += self.cfg.grasp_inset_m * inward[:2]
+        elif plan.kind == "body":
+            height = self.cfg.body_approach_height_m
         grasp_z = max(g[2] - self.cfg.grasp_depth_m, 0.002)
-        self._waypoints = [np.array([g[0], g[1], grasp_z + self.cfg.approach_height_m]),
+        self._waypoints = [np.array([g[0], g[1], grasp_z + height]),
                            np.array([g[0], g[1], grasp_z])]
         self._grasp_offset = np.array([0.0, 0.0, grasp_z - g[2]])
         self._enter("approach")
@@ -339,7 +356,7 @@ class FoldController:
         grasp_target = self.traj.targets[self._grasp_row]
         away = self.plan.crease.normal() * np.sign(
             self.plan.crease.signed_distance(grasp_target)[0])
-        drag = self.cfg.body_place_drag_m if self.plan.kind == "body" else \
+        drag = self.cfg.body_place_drag_m if self.plan.grasp_between else \
             self.cfg.place_drag_m
         return drag * away
 
@@ -356,6 +373,7 @@ class FoldController:
             return np.zeros(3)
         self.place_errors_m.append(np.linalg.norm(observed[:k] - self.traj.targets[:k], axis=1))
         self.last_fold_targets = (self.plan.feature_nodes, self.traj.targets[:k].copy())
+        self._then = self.plan.then  # released as planned: the fold's next part is due
         self._finish_goal = None
         self._closed = False
         self._enter("leave")
@@ -390,8 +408,9 @@ class FoldController:
             return self._towards(self._rise_goal, grasp_now, self.cfg.transit_speed_m_s), None
         if np.abs(q - self.home).max() <= self.cfg.home_tolerance_rad:
             self._rise_goal = None
-            self.folds_done += 1
-            self.body_folded |= self.plan is not None and self.plan.kind == "body"
+            if self._then is None:  # the parts of a two-part fold count as one fold
+                self.folds_done += 1
+                self.body_folded |= self.plan is not None and self.plan.kind == "body"
             self.plan, self.traj = None, None
             self._enter("extract")
             return np.zeros(3), self.home

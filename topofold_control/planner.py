@@ -43,6 +43,10 @@ class PlannerConfig:
     # A contour-parallel crease this close to the best diameter is preferred (see body_plan).
     contour_tie_m: float = 0.03
     grasp_tie_m: float = 0.04  # two farthest nodes this close: grasp between them
+    # Two tied corners at least this far apart (a hem) are folded one after the other, each
+    # grasped itself, about the same crease (see body_plan); False: one grasp between them.
+    split_hem_fold: bool = True
+    split_min_span_m: float = 0.15
     long_sleeve_margin_m: float = 0.02  # a cuff landing this far past the body: two folds
     reach_m: float = 0.80  # grasp-point reach from the base axis (horizontal)
 
@@ -85,6 +89,11 @@ class FoldPlan:
     # two corners), the grasp takes the middle of the edge between them instead of one corner:
     # a corner alone folds the flap into a triangle (seen: body folds 0 of 22 within 2 cm).
     grasp_between: tuple[int, int] | None = None
+    # A body fold in two pick-and-places (a hem's corners one after the other): the second,
+    # started from the graph after the first, whatever that graph's own best crease would be.
+    then: FoldPlan | None = None
+    # Feature nodes an earlier part of the same fold already placed: held at their targets.
+    held_nodes: tuple[int, ...] = ()
 
 
 def positions(graph: TopoGraph) -> dict[int, np.ndarray]:
@@ -220,8 +229,42 @@ def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray) -> Fold
     vertex_ids = {n.id for n in graph.nodes if n.type == "vertex"}
     feature = tuple(int(i) for i in folded_ids if int(i) in vertex_ids) or (grasp,)
     targets = _targets(crease, np.array([pos[i] for i in feature]), cfg)
-    return FoldPlan("body", grasp, crease, feature, targets, _reachable(targets, base_xy, cfg),
-                    grasp_between=between)
+    reachable = _reachable(targets, base_xy, cfg)
+    if between is not None and cfg.split_hem_fold and float(np.linalg.norm(
+            (pos[between[0]] - pos[between[1]])[:2])) >= cfg.split_min_span_m:
+        return split_corner_plans(crease, between, feature, targets, pos, reachable)
+    return FoldPlan("body", grasp, crease, feature, targets, reachable, grasp_between=between)
+
+
+def split_corner_plans(crease: Crease, corners: tuple[int, int], feature: tuple[int, ...],
+                       targets: np.ndarray, pos: dict[int, np.ndarray], reachable: bool
+                       ) -> FoldPlan:
+    """A body fold about ``crease`` as two pick-and-places, one per corner of ``corners``.
+
+    One pinch between a hem's corners lets the hem hang from it and both corners fall together
+    under the gripper (measured: corners 12-24 cm from their targets at release); a pinch on a
+    corner carries that corner exactly (0.1-0.2 cm at release). So the first part grasps the
+    first corner and brings the feature nodes on its half (along the crease, split halfway
+    between the corners) to their targets; the second grasps the other corner and brings the
+    rest, holding the first half's nodes at their targets (they are its feature nodes too, so
+    the fold is judged on all of them once both parts are over)."""
+    a, b = corners
+    along = {i: float((pos[i] - crease.point)[:2] @ crease.direction[:2]) for i in feature}
+    along_a = float((pos[a] - crease.point)[:2] @ crease.direction[:2])
+    along_b = float((pos[b] - crease.point)[:2] @ crease.direction[:2])
+    mid = (along_a + along_b) / 2
+    first_half = tuple(i for i in feature
+                       if i == a or (i != b and (along[i] - mid) * (along_a - mid) > 0))
+    if a not in first_half:
+        first_half = (a, *first_half)
+    first_targets = np.array([crease.mirror(pos[i])[0] if i not in feature else
+                              targets[feature.index(i)] for i in first_half])
+    first_targets[:, 2] = targets[:, 2].max()
+    second = FoldPlan("body", b, crease, feature, targets, reachable,
+                      note="hem corner 2 of 2", held_nodes=tuple(i for i in first_half
+                                                                 if i in feature))
+    return FoldPlan("body", a, crease, first_half, first_targets, reachable,
+                    note="hem corner 1 of 2", then=second)
 
 
 def _crease_directions(graph: TopoGraph, pos: dict[int, np.ndarray], cfg: PlannerConfig

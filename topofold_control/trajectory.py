@@ -83,12 +83,21 @@ class FoldTrajectory:
     """The lift arc and place lines of the feature nodes, refined on slip."""
 
     def __init__(self, crease: Crease, start: np.ndarray, targets: np.ndarray,
-                 theta_top: float = THETA_TOP_RAD, place_path: str = "line") -> None:
+                 theta_top: float = THETA_TOP_RAD, place_path: str = "line",
+                 held: np.ndarray | None = None) -> None:
+        """``held`` [K] bool: nodes an earlier part of the fold already placed; they are
+        held where they are during the lift and go on straight lines to their targets during
+        the place (so, at their targets, they stay there)."""
         if place_path not in PLACE_PATHS:
             raise ValueError(f"place_path {place_path!r}: use one of {PLACE_PATHS}")
         start = np.atleast_2d(np.asarray(start, dtype=float))
         self.targets = np.atleast_2d(np.asarray(targets, dtype=float))
-        self.arc = Arc.about(crease, start[np.argmax(np.abs(crease.signed_distance(start)))])
+        self.held = np.zeros(len(start), bool) if held is None else np.asarray(held, bool)
+        if self.held.shape != (len(start),) or self.held.all():
+            raise ValueError("held: one flag per node, and at least one node not held")
+        moving = start[~self.held]
+        self.arc = Arc.about(crease, moving[np.argmax(np.abs(crease.signed_distance(moving)))])
+        self._held_from = start[self.held].copy()
         self.theta_top = theta_top
         self.place_path = place_path
         self._target_coords = self.arc.coords(self.targets)
@@ -110,13 +119,17 @@ class FoldTrajectory:
         else:
             frac = float(np.clip((tau - self._tau0) / (1.0 - self._tau0), 0.0, 1.0))
         angle = self._angle_from + (self.theta_top - self._angle_from) * frac
-        return self.arc.point(self._along, self._radius, angle)
+        out = self.arc.point(self._along, self._radius, angle)
+        out[self.held] = self._held_from
+        return out
 
     def refine_lift(self, tau0: float, observed: np.ndarray) -> None:
         """Restart the remaining arc of every node from its observed position at τ_0."""
+        observed = np.atleast_2d(np.asarray(observed, dtype=float))
         along, radius, angle = self.arc.coords(observed)
         self._tau0 = float(np.clip(tau0, 0.0, 1.0))
         self._along, self._radius, self._angle_from = along, radius, angle
+        self._held_from = observed[self.held].copy()
         self._lengths = None
 
     # -- place -------------------------------------------------------------------------
@@ -133,14 +146,17 @@ class FoldTrajectory:
         return self._place_from_to(start, frac)
 
     def _place_from_to(self, start: np.ndarray, frac: float) -> np.ndarray:
+        line = start + frac * (self.targets - start)
         if self.place_path == "line":
-            return start + frac * (self.targets - start)
+            return line
         if frac >= 1.0:
             return self.targets.copy()
         a0, r0, t0 = self.arc.coords(start)
         a1, r1, t1 = self._target_coords
-        return self.arc.point(a0 + frac * (a1 - a0), r0 + frac * (r1 - r0),
-                              t0 + frac * (t1 - t0))
+        out = self.arc.point(a0 + frac * (a1 - a0), r0 + frac * (r1 - r0),
+                             t0 + frac * (t1 - t0))
+        out[self.held] = line[self.held]
+        return out
 
     def refine_place(self, tau1: float, observed: np.ndarray) -> None:
         """Paths (lines, or arcs in cylindrical coordinates) from the observed positions at
@@ -156,9 +172,10 @@ class FoldTrajectory:
         return self._lengths
 
     def _path_lengths(self) -> tuple[float, float]:
-        lift = float((self._radius * np.abs(self.theta_top - self._angle0)).max())
+        moving = ~self.held
+        lift = float((self._radius * np.abs(self.theta_top - self._angle0))[moving].max())
         top = self.lift(1.0)
         pts = np.stack([self._place_from_to(top, t)
                         for t in np.linspace(0.0, 1.0, _LENGTH_SAMPLES)])
-        place = float(np.linalg.norm(np.diff(pts, axis=0), axis=2).sum(axis=0).max())
+        place = float(np.linalg.norm(np.diff(pts, axis=0), axis=2).sum(axis=0)[moving].max())
         return lift, place
