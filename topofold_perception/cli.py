@@ -51,6 +51,8 @@ def add_train_arguments(verbs: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=int, default=d.threads,
                    help="torch threads (1 leaves the other core to the rest of the machine)")
     p.add_argument("--max-train-frames", type=int, default=0, help="0 = all")
+    p.add_argument("--sigma", type=float, default=d.heatmap_sigma_px,
+                   help="heatmap target sigma in heatmap pixels (4 image pixels each at 256)")
     p.add_argument("--work-dir", type=Path, default=Path("runs/perception/train"),
                    help="where the resumable checkpoint is kept")
     p.add_argument("--init", type=Path, default=None,
@@ -66,7 +68,8 @@ def run_train(args: argparse.Namespace) -> int:
 
     try:
         cfg = TrainConfig(steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
-                          threads=args.threads, max_train_frames=args.max_train_frames)
+                          threads=args.threads, max_train_frames=args.max_train_frames,
+                          heatmap_sigma_px=args.sigma)
         result = train(args.data, args.out, cfg=cfg, work_dir=args.work_dir,
                        resume=args.resume, init=args.init)
     except (PerceptionDataError, ValueError) as err:
