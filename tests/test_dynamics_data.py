@@ -71,3 +71,34 @@ def test_training_lowers_the_loss_and_the_model_beats_zero_motion(dataset, tmp_p
     rows = {r["model"]: r for r in one_step}
     assert rows["f"]["rmse_mm"] < rows["zero motion"]["rmse_mm"]
     assert (tmp_path / "m.curve.png").exists() and 100 < result["train_samples"] <= 400
+
+
+def test_committed_weights_meet_a_floor_on_a_fresh_episode(dataset) -> None:
+    """The committed f_forward, its ablation and f_feedback on the freshly generated episode
+    (seed 300000, in no dataset the weights saw): floors well under the eval's figures (README),
+    so a broken checkpoint, feature or normalisation fails here."""
+    from topofold_dynamics.cli import MODELS, WEIGHTS_DIR
+    from topofold_dynamics.evaluate import evaluate
+
+    data, _ = dataset
+    card = json.loads((data / "card.json").read_text())
+    split = next(k for k, v in card["splits"].items() if v)
+    models = {name: WEIGHTS_DIR / f"{name}.pt" for name in MODELS}
+    tables = evaluate(data, models, split, 1, (), progress=False).as_json()["tables"]
+    one = {r["model"]: r for r in next(v for k, v in tables.items() if k.startswith("one-step"))}
+    for name in ("forward", "forward_no_regions"):
+        assert one[name]["rmse_mm"] < 0.8 * one["zero motion"]["rmse_mm"], one
+    roll = {r["model"]: r for r in next(v for k, v in tables.items()
+                                        if k.startswith("open-loop"))}
+    assert np.isfinite(roll["forward"]["mean_error_mm"])
+    # Open loop over the whole fold the model is no better than zero motion yet (README): the
+    # floor only says a rollout stays bounded, near that baseline.
+    assert roll["forward"]["mean_error_mm"] < 1.5 * roll["zero motion"]["mean_error_mm"], roll
+    corr = {r["quantity"]: r for r in next(v for k, v in tables.items()
+                                           if k.startswith("corrective"))}
+    occluded = corr["occluded node position"]
+    assert occluded["after_mm"] < occluded["before_mm"], corr
+    jac = next(v for k, v in tables.items() if k.startswith("Jacobian of"))[0]
+    # Finite differences of 1e-6 m can straddle a ReLU's kink on one of 20 graphs (seen:
+    # 8e-4); the exact comparison is test_autograd_jacobian_equals_finite_differences_of_the_model.
+    assert jac["max_abs_vs_autograd"] < 1e-6 and jac["max_abs_vs_finite_diff"] < 1e-2, jac
