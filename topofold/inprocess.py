@@ -1,8 +1,10 @@
 """The fold, in one process, through the same cores the ROS nodes run: the sim session, the
 fold controller and a Jacobian source, ticked in lockstep at 30 Hz (no ROS).
 
-Jacobian sources: ``sim_fd`` (the simulator's finite-difference response, no learned parts) or
-``none`` (the controller's fallback: the grasp point follows its own path). The graph is the
+Jacobian sources: ``sim_fd`` (the simulator's finite-difference response, no learned parts),
+``learned`` (the committed f_forward's J_f on the graph, by batched tangents: the dynamics
+node's computation, in process) or ``none`` (the controller's fallback: the grasp point
+follows its own path). The graph is the
 sim's ground truth (``perception="truth"``).
 """
 
@@ -49,14 +51,23 @@ class RunResult:
     message: str = ""
 
 
+JACOBIAN_SOURCES = ("sim_fd", "learned", "none")
+
+
 def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
              session_cfg: SessionConfig | None = None,
              controller_cfg: ControllerConfig | None = None,
              on_tick: Callable[[SimSession, FoldController], None] | None = None,
              log: Callable[[str], None] = lambda _m: None) -> RunResult:
     """Fling the seeded jacket and fold it under the controller until done or ``max_sim_s``."""
-    if jacobian not in ("sim_fd", "none"):
-        raise ValueError(f"unknown jacobian source {jacobian!r}: use sim_fd or none")
+    if jacobian not in JACOBIAN_SOURCES:
+        raise ValueError(f"unknown jacobian source {jacobian!r}: use one of {JACOBIAN_SOURCES}")
+    model = None
+    if jacobian == "learned":
+        from topofold_dynamics.cli import WEIGHTS_DIR
+        from topofold_dynamics.train import load_model
+
+        model = load_model(WEIGHTS_DIR / "forward.pt")
     t0 = time.monotonic()
     session = SimSession(session_cfg)
     result = RunResult(seed=seed)
@@ -68,9 +79,9 @@ def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
         while not ctrl.done and session.sim_time_s < max_sim_s:
             obs = session.observe(render=False)
             jac = None
-            if jacobian == "sim_fd" and ctrl.plan is not None and ctrl.stage in ("lift",
-                                                                               "place"):
-                jac = _sim_jacobian(session, ctrl, obs.stamp_ns)
+            if jacobian != "none" and ctrl.plan is not None and ctrl.stage in ("lift", "place"):
+                jac = _sim_jacobian(session, ctrl, obs.stamp_ns) if model is None else \
+                    _learned_jacobian(model, obs, ctrl)
             t1 = time.perf_counter()
             out = ctrl.tick(ControllerInput(now_s=session.sim_time_s, q=obs.q_rad,
                                             qd=obs.qd_rad_s, gripper_closed=obs.gripper_closed,
@@ -137,4 +148,37 @@ def _sim_jacobian(session: SimSession, ctrl: FoldController, stamp_ns: int
     return DeformationJacobian(stamp_ns=stamp_ns, frame_id="table", seq=0, graph_seq=0,
                                grasp_node=plan.grasp_node, feature_nodes=plan.feature_nodes,
                                jacobian=tuple(tuple(float(x) for x in row) for row in jac),
+                               condition_number=min(cond, 1e12))
+
+
+def _learned_jacobian(model, obs, ctrl: FoldController) -> DeformationJacobian | None:
+    """f_forward's J_f of the plan's feature nodes on the graph of this tick, the grasped node
+    being the node nearest the pinch (as in the fold dataset); None while nothing is held."""
+    import torch
+
+    from msgs_json import RobotAction
+    from topofold_dynamics.graphs import to_tensors
+
+    plan, graph = ctrl.plan, obs.truth
+    if not obs.gripper_closed:
+        return None
+    ids = [n.id for n in graph.nodes]
+    if any(i not in ids for i in plan.feature_nodes):
+        return None
+    pos = np.array([n.p for n in graph.nodes])
+    grasped = ids[int(np.argmin(np.linalg.norm(pos - obs.grasp_point_m, axis=1)))]
+    action = RobotAction(stamp_ns=obs.stamp_ns, frame_id="table", seq=0,
+                         p_robot=tuple(float(v) for v in obs.grasp_point_m), gripper=1,
+                         grasped_node=grasped)
+    rows = [ids.index(i) for i in plan.feature_nodes]
+    with torch.no_grad():
+        _, jac = model.predict_with_jacobian(to_tensors(graph, action), rows)
+    j = jac.double().numpy()
+    if not np.isfinite(j).all():
+        return None
+    sv = np.linalg.svd(j, compute_uv=False)
+    cond = float(sv[0] / sv[-1]) if sv[-1] > 1e-12 else 1e12
+    return DeformationJacobian(stamp_ns=obs.stamp_ns, frame_id="table", seq=0, graph_seq=0,
+                               grasp_node=plan.grasp_node, feature_nodes=plan.feature_nodes,
+                               jacobian=tuple(tuple(float(x) for x in row) for row in j),
                                condition_number=min(cond, 1e12))

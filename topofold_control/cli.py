@@ -29,7 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--seeds", type=seed_range, help="A..B: one process per seed")
     p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--jacobian", choices=["sim_fd", "none"], default="sim_fd")
+    p.add_argument("--jacobian", choices=["sim_fd", "learned", "none"], default="sim_fd",
+                   help="J_f from the simulator's finite differences, the committed f_forward, "
+                        "or none (the grasp point's own path)")
     p.add_argument("--max-folds", type=int, default=4)
     p.add_argument("--max-sim-s", type=float, default=150.0)
     p.add_argument("--lift-top-deg", type=float, default=90.0,
