@@ -39,6 +39,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--place-path", choices=["arc", "line"], default="arc",
                    help="place stage: the nodes' circles about the crease (default) or the "
                         "paper's straight lines")
+    p.add_argument("--hem-fold", choices=["corners", "between"], default="corners",
+                   help="a hem's body fold: one pick-and-place per corner (default) or one "
+                        "grasp between the corners")
     p.add_argument("--place-drag-m", type=float, default=None,
                    help="drag on past the targets before release (default: the config's)")
     p.add_argument("--place-dwell-s", type=float, default=None,
@@ -57,7 +60,8 @@ def _one(args: argparse.Namespace) -> int:
     from topofold_control.controller import ControllerConfig
     from topofold_control.planner import PlannerConfig
 
-    cfg = ControllerConfig(planner=PlannerConfig(max_folds=args.max_folds),
+    cfg = ControllerConfig(planner=PlannerConfig(max_folds=args.max_folds,
+                                                 split_hem_fold=args.hem_fold == "corners"),
                            lift_top_deg=args.lift_top_deg, place_path=args.place_path,
                            **_finish_overrides(args))
     r = run_fold(args.seed, jacobian=args.jacobian, max_sim_s=args.max_sim_s,
@@ -117,7 +121,7 @@ def _many(args: argparse.Namespace) -> int:
         cmd = [sys.executable, "-m", "topofold.cli", "control", "fold", "--seed", str(seed),
                "--jacobian", args.jacobian, "--max-folds", str(args.max_folds),
                "--max-sim-s", str(args.max_sim_s), "--lift-top-deg", str(args.lift_top_deg),
-               "--place-path", args.place_path, "--json"]
+               "--place-path", args.place_path, "--hem-fold", args.hem_fold, "--json"]
         for name, value in _finish_overrides(args).items():
             cmd += [f"--{name.replace('_', '-')}", str(value)]
         out = subprocess.run(cmd, capture_output=True, text=True)
