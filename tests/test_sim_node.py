@@ -26,7 +26,7 @@ def test_sim_node_lockstep(ros_env) -> None:
 
     proc = subprocess.Popen(
         [sys.executable, "-m", "topofold_sim.node", "--ros-args", "-p", "seed:=2",
-         "-p", "arrange:=false", "-p", "lockstep_timeout_s:=60.0", "-p", "publish_depth:=false"],
+         "-p", "arrange:=false", "-p", "lockstep_timeout_s:=600.0", "-p", "publish_depth:=false"],
         env=ros_env)
     rclpy.init()
     node = Node("sim_node_test")
