@@ -26,7 +26,7 @@ def test_sim_node_lockstep(ros_env) -> None:
 
     proc = subprocess.Popen(
         [sys.executable, "-m", "topofold_sim.node", "--ros-args", "-p", "seed:=2",
-         "-p", "arrange:=false", "-p", "lockstep_timeout_s:=600.0", "-p", "publish_depth:=false"],
+         "-p", "arrange:=false", "-p", "lockstep_timeout_s:=20.0", "-p", "publish_depth:=false"],
         env=ros_env)
     rclpy.init()
     node = Node("sim_node_test")
@@ -47,9 +47,13 @@ def test_sim_node_lockstep(ros_env) -> None:
         lambda m: diags.append({kv.key: kv.value for kv in m.status[0].values}), 10)
     cmd = node.create_publisher(Float64MultiArray, "/velocity_controller/commands", 10)
     try:
+        # The frame after the reset goes out once; a subscriber matched after it (a loaded
+        # machine) sees the next, which the lockstep timeout sends: ticks count from there.
         assert spin_until(node, lambda: cmd.get_subscription_count() > 0 and images, 120), \
             "the sim node did not come up"
-        start_image = images[-1]
+        n_diag = len(diags)
+        assert spin_until(node, lambda: len(diags) > n_diag, 10), "no diagnostics"
+        start_image, start_ticks, n_images = images[-1], int(diags[-1]["ticks"]), len(images)
         # A burst of malformed commands: none may advance the sim.
         for k in range(30):
             bad = [float("nan")] * 7 if k % 2 else [0.1] * (k % 7)
@@ -58,7 +62,8 @@ def test_sim_node_lockstep(ros_env) -> None:
                 rclpy.spin_once(node, timeout_sec=0.02)
         assert spin_until(node, lambda: diags and int(diags[-1]["rejected_commands"]) >= 30,
                            10), diags[-1:] if diags else "no diagnostics"
-        assert images[-1] == start_image and int(diags[-1]["ticks"]) == 0
+        assert len(images) == n_images and images[-1] == start_image
+        assert int(diags[-1]["ticks"]) == start_ticks
         # Five valid commands: five ticks of exactly one control period each.
         for k in range(1, 6):
             n = len(images)
