@@ -198,6 +198,8 @@ def test_failures_say_why() -> None:
     seg[60:200, 60:180] = BODY_0
     few = assemble([kp("vertex", 61, 61)], seg, CAMERA)
     assert few.failure.reason == "too_few_keypoints" and "retry" in few.failure.message
+    none = assemble([], seg, CAMERA)  # a garment in view, no keypoints: a failure, not a graph
+    assert not none.ok and none.failure.reason == "too_few_keypoints", none
     seg[100:110, 200:250] = SLEEVE  # a sleeve lying apart, its keypoints unjoinable
     apart = assemble([kp("vertex", 61, 61), kp("vertex", 179, 61), kp("vertex", 179, 199),
                       kp("sleeve", 230, 105), kp("sleeve", 245, 105)], seg, CAMERA)

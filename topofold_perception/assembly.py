@@ -429,6 +429,11 @@ def _build(ctx: _Ctx, groups: list[list[Piece]], links: dict[int, tuple[int, int
                                 weights=[p.area_px for p in group]).argmax()) - BODY_0
         parts.append(RegionPart(len(parts), "body", max(0, min(2, layer)),
                                 tuple(p.index for p in group), tuple(order), outline))
+    if not parts:
+        return _fail("too_few_keypoints",
+                     f"the garment is in view but none of its {len(groups)} body region(s) has "
+                     f"keypoints on its contour ({len(kept)} kept, {len(dropped)} dropped): "
+                     "retry on the next frame", kept, dropped)
     sleeve_union = ctx.seg == SLEEVE
     for run in runs:
         parts.extend(_split_run(run, types, len(parts), outer_contour(
