@@ -76,7 +76,10 @@ def _linear(layer: nn.Linear, x: torch.Tensor) -> torch.Tensor:
     if x.shape[0] == 1:
         return nn.functional.linear(x, layer.weight, layer.bias)
     y = nn.functional.linear(x, layer.weight)
-    return torch.cat([y[:1] + layer.bias, y[1:]])
+    if torch.is_grad_enabled():
+        return torch.cat([y[:1] + layer.bias, y[1:]])
+    y[0] += layer.bias  # in place: a tangent pass runs without autograd (fewer ops)
+    return y
 
 
 def run_mlp(seq: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
@@ -87,7 +90,7 @@ def run_mlp(seq: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
         elif x.shape[0] == 1:
             x = torch.relu(x)
         else:  # ReLU: the primal's mask for every row of the stack
-            x = x * (x[:1] > 0).to(x.dtype)
+            x = x * (x[:1] > 0)
     return x
 
 
