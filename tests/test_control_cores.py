@@ -210,7 +210,7 @@ def test_planner_prefers_a_hem_parallel_crease_and_grasps_between_the_hem_corner
 
 
 def test_a_wide_hem_is_folded_one_corner_after_the_other_about_one_crease() -> None:
-    """The same body with the default split: part 1 grasps one hem corner and sends it alone
+    """The same body with the split on: part 1 grasps one hem corner and sends it alone
     to its mirror image; part 2 grasps the other corner, about the same crease, and is judged
     on both corners, the first held at its target. Corners nearer than split_min_span_m: one
     fold, grasped between them."""
@@ -219,7 +219,7 @@ def test_a_wide_hem_is_folded_one_corner_after_the_other_about_one_crease() -> N
     body = {0: (0.15, -0.17), 1: (0.15, 0.17), 2: (-0.15, 0.17), 3: (-0.15, -0.17)}
     pts = {i: tuple(rot @ np.array(p)) for i, p in body.items()}
     g = _graph(pts, [("body", [0, 1, 2, 3])])
-    first = body_plan(g, PlannerConfig(), BASE_XY)
+    first = body_plan(g, PlannerConfig(split_hem_fold=True), BASE_XY)
     second = first.then
     assert second is not None and second.then is None
     corners = {first.grasp_node, second.grasp_node}
@@ -230,7 +230,7 @@ def test_a_wide_hem_is_folded_one_corner_after_the_other_about_one_crease() -> N
     for plan in (first, second):
         p = np.array([pts[i] + (0.0,) for i in plan.feature_nodes])
         assert np.allclose(plan.targets[:, :2], plan.crease.mirror(p)[:, :2])
-    narrow = body_plan(g, PlannerConfig(split_min_span_m=0.31), BASE_XY)
+    narrow = body_plan(g, PlannerConfig(split_hem_fold=True, split_min_span_m=0.31), BASE_XY)
     assert narrow.then is None and narrow.grasp_between is not None
 
 
@@ -417,7 +417,8 @@ def test_the_second_part_of_a_split_fold_follows_the_first_without_replanning() 
     count as one fold."""
     pts = {0: (0.15, -0.12), 1: (0.15, 0.22), 2: (-0.15, 0.22), 3: (-0.15, -0.12)}
     world = {i: np.array(p + (0.002,)) for i, p in pts.items()}
-    ctrl = FoldController(ControllerConfig(settle_s=0.0, planner=PlannerConfig(max_folds=1)))
+    ctrl = FoldController(ControllerConfig(settle_s=0.0, planner=PlannerConfig(
+        max_folds=1, split_hem_fold=True)))
     q, qd, t, closed = np.array(panda.HOME_Q_RAD), np.zeros(7), 0.0, False
     held: int | None = None
     parts: list = []

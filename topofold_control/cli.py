@@ -39,9 +39,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--place-path", choices=["arc", "line"], default="arc",
                    help="place stage: the nodes' circles about the crease (default) or the "
                         "paper's straight lines")
-    p.add_argument("--hem-fold", choices=["corners", "between"], default="corners",
-                   help="a hem's body fold: one pick-and-place per corner (default) or one "
-                        "grasp between the corners")
+    p.add_argument("--hem-fold", choices=["corners", "between"], default="between",
+                   help="a hem's body fold: one grasp between the corners (default) or one "
+                        "pick-and-place per corner")
     p.add_argument("--place-drag-m", type=float, default=None,
                    help="drag on past the targets before release (default: the config's)")
     p.add_argument("--place-dwell-s", type=float, default=None,

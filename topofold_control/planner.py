@@ -44,8 +44,10 @@ class PlannerConfig:
     contour_tie_m: float = 0.03
     grasp_tie_m: float = 0.04  # two farthest nodes this close: grasp between them
     # Two tied corners at least this far apart (a hem) are folded one after the other, each
-    # grasped itself, about the same crease (see body_plan); False: one grasp between them.
-    split_hem_fold: bool = True
+    # grasped itself, about the same crease (see body_plan); False (default): one grasp
+    # between them. Over seeds 0..9 the split put more body nodes within 5 cm but no fold
+    # within 2 cm either way, and it lowered trial success from 4 of 10 to 0 of 10 (README).
+    split_hem_fold: bool = False
     split_min_span_m: float = 0.15
     long_sleeve_margin_m: float = 0.02  # a cuff landing this far past the body: two folds
     reach_m: float = 0.80  # grasp-point reach from the base axis (horizontal)
