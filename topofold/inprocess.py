@@ -140,15 +140,12 @@ def _sim_jacobian(session: SimSession, ctrl: FoldController, stamp_ns: int
     ids = [i for i in plan.feature_nodes if i in verts]
     if len(ids) != len(plan.feature_nodes):
         return None
+    from topofold_dynamics.pipeline import jacobian_message
+
     jac = finite_difference_jacobian(session.bench, np.array([verts[i] for i in ids]))
     if jac is None:
         return None
-    sv = np.linalg.svd(jac, compute_uv=False)
-    cond = float(sv[0] / sv[-1]) if sv[-1] > 1e-12 else 1e12
-    return DeformationJacobian(stamp_ns=stamp_ns, frame_id="table", seq=0, graph_seq=0,
-                               grasp_node=plan.grasp_node, feature_nodes=plan.feature_nodes,
-                               jacobian=tuple(tuple(float(x) for x in row) for row in jac),
-                               condition_number=min(cond, 1e12))
+    return jacobian_message(jac, stamp_ns, plan.grasp_node, plan.feature_nodes)
 
 
 def _learned_jacobian(model, obs, ctrl: FoldController) -> DeformationJacobian | None:
@@ -158,6 +155,7 @@ def _learned_jacobian(model, obs, ctrl: FoldController) -> DeformationJacobian |
 
     from msgs_json import RobotAction
     from topofold_dynamics.graphs import to_tensors
+    from topofold_dynamics.pipeline import jacobian_message
 
     plan, graph = ctrl.plan, obs.truth
     if not obs.gripper_closed:
@@ -176,9 +174,4 @@ def _learned_jacobian(model, obs, ctrl: FoldController) -> DeformationJacobian |
     j = jac.double().numpy()
     if not np.isfinite(j).all():
         return None
-    sv = np.linalg.svd(j, compute_uv=False)
-    cond = float(sv[0] / sv[-1]) if sv[-1] > 1e-12 else 1e12
-    return DeformationJacobian(stamp_ns=obs.stamp_ns, frame_id="table", seq=0, graph_seq=0,
-                               grasp_node=plan.grasp_node, feature_nodes=plan.feature_nodes,
-                               jacobian=tuple(tuple(float(x) for x in row) for row in j),
-                               condition_number=min(cond, 1e12))
+    return jacobian_message(j, obs.stamp_ns, plan.grasp_node, plan.feature_nodes)

@@ -92,6 +92,19 @@ def forward_tensors(topo: Topology, pos: np.ndarray, prev: np.ndarray, d_ij: np.
         node_ids=list(topo.node_ids), graph_of_node=torch.zeros(n, dtype=torch.long))
 
 
+def jacobian_message(j: np.ndarray, stamp_ns: int, grasp_node: int, feature_nodes,
+                     seq: int = 0) -> DeformationJacobian:
+    """J_f [3K, 3] as a DeformationJacobian, its condition number from the singular values
+    (capped at 1e12; a rank-deficient J_f gets the cap)."""
+    sv = np.linalg.svd(j, compute_uv=False)
+    cond = float(sv[0] / sv[-1]) if sv[-1] > 1e-12 else 1e12
+    return DeformationJacobian(stamp_ns=stamp_ns, frame_id="table", seq=seq, graph_seq=seq,
+                               grasp_node=int(grasp_node),
+                               feature_nodes=tuple(int(i) for i in feature_nodes),
+                               jacobian=tuple(tuple(float(v) for v in row) for row in j),
+                               condition_number=min(cond, 1e12))
+
+
 class DynamicsPipeline:
     """See the module docstring."""
 
@@ -212,14 +225,8 @@ class DynamicsPipeline:
                                          stamp_ns + int(1e9 / 30), seq)
         jmsg = None
         if jac is not None:
-            j = jac.double().numpy()
-            sv = np.linalg.svd(j, compute_uv=False)
-            cond = float(sv[0] / sv[-1]) if sv[-1] > 1e-12 else float("inf")
-            jmsg = DeformationJacobian(
-                stamp_ns=stamp_ns, frame_id="table", seq=seq, graph_seq=seq,
-                grasp_node=int(self.action.grasped_node), feature_nodes=tuple(feature_ids),
-                jacobian=tuple(tuple(float(v) for v in row) for row in j),
-                condition_number=min(cond, 1e12))
+            jmsg = jacobian_message(jac.double().numpy(), stamp_ns,
+                                    int(self.action.grasped_node), feature_ids, seq)
         t4 = time.perf_counter()
         return FrameResult(corrected, predicted, jmsg, {
             "inputs": (t1 - t0) * 1e3, "correct": (t2 - t1) * 1e3,
