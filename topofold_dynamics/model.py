@@ -148,7 +148,17 @@ def _set_normalisation(module: nn.Module, stats: dict[str, tuple[torch.Tensor, t
                        ) -> None:
     for name, (mean, scale) in stats.items():
         getattr(module, f"{name}_mean").copy_(mean)
-        getattr(module, f"{name}_scale").copy_(torch.clamp(scale, min=1e-6))
+        getattr(module, f"{name}_scale").copy_(torch.clamp(scale, min=MIN_SCALE))
+
+
+MIN_SCALE = 1e-6  # the stored scale of a feature that was constant over the training set
+
+
+def normalise(v: torch.Tensor, mean: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """(v - mean) / scale, and 0 for features constant over the training set: the estimates'
+    z, for one, is on the table plane in every training frame, and a real graph's 2 mm would
+    otherwise come out as thousands of standard deviations (seen: metres off)."""
+    return torch.where(scale > 2 * MIN_SCALE, (v - mean) / scale, torch.zeros_like(v))
 
 
 class ForwardModel(nn.Module):
@@ -172,13 +182,13 @@ class ForwardModel(nn.Module):
     def _stack(self, g: GraphTensors, robot: torch.Tensor, tangents: bool
                ) -> tuple[torch.Tensor, torch.Tensor]:
         grasped = g.grasped.unsqueeze(1).to(robot.dtype)
-        x = (g.x - self.x_mean) / self.x_scale
+        x = normalise(g.x, self.x_mean, self.x_scale)
         r = grasped * (robot - self.robot_mean) / self.robot_scale
         rel = grasped * (robot - g.positions() - self.robot_rel_mean) / self.robot_rel_scale
         step = grasped * (g.gripper_step(robot) - self.robot_step_mean) / self.robot_step_scale
         node = torch.cat([x, self.type_embedding(g.node_type),
                           self.gripper_embedding(g.grasped), r, rel, step], dim=1).unsqueeze(0)
-        edge = ((g.edge_attr - self.e_mean) / self.e_scale).unsqueeze(0)
+        edge = normalise(g.edge_attr, self.e_mean, self.e_scale).unsqueeze(0)
         if tangents:  # d(node input)/d(grasp position): only the grasped rows' robot parts
             tan = node.new_zeros(3, *node.shape[1:])
             for part, scale in ((slice(-9, -6), self.robot_scale),
@@ -258,13 +268,13 @@ class FeedbackModel(nn.Module):
     def forward(self, o: ObservedTensors) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         g = o.graph
         grasped = g.grasped.unsqueeze(1).to(g.robot.dtype)
-        x = (g.x - self.x_mean) / self.x_scale
+        x = normalise(g.x, self.x_mean, self.x_scale)
         r = grasped * (g.robot - self.robot_mean) / self.robot_scale
         rel = grasped * (g.robot - o.current_estimate - self.robot_rel_mean) / \
             self.robot_rel_scale
         node = torch.cat([x, self.type_embedding(g.node_type),
                           self.gripper_embedding(g.grasped), r, rel], dim=1).unsqueeze(0)
-        edge = ((g.edge_attr - self.e_mean) / self.e_scale).unsqueeze(0)
+        edge = normalise(g.edge_attr, self.e_mean, self.e_scale).unsqueeze(0)
         h, e = self.core(node, edge, g)
         dp = run_mlp(self.node_decoder, h)[0] * self.dp_scale + self.dp_mean
         out = run_mlp(self.edge_decoder, e)[0] * self.edge_out_scale + self.edge_out_mean
