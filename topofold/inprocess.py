@@ -16,8 +16,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from msgs_json import DeformationJacobian
-from topofold_control.controller import ControllerConfig, ControllerInput, FoldController
+from msgs_json import DeformationJacobian, TopoGraph
+from topofold_control.controller import (
+    ControllerConfig,
+    ControllerInput,
+    ControllerOutput,
+    FoldController,
+)
 from topofold_sim.probe import finite_difference_jacobian
 from topofold_sim.session import SessionConfig, SimSession
 
@@ -54,20 +59,47 @@ class RunResult:
 JACOBIAN_SOURCES = ("sim_fd", "learned", "none")
 
 
+class FeedbackSource:
+    """What the controller sees each tick: the sim's ground-truth graph and a Jacobian source
+    (``jacobian``: ``sim_fd``, ``learned`` or ``none``). :mod:`topofold.system` adds the node
+    graph's sources (perception and the dynamics pipeline)."""
+
+    render = False  # whether the source needs the camera image
+    truth_ids = True  # whether its node ids are the sim's (settled errors are measured)
+
+    def __init__(self, jacobian: str = "sim_fd") -> None:
+        if jacobian not in JACOBIAN_SOURCES:
+            raise ValueError(f"unknown jacobian source {jacobian!r}: use one of "
+                             f"{JACOBIAN_SOURCES}")
+        self.jacobian = jacobian
+        self.model = None
+        if jacobian == "learned":
+            from topofold_dynamics.cli import WEIGHTS_DIR
+            from topofold_dynamics.train import load_model
+
+            self.model = load_model(WEIGHTS_DIR / "forward.pt")
+
+    def frame(self, session: SimSession, obs, ctrl: FoldController
+              ) -> tuple[TopoGraph | None, DeformationJacobian | None]:
+        jac = None
+        if self.jacobian != "none" and ctrl.plan is not None and ctrl.stage in ("lift", "place"):
+            jac = _sim_jacobian(session, ctrl, obs.stamp_ns) if self.model is None else \
+                _learned_jacobian(self.model, obs, ctrl)
+        return obs.truth, jac
+
+    def after_tick(self, out: ControllerOutput) -> None:
+        """The controller's outputs of this tick (the action and status the nodes share)."""
+
+
 def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
              session_cfg: SessionConfig | None = None,
              controller_cfg: ControllerConfig | None = None,
              on_tick: Callable[[SimSession, FoldController], None] | None = None,
-             log: Callable[[str], None] = lambda _m: None) -> RunResult:
-    """Fling the seeded jacket and fold it under the controller until done or ``max_sim_s``."""
-    if jacobian not in JACOBIAN_SOURCES:
-        raise ValueError(f"unknown jacobian source {jacobian!r}: use one of {JACOBIAN_SOURCES}")
-    model = None
-    if jacobian == "learned":
-        from topofold_dynamics.cli import WEIGHTS_DIR
-        from topofold_dynamics.train import load_model
-
-        model = load_model(WEIGHTS_DIR / "forward.pt")
+             log: Callable[[str], None] = lambda _m: None,
+             source: FeedbackSource | None = None) -> RunResult:
+    """Fling the seeded jacket and fold it under the controller until done or ``max_sim_s``;
+    the controller sees ``source`` (default: the ground truth with ``jacobian``)."""
+    source = source or FeedbackSource(jacobian)
     t0 = time.monotonic()
     session = SimSession(session_cfg)
     result = RunResult(seed=seed)
@@ -77,18 +109,16 @@ def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
         current: FoldRecord | None = None
         last_stage = ctrl.stage
         while not ctrl.done and session.sim_time_s < max_sim_s:
-            obs = session.observe(render=False)
-            jac = None
-            if jacobian != "none" and ctrl.plan is not None and ctrl.stage in ("lift", "place"):
-                jac = _sim_jacobian(session, ctrl, obs.stamp_ns) if model is None else \
-                    _learned_jacobian(model, obs, ctrl)
+            obs = session.observe(render=source.render)
+            graph, jac = source.frame(session, obs, ctrl)
             t1 = time.perf_counter()
             out = ctrl.tick(ControllerInput(now_s=session.sim_time_s, q=obs.q_rad,
                                             qd=obs.qd_rad_s, gripper_closed=obs.gripper_closed,
-                                            graph=obs.truth, jacobian=jac))
+                                            graph=graph, jacobian=jac))
             result.tick_ms.append((time.perf_counter() - t1) * 1e3)
+            source.after_tick(out)
             if ctrl.stage == "approach" and last_stage != "approach" and ctrl.plan is not None:
-                if current is not None:
+                if current is not None and source.truth_ids:
                     _settled(current, obs.truth, ctrl)
                 current = FoldRecord(ctrl.plan.kind, ctrl.plan.grasp_node,
                                      ctrl.plan.feature_nodes, ctrl.plan.note)
@@ -106,7 +136,7 @@ def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
                 on_tick(session, ctrl)
             session.step(out.qd, out.close_gripper)
         final = session.observe(render=False)
-        if current is not None:
+        if current is not None and source.truth_ids:
             _settled(current, final.truth, ctrl)
         result.area_ratio = final.truth.area_ratio
         result.max_diameter_m = final.truth.max_diameter_m

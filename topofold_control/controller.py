@@ -10,12 +10,18 @@ Jacobian that was arriving and went stale, puts the controller in ``hold``: the 
 as its acceleration limits allow, the stage clock stops, and motion resumes when fresh data
 returns. A gripper found open while the plan holds cloth aborts the fold (the grasp was lost);
 the controller leaves and plans again from the next graph.
+
+Open loop (``open_loop=True``, the baseline the paper argues against): the first graph the
+controller plans from is the only one it ever sees. Every later tick gets that belief (restamped,
+so the watchdog is satisfied), no Jacobian and no slip refinement; after each placed fold the
+belief is updated as the plan expected (the nodes on the grasped side of the crease mirrored
+over it, the feature nodes on their targets), and the next fold is planned from that belief.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -66,6 +72,7 @@ class ControllerConfig:
     settle_s: float = 0.5  # after reaching home, before planning from a new graph
     home_tolerance_rad: float = 0.02
     joint_gain_per_s: float = 3.0
+    open_loop: bool = False  # plan from the first graph only; no feedback (module docstring)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     law: LawConfig = field(default_factory=LawConfig)
 
@@ -152,6 +159,7 @@ class FoldController:
         self._finish_goal: np.ndarray | None = None  # the drag's end, once the place path ends
         self._finish_ticks = 0
         self._then: FoldPlan | None = None  # the second part of a two-part fold, once due
+        self.belief: TopoGraph | None = None  # open loop: the graph it plans and folds on
 
     # ------------------------------------------------------------------------------------
     def tick(self, inp: ControllerInput) -> ControllerOutput:
@@ -161,6 +169,8 @@ class FoldController:
         v = np.zeros(3)
         joint_target: np.ndarray | None = None
         self.mode = "hold"
+        if self.cfg.open_loop:
+            inp = self._open_loop_input(inp)
         graph = inp.graph
         fresh_graph = graph is not None and _age(graph.stamp_ns, inp.now_s) <= \
             self.cfg.max_input_age_s
@@ -310,7 +320,8 @@ class FoldController:
         # The grasped point is where the gripper holds it (a point between two nodes is not
         # observed at all; their mean hangs below the gripper).
         observed[self._grasp_row] = grasp_now - self._grasp_offset
-        if np.abs(observed - want).max() > self.cfg.slip_threshold_m:
+        if not self.cfg.open_loop and \
+                np.abs(observed - want).max() > self.cfg.slip_threshold_m:
             self.slips += 1
             (self.traj.refine_lift if lift else self.traj.refine_place)(self.tau, observed)
             want = observed
@@ -374,6 +385,8 @@ class FoldController:
         self.place_errors_m.append(np.linalg.norm(observed[:k] - self.traj.targets[:k], axis=1))
         self.last_fold_targets = (self.plan.feature_nodes, self.traj.targets[:k].copy())
         self._then = self.plan.then  # released as planned: the fold's next part is due
+        if self.cfg.open_loop:
+            self._believe_placed()
         self._finish_goal = None
         self._closed = False
         self._enter("leave")
@@ -415,6 +428,38 @@ class FoldController:
             self._enter("extract")
             return np.zeros(3), self.home
         return np.zeros(3), self.home
+
+    # -- open loop ---------------------------------------------------------------------------
+    def _open_loop_input(self, inp: ControllerInput) -> ControllerInput:
+        """The belief in place of the observation (taken from the first graph planned from:
+        the first fresh one once the arm is home and the settle time has passed)."""
+        if self.belief is None:
+            g = inp.graph
+            if g is None or self.stage != "extract" or self._home_since is None or \
+                    g.stamp_ns * 1e-9 < self._home_since + self.cfg.settle_s:
+                return replace(inp, jacobian=None)
+            self.belief = g
+        return replace(inp, graph=replace(self.belief, stamp_ns=int(round(inp.now_s * 1e9))),
+                       jacobian=None)
+
+    def _believe_placed(self) -> None:
+        """The fold as planned: the grasped side mirrored over the crease, one layer up, the
+        feature nodes on their targets."""
+        assert self.plan is not None and self.belief is not None
+        plan = self.plan
+        pos = {n.id: np.asarray(n.p, dtype=float) for n in self.belief.nodes}
+        side = np.sign(plan.crease.signed_distance(pos[plan.grasp_node])[0])
+        targets = dict(zip(plan.feature_nodes, plan.targets, strict=True))
+        thickness = self.cfg.planner.place_height_m
+        nodes = []
+        for n in self.belief.nodes:
+            p = pos[n.id]
+            if n.id in targets:
+                p = np.asarray(targets[n.id], dtype=float)
+            elif np.sign(plan.crease.signed_distance(p)[0]) == side:
+                p = plan.crease.mirror(p)[0] + [0.0, 0.0, thickness]
+            nodes.append(replace(n, p=tuple(float(x) for x in p)))
+        self.belief = replace(self.belief, nodes=tuple(nodes))
 
     # -- helpers ---------------------------------------------------------------------------
     def _enter(self, stage: str) -> None:

@@ -1,0 +1,164 @@
+"""The ``sim_fold`` node graph in one process: the same cores the nodes run, in the order the
+lockstep graph runs them, so ``topofold bench fold`` gives the node graph's result without DDS.
+
+Per control tick t (after the sim published frame t):
+
+- ``perception="model"`` (the full method): the extractor runs the learned perception and the
+  graph assembly on image t while the controller is between folds (its last status said
+  ``extract``, or no graph was extracted yet), at most once per ``extract_period_s``; a
+  success seeds the tracker at image t and resets the dynamics pipeline's topology (frame t is
+  the observed graph's own frame); otherwise the tracker tracks image t and the dynamics
+  pipeline takes the tracks.
+- ``perception="truth"`` (ground-truth perception): the sim's ``/sim/garment_truth`` is the
+  observed stream of the dynamics pipeline (a new topology after a fold resets it).
+
+The dynamics pipeline (f_feedback, f_forward, the Jacobian) gives Ĝ_t and J_f for frame t,
+with the controller's action and status of tick t-1; the controller ticks on them. Messages
+that cross a process boundary in the node graph are passed here through their JSON encoding
+(``_wire``), so the two see the same numbers.
+
+``open_loop=True`` is the controller's open-loop mode (:mod:`topofold_control.controller`):
+planned from the first graph, no feedback, no Jacobian, no slip refinement.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from msgs_json import DeformationJacobian, TopoGraph, decode, encode
+from topofold.inprocess import FeedbackSource, RunResult, run_fold
+from topofold_control.controller import ControllerConfig, ControllerOutput, FoldController
+from topofold_control.planner import PlannerConfig
+from topofold_sim.session import SimSession
+
+# mode -> (perception, open loop)
+MODES: dict[str, tuple[str, bool]] = {
+    "full": ("model", False),
+    "truth": ("truth", False),
+    "open_loop": ("model", True),
+    "open_loop_truth": ("truth", True),
+}
+
+
+def _wire(msg):
+    """The message as the receiving node decodes it."""
+    return decode(encode(msg))
+
+
+@dataclass(frozen=True)
+class SystemConfig:
+    perception: str = "model"  # "model" or "truth"
+    extract_period_s: float = 1.0
+    use_feedback: bool = True  # f_feedback corrects the observed graph
+
+
+class SystemSource(FeedbackSource):
+    """Perception (or the truth) → dynamics pipeline → the controller's graph and Jacobian."""
+
+    truth_ids = False
+
+    def __init__(self, cfg: SystemConfig | None = None) -> None:
+        from topofold_dynamics.cli import WEIGHTS_DIR
+        from topofold_dynamics.pipeline import DynamicsPipeline
+        from topofold_dynamics.train import load_model
+
+        self.cfg = cfg = cfg or SystemConfig()
+        if cfg.perception not in ("model", "truth"):
+            raise ValueError(f"perception={cfg.perception!r}: use 'model' or 'truth'")
+        self.render = True  # the truth's visibility comes from the rendered frame, as the node's
+        self.truth_ids = cfg.perception == "truth"
+        feedback = load_model(WEIGHTS_DIR / "feedback.pt") if cfg.use_feedback else None
+        self.pipeline = DynamicsPipeline(load_model(WEIGHTS_DIR / "forward.pt"), feedback)
+        self.perceiver = None
+        self.camera = None
+        self.tracker = None
+        self._stage = "extract"
+        self._extracted = False
+        self._last_extract_ns: int | None = None
+        self._seq = 0
+        self.counts = {"extractions": 0, "failed_extractions": 0, "frames": 0,
+                       "dropped_frames": 0}
+        self.failures: dict[str, int] = {}
+        if cfg.perception == "model":
+            from topofold_perception.infer import Perceiver
+
+            self.perceiver = Perceiver.load()
+
+    # -- the nodes, in lockstep order ---------------------------------------------------------
+    def frame(self, session: SimSession, obs, ctrl: FoldController
+              ) -> tuple[TopoGraph | None, DeformationJacobian | None]:
+        from topofold_dynamics.pipeline import InputError, ModelError
+
+        try:
+            if self.cfg.perception == "truth":
+                truth = _wire(obs.truth)
+                if self.pipeline.same_topology(truth):
+                    self.pipeline.on_graph_frame(truth)
+                else:
+                    self.pipeline.on_observed(truth)
+                result = self.pipeline.frame(None, obs.stamp_ns)
+            else:
+                result = self._perceive(session, obs)
+                if result is None:
+                    return None, None
+        except (InputError, ModelError) as err:  # the node drops the frame, logged
+            self.counts["dropped_frames"] += 1
+            self.last_drop = str(err)
+            return None, None
+        self.counts["frames"] += 1
+        jac = None if result.jacobian is None else _wire(result.jacobian)
+        return _wire(result.corrected), jac
+
+    def _perceive(self, session: SimSession, obs):
+        from topofold_perception.assembly import assemble
+        from topofold_perception.tracker import NodeTracker
+        from topofold_perception.types import CameraModel
+
+        if self.camera is None:
+            self.camera = CameraModel.from_sim(session.cfg.sim.camera)
+        rgb, stamp = obs.frame.rgb, obs.stamp_ns
+        due = self._last_extract_ns is None or \
+            stamp - self._last_extract_ns >= int(self.cfg.extract_period_s * 1e9)
+        if (self._stage == "extract" or not self._extracted) and due:
+            out = self.perceiver.run(rgb)
+            ex = assemble(out.keypoints, out.segmentation, self.camera, stamp_ns=stamp,
+                          seq=self._seq)
+            self._seq += 1
+            if ex.graph is not None:
+                self._last_extract_ns = stamp
+                self._extracted = True
+                self.counts["extractions"] += 1
+                graph = _wire(ex.graph)
+                self.tracker = NodeTracker(self.camera)
+                self.tracker.seed(graph, rgb)
+                if self.pipeline.same_topology(graph):  # as the dynamics node does
+                    self.pipeline.on_graph_frame(graph)
+                else:
+                    self.pipeline.on_observed(graph)
+                return self.pipeline.frame(None, stamp)
+            self.counts["failed_extractions"] += 1
+            reason = ex.failure.reason
+            self.failures[reason] = self.failures.get(reason, 0) + 1
+        if self.tracker is None:
+            return None
+        tracks = _wire(self.tracker.update(rgb, stamp_ns=stamp))
+        return self.pipeline.frame(tracks, stamp)
+
+    def after_tick(self, out: ControllerOutput) -> None:
+        self.pipeline.on_action(_wire(out.action))
+        status = _wire(out.status)
+        self.pipeline.on_status(status)
+        self._stage = status.stage
+
+
+def run_system(seed: int, mode: str = "full", max_folds: int = 4, max_sim_s: float = 240.0,
+               log=lambda _m: None) -> tuple[RunResult, SystemSource]:
+    """One seeded jacket folded by the node graph's cores in ``mode`` (see :data:`MODES`)."""
+    if mode not in MODES:
+        raise ValueError(f"unknown mode {mode!r}: use one of {sorted(MODES)}")
+    perception, open_loop = MODES[mode]
+    source = SystemSource(SystemConfig(perception=perception))
+    ctrl_cfg = ControllerConfig(open_loop=open_loop, planner=PlannerConfig(max_folds=max_folds))
+    result = run_fold(seed, max_sim_s=max_sim_s, controller_cfg=ctrl_cfg, log=log,
+                      source=source)
+    return result, source
