@@ -50,6 +50,7 @@ class RunResult:
     area_ratio: float = float("nan")
     max_diameter_m: float = float("nan")
     done: bool = False
+    on_table: bool = True
     sim_time_s: float = 0.0
     wall_s: float = 0.0
     tick_ms: list[float] = field(default_factory=list)
@@ -96,15 +97,16 @@ def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
              controller_cfg: ControllerConfig | None = None,
              on_tick: Callable[[SimSession, FoldController], None] | None = None,
              log: Callable[[str], None] = lambda _m: None,
-             source: FeedbackSource | None = None) -> RunResult:
+             source: FeedbackSource | None = None, garment=None) -> RunResult:
     """Fling the seeded jacket and fold it under the controller until done or ``max_sim_s``;
-    the controller sees ``source`` (default: the ground truth with ``jacobian``)."""
+    the controller sees ``source`` (default: the ground truth with ``jacobian``); ``garment``
+    (JacketParams) fixes the jacket's shape instead of sampling it from the seed."""
     source = source or FeedbackSource(jacobian)
     t0 = time.monotonic()
     session = SimSession(session_cfg)
     result = RunResult(seed=seed)
     try:
-        session.reset(seed)
+        session.reset(seed, garment)
         ctrl = FoldController(controller_cfg)
         current: FoldRecord | None = None
         last_stage = ctrl.stage
@@ -140,6 +142,9 @@ def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
             _settled(current, final.truth, ctrl)
         result.area_ratio = final.truth.area_ratio
         result.max_diameter_m = final.truth.max_diameter_m
+        from topofold.foldrun import on_table
+
+        result.on_table = on_table(final.truth)
         result.done = ctrl.done
         result.message = ctrl.message
         result.sim_time_s = session.sim_time_s

@@ -1,9 +1,11 @@
 """``topofold fold``: the main job (``./run fold``).
 
-Until the closed-loop fold lands (sim → perception → dynamics → control), this runs the most
-complete thing the project has: the ``demo`` launch profile (a synthetic, kinematic sleeve fold
-published as TopoGraph and FoldStatus at 30 Hz), recorded to a rosbag2 bag, then read back from
-the bag to write a run folder with a report. The command keeps its name when the fold lands.
+Launches the ``sim_fold`` node graph (sim in lockstep, extractor, tracker, dynamics,
+controller; ``--mode truth`` swaps extraction + tracking for the sim's ground truth, the
+``sim_fold_truth`` profile; ``open_loop`` modes run the controller's open-loop baseline), records
+it to a rosbag2 bag, and when the controller is done, reads the bag back and writes the run
+folder: ``bag/``, ``report.json``, ``stages.png`` (the paper's Fig. 6 style strip) and
+``fold.gif``; a short report is printed.
 """
 
 from __future__ import annotations
@@ -16,17 +18,18 @@ import sys
 import time
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
 
-from rosbags.typesys import Stores, get_typestore
-
-from msgs_json import DecodeError, TopoGraph, decode
-from topofold.bag.reader import BagReader
 from topofold.errors import TopofoldError
 
-PROFILE = "demo"
-GRAPH_TOPIC = "/topofold/graph"
-STATUS_TOPIC = "/topofold/fold_status"
+MODES = {  # mode -> (profile, open loop)
+    "full": ("sim_fold", False),
+    "truth": ("sim_fold_truth", False),
+    "open_loop": ("sim_fold", True),
+    "open_loop_truth": ("sim_fold_truth", True),
+}
+# Not recorded: the depth image, the segmentation and the debug overlay (~0.5 MB a frame
+# together); the colour image stays, for the strip, the GIF and replaying perception.
+RECORD_EXCLUDE = "/camera/depth/.*|/topofold/segmentation|/topofold/debug/image"
 
 
 class MainJobError(TopofoldError):
@@ -34,8 +37,18 @@ class MainJobError(TopofoldError):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--seed", type=int, default=0, help="the jacket's seed (default 0)")
+    parser.add_argument("--mode", choices=sorted(MODES), default="full",
+                        help="full: learned perception + dynamics + control (default); truth: "
+                             "the sim's ground-truth graph instead of perception; open_loop*: "
+                             "plan once from the first graph, no feedback")
+    parser.add_argument("--garment", default="", metavar="JSON",
+                        help="the jacket's shape as JSON of JacketParams fields, e.g. "
+                             "'{\"sleeve_length_m\": 0.32}' (default: sampled from the seed)")
+    parser.add_argument("--max-folds", type=int, default=4)
     parser.add_argument("--runs-dir", type=Path, default=Path("runs"),
                         help="where run folders are written (default %(default)s)")
+    parser.add_argument("--no-gif", action="store_true", help="skip the animation")
     parser.add_argument("--domain-id", type=int, default=None,
                         help="ROS_DOMAIN_ID for the run (default: $ROS_DOMAIN_ID, else a "
                              "private id derived from the process id)")
@@ -48,76 +61,84 @@ def _domain_id(requested: int | None) -> int:
     return int(env) if env else 100 + os.getpid() % 100
 
 
-def _graph_line(g: TopoGraph) -> str:
-    c = g.count_by_type()
-    return (f"seq {g.seq}: {len(g.nodes)} nodes (vertex {c['vertex']}, crease {c['crease']}, "
-            f"sleeve {c['sleeve']}), {len(g.edges)} edges, {len(g.regions)} regions")
+def _check_garment(text: str) -> None:
+    if not text:
+        return
+    from topofold_sim.errors import SimError
+    from topofold_sim.node import garment_params
+
+    try:
+        garment_params(text)
+    except SimError as err:
+        raise MainJobError(f"--garment: {err}") from err
 
 
-def summarise_bag(bag: Path) -> dict[str, Any]:
-    """Topics, counts and rates of a recorded run, and its first and last graph."""
-    reader = BagReader(bag)
-    meta = reader.metadata
-    duration_s = meta.duration_ns / 1e9
-    topics = {t.name: {"type": t.type, "count": t.message_count,
-                       "rate_hz": (t.message_count - 1) / duration_s
-                       if duration_s > 0 and t.message_count > 1 else None}
-              for t in meta.topics}
-    store = get_typestore(Stores.ROS2_JAZZY)
-    graphs: list[TopoGraph] = []
-    bad = 0
-    stages: list[str] = []
-    for m in reader.messages([GRAPH_TOPIC, STATUS_TOPIC]):
-        text = store.deserialize_cdr(m.data, "std_msgs/msg/String").data
-        try:
-            msg = decode(text)
-        except DecodeError:
-            bad += 1
-            continue
-        if isinstance(msg, TopoGraph):
-            graphs.append(msg)
-        elif not stages or stages[-1] != msg.stage:
-            stages.append(msg.stage)
-    if not graphs:
-        raise MainJobError(f"{bag}: no {GRAPH_TOPIC} messages were recorded")
-    return {"bag": str(bag), "clean": reader.clean, "duration_s": duration_s,
-            "message_count": meta.message_count, "topics": topics,
-            "graphs": len(graphs), "invalid_payloads": bad, "stages": stages,
-            "first_graph": _graph_line(graphs[0]), "last_graph": _graph_line(graphs[-1]),
-            "max_sleeve_height_m": max(max(n.h for n in g.nodes) for g in graphs)}
+def launch_command(args: argparse.Namespace, bag: Path, domain: int) -> list[str]:
+    profile, open_loop = MODES[args.mode]
+    cmd = [sys.executable, "-m", "topofold.cli", "launch", profile, "--record", str(bag),
+           "--record-exclude", RECORD_EXCLUDE, "--domain-id", str(domain),
+           "-p", f"sim.seed:={args.seed}", "-p", f"controller.max_folds:={args.max_folds}"]
+    if open_loop:
+        cmd += ["-p", "controller.open_loop:=true"]
+    if args.garment:
+        cmd += ["-p", f"sim.garment:={json.dumps(args.garment)}"]
+    return cmd
+
+
+def write_run_folder(run_dir: Path, gif: bool = True) -> dict:
+    from topofold.foldrun import animation, fold_report, read_fold, stage_strip
+
+    log = read_fold(run_dir / "bag")
+    report = fold_report(log)
+    stage_strip(log, run_dir / "stages.png")
+    if gif:
+        animation(log, run_dir / "fold.gif")
+    return report
 
 
 def run(args: argparse.Namespace) -> int:
+    _check_garment(args.garment)
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
-    run_dir = args.runs_dir / f"{stamp}-{PROFILE}"
+    run_dir = args.runs_dir / f"{stamp}-fold-seed{args.seed}-{args.mode}"
     run_dir.mkdir(parents=True, exist_ok=False)
     bag = run_dir / "bag"
     domain = _domain_id(args.domain_id)
-    print(f"[fold] TopoFold main job: profile '{PROFILE}' (synthetic kinematic sleeve fold; "
-          f"the closed-loop fold is not built yet), ROS_DOMAIN_ID={domain}", flush=True)
-    print(f"[fold] run folder {run_dir}", flush=True)
+    print(f"[fold] TopoFold: seed {args.seed}, mode {args.mode} (profile "
+          f"{MODES[args.mode][0]}), ROS_DOMAIN_ID={domain}; run folder {run_dir}", flush=True)
     t0 = time.monotonic()
-    cmd = [sys.executable, "-m", "topofold.cli", "launch", PROFILE, "--record", str(bag),
-           "--domain-id", str(domain)]
-    rc = subprocess.call(cmd)
+    rc = subprocess.call(launch_command(args, bag, domain))
     wall_s = time.monotonic() - t0
     if rc != 0:
-        raise MainJobError(f"the launch exited {rc}; see the node output above")
-    summary = summarise_bag(bag)
-    report = {"profile": PROFILE, "ros_domain_id": domain, "wall_s": wall_s, **summary}
+        raise MainJobError(f"the launch exited {rc}; see the node output above (the bag so "
+                           f"far is in {bag})")
+    report = {"seed": args.seed, "mode": args.mode, "garment": args.garment or None,
+              "max_folds": args.max_folds, "ros_domain_id": domain,
+              **write_run_folder(run_dir, gif=not args.no_gif), "launch_wall_s": wall_s}
     (run_dir / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     latest = args.runs_dir / "latest"
     if latest.is_symlink() or not latest.exists():
         latest.unlink(missing_ok=True)
         latest.symlink_to(run_dir.name)
-    print(f"[fold] recorded {summary['message_count']} messages in "
-          f"{summary['duration_s']:.1f} s of bag time ({wall_s:.1f} s wall)")
-    for name, t in sorted(summary["topics"].items()):
-        rate = f"{t['rate_hz']:.1f} Hz" if t["rate_hz"] else "-"
-        print(f"[fold]   {name:28s} {t['count']:5d} msgs  {rate:>9s}  {t['type']}")
-    print(f"[fold] stages: {' -> '.join(summary['stages'])}")
-    print(f"[fold] first graph {summary['first_graph']}")
-    print(f"[fold] last graph  {summary['last_graph']}")
-    print(f"[fold] wrote {run_dir / 'report.json'} and the bag {bag}")
-    print(f"[fold] inspect: ./run bag info {bag}   |   ./run bag play {bag} --clock")
+    _print_report(report, run_dir)
     return 0
+
+
+def _print_report(r: dict, run_dir: Path) -> None:
+    def ms(v) -> str:
+        return "-" if v is None else f"{v:.0f} ms"
+
+    verdict = "SUCCESS" if r["success"] else "not folded"
+    print(f"[fold] {verdict}: area {r['area_ratio']:.3f} of flat (start "
+          f"{r['area_ratio_start']:.3f}; success <= 0.40), {r['folds_used']} fold(s): "
+          + ", ".join(f["kind"] for f in r["folds"]) + f"; max diameter "
+          f"{r['max_diameter_m'] * 100:.1f} cm; {r['message']}")
+    print(f"[fold] {r['sim_time_s']:.1f} s sim in {r['wall_s']:.1f} s wall (RTF "
+          f"{r['real_time_factor'] or 0:.2f}); feedback {r['feedback_rate_hz'] or 0:.1f} Hz "
+          f"({r['ticks_with_their_frames_graph']}/{r['controller_ticks']} ticks had their "
+          f"frame's graph); image->command {ms(r['image_to_command_ms_p50'])} p50, "
+          f"{ms(r['image_to_command_ms_p95'])} p95 (wall, lockstep)")
+    print(f"[fold] wrote {run_dir}/: bag/ report.json stages.png"
+          + ("" if not (run_dir / "fold.gif").exists() else " fold.gif"))
+    print(f"[fold] inspect: ./run bag info {run_dir / 'bag'}   |   replay perception: "
+          f"./run launch perception --bag {run_dir / 'bag'}")
+

@@ -152,7 +152,7 @@ class SystemSource(FeedbackSource):
 
 
 def run_system(seed: int, mode: str = "full", max_folds: int = 4, max_sim_s: float = 240.0,
-               log=lambda _m: None) -> tuple[RunResult, SystemSource]:
+               log=lambda _m: None, garment=None) -> tuple[RunResult, SystemSource]:
     """One seeded jacket folded by the node graph's cores in ``mode`` (see :data:`MODES`)."""
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}: use one of {sorted(MODES)}")
@@ -160,5 +160,5 @@ def run_system(seed: int, mode: str = "full", max_folds: int = 4, max_sim_s: flo
     source = SystemSource(SystemConfig(perception=perception))
     ctrl_cfg = ControllerConfig(open_loop=open_loop, planner=PlannerConfig(max_folds=max_folds))
     result = run_fold(seed, max_sim_s=max_sim_s, controller_cfg=ctrl_cfg, log=log,
-                      source=source)
+                      source=source, garment=garment)
     return result, source

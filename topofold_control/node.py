@@ -10,6 +10,15 @@ that is due waits, at most ``input_wait_s`` of wall time, for the graph of the c
 (stamped at the clock's time), so that in the sim's lockstep mode every tick uses the frame it
 answers (30 Hz feedback) whatever the machine's load. Malformed or inconsistent graphs and
 Jacobians are dropped with a logged reason and counted in the diagnostics.
+
+With ``jacobian_wait`` (the sim_fold profiles), a tick whose last action held a node also waits
+(as boundedly) for the Jacobian of the current instant: the dynamics node publishes one for
+every frame in which the action it has holds a node, so every tick of the fold uses its own
+frame's J_f. The action and status are published before the command, so they reach the
+dynamics node before the frame that command produces. ``open_loop`` is the controller's
+open-loop baseline (``ControllerConfig.open_loop``). With ``exit_when_done`` the node exits
+``done_hold_s`` (sim time) after the fold is done (the launcher's ``exit_shuts_down`` ends the
+run there).
 """
 
 from __future__ import annotations
@@ -23,6 +32,7 @@ from geometry_msgs.msg import Point
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.task import Future
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, ColorRGBA, Float64MultiArray, String
 from visualization_msgs.msg import Marker, MarkerArray
@@ -48,6 +58,13 @@ class ControllerNodeConfig:
     max_input_age_s: float = 0.2
     input_wait_s: float = 0.5
     max_folds: int = 4
+    jacobian_wait: bool = False
+    open_loop: bool = False
+    exit_when_done: bool = False
+    done_hold_s: float = 0.5
+    # the first tick waits this long (wall) for a first graph: the nodes of the graph come up
+    # in their own time, and in lockstep the sim waits for this node's first command
+    start_wait_s: float = 0.0
 
 
 class ControllerNode(Node):
@@ -58,7 +75,10 @@ class ControllerNode(Node):
         self.cfg = cfg = declare_config(self, ControllerNodeConfig)
         self.core = FoldController(ControllerConfig(
             rate_hz=float(cfg.rate_hz), max_input_age_s=float(cfg.max_input_age_s),
-            planner=PlannerConfig(max_folds=int(cfg.max_folds))))
+            open_loop=bool(cfg.open_loop), planner=PlannerConfig(max_folds=int(cfg.max_folds))))
+        self.finished = Future()
+        self._done_at_s: float | None = None
+        self._holding_node = False  # the last action held a node: a Jacobian is due
         self._q: np.ndarray | None = None
         self._qd = np.zeros(panda.NUM_JOINTS)
         self._gripper_closed = False
@@ -148,7 +168,12 @@ class ControllerNode(Node):
         if self._due_since is None:
             self._due_since = time.monotonic()
         current = self._graph is not None and self._graph.stamp_ns >= now_ns - 1000
-        if not current and time.monotonic() - self._due_since < self.cfg.input_wait_s:
+        if current and self.cfg.jacobian_wait and self._holding_node and \
+                self._graph.source != "truth":
+            current = self._jacobian is not None and self._jacobian.stamp_ns >= now_ns - 1000
+        wait = self.cfg.input_wait_s if self._counts["ticks"] or self._graph is not None \
+            else max(self.cfg.input_wait_s, float(self.cfg.start_wait_s))
+        if not current and time.monotonic() - self._due_since < wait:
             return
         if not current:
             self._counts["input_waits_timed_out"] += 1
@@ -162,15 +187,25 @@ class ControllerNode(Node):
         self.tick_ms.append((time.perf_counter() - t0) * 1e3)
         self._counts["ticks"] += 1
         self._qd = out.qd  # what was commanded is the reference for the next limits
+        self._holding_node = bool(out.action.gripper) and out.action.grasped_node is not None \
+            and self._graph is not None and \
+            any(n.id == out.action.grasped_node for n in self._graph.nodes)
         self._publish(out)
+        if self.cfg.exit_when_done and out.status.done:
+            self._done_at_s = now if self._done_at_s is None else self._done_at_s
+            if now - self._done_at_s >= float(self.cfg.done_hold_s) and \
+                    not self.finished.done():
+                self.get_logger().info(f"fold done ({out.status.message}): exiting")
+                self.finished.set_result(True)
 
     # --- outputs --------------------------------------------------------------------------
     def _publish(self, out: ControllerOutput) -> None:
-        self._cmd_pub.publish(Float64MultiArray(data=[float(x) for x in out.qd]))
-        self._grip_pub.publish(Bool(data=bool(out.close_gripper)))
+        # action and status first: the dynamics node needs them before the next frame
         self._action_pub.publish(String(data=encode(out.action)))
         self._status_pub.publish(String(data=encode(out.status)))
         self._marker_pub.publish(markers(out, self._graph, self.get_clock().now().to_msg()))
+        self._grip_pub.publish(Bool(data=bool(out.close_gripper)))
+        self._cmd_pub.publish(Float64MultiArray(data=[float(x) for x in out.qd]))
 
     def _publish_diagnostics(self) -> None:
         ms = self.tick_ms[-300:]
@@ -223,7 +258,7 @@ def markers(out: ControllerOutput, graph: TopoGraph | None, stamp) -> MarkerArra
 
 
 def main(args: list[str] | None = None) -> None:
-    run_node(ControllerNode, args)
+    run_node(ControllerNode, args, finished=lambda node: node.finished)
 
 
 if __name__ == "__main__":

@@ -8,6 +8,8 @@ Jacobian is for). For every frame it receives it publishes ``/topofold/graph`` (
 ``/topofold/graph/predicted`` (G_{t+1}) and, while the gripper holds a node,
 ``/topofold/jacobian``, all stamped with the frame's stamp. Malformed or inconsistent inputs
 and non-finite model outputs are dropped with a logged reason and counted in ``/diagnostics``.
+A frame with the last frame's stamp (the sim publishes a waiting frame again)
+is skipped, unless it brings a new topology.
 """
 
 from __future__ import annotations
@@ -47,16 +49,20 @@ class DynamicsNode(Node):
         self.core = DynamicsPipeline(load_model(weights / "forward.pt"), feedback)
         self._counts = {"frames": 0, "dropped_inputs": 0, "dropped_outputs": 0}
         self._last_reason = ""
+        self._last_frame_ns: int | None = None
         self.frame_ms: list[float] = []
         reliable = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
         self._graph_pub = self.create_publisher(String, "/topofold/graph", reliable)
         self._pred_pub = self.create_publisher(String, "/topofold/graph/predicted", reliable)
         self._jac_pub = self.create_publisher(String, "/topofold/jacobian", reliable)
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(String, cfg.observed_topic, self._on_observed, reliable)
-        self.create_subscription(String, "/topofold/tracks", self._on_tracks, reliable)
+        # The action and status first: when a frame and the action of the tick before it are
+        # both waiting, the executor takes them in this order (lockstep: frame t goes with
+        # the controller's action of tick t-1, as in topofold.system).
         self.create_subscription(String, "/topofold/action", self._on_action, reliable)
         self.create_subscription(String, "/topofold/fold_status", self._on_status, reliable)
+        self.create_subscription(String, cfg.observed_topic, self._on_observed, reliable)
+        self.create_subscription(String, "/topofold/tracks", self._on_tracks, reliable)
         self.create_timer(1.0, self._publish_diagnostics)
 
     def _decode(self, msg: String, kind: type):
@@ -80,6 +86,8 @@ class DynamicsNode(Node):
             return
         try:
             if self.core.same_topology(graph):
+                if self._seen(graph.stamp_ns):
+                    return
                 self.core.on_graph_frame(graph)
             else:
                 self.core.on_observed(graph)
@@ -90,8 +98,11 @@ class DynamicsNode(Node):
 
     def _on_tracks(self, msg: String) -> None:
         tracks = self._decode(msg, NodeTracks)
-        if tracks is not None:
+        if tracks is not None and not self._seen(tracks.stamp_ns):
             self._frame(tracks, tracks.stamp_ns)
+
+    def _seen(self, stamp_ns: int) -> bool:
+        return stamp_ns == self._last_frame_ns
 
     def _on_action(self, msg: String) -> None:
         action = self._decode(msg, RobotAction)
@@ -117,11 +128,12 @@ class DynamicsNode(Node):
             self.get_logger().error(str(err))
             return
         self._counts["frames"] += 1
+        self._last_frame_ns = stamp_ns
         self.frame_ms.append(sum(v for k, v in result.timings_ms.items() if k != "messages"))
+        if result.jacobian is not None:  # before the graph the controller's tick waits for
+            self._jac_pub.publish(String(data=encode(result.jacobian)))
         self._graph_pub.publish(String(data=encode(result.corrected)))
         self._pred_pub.publish(String(data=encode(result.predicted)))
-        if result.jacobian is not None:
-            self._jac_pub.publish(String(data=encode(result.jacobian)))
 
     def _publish_diagnostics(self) -> None:
         ms = self.frame_ms[-300:]

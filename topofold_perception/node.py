@@ -171,6 +171,10 @@ class ExtractorNodeConfig:
     # at most one successful extraction per this much ROS time (0 = every image); a failed
     # one is retried on the next image
     extract_period_s: float = 0.0
+    # "always", or "between_folds": only until the first success and while the controller's
+    # /topofold/fold_status says "extract" (the sim_fold profiles: a new extraction renumbers
+    # the nodes, so none is made while a fold's plan holds node ids; the tracker carries them)
+    extract_when: str = "always"
     publish_debug: bool = True
     R_cam_table: tuple[float, ...] = SIM_R_CAM_TABLE
     t_cam_table: tuple[float, ...] = SIM_T_CAM_TABLE
@@ -196,6 +200,12 @@ class ExtractorNode(_PerceptionNode):
             self._perceiver = _load_perceiver(cfg.weights)
         elif cfg.perception != "truth":
             raise ValueError(f"perception:={cfg.perception!r}: use 'model' or 'truth'")
+        if cfg.extract_when not in ("always", "between_folds"):
+            raise ValueError(f"extract_when:={cfg.extract_when!r}: use 'always' or "
+                             "'between_folds'")
+        self._fold_stage = "extract"
+        self._extracted = False
+        self._last_image_ns: int | None = None
         reliable = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
         self._kp_pub = self.create_publisher(String, "/topofold/keypoints", reliable)
         self._seg_pub = self.create_publisher(Image, "/topofold/segmentation", reliable)
@@ -203,6 +213,8 @@ class ExtractorNode(_PerceptionNode):
         self._debug_pub = self.create_publisher(Image, "/topofold/debug/image", reliable)
         self.create_subscription(CameraInfo, INFO_TOPIC, self._on_info, reliable)
         self.create_subscription(Image, IMAGE_TOPIC, self._on_image, reliable)
+        if cfg.extract_when == "between_folds":
+            self.create_subscription(String, "/topofold/fold_status", self._on_status, reliable)
         if cfg.perception == "truth":
             self.create_subscription(String, "/sim/garment_truth", self._on_truth, reliable)
             self.create_subscription(Image, cfg.truth_layers_topic, self._on_layers, reliable)
@@ -220,6 +232,14 @@ class ExtractorNode(_PerceptionNode):
                                          f"/sim/garment_truth")
             return
         self._truth = truth
+
+    def _on_status(self, msg: String) -> None:
+        try:
+            status = decode(msg.data)
+        except DecodeError as err:
+            self._drop("dropped_truths", f"dropped a fold status: {err}")
+            return
+        self._fold_stage = getattr(status, "stage", self._fold_stage)
 
     def _on_layers(self, msg: Image) -> None:
         try:
@@ -252,6 +272,12 @@ class ExtractorNode(_PerceptionNode):
         if rgb is None:
             return
         stamp = _stamp_ns(msg.header)
+        if stamp == self._last_image_ns:
+            return  # a frame published again (the sim waiting in lockstep)
+        self._last_image_ns = stamp
+        if self.cfg.extract_when == "between_folds" and self._extracted and \
+                self._fold_stage != "extract":
+            return
         period_ns = int(self.cfg.extract_period_s * 1e9)
         if self._last_extract_ns is not None and 0 <= stamp - self._last_extract_ns < period_ns:
             return
@@ -269,6 +295,7 @@ class ExtractorNode(_PerceptionNode):
         self._extract_ms.append((time.perf_counter() - t0) * 1e3)
         if ex.graph is not None:  # a failed extraction is retried on the next image
             self._last_extract_ns = stamp
+            self._extracted = True
         kps = tuple(k for k in out.keypoints if 0 <= k.u <= w and 0 <= k.v <= h)
         self._kp_pub.publish(String(data=encode(KeypointSet(
             stamp_ns=stamp, frame_id=CAMERA_FRAME, seq=self._seq, image_width=w,
@@ -365,6 +392,8 @@ class TrackerNode(_PerceptionNode):
         if rgb is None:
             return
         stamp = _stamp_ns(msg.header)
+        if self._images and stamp == self._images[-1][0]:
+            return  # a frame published again (the sim waiting in lockstep)
         self._images.append((stamp, rgb))
         if self._tracker is None:
             return

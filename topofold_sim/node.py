@@ -9,7 +9,10 @@ JSON) and ``/diagnostics``; takes ``/velocity_controller/commands`` (7 joint vel
 Lockstep (default): after publishing the frame of tick k the sim waits for the next velocity
 command, then advances one control period, so the same seed gives the same run on a busy or an
 idle machine; if none arrives within ``lockstep_timeout_s`` (wall) it advances holding the arm
-still and counts it. Free-running: one control period per 1/control_hz of wall time.
+still and counts it; while it waits it publishes the current frame again every ``republish_s``
+(wall; same stamp), so that a node that came up after the frame went out still gets it
+(consumers skip a frame whose stamp they already have). Free-running: one control period per
+1/control_hz of wall time.
 Malformed commands (wrong length, NaN/inf) are logged, counted and never reach the physics.
 """
 
@@ -46,13 +49,30 @@ class SimNodeConfig:
     seed: int = 0
     lockstep: bool = True
     lockstep_timeout_s: float = 2.0
+    republish_s: float = 1.0  # lockstep: the waiting frame again this often (0 = never)
     publish_depth: bool = True
     arrange: bool = True  # false: a plain drop (no sleeves moved, no drags), for quick tests
     max_ticks: int = 0  # stop after this many control periods (0 = never)
+    # the jacket's shape for the first reset, as JSON of JacketParams fields (e.g.
+    # '{"body_width_m": 0.3}'); empty: sampled from the seed
+    garment: str = ""
 
     def __post_init__(self) -> None:
         if self.lockstep_timeout_s <= 0:
             raise SimError("lockstep_timeout_s must be > 0")
+
+
+def garment_params(text: str) -> JacketParams | None:
+    """JacketParams from JSON of some of its fields (the others at JacketParams' defaults),
+    None if empty; a SimError saying which fields exist otherwise."""
+    if not text:
+        return None
+    try:
+        values = json.loads(text) if isinstance(text, str) else dict(text)
+        return JacketParams(**values)
+    except (ValueError, TypeError) as err:
+        raise SimError(f"garment {text!r}: {err}; give JSON of JacketParams fields: "
+                       f"{', '.join(f.name for f in fields(JacketParams))}") from err
 
 
 class SimNode(Node):
@@ -71,6 +91,8 @@ class SimNode(Node):
                         "position_clamps": 0, "lockstep_timeouts": 0}
         self._last_reason = ""
         self._waiting_since = time.monotonic()
+        self._republished = 0
+        self._last_obs: Observation | None = None
 
         reliable = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
         self._clock_pub = self.create_publisher(Clock, "/clock", 10)
@@ -85,7 +107,7 @@ class SimNode(Node):
         self.create_subscription(Bool, "/gripper/command", self._on_gripper, 10)
         self.create_subscription(String, "/sim/reset", self._on_reset, 10)
 
-        self._reset(self.config.seed)
+        self._reset(self.config.seed, garment_params(self.config.garment))
         period = 1.0 / self.session.cfg.sim.control_hz
         self._timer = self.create_timer(0.002 if self.config.lockstep else period, self._tick)
         self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
@@ -132,6 +154,7 @@ class SimNode(Node):
         self._publish(self.session.observe())
         # The lockstep wait starts when the frame is out, not before a (slow) reset.
         self._waiting_since = time.monotonic()
+        self._republished = 0
         self._command_fresh = False
 
     # --- stepping ---------------------------------------------------------------------------
@@ -140,7 +163,12 @@ class SimNode(Node):
         if self.config.max_ticks and self._counts["ticks"] >= self.config.max_ticks:
             return
         if self.config.lockstep and not self._command_fresh:
-            if time.monotonic() - self._waiting_since < self.config.lockstep_timeout_s:
+            waited = time.monotonic() - self._waiting_since
+            if waited < self.config.lockstep_timeout_s:
+                every = self.config.republish_s
+                if every > 0 and waited >= every * (self._republished + 1):
+                    self._republished += 1
+                    self._publish(self._last_obs)
                 return
             self._counts["lockstep_timeouts"] += 1
             self._qd = np.zeros(panda.NUM_JOINTS)
@@ -151,10 +179,12 @@ class SimNode(Node):
         self._counts["position_clamps"] += len(report.position_clamped)
         self._publish(self.session.observe())
         self._waiting_since = time.monotonic()
+        self._republished = 0
 
     # --- outputs ----------------------------------------------------------------------------
 
     def _publish(self, obs: Observation) -> None:
+        self._last_obs = obs
         stamp = _stamp(obs.stamp_ns)
         self._clock_pub.publish(Clock(clock=stamp))
         cam = self.session.cfg.sim.camera

@@ -29,6 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     rec.add_argument("topics", nargs="*", metavar="TOPIC", help="topics to record")
     rec.add_argument("-a", "--all", action="store_true", dest="all_topics",
                      help="record every topic, including ones that appear later")
+    rec.add_argument("-x", "--exclude", default="", metavar="REGEX",
+                     help="do not record topics whose whole name matches REGEX (with -a)")
     rec.add_argument("-o", "--output", type=Path, metavar="BAG",
                      help="bag folder to create (default: rosbag2_YYYY_MM_DD-HH_MM_SS)")
     rec.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
@@ -85,7 +87,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _record(args: argparse.Namespace) -> int:
     config = RecordConfig(topics=tuple(absolute_topic(t) for t in args.topics),
-                          all_topics=args.all_topics, duration_s=args.duration,
+                          all_topics=args.all_topics, exclude=args.exclude,
+                          duration_s=args.duration,
                           max_messages=args.max_messages)
     writer_config = WriterConfig(chunk_size_bytes=args.chunk_size,
                                  flush_interval_s=args.flush_interval)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 import time
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -17,6 +18,7 @@ class RecordConfig:
 
     topics: tuple[str, ...] = ()  # absolute names; empty with all_topics
     all_topics: bool = False
+    exclude: str = ""  # a regular expression: matching topics are not recorded (ros2's -x)
     duration_s: float | None = None  # stop after this long (None: until SIGINT/SIGTERM)
     max_messages: int | None = None  # stop after this many messages in all
     # How often the ROS graph is searched for new topics (and the open chunk checked for age).
@@ -39,6 +41,12 @@ class RecordConfig:
             raise BagError(f"max messages {self.max_messages} must be >= 1")
         if not self.discovery_period_s > 0 or not self.drain_timeout_s >= 0:
             raise BagError("discovery_period_s must be > 0 and drain_timeout_s >= 0")
+        if self.exclude:
+            try:
+                re.compile(self.exclude)
+            except re.error as err:
+                raise BagError(f"--exclude {self.exclude!r} is not a regular expression: "
+                               f"{err}") from err
         if self.queue_depth < 1:
             raise BagError(f"queue_depth {self.queue_depth} must be >= 1")
 
@@ -82,6 +90,8 @@ def choose_topics(config: RecordConfig, graph: Mapping[str, Sequence[str]],
         if name in done or name not in published:
             continue
         if config.all_topics and is_hidden(name):
+            continue
+        if config.exclude and re.fullmatch(config.exclude, name):
             continue
         if not config.all_topics and name not in wanted:
             continue

@@ -46,6 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="override a node's parameter (VALUE is YAML); repeatable")
     parser.add_argument("--record", metavar="BAG",
                         help="also record all topics to the bag folder BAG (stopped last)")
+    parser.add_argument("--record-exclude", default="", metavar="REGEX",
+                        help="with --record: leave out topics whose name matches REGEX")
     parser.add_argument("--domain-id", type=int, metavar="N",
                         help=f"ROS_DOMAIN_ID for every node (0..{MAX_DOMAIN_ID})")
     parser.add_argument("--list", action="store_true",
@@ -63,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
         raise LaunchError("name a PROFILE (see `topofold launch --list`)")
     profile = with_overrides(load_profile(args.profile, ros_ws), args.overrides)
     env = launch_env(os.environ, args.domain_id)
-    specs = process_specs(profile, args.record)
+    specs = process_specs(profile, args.record, args.record_exclude)
     if args.show:
         _show(profile, specs, env)
         return 0
@@ -89,7 +91,8 @@ def launch_env(environ: Mapping[str, str], domain_id: int | None) -> dict[str, s
     return env
 
 
-def process_specs(profile: LaunchProfile, record: str | None) -> list[ProcessSpec]:
+def process_specs(profile: LaunchProfile, record: str | None,
+                  record_exclude: str = "") -> list[ProcessSpec]:
     """One supervised process per node, plus the recorder with ``--record BAG``."""
     specs = [ProcessSpec(name=node.name, argv=node_command(node), env=node.env,
                          respawn=node.respawn, respawn_delay_s=node.respawn_delay_s,
@@ -99,7 +102,8 @@ def process_specs(profile: LaunchProfile, record: str | None) -> list[ProcessSpe
         if any(node.name == RECORDER_NAME for node in profile.nodes):
             raise LaunchError(f"--record: profile {profile.name} ({profile.path}) already has "
                               f"a node named {RECORDER_NAME!r}")
-        argv = (sys.executable, "-m", "topofold.cli", "bag", "record", "-a", "-o", record)
+        argv = (sys.executable, "-m", "topofold.cli", "bag", "record", "-a", "-o", record,
+                *(("--exclude", record_exclude) if record_exclude else ()))
         specs.append(ProcessSpec(name=RECORDER_NAME, argv=argv, env=MappingProxyType({}),
                                  stop_last=True))
     return specs
