@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from topofold.measure import add_json_flag
+from topofold.measure import add_json_flag, seed_range
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -20,6 +20,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--ros", type=float, default=0.0, metavar="SECONDS",
                    help="also measure the period through the ROS graph for this long (wall)")
     p.add_argument("--domain-id", type=int, default=91)
+    add_json_flag(p)
+    p = verbs.add_parser("fold", help="success rate of the fold over seeded jackets, per mode")
+    p.add_argument("--seeds", type=seed_range, default=seed_range("0..19"), metavar="A..B")
+    p.add_argument("--mode", default="full,open_loop",
+                   help="comma-separated modes: full, truth, open_loop, open_loop_truth "
+                        "(default %(default)s)")
+    p.add_argument("--garment", default="", metavar="JSON",
+                   help="fix the jacket's shape (JSON of JacketParams fields) for every seed")
+    p.add_argument("--max-folds", type=int, default=4)
+    p.add_argument("--ros", action="store_true",
+                   help="run every trial through the ROS node graph (topofold fold's launch)")
+    p.add_argument("--workers", type=int, default=1, help="trials in parallel")
+    p.add_argument("--out", type=Path, default=Path("runs/bench_fold"),
+                   help="per-trial results, reused by a rerun (default %(default)s)")
+    p.add_argument("--domain-id", type=int, default=120, help="first ROS_DOMAIN_ID (--ros)")
+    p.add_argument("--perception-weights", default="", metavar="DIR",
+                   help="a folder with perception.pt (default: the committed weights)")
     add_json_flag(p)
     p = verbs.add_parser("dynamics", help="time per frame of correct + predict + Jacobian")
     p.add_argument("--frames", type=int, default=200, help="frames timed per graph size")
@@ -50,6 +67,12 @@ def run(args: argparse.Namespace) -> int:
         from topofold_control.bench import bench_control
 
         bench_control(args.seed, args.sim_s, args.ros, args.domain_id).emit(args.json)
+    elif args.verb == "fold":
+        from topofold.benchfold import bench_fold
+
+        bench_fold(args.seeds, [m for m in args.mode.split(",") if m], args.max_folds,
+                   args.garment, args.ros, args.workers, args.out,
+                   args.domain_id, args.perception_weights).emit(args.json)
     elif args.verb == "dynamics":
         from topofold_dynamics.bench import bench_dynamics
 

@@ -51,6 +51,7 @@ class RunResult:
     max_diameter_m: float = float("nan")
     done: bool = False
     on_table: bool = True
+    folds_used: int = 0  # pick-and-places started (the parts of a two-part fold count once)
     sim_time_s: float = 0.0
     wall_s: float = 0.0
     tick_ms: list[float] = field(default_factory=list)
@@ -145,6 +146,7 @@ def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
         from topofold.foldrun import on_table
 
         result.on_table = on_table(final.truth)
+        result.folds_used = ctrl.folds_done + (ctrl.plan is not None)
         result.done = ctrl.done
         result.message = ctrl.message
         result.sim_time_s = session.sim_time_s

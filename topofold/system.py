@@ -24,6 +24,7 @@ planned from the first graph, no feedback, no Jacobian, no slip refinement.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 from msgs_json import DeformationJacobian, TopoGraph, decode, encode
 from topofold.inprocess import FeedbackSource, RunResult, run_fold
@@ -50,6 +51,7 @@ class SystemConfig:
     perception: str = "model"  # "model" or "truth"
     extract_period_s: float = 1.0
     use_feedback: bool = True  # f_feedback corrects the observed graph
+    perception_weights: str = ""  # a folder with perception.pt ("" = the committed weights)
 
 
 class SystemSource(FeedbackSource):
@@ -82,7 +84,8 @@ class SystemSource(FeedbackSource):
         if cfg.perception == "model":
             from topofold_perception.infer import Perceiver
 
-            self.perceiver = Perceiver.load()
+            self.perceiver = Perceiver.load(Path(cfg.perception_weights)
+                                            if cfg.perception_weights else None)
 
     # -- the nodes, in lockstep order ---------------------------------------------------------
     def frame(self, session: SimSession, obs, ctrl: FoldController
@@ -152,12 +155,14 @@ class SystemSource(FeedbackSource):
 
 
 def run_system(seed: int, mode: str = "full", max_folds: int = 4, max_sim_s: float = 240.0,
-               log=lambda _m: None, garment=None) -> tuple[RunResult, SystemSource]:
+               log=lambda _m: None, garment=None, perception_weights: str = ""
+               ) -> tuple[RunResult, SystemSource]:
     """One seeded jacket folded by the node graph's cores in ``mode`` (see :data:`MODES`)."""
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}: use one of {sorted(MODES)}")
     perception, open_loop = MODES[mode]
-    source = SystemSource(SystemConfig(perception=perception))
+    source = SystemSource(SystemConfig(perception=perception,
+                                       perception_weights=perception_weights))
     ctrl_cfg = ControllerConfig(open_loop=open_loop, planner=PlannerConfig(max_folds=max_folds))
     result = run_fold(seed, max_sim_s=max_sim_s, controller_cfg=ctrl_cfg, log=log,
                       source=source, garment=garment)

@@ -1,0 +1,136 @@
+"""``topofold bench fold``: the trial over seeded jackets, per mode, in one table.
+
+A trial succeeds when the fold is done with the area at most 0.40 of the flat area after at
+most 4 pick-and-places and the garment on the table (:func:`topofold.foldrun.trial_success`).
+In process (default) each trial runs the node graph's cores in lockstep order
+(:mod:`topofold.system`); with ``--ros`` each runs the launch profile of ``topofold fold``
+(one process per node) and is judged from its bag. Per-trial results are written to
+``--out`` as they finish, and a rerun with the same ``--out`` reuses them (resumable).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from topofold.measure import Report
+
+
+def run_trial(seed: int, mode: str, max_folds: int, garment: str, ros: bool,
+              domain_id: int, perception_weights: str = "") -> dict[str, Any]:
+    """One trial as a JSON-able row."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import torch
+
+    torch.set_num_threads(1)
+    t0 = time.monotonic()
+    if ros:
+        return _ros_trial(seed, mode, max_folds, garment, domain_id)
+    from topofold.foldrun import trial_success
+    from topofold.system import run_system
+    from topofold_sim.node import garment_params
+
+    r, src = run_system(seed, mode, max_folds=max_folds, garment=garment_params(garment),
+                        perception_weights=perception_weights)
+    return {"seed": seed, "mode": mode,
+            "success": trial_success(r.done, r.area_ratio, r.folds_used, r.on_table),
+            "area_ratio": r.area_ratio, "folds_used": r.folds_used,
+            "max_diameter_m": r.max_diameter_m, "done": r.done, "on_table": r.on_table,
+            "sim_s": r.sim_time_s, "wall_s": time.monotonic() - t0, "message": r.message,
+            "extractions": src.counts["extractions"],
+            "failed_extractions": src.counts["failed_extractions"],
+            "extraction_failures": src.failures}
+
+
+def _ros_trial(seed: int, mode: str, max_folds: int, garment: str, domain_id: int
+               ) -> dict[str, Any]:
+    import argparse
+    import subprocess
+    import tempfile
+
+    from topofold.mainjob import launch_command, write_run_folder
+
+    t0 = time.monotonic()
+    with tempfile.TemporaryDirectory(prefix=f"topofold-bench-{seed}-") as tmp:
+        args = argparse.Namespace(mode=mode, seed=seed, max_folds=max_folds, garment=garment)
+        cmd = launch_command(args, Path(tmp) / "bag", domain_id)
+        proc = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        if proc.returncode != 0:
+            raise RuntimeError(f"seed {seed} {mode}: the launch exited {proc.returncode}:\n"
+                               + proc.stdout[-2000:])
+        rep = write_run_folder(Path(tmp), gif=False)
+    return {"seed": seed, "mode": mode, "success": rep["success"],
+            "area_ratio": rep["area_ratio"], "folds_used": rep["folds_used"],
+            "max_diameter_m": rep["max_diameter_m"], "done": rep["done"],
+            "on_table": rep["on_table"], "sim_s": rep["sim_time_s"],
+            "wall_s": time.monotonic() - t0, "message": rep["message"]}
+
+
+def bench_fold(seeds: list[int], modes: list[str], max_folds: int = 4, garment: str = "",
+               ros: bool = False, workers: int = 1, out: Path | None = None,
+               domain_id: int = 120, perception_weights: str = "") -> Report:
+    from topofold.system import MODES
+
+    for m in modes:
+        if m not in MODES:
+            raise SystemExit(f"topofold bench fold: unknown mode {m!r}; use {sorted(MODES)}")
+    flags = f"--seeds {seeds[0]}..{seeds[-1]} --mode {','.join(modes)}" + \
+        (f" --garment '{garment}'" if garment else "") + (" --ros" if ros else "")
+    report = Report(command=f"topofold bench fold {flags}")
+    jobs = [(s, m) for m in modes for s in seeds]
+    rows: dict[tuple[int, str], dict[str, Any]] = {}
+    if out is not None:
+        for s, m in jobs:
+            f = _row_file(out, s, m, ros)
+            if f.exists():
+                rows[(s, m)] = json.loads(f.read_text())
+    todo = [j for j in jobs if j not in rows]
+    print(f"[bench fold] {len(jobs)} trials ({len(jobs) - len(todo)} already in {out}), "
+          f"{workers} worker(s), {'through ROS' if ros else 'in process'}", flush=True)
+    t0 = time.monotonic()
+    with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
+        futures = {pool.submit(run_trial, s, m, max_folds, garment, ros,
+                               domain_id + k % max(1, workers), perception_weights): (s, m)
+                   for k, (s, m) in enumerate(todo)}
+        for k, fut in enumerate(as_completed(futures), 1):
+            s, m = futures[fut]
+            row = fut.result()
+            rows[(s, m)] = row
+            if out is not None:
+                f = _row_file(out, s, m, ros)
+                f.parent.mkdir(parents=True, exist_ok=True)
+                f.write_text(json.dumps(row, indent=1) + "\n")
+            print(f"[bench fold] {k}/{len(todo)} seed {s} {m}: "
+                  f"{'success' if row['success'] else 'fail'}, area {row['area_ratio']:.3f}, "
+                  f"{row['folds_used']} folds, {row['wall_s']:.0f} s wall "
+                  f"({time.monotonic() - t0:.0f} s elapsed)", flush=True)
+    summary = report.table("per mode", ["mode", "trials", "success_rate", "area_ratio_mean",
+                                        "folds_mean", "max_diameter_cm_mean", "wall_s_mean"])
+    for m in modes:
+        rs = [rows[(s, m)] for s in seeds]
+        summary.add(mode=m, trials=len(rs), success_rate=float(np.mean([r["success"]
+                                                                         for r in rs])),
+                    area_ratio_mean=float(np.mean([r["area_ratio"] for r in rs])),
+                    folds_mean=float(np.mean([r["folds_used"] for r in rs])),
+                    max_diameter_cm_mean=float(np.mean([r["max_diameter_m"] for r in rs])) * 100,
+                    wall_s_mean=float(np.mean([r["wall_s"] for r in rs])))
+        report.figure(f"{m}_success_rate", float(np.mean([r["success"] for r in rs])))
+    per = report.table("per trial", ["seed", "mode", "success", "area_ratio", "folds_used",
+                                     "max_diameter_m", "sim_s", "wall_s", "message"])
+    for m in modes:
+        for s in seeds:
+            r = rows[(s, m)]
+            per.add(seed=s, mode=m, success=r["success"], area_ratio=r["area_ratio"],
+                    folds_used=r["folds_used"], max_diameter_m=r["max_diameter_m"],
+                    sim_s=r["sim_s"], wall_s=r["wall_s"], message=r["message"])
+    return report
+
+
+def _row_file(out: Path, seed: int, mode: str, ros: bool) -> Path:
+    return out / ("ros" if ros else "inprocess") / mode / f"seed{seed}.json"
