@@ -1,4 +1,6 @@
-"""End to end through the launcher: the main job runs the demo graph, records it, reports."""
+"""End to end through the launcher: the main job folds one short seed (ground-truth
+perception, one fold) through the node graph, records it, writes the run folder; the same seed
+in process (topofold.system, the bench's default) gives the same run tick for tick."""
 
 from __future__ import annotations
 
@@ -10,26 +12,62 @@ from pathlib import Path
 import pytest
 from rosbags.highlevel import AnyReader
 
+from topofold.foldrun import read_fold
+from topofold.mainjob import MODES, launch_command
+
 pytestmark = pytest.mark.ros
 
+SEED = 7  # a right sleeve first: one fold of ~8 s of sim time
 
-def test_main_job_writes_a_run_folder_with_a_readable_bag(tmp_path: Path, ros_env) -> None:
-    out = subprocess.run([sys.executable, "-m", "topofold.cli", "fold", "--runs-dir",
+
+def test_launch_command_picks_the_profile_and_the_mode() -> None:
+    import argparse
+
+    args = argparse.Namespace(mode="open_loop", seed=3, max_folds=2, garment='{"a": 1}')
+    cmd = launch_command(args, Path("b"), 5)
+    assert cmd[cmd.index("launch") + 1] == "sim_fold" == MODES["open_loop"][0]
+    assert {"sim.seed:=3", "controller.max_folds:=2", "controller.open_loop:=true"} <= set(cmd)
+    assert any(c.startswith("sim.garment:=") for c in cmd)
+    assert "/camera/depth/.*" in cmd[cmd.index("--record-exclude") + 1]
+
+
+def test_main_job_folds_through_the_node_graph_as_in_process(tmp_path: Path, ros_env) -> None:
+    out = subprocess.run([sys.executable, "-m", "topofold.cli", "fold", "--seed", str(SEED),
+                          "--mode", "truth", "--max-folds", "1", "--no-gif", "--runs-dir",
                           str(tmp_path), "--domain-id", ros_env["ROS_DOMAIN_ID"]],
-                         env=ros_env, capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
-    assert "Traceback" not in out.stdout + out.stderr
+                         env=ros_env, capture_output=True, text=True, timeout=480)
+    text = out.stdout + out.stderr
+    assert out.returncode == 0, text[-3000:]
+    assert "Traceback" not in text and "exception" not in text.lower(), text[-3000:]
     runs = [p for p in tmp_path.iterdir() if p.name != "latest"]
     assert len(runs) == 1 and (tmp_path / "latest").resolve() == runs[0].resolve()
-    report = json.loads((runs[0] / "report.json").read_text())
-    graph = report["topics"]["/topofold/graph"]
-    # 30 Hz for 5 s of fold and hold; the publisher waited for the recorder to subscribe.
-    assert graph["count"] == report["graphs"] >= 140
-    assert report["first_graph"].startswith("seq 0:")
-    assert graph["rate_hz"] == pytest.approx(30, abs=1.5)
-    assert report["stages"] == ["approach", "lift", "place", "leave", "done"]
-    assert report["invalid_payloads"] == 0 and report["clean"]
-    assert report["max_sleeve_height_m"] > 0.2  # the sleeve swung up through its arc
-    with AnyReader([runs[0] / "bag"]) as reader:
-        topics = {c.topic for c in reader.connections}
-        assert {"/topofold/graph", "/topofold/fold_status"} <= topics
+    run = runs[0]
+    assert (run / "stages.png").stat().st_size > 10_000
+    report = json.loads((run / "report.json").read_text())
+    assert report["done"] and report["folds_used"] == 1
+    assert report["folds"][0]["kind"] == "sleeve_right"
+    assert report["area_ratio"] < report["area_ratio_start"] - 0.05  # the sleeve went over
+    assert report["ticks_with_their_frames_graph"] == report["controller_ticks"]  # 30 Hz
+    assert report["control_modes"].get("jacobian", 0) > 50  # the learned J_f drove the fold
+
+    with AnyReader([run / "bag"]) as reader:  # readable by rosbags, every topic flowed
+        counts = {c.topic: c.msgcount for c in reader.connections}
+    for topic in ("/clock", "/camera/color/image_raw", "/joint_states", "/sim/garment_truth",
+                  "/topofold/graph", "/topofold/graph/predicted", "/topofold/jacobian",
+                  "/topofold/action", "/topofold/fold_status", "/topofold/markers",
+                  "/velocity_controller/commands", "/gripper/command"):
+        assert counts.get(topic, 0) > 0, f"{topic} was not recorded: {sorted(counts)}"
+    assert "/camera/depth/image_raw" not in counts  # excluded from the run's bag
+
+    from topofold.system import run_system
+
+    ticks: list[tuple[int, str, str]] = []
+
+    def record(session, ctrl) -> None:
+        ticks.append((int(round(session.sim_time_s * 1e9)), ctrl.stage, ctrl.mode))
+
+    result, _ = run_system(SEED, "truth", max_folds=1, on_tick=record)
+    assert result.done and result.folds_used == 1
+    ros = [(s.stamp_ns, s.stage, s.control_mode) for s in read_fold(run / "bag").statuses]
+    assert len(ros) > len(ticks) > 300
+    assert ros[:len(ticks)] == ticks  # the node graph and the in-process run agree

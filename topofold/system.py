@@ -155,8 +155,8 @@ class SystemSource(FeedbackSource):
 
 
 def run_system(seed: int, mode: str = "full", max_folds: int = 4, max_sim_s: float = 240.0,
-               log=lambda _m: None, garment=None, perception_weights: str = ""
-               ) -> tuple[RunResult, SystemSource]:
+               log=lambda _m: None, garment=None, perception_weights: str = "",
+               on_tick=None) -> tuple[RunResult, SystemSource]:
     """One seeded jacket folded by the node graph's cores in ``mode`` (see :data:`MODES`)."""
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}: use one of {sorted(MODES)}")
@@ -165,5 +165,5 @@ def run_system(seed: int, mode: str = "full", max_folds: int = 4, max_sim_s: flo
                                        perception_weights=perception_weights))
     ctrl_cfg = ControllerConfig(open_loop=open_loop, planner=PlannerConfig(max_folds=max_folds))
     result = run_fold(seed, max_sim_s=max_sim_s, controller_cfg=ctrl_cfg, log=log,
-                      source=source, garment=garment)
+                      source=source, garment=garment, on_tick=on_tick)
     return result, source

@@ -1,7 +1,7 @@
 description: >-
   Synthetic sleeve fold (kinematic, no physics) on /topofold/graph and /topofold/fold_status,
-  with a listener printing one-line graph summaries. Exercises the launcher, topics and bags
-  until the sim_fold profile exists.
+  with a listener printing one-line graph summaries: the launcher, topics and bags without
+  physics or models (the main job is sim_fold).
 nodes:
   - name: graph_demo
     module: topofold.nodes.graph_demo
