@@ -498,3 +498,16 @@ def test_record_stops_at_duration_and_max_messages(tmp_path: Path, spawn) -> Non
     assert timed.finish() == 0, timed.stderr()
     assert BagReader(tmp_path / "timed").clean
     talker.finish()
+
+
+def test_record_all_leaves_out_the_excluded_topics() -> None:
+    from topofold.bag.recording import RecordConfig, choose_topics
+
+    graph = {"/camera/depth/image_raw": ["sensor_msgs/msg/Image"],
+             "/camera/color/image_raw": ["sensor_msgs/msg/Image"],
+             "/topofold/graph": ["std_msgs/msg/String"]}
+    cfg = RecordConfig(all_topics=True, exclude="/camera/depth/.*|/topofold/debug/image")
+    chosen = [c.name for c in choose_topics(cfg, graph, graph, ())]
+    assert chosen == ["/camera/color/image_raw", "/topofold/graph"]
+    with pytest.raises(BagError, match="not a regular expression"):
+        RecordConfig(all_topics=True, exclude="(")

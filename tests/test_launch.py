@@ -504,3 +504,21 @@ def test_exit_shuts_down_node_ends_the_launch(launch: Callable[..., LaunchRun],
     assert len(re.findall(r"^\[listener\] .*heard: ", run.output, re.MULTILINE)) == 3
     assert "listener has exit_shuts_down, shutting down" in run.output
     assert not _alive(run.pids()["talker"][0])
+
+
+def test_a_bag_replaces_the_camera_bridge_and_ends_the_launch(tmp_path: Path) -> None:
+    from topofold.launch.cli import PLAYER_NAME, REPLAY_TOPICS, process_specs
+
+    profile = load_profile("perception")
+    assert profile.node("camera_bridge").replaced_by_bag
+    live = [s.name for s in process_specs(profile, None)]
+    assert live == ["camera_bridge", "extractor", "tracker", "dynamics"]
+    with pytest.raises(LaunchError, match="not a bag folder"):
+        process_specs(profile, None, bag=str(tmp_path))
+    (tmp_path / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
+    specs = process_specs(profile, str(tmp_path / "rec"), "/camera/.*", bag=str(tmp_path))
+    names = [s.name for s in specs]
+    assert "camera_bridge" not in names and names[-2:] == [PLAYER_NAME, "recorder"]
+    player = specs[names.index(PLAYER_NAME)]
+    assert player.exit_shuts_down and set(REPLAY_TOPICS) <= set(player.argv)
+    assert specs[-1].argv[-2:] == ("--exclude", "/camera/.*")

@@ -1,18 +1,23 @@
-# Perception on a camera, a video or an image folder: camera topics in, graphs and tracks out.
+# Perception and dynamics on a camera, a video, an image folder or a recorded run: camera
+# topics in, observed and corrected graphs, tracks and predictions out.
 #   topofold launch perception -p camera_bridge.source:=runs/footage/ \
 #       -p camera_bridge.calibration:=ros_ws/config/sim_camera.yaml
-#   topofold topic echo /topofold/graph/observed --field nodes
+#   topofold launch perception --bag runs/latest/bag          # replay a run of topofold fold
+#   topofold topic echo /topofold/graph --summary
 # The extractor needs the learned half (topofold_perception.infer, `topofold train perception`);
-# without it, it exits with an error saying so. See perception_truth for the sim's ground truth.
-description: camera bridge (folder/video/V4L2 + calibration) -> extractor -> tracker
+# without it, it exits with an error saying so.
+description: camera bridge (or --bag) -> extractor -> tracker -> dynamics
 nodes:
   - name: camera_bridge
     module: topofold_perception.node
     parameters: {role: camera_bridge, source: "", calibration: ros_ws/config/sim_camera.yaml,
                  rate_hz: 30.0, loop: false}
+    replaced_by_bag: true
   - name: extractor
     module: topofold_perception.node
     parameters: {role: extractor, perception: model, extract_period_s: 1.0}
   - name: tracker
     module: topofold_perception.node
     parameters: {role: tracker}
+  - name: dynamics
+    module: topofold_dynamics.node

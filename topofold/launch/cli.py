@@ -31,6 +31,11 @@ from topofold.launch.profile import (
 from topofold.launch.supervisor import ProcessSpec, Supervisor, SupervisorConfig
 
 RECORDER_NAME = "recorder"
+PLAYER_NAME = "player"
+# What a replay plays into the profile: the camera, and the controller's actions and fold
+# status (the dynamics node's inputs besides perception's).
+REPLAY_TOPICS = ("/camera/color/image_raw", "/camera/color/camera_info", "/topofold/action",
+                 "/topofold/fold_status")
 MAX_DOMAIN_ID = 232  # the largest ROS_DOMAIN_ID whose ports are valid on Linux
 DEFAULT_DISCOVERY_RANGE = "LOCALHOST"
 # The directory holding the `topofold` package, so children import it from any cwd.
@@ -48,6 +53,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also record all topics to the bag folder BAG (stopped last)")
     parser.add_argument("--record-exclude", default="", metavar="REGEX",
                         help="with --record: leave out topics whose name matches REGEX")
+    parser.add_argument("--bag", metavar="BAG",
+                        help="replay a recorded run into the profile: its nodes marked "
+                             "replaced_by_bag (the camera bridge) are left out and the bag's "
+                             f"{', '.join(REPLAY_TOPICS)} are played (the launch ends with it)")
     parser.add_argument("--domain-id", type=int, metavar="N",
                         help=f"ROS_DOMAIN_ID for every node (0..{MAX_DOMAIN_ID})")
     parser.add_argument("--list", action="store_true",
@@ -65,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
         raise LaunchError("name a PROFILE (see `topofold launch --list`)")
     profile = with_overrides(load_profile(args.profile, ros_ws), args.overrides)
     env = launch_env(os.environ, args.domain_id)
-    specs = process_specs(profile, args.record, args.record_exclude)
+    specs = process_specs(profile, args.record, args.record_exclude, args.bag)
     if args.show:
         _show(profile, specs, env)
         return 0
@@ -92,12 +101,22 @@ def launch_env(environ: Mapping[str, str], domain_id: int | None) -> dict[str, s
 
 
 def process_specs(profile: LaunchProfile, record: str | None,
-                  record_exclude: str = "") -> list[ProcessSpec]:
-    """One supervised process per node, plus the recorder with ``--record BAG``."""
+                  record_exclude: str = "", bag: str | None = None) -> list[ProcessSpec]:
+    """One supervised process per node, plus the recorder with ``--record BAG`` and the
+    player with ``--bag BAG`` (which replaces the nodes marked ``replaced_by_bag``)."""
+    nodes = [n for n in profile.nodes if bag is None or not n.replaced_by_bag]
     specs = [ProcessSpec(name=node.name, argv=node_command(node), env=node.env,
                          respawn=node.respawn, respawn_delay_s=node.respawn_delay_s,
                          exit_shuts_down=node.exit_shuts_down)
-             for node in profile.nodes]
+             for node in nodes]
+    if bag is not None:
+        if not (Path(bag) / "metadata.yaml").is_file():
+            raise LaunchError(f"--bag {bag}: not a bag folder (no metadata.yaml); give a run "
+                              f"folder's bag/, e.g. runs/latest/bag")
+        argv = (sys.executable, "-m", "topofold.cli", "bag", "play", str(bag), "--topics",
+                *REPLAY_TOPICS, "--wait-for-subscribers", "1", "--wait-timeout", "60")
+        specs.append(ProcessSpec(name=PLAYER_NAME, argv=argv, env=MappingProxyType({}),
+                                 exit_shuts_down=True))
     if record is not None:
         if any(node.name == RECORDER_NAME for node in profile.nodes):
             raise LaunchError(f"--record: profile {profile.name} ({profile.path}) already has "

@@ -49,7 +49,7 @@ _ENV_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
 _PROFILE_KEYS = frozenset({"description", "nodes"})
 _NODE_KEYS = frozenset({"name", "module", "parameters", "params_file", "remappings", "respawn",
-                        "respawn_delay_s", "exit_shuts_down", "env"})
+                        "respawn_delay_s", "exit_shuts_down", "env", "replaced_by_bag"})
 
 # A ROS parameter value: a scalar or a homogeneous list of scalars.
 ParamValue = bool | int | float | str | tuple[bool, ...] | tuple[int, ...] | tuple[float, ...] \
@@ -73,6 +73,7 @@ class NodeSpec:
     respawn_delay_s: float = DEFAULT_RESPAWN_DELAY_S
     exit_shuts_down: bool = False
     env: Mapping[str, str] = field(default_factory=_frozen)
+    replaced_by_bag: bool = False  # a sensor source that `topofold launch --bag` leaves out
 
     def __post_init__(self) -> None:
         if self.respawn_delay_s < 0.0 or not math.isfinite(self.respawn_delay_s):
@@ -205,6 +206,7 @@ def _parse_node(data: Any, where: str, ros_ws: Path) -> NodeSpec:
     env = _parse_env(data.get("env", {}), f"{where}: key 'env'")
     respawn = _parse_bool(data, "respawn", False, where)
     exit_shuts_down = _parse_bool(data, "exit_shuts_down", False, where)
+    replaced_by_bag = _parse_bool(data, "replaced_by_bag", False, where)
     delay = data.get("respawn_delay_s", DEFAULT_RESPAWN_DELAY_S)
     if isinstance(delay, bool) or not isinstance(delay, int | float) \
             or not math.isfinite(delay) or delay < 0:
@@ -225,7 +227,8 @@ def _parse_node(data: Any, where: str, ros_ws: Path) -> NodeSpec:
     return NodeSpec(name=name, module=module, parameters=_frozen(parameters),
                     params_file=params_file, remappings=_frozen(remappings),
                     respawn=respawn, respawn_delay_s=float(delay),
-                    exit_shuts_down=exit_shuts_down, env=_frozen(env))
+                    exit_shuts_down=exit_shuts_down, env=_frozen(env),
+                    replaced_by_bag=replaced_by_bag)
 
 
 def _check_keys(data: dict[Any, Any], allowed: frozenset[str], where: str) -> None:
