@@ -445,3 +445,33 @@ def test_the_second_part_of_a_split_fold_follows_the_first_without_replanning() 
     for plan in parts:  # each corner was carried to its target
         for node, target in zip(plan.feature_nodes, plan.targets, strict=True):
             assert np.linalg.norm(world[node][:2] - target[:2]) < 0.01, (node, world[node])
+
+
+def test_open_loop_plans_from_the_first_graph_and_believes_the_plan() -> None:
+    """Open loop: every tick sees the first graph it planned from (restamped), whatever the
+    camera says, and never a Jacobian; a placed fold updates the belief as planned."""
+    ctrl = FoldController(ControllerConfig(settle_s=0.0, open_loop=True))
+    q, qd, t = np.array(panda.HOME_Q_RAD), np.zeros(7), 0.0
+    first = _sleeve_graph(0)
+    for _ in range(200):
+        moved = _sleeve_graph(int(t * 1e9))  # a camera that saw the sleeve jump 10 cm
+        moved = moved if t == 0.0 else type(moved)(**{**moved.__dict__, "nodes": tuple(
+            type(n)(**{**n.__dict__, "p": (n.p[0] + 0.1, n.p[1], n.p[2])})
+            for n in moved.nodes)})
+        jac = DeformationJacobian(stamp_ns=int(t * 1e9), frame_id="table", seq=0, graph_seq=0,
+                                  grasp_node=6, feature_nodes=(5, 6),
+                                  jacobian=((1.0, 0, 0), (0, 1.0, 0), (0, 0, 1.0)) * 2,
+                                  condition_number=1.0)
+        out = ctrl.tick(ControllerInput(t, q, qd, False, moved, jac))
+        q, qd, t = q + out.qd * DT, out.qd, t + DT
+        if ctrl.stage == "approach":
+            break
+    assert ctrl.plan is not None and ctrl.plan.grasp_node == 6
+    assert ctrl.belief is not None and ctrl.belief.nodes == first.nodes
+    assert out.status.control_mode != "jacobian"
+    ctrl._believe_placed()  # the release, as _finish_place calls it
+    pos = {n.id: np.array(n.p) for n in ctrl.belief.nodes}
+    for i, target in zip(ctrl.plan.feature_nodes, ctrl.plan.targets, strict=True):
+        assert np.allclose(pos[i], target)
+    assert np.allclose(pos[0], [-0.1, -0.1, 0.0])  # the body's far side did not move
+    assert pos[6][0] < 0.1  # the cuff went over onto the body

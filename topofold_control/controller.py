@@ -222,6 +222,8 @@ class FoldController:
                 {n.id for n in g.nodes}:
             self._start(then, g)  # node ids persist through the graph's update after a fold
             return None
+        if self.cfg.open_loop and self.belief is None:
+            self.belief = g  # the only graph open loop ever plans from
         try:
             given_up = frozenset(n for n, k in self.sleeve_attempts.items()
                                  if k >= self.cfg.max_sleeve_attempts)
@@ -431,14 +433,9 @@ class FoldController:
 
     # -- open loop ---------------------------------------------------------------------------
     def _open_loop_input(self, inp: ControllerInput) -> ControllerInput:
-        """The belief in place of the observation (taken from the first graph planned from:
-        the first fresh one once the arm is home and the settle time has passed)."""
-        if self.belief is None:
-            g = inp.graph
-            if g is None or self.stage != "extract" or self._home_since is None or \
-                    g.stamp_ns * 1e-9 < self._home_since + self.cfg.settle_s:
-                return replace(inp, jacobian=None)
-            self.belief = g
+        """The belief in place of the observation, once the first plan took it."""
+        if self.belief is None:  # taken by _extract when it plans
+            return replace(inp, jacobian=None)
         return replace(inp, graph=replace(self.belief, stamp_ns=int(round(inp.now_s * 1e9))),
                        jacobian=None)
 
