@@ -38,6 +38,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--perception-weights", default="", metavar="DIR",
                    help="a folder with perception.pt (default: the committed weights)")
     add_json_flag(p)
+    p = verbs.add_parser("system", help="the sim_fold node graph through ROS: feedback rate, "
+                                        "jitter, image-to-command latency, RTF, CPU per node")
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--mode", default="full", help="a topofold fold mode (default %(default)s)")
+    p.add_argument("--max-folds", type=int, default=1)
+    p.add_argument("--domain-id", type=int, default=93)
+    add_json_flag(p)
     p = verbs.add_parser("dynamics", help="time per frame of correct + predict + Jacobian")
     p.add_argument("--frames", type=int, default=200, help="frames timed per graph size")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
@@ -73,6 +80,10 @@ def run(args: argparse.Namespace) -> int:
         bench_fold(args.seeds, [m for m in args.mode.split(",") if m], args.max_folds,
                    args.garment, args.ros, args.workers, args.out,
                    args.domain_id, args.perception_weights).emit(args.json)
+    elif args.verb == "system":
+        from topofold.benchsystem import bench_system
+
+        bench_system(args.seed, args.mode, args.max_folds, args.domain_id).emit(args.json)
     elif args.verb == "dynamics":
         from topofold_dynamics.bench import bench_dynamics
 
