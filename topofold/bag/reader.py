@@ -16,6 +16,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import NamedTuple
 
+import zstandard
 from mcap.exceptions import McapError, UnsupportedCompressionError
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
@@ -40,7 +41,8 @@ _RECORD_HEADER = struct.Struct("<BQ")
 _FOOTER = struct.Struct("<BQQQI")
 _KNOWN_OPCODES = frozenset(int(op) for op in Opcode)
 # What the mcap library raises on bytes that are not what they claim to be.
-MCAP_ERRORS = (McapError, ValueError, struct.error, KeyError, IndexError, EOFError)
+MCAP_ERRORS = (McapError, ValueError, struct.error, KeyError, IndexError, EOFError,
+               zstandard.ZstdError)  # a corrupt zstd-compressed chunk
 
 
 @dataclass(frozen=True)

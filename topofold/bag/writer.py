@@ -47,8 +47,13 @@ class WriterConfig:
     chunk_size_bytes: int = 512 * 1024
     # A killed recorder loses at most the messages of this many seconds.
     flush_interval_s: float = 1.0
+    # MCAP chunk compression ("zstd", as ros2 bag's mcap storage presets, or "none"): a camera
+    # that sees a still scene compresses hundreds of times, a moving arm some ten times.
+    compression: str = "zstd"
 
     def __post_init__(self) -> None:
+        if self.compression not in ("zstd", "none"):
+            raise BagError(f"compression {self.compression!r}: use 'zstd' or 'none'")
         if not 1024 <= self.chunk_size_bytes <= 1 << 30:
             raise BagError(f"chunk_size_bytes {self.chunk_size_bytes} is not in [1 KiB, 1 GiB]")
         if not self.flush_interval_s > 0:
@@ -115,7 +120,8 @@ class BagWriter:
         except OSError as err:
             raise BagError(f"cannot create {self.storage_path}: {err}") from err
         self._mcap = Writer(self._file, chunk_size=self.config.chunk_size_bytes,
-                            compression=CompressionType.NONE)
+                            compression=CompressionType.ZSTD if self.config.compression ==
+                            "zstd" else CompressionType.NONE)
         self._guard(lambda: self._mcap.start(profile=PROFILE, library=LIBRARY))
         self._last_flush_s = self._monotonic()
 
