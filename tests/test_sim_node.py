@@ -47,8 +47,8 @@ def test_sim_node_lockstep(ros_env) -> None:
         lambda m: diags.append({kv.key: kv.value for kv in m.status[0].values}), 10)
     cmd = node.create_publisher(Float64MultiArray, "/velocity_controller/commands", 10)
     try:
-        # The frame after the reset goes out once; a subscriber matched after it (a loaded
-        # machine) sees the next, which the lockstep timeout sends: ticks count from there.
+        # The frame after the reset goes out, and again every republish_s while the sim waits;
+        # a subscriber matched after it sees a repeat: ticks count from there.
         assert spin_until(node, lambda: cmd.get_subscription_count() > 0 and images, 120), \
             "the sim node did not come up"
         n_diag = len(diags)
@@ -62,13 +62,15 @@ def test_sim_node_lockstep(ros_env) -> None:
                 rclpy.spin_once(node, timeout_sec=0.02)
         assert spin_until(node, lambda: diags and int(diags[-1]["rejected_commands"]) >= 30,
                            10), diags[-1:] if diags else "no diagnostics"
-        assert len(images) == n_images and images[-1] == start_image
+        # the waiting frame may go out again (republish_s), never a new one
+        assert set(images[n_images - 1:]) == {start_image}
         assert int(diags[-1]["ticks"]) == start_ticks
         # Five valid commands: five ticks of exactly one control period each.
         for k in range(1, 6):
-            n = len(images)
+            last = images[-1]
             cmd.publish(Float64MultiArray(data=[0.0] * 7))
-            assert spin_until(node, lambda n=n: len(images) > n, 30), f"no frame for tick {k}"
+            assert spin_until(node, lambda last=last: images[-1] > last, 30), \
+                f"no frame for tick {k}"
             assert images[-1] - start_image == pytest.approx(k * PERIOD_NS, abs=2)
             assert images[-1] in clocks  # the image is stamped with the sim clock
         assert proc.poll() is None, "the sim node died"

@@ -104,7 +104,8 @@ class ControllerNode(Node):
         self.create_subscription(String, "/topofold/jacobian", self._on_jacobian, reliable)
         # A steady (wall) poll: a timer on ROS time would wait for a /clock that, in lockstep,
         # only advances after this node's command. The ticks themselves follow ROS time.
-        self._poll = self.create_timer(0.002, self._maybe_tick,
+        # A tick is tried whenever an input arrives, and by this poll for the bounded waits.
+        self._poll = self.create_timer(0.01, self._maybe_tick,
                                        clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.create_timer(1.0, self._publish_diagnostics)
 
@@ -127,12 +128,14 @@ class ControllerNode(Node):
                              lambda g: all(np.all(np.isfinite(n.p)) for n in g.nodes))
         if graph is not None:
             self._graph = graph
+            self._maybe_tick()
 
     def _on_jacobian(self, msg: String) -> None:
         jac = self._decode(msg, "jacobian", DeformationJacobian,
                            lambda j: bool(np.all(np.isfinite(j.jacobian))))
         if jac is not None:
             self._jacobian = jac
+            self._maybe_tick()
 
     def _decode(self, msg: String, what: str, kind: type, finite):
         """The payload as ``kind`` if it decodes, is one and is finite; else dropped and

@@ -50,6 +50,9 @@ class SimNodeConfig:
     lockstep: bool = True
     lockstep_timeout_s: float = 2.0
     republish_s: float = 1.0  # lockstep: the waiting frame again this often (0 = never)
+    # lockstep: also wait for the tick's gripper command (a controller that sends one every
+    # tick, as ours does), so the step never uses the previous tick's gripper
+    lockstep_gripper: bool = False
     publish_depth: bool = True
     arrange: bool = True  # false: a plain drop (no sleeves moved, no drags), for quick tests
     max_ticks: int = 0  # stop after this many control periods (0 = never)
@@ -87,6 +90,7 @@ class SimNode(Node):
         self._qd = np.zeros(panda.NUM_JOINTS)
         self._close = False
         self._command_fresh = False
+        self._gripper_fresh = False
         self._counts = {"ticks": 0, "rejected_commands": 0, "velocity_clamps": 0,
                         "position_clamps": 0, "lockstep_timeouts": 0}
         self._last_reason = ""
@@ -102,14 +106,18 @@ class SimNode(Node):
         self._joint_pub = self.create_publisher(JointState, "/joint_states", 10)
         self._truth_pub = self.create_publisher(String, "/sim/garment_truth", reliable)
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        # The gripper first: when both wait, the executor takes them in this order, and a
+        # velocity command steps the sim (lockstep) with the gripper of the same tick.
+        self.create_subscription(Bool, "/gripper/command", self._on_gripper, 10)
         self.create_subscription(Float64MultiArray, "/velocity_controller/commands",
                                  self._on_command, 10)
-        self.create_subscription(Bool, "/gripper/command", self._on_gripper, 10)
         self.create_subscription(String, "/sim/reset", self._on_reset, 10)
 
         self._reset(self.config.seed, garment_params(self.config.garment))
         period = 1.0 / self.session.cfg.sim.control_hz
-        self._timer = self.create_timer(0.002 if self.config.lockstep else period, self._tick)
+        # Lockstep: a command steps the sim at once (_on_command); this poll handles the
+        # timeout and the republishing of a waiting frame.
+        self._timer = self.create_timer(0.01 if self.config.lockstep else period, self._tick)
         self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
 
     # --- inputs -----------------------------------------------------------------------------
@@ -126,9 +134,14 @@ class SimNode(Node):
             return
         self._qd = qd
         self._command_fresh = True
+        if self.config.lockstep:
+            self._tick()
 
     def _on_gripper(self, msg: Bool) -> None:
         self._close = bool(msg.data)
+        self._gripper_fresh = True
+        if self.config.lockstep and self._command_fresh:
+            self._tick()
 
     def _on_reset(self, msg: String) -> None:
         try:
@@ -155,14 +168,16 @@ class SimNode(Node):
         # The lockstep wait starts when the frame is out, not before a (slow) reset.
         self._waiting_since = time.monotonic()
         self._republished = 0
-        self._command_fresh = False
+        self._command_fresh = self._gripper_fresh = False
 
     # --- stepping ---------------------------------------------------------------------------
 
     def _tick(self) -> None:
         if self.config.max_ticks and self._counts["ticks"] >= self.config.max_ticks:
             return
-        if self.config.lockstep and not self._command_fresh:
+        ready = self._command_fresh and (self._gripper_fresh or
+                                         not self.config.lockstep_gripper)
+        if self.config.lockstep and not ready:
             waited = time.monotonic() - self._waiting_since
             if waited < self.config.lockstep_timeout_s:
                 every = self.config.republish_s
@@ -172,7 +187,7 @@ class SimNode(Node):
                 return
             self._counts["lockstep_timeouts"] += 1
             self._qd = np.zeros(panda.NUM_JOINTS)
-        self._command_fresh = False
+        self._command_fresh = self._gripper_fresh = False
         report = self.session.step(self._qd, self._close)
         self._counts["ticks"] += 1
         self._counts["velocity_clamps"] += len(report.velocity_clamped)

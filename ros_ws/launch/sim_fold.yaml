@@ -8,7 +8,7 @@ description: sim (lockstep) + extractor + tracker + dynamics + controller, full 
 nodes:
   - name: sim
     module: topofold_sim.node
-    parameters: {seed: 0, lockstep: true, lockstep_timeout_s: 30.0}
+    parameters: {seed: 0, lockstep: true, lockstep_timeout_s: 30.0, lockstep_gripper: true}
   - name: extractor
     module: topofold_perception.node
     parameters: {role: extractor, perception: model, use_sim_time: true,

@@ -5,7 +5,7 @@ description: sim (lockstep) + dynamics on /sim/garment_truth + controller (exits
 nodes:
   - name: sim
     module: topofold_sim.node
-    parameters: {seed: 0, lockstep: true, lockstep_timeout_s: 30.0}
+    parameters: {seed: 0, lockstep: true, lockstep_timeout_s: 30.0, lockstep_gripper: true}
   - name: dynamics
     module: topofold_dynamics.node
     parameters: {use_sim_time: true, observed_topic: /sim/garment_truth}
