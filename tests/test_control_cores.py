@@ -475,3 +475,29 @@ def test_open_loop_plans_from_the_first_graph_and_believes_the_plan() -> None:
         assert np.allclose(pos[i], target)
     assert np.allclose(pos[0], [-0.1, -0.1, 0.0])  # the body's far side did not move
     assert pos[6][0] < 0.1  # the cuff went over onto the body
+
+
+def test_a_stalled_fold_is_released_after_the_stall_timeout() -> None:
+    """An arm that stops following (frozen joints) during the lift: the fold is released
+    ``stall_timeout_s`` after its planned duration, not held for ever (open loop, so that no
+    slip refinement restarts the path where the frozen arm is)."""
+    cfg = ControllerConfig(settle_s=0.0, stall_timeout_s=2.0, open_loop=True)
+    ctrl = FoldController(cfg)
+    q, qd, t = np.array(panda.HOME_Q_RAD), np.zeros(7), 0.0
+    for _ in range(3000):  # fold with perfect kinematics until the lift has begun
+        closed = ctrl._closed
+        out = ctrl.tick(ControllerInput(t, q, qd, closed, _sleeve_graph(int(t * 1e9))))
+        q, qd, t = q + out.qd * DT, out.qd, t + DT
+        if ctrl.stage == "lift" and ctrl.tau > 0.05:
+            break
+    assert ctrl.stage == "lift"
+    lift_len, place_len = ctrl.traj.path_length_m()
+    limit_s = sum(max(1.0, n / cfg.fold_speed_m_s) + cfg.stall_timeout_s
+                  for n in (lift_len, place_len))
+    ticks = 0
+    while ctrl.stage in ("lift", "place") and ticks < (limit_s + 2) * 30:  # the arm stops
+        ctrl.tick(ControllerInput(t, q, np.zeros(7), True, _sleeve_graph(int(t * 1e9))))
+        t += DT
+        ticks += 1
+    assert ctrl.stage == "leave" and "stalled" in ctrl.message
+    assert ticks <= limit_s * 30 + 5

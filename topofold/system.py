@@ -154,7 +154,7 @@ class SystemSource(FeedbackSource):
         self._stage = status.stage
 
 
-def run_system(seed: int, mode: str = "full", max_folds: int = 4, max_sim_s: float = 240.0,
+def run_system(seed: int, mode: str = "full", max_folds: int = 4, max_sim_s: float = 150.0,
                log=lambda _m: None, garment=None, perception_weights: str = "",
                on_tick=None) -> tuple[RunResult, SystemSource]:
     """One seeded jacket folded by the node graph's cores in ``mode`` (see :data:`MODES`)."""

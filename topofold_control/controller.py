@@ -67,6 +67,10 @@ class ControllerConfig:
     max_lag_m: float = 0.03  # the stage clock waits while the grasp lags more than this
     close_ticks: int = 3
     approach_timeout_s: float = 20.0
+    # a lift or place still going this long after its planned duration has stalled (a grasp
+    # point that cannot follow its path, e.g. out of reach: seen stuck for minutes, seed 4):
+    # the cloth is released where it is
+    stall_timeout_s: float = 10.0
     max_sleeve_attempts: int = 2  # a sleeve still out after this many folds is left (seed 4)
     release_ticks: int = 3
     settle_s: float = 0.5  # after reaching home, before planning from a new graph
@@ -328,6 +332,13 @@ class FoldController:
             (self.traj.refine_lift if lift else self.traj.refine_place)(self.tau, observed)
             want = observed
         grasp_want = want[self._grasp_row] + self._grasp_offset
+        if self._ticks_in_stage > (duration + self.cfg.stall_timeout_s) * self.cfg.rate_hz:
+            self.message = (f"fold {self.folds_done + 1} stalled in the {self.stage} "
+                            f"({self._ticks_in_stage / self.cfg.rate_hz:.0f} s; the grasp "
+                            f"cannot follow its path): released where it is")
+            self._finish_goal = grasp_now.copy()
+            self._finish_ticks = 0
+            return self._finish_place(grasp_now, observed, k)
         if np.linalg.norm(grasp_want - grasp_now) <= self.cfg.max_lag_m:
             self.tau = min(1.0, self.tau + self.dt / duration)
         nxt = self.traj.lift(self.tau) if lift else self.traj.place(self.tau)
