@@ -159,3 +159,18 @@ def test_a_nan_from_the_model_is_refused() -> None:
     pipe.on_observed(g)
     with pytest.raises(ModelError, match="non-finite"):
         pipe.frame(_tracks(g, 1), 1)
+
+
+def test_a_re_extraction_of_the_same_topology_takes_the_tracks_of_its_seq() -> None:
+    """The extractor found the same graph again (same nodes, edges, regions) with a new seq
+    and the tracker re-seeded on it: the tracks of the new seq are taken, the old refused
+    (a stale seq here held the arm for ever, seed 5)."""
+    g = synthetic_graph(16)
+    pipe = DynamicsPipeline(ForwardModel().eval(), FeedbackModel().eval())
+    pipe.on_observed(g)
+    again = dataclasses.replace(g, seq=g.seq + 5)
+    assert pipe.same_topology(again)
+    pipe.on_graph_frame(again)
+    pipe.frame(_tracks(g, 2, graph_seq=again.seq), 2)
+    with pytest.raises(InputError, match=f"graph seq {g.seq}"):
+        pipe.frame(_tracks(g, 3, graph_seq=g.seq), 3)

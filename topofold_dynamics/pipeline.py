@@ -142,9 +142,12 @@ class DynamicsPipeline:
         return self.topology is not None and Topology.of(graph).key() == self.topology.key()
 
     def on_graph_frame(self, graph: TopoGraph) -> None:
-        """One frame from a whole graph of the current topology (its visible nodes count)."""
+        """One frame from a whole graph of the current topology (its visible nodes count); the
+        tracks that follow are of this graph (a re-extraction that found the same topology
+        re-seeds the tracker with its own seq)."""
         if not self.same_topology(graph):
             raise InputError(f"graph seq {graph.seq} does not have the current topology")
+        self.graph_seq = graph.seq
         pos = np.array([n.p for n in graph.nodes], dtype=float)
         vis = np.array([n.visible for n in graph.nodes]) & np.isfinite(pos).all(axis=1)
         self.history.push(pos, vis)
