@@ -69,8 +69,8 @@ def test_controller_folds_from_truth_in_lockstep(ros_env) -> None:
         for qd in commands:
             assert qd.shape == (7,) and np.all(np.isfinite(qd))
             assert np.all(np.abs(qd) <= panda.QD_MAX_RAD_S)
-        stamps = [s for s, _ in joints]
-        assert np.all(np.diff(stamps) > 0)
+        stamps = [s for s, _ in joints]  # a waiting frame may go out again (republish_s)
+        assert np.all(np.diff(stamps) >= 0) and len(set(stamps)) > 30
         for _, q in joints:
             assert np.all(q >= panda.Q_MIN_RAD - 1e-9) and np.all(q <= panda.Q_MAX_RAD + 1e-9)
         assert launch.poll() is None, "a node died"
