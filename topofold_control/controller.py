@@ -69,7 +69,7 @@ class ControllerConfig:
     approach_timeout_s: float = 20.0
     # a lift or place still going this long after its planned duration has stalled (a grasp
     # point that cannot follow its path, e.g. out of reach: seen stuck for minutes, seed 4):
-    # the cloth is released where it is
+    # the cloth is released where it is; the drag after the place path is bounded by it too
     stall_timeout_s: float = 10.0
     max_sleeve_attempts: int = 2  # a sleeve still out after this many folds is left (seed 4)
     release_ticks: int = 3
@@ -162,6 +162,7 @@ class FoldController:
         self.place_errors_m: list[np.ndarray] = []
         self._finish_goal: np.ndarray | None = None  # the drag's end, once the place path ends
         self._finish_ticks = 0
+        self._drag_ticks = 0  # ticks since the place path ended (the drag is bounded too)
         self._then: FoldPlan | None = None  # the second part of a two-part fold, once due
         self.belief: TopoGraph | None = None  # open loop: the graph it plans and folds on
 
@@ -337,7 +338,7 @@ class FoldController:
                             f"({self._ticks_in_stage / self.cfg.rate_hz:.0f} s; the grasp "
                             f"cannot follow its path): released where it is")
             self._finish_goal = grasp_now.copy()
-            self._finish_ticks = 0
+            self._finish_ticks = self._drag_ticks = 0
             return self._finish_place(grasp_now, observed, k)
         if np.linalg.norm(grasp_want - grasp_now) <= self.cfg.max_lag_m:
             self.tau = min(1.0, self.tau + self.dt / duration)
@@ -370,7 +371,7 @@ class FoldController:
                 self._enter("place")
             else:
                 self._finish_goal = grasp_now + self._drag_vector()
-                self._finish_ticks = 0
+                self._finish_ticks = self._drag_ticks = 0
                 return self._finish_place(grasp_now, observed, k)
         return v
 
@@ -389,7 +390,9 @@ class FoldController:
         """Drag on (if configured), dwell, then release and measure the placement."""
         assert self._finish_goal is not None and self.traj is not None
         self.mode = "fallback"
-        if np.linalg.norm(self._finish_goal - grasp_now) > 0.003:
+        self._drag_ticks += 1
+        if np.linalg.norm(self._finish_goal - grasp_now) > 0.003 and \
+                self._drag_ticks <= self.cfg.stall_timeout_s * self.cfg.rate_hz:
             self._finish_ticks = 0
             return self._towards(self._finish_goal, grasp_now, self.cfg.fold_speed_m_s)
         self._finish_ticks += 1
