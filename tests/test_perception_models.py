@@ -125,6 +125,100 @@ def test_network_shapes_and_weights_only_checkpoint(tmp_path: Path) -> None:
         ModelConfig(image_px=100)
 
 
+def test_finer_heatmaps_warm_start_from_a_stride_4_checkpoint(tmp_path: Path) -> None:
+    """heatmap_stride 2 doubles the heatmap's resolution; it loads every weight of a stride-4
+    checkpoint (the layer head's output is then the same), a checkpoint of another width
+    does not fit."""
+    from dataclasses import replace
+
+    from topofold_perception.models import (
+        ModelConfig,
+        PerceptionNet,
+        checkpoint,
+        from_checkpoint,
+    )
+
+    torch.manual_seed(0)
+    cfg4 = ModelConfig(image_px=64, width=32, depth=1, heads=2)
+    net4 = PerceptionNet(cfg4).eval()
+    ckpt = checkpoint(net4)
+    net2 = from_checkpoint(ckpt, replace(cfg4, heatmap_stride=2))
+    x = torch.rand(1, 3, 64, 64)
+    with torch.no_grad():
+        heat, layers = net2(x)
+        assert heat.shape == (1, 3, 32, 32) and layers.shape == (1, 5, 16, 16)
+        assert torch.allclose(layers, net4(x)[1], atol=1e-6)
+    assert from_checkpoint(checkpoint(net2)).cfg.heatmap_stride == 2
+    # More transformer blocks and residual head blocks start as the identity.
+    deeper = from_checkpoint(ckpt, replace(cfg4, depth=3, head_blocks=1))
+    with torch.no_grad():
+        for a, b in zip(deeper(x), net4(x), strict=True):
+            assert torch.allclose(a, b, atol=1e-5)
+    with pytest.raises(ValueError, match="do not fit"):
+        from_checkpoint(ckpt, replace(cfg4, width=48, heads=2))
+    with pytest.raises(ValueError, match="heatmap_stride"):
+        ModelConfig(heatmap_stride=3)
+
+
+def test_rotation_moves_keypoints_with_the_image() -> None:
+    """A turn by 90 degrees and a zoom: the labelled pixel lands under its moved keypoint,
+    and a keypoint turned out of the image is dropped."""
+    from topofold_perception.train import rotate_and_scale
+
+    rgb = np.zeros((32, 32, 3), np.uint8)
+    layers = np.zeros((32, 32), np.uint8)
+    layers[5, 20] = 3
+    rgb[5, 20] = 255
+    kps = np.array([[20.5, 5.5, 1], [0.2, 0.2, 0]], np.float32)  # the pixel's centre, a corner
+    for angle, scale in ((90.0, 1.0), (-90.0, 1.0), (0.0, 1.0)):
+        r, lab, moved = rotate_and_scale(rgb, layers, kps, angle, scale)
+        u, v = moved[0, :2]
+        assert lab[int(v), int(u)] == 3 and r[int(v), int(u)].max() > 200, (angle, u, v)
+    _, lab, moved = rotate_and_scale(rgb, layers, kps, 0.0, 1.5)
+    assert len(moved) == 1 and lab[int(moved[0, 1]), int(moved[0, 0])] == 3
+    assert moved[0, 2] == 1
+
+
+def test_focal_loss_rewards_the_right_peak_and_weighs_types_alike() -> None:
+    from topofold_perception.train import focal_heatmap_loss, heatmap_targets
+
+    kps = [np.array([[18.0, 18.0, 0], [42.0, 10.0, 2]], np.float32)]
+    target = torch.from_numpy(heatmap_targets(kps, 16, 4.0, 1.5, peak_cells=True))
+    assert target[0, 0, 4, 4] == 1.0 and target[0, 2, 2, 10] == 1.0 and target[0, 1].max() == 0
+    w = torch.ones(3)
+    good = torch.where(target >= 1, 6.0, -6.0)
+    shifted = torch.roll(good, shifts=3, dims=-1)
+    assert focal_heatmap_loss(good, target, 2.0, 4.0, w) < 0.05
+    assert focal_heatmap_loss(shifted, target, 2.0, 4.0, w) > 1.0
+    # Per-type normalisation: missing one of one type's peaks costs what it costs for another.
+    miss_vertex, miss_sleeve = good.clone(), good.clone()
+    miss_vertex[0, 0, 4, 4] = -6.0
+    miss_sleeve[0, 2, 2, 10] = -6.0
+    assert torch.isclose(focal_heatmap_loss(miss_vertex, target, 2.0, 4.0, w),
+                         focal_heatmap_loss(miss_sleeve, target, 2.0, 4.0, w))
+
+
+def test_per_type_decoders_are_stored_and_used(tmp_path: Path) -> None:
+    from dataclasses import asdict
+
+    from topofold_perception.infer import Perceiver
+    from topofold_perception.models import ModelConfig, PerceptionNet, checkpoint
+    from topofold_perception.peaks import PeakConfig
+
+    net = PerceptionNet(ModelConfig(image_px=64, width=32, depth=1, heads=2))
+    by_type = {"vertex": PeakConfig(0.5, 0.3), "crease": PeakConfig(0.1, 0.8),
+               "sleeve": PeakConfig(0.2, 0.5)}
+    torch.save(checkpoint(net, {"peaks": asdict(PeakConfig(0.4, 0.2)),
+                                "peaks_by_type": {k: asdict(v) for k, v in by_type.items()}}),
+               tmp_path / "perception.pt")
+    assert Perceiver.load(tmp_path).peaks_by_type == by_type
+    torch.save(checkpoint(net, {"peaks": asdict(PeakConfig(0.4, 0.2))}),
+               tmp_path / "perception.pt")  # an older checkpoint: one decoder for all
+    assert set(Perceiver.load(tmp_path).peaks_by_type.values()) == {PeakConfig(0.4, 0.2)}
+    with pytest.raises(ValueError, match="crease"):
+        Perceiver(net, {"vertex": PeakConfig(), "sleeve": PeakConfig()})
+
+
 def test_bad_images_are_rejected_with_a_reason() -> None:
     from topofold_perception.infer import PerceptionInputError, check_image
 
@@ -146,7 +240,28 @@ def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("perception")
     record_episode(seed=3, k=0, out_dir=out, max_frames=2)  # the fling under two looks
     record_episode(seed=4, k=9, out_dir=out, max_frames=1)  # a test-split episode
+    record_episode(seed=5, k=8, out_dir=out, max_frames=1)  # a val-split episode
     return out
+
+
+def test_decoder_is_tuned_again_on_val_without_touching_the_network(tiny_dataset: Path,
+                                                                    tmp_path: Path) -> None:
+    from topofold_perception.infer import Perceiver
+    from topofold_perception.models import ModelConfig, PerceptionNet, checkpoint
+    from topofold_perception.train import retune_decoder
+
+    torch.manual_seed(0)
+    net = PerceptionNet(ModelConfig(image_px=64, width=32, depth=1, heads=2))
+    torch.save(checkpoint(net, {"summary": {"command": "a training run"}}),
+               tmp_path / "perception.pt")
+    decoder = retune_decoder(tmp_path / "perception.pt", tiny_dataset, tmp_path / "out")
+    assert decoder["val_frames"] == 1
+    ckpt = torch.load(tmp_path / "out" / "perception.pt", weights_only=True)
+    assert ckpt["extra"]["summary"]["command"] == "a training run"
+    assert ckpt["extra"]["summary"]["decoder"]["val_frames"] == 1
+    for name, value in net.state_dict().items():
+        assert torch.equal(ckpt["state_dict"][name], value), name
+    assert set(Perceiver.load(tmp_path / "out").peaks_by_type) == {"vertex", "crease", "sleeve"}
 
 
 def test_dataset_frames_round_trip(tiny_dataset: Path) -> None:
@@ -232,7 +347,8 @@ def test_perceiver_output_contract(perceiver, fresh_frames) -> None:
     frame = fresh_frames[0]
     out = perceiver.run(frame.rgb)
     assert out.segmentation.shape == (256, 256) and out.segmentation.dtype == np.uint8
-    assert out.heatmaps.shape == (3, 64, 64) and out.heatmaps.dtype == np.float32
+    side = 256 // perceiver.model.cfg.heatmap_stride
+    assert out.heatmaps.shape == (3, side, side) and out.heatmaps.dtype == np.float32
     assert all(isinstance(k, Keypoint) and 0 <= k.score <= 1 for k in out.keypoints)
     assert {"network", "peaks", "total"} <= set(out.timings_ms)
     # Half the size in: the same garment, keypoints in the smaller image's pixels.

@@ -35,7 +35,8 @@ def run_data(args: argparse.Namespace) -> int:
 
 
 def add_train_arguments(verbs: argparse._SubParsersAction) -> None:
-    from topofold_perception.train import TrainConfig
+    from topofold_perception.models import ModelConfig
+    from topofold_perception.train import HEATMAP_LOSSES, TrainConfig
 
     d = TrainConfig()
     p = verbs.add_parser("perception", help="the shared keypoint + segmentation network")
@@ -53,26 +54,84 @@ def add_train_arguments(verbs: argparse._SubParsersAction) -> None:
     p.add_argument("--max-train-frames", type=int, default=0, help="0 = all")
     p.add_argument("--sigma", type=float, default=d.heatmap_sigma_px,
                    help="heatmap target sigma in heatmap pixels (4 image pixels each at 256)")
+    p.add_argument("--heatmap-loss", choices=HEATMAP_LOSSES, default=d.heatmap_loss,
+                   help="bce: weighted binary cross-entropy; focal: CenterNet's focal loss, "
+                        "normalised per node type")
+    p.add_argument("--heatmap-stride", type=int, choices=(2, 4), default=None,
+                   help="image pixels per heatmap pixel (default: the --init checkpoint's, "
+                        "else 4); 2 adds a deconvolution to S/2 (warm-starts from a stride-4 "
+                        "checkpoint)")
+    p.add_argument("--depth", type=int, default=None,
+                   help="transformer blocks (default: the --init checkpoint's, else "
+                        f"{ModelConfig().depth}); more than --init's: the new ones start as "
+                        "the identity")
+    p.add_argument("--head-blocks", type=int, default=None,
+                   help="residual 3x3 blocks before each head (default: the --init "
+                        "checkpoint's, else 0); new ones start as the identity")
+    p.add_argument("--time-limit-min", type=float, default=0.0,
+                   help="stop early after this many minutes of training (0: none); the "
+                        "steps done are recorded")
+    p.add_argument("--rotate-deg", type=float, default=d.rotate_deg,
+                   help="augmentation: rotate by up to +-DEG (0: none)")
+    p.add_argument("--scale-jitter", type=float, default=d.scale_jitter,
+                   help="augmentation: zoom by a factor in [1 - S, 1 + S] (0: none)")
+    p.add_argument("--seg-weight-power", type=float, default=d.seg_weight_power,
+                   help="layer class weights = pixel frequency ** -POWER")
     p.add_argument("--work-dir", type=Path, default=Path("runs/perception/train"),
                    help="where the resumable checkpoint is kept")
     p.add_argument("--init", type=Path, default=None,
                    help="start from this perception.pt (a second stage, warm restart)")
+    p.add_argument("--tune-decoder-only", action="store_true",
+                   help="no training: choose the peak decoder of --init again on the val "
+                        "split(s) (--val-frames of them, 0 = all) and write it to --out")
+    p.add_argument("--val-frames", type=int, default=0,
+                   help="with --tune-decoder-only: val frames to tune on (0 = all)")
     p.add_argument("--resume", action="store_true",
                    help="continue from WORK_DIR/last.pt (same data and settings)")
     p.set_defaults(func=run_train)
 
 
 def run_train(args: argparse.Namespace) -> int:
-    from topofold_perception.data import PerceptionDataError
-    from topofold_perception.train import TrainConfig, train
+    from dataclasses import replace
 
+    import torch
+
+    from topofold_perception.data import PerceptionDataError
+    from topofold_perception.models import ModelConfig
+    from topofold_perception.train import TrainConfig, retune_decoder, train
+
+    if args.tune_decoder_only:
+        if args.init is None:
+            raise SystemExit("topofold train perception: --tune-decoder-only needs --init")
+        try:
+            decoder = retune_decoder(args.init, args.data, args.out, args.val_frames,
+                                     args.threads)
+        except (PerceptionDataError, ValueError, FileNotFoundError) as err:
+            raise SystemExit(f"topofold train perception: {err}") from err
+        print(f"decoder tuned on {decoder['val_frames']} val frames: mean F1@8px "
+              f"{decoder['val_mean_f1_8px']:.3f}, {decoder['peaks_by_type']} -> "
+              f"{args.out / 'perception.pt'}")
+        return 0
     try:
         cfg = TrainConfig(steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
                           threads=args.threads, max_train_frames=args.max_train_frames,
-                          heatmap_sigma_px=args.sigma)
-        result = train(args.data, args.out, cfg=cfg, work_dir=args.work_dir,
-                       resume=args.resume, init=args.init)
-    except (PerceptionDataError, ValueError) as err:
+                          heatmap_sigma_px=args.sigma, heatmap_loss=args.heatmap_loss,
+                          seg_weight_power=args.seg_weight_power, rotate_deg=args.rotate_deg,
+                          scale_jitter=args.scale_jitter,
+                          time_limit_s=args.time_limit_min * 60.0)
+        changes = {k: v for k, v in (("heatmap_stride", args.heatmap_stride),
+                                     ("depth", args.depth),
+                                     ("head_blocks", args.head_blocks)) if v is not None}
+        model_cfg = None
+        if changes:
+            base = ModelConfig()
+            if args.init is not None:
+                ckpt = torch.load(args.init, map_location="cpu", weights_only=True)
+                base = ModelConfig.from_dict(ckpt["config"])
+            model_cfg = replace(base, **changes)
+        result = train(args.data, args.out, model_cfg=model_cfg, cfg=cfg,
+                       work_dir=args.work_dir, resume=args.resume, init=args.init)
+    except (PerceptionDataError, ValueError, FileNotFoundError) as err:
         raise SystemExit(f"topofold train perception: {err}") from err
     print(f"{result['parameters']} parameters, {result['train_frames']} training frames, "
           f"{result['train_wall_s'] / 60:.1f} min; val mean F1@8px "

@@ -44,28 +44,40 @@ def check_image(rgb: np.ndarray) -> np.ndarray:
 
 
 class Perceiver:
-    """The keypoint + segmentation network with its peak decoder."""
+    """The keypoint + segmentation network with its peak decoder (one for every node type,
+    or one per type: ``peaks`` {type: PeakConfig}, every type of ``KEYPOINT_TYPES``)."""
 
-    def __init__(self, model: PerceptionNet, peaks: PeakConfig | None = None,
+    def __init__(self, model: PerceptionNet,
+                 peaks: PeakConfig | dict[str, PeakConfig] | None = None,
                  threads: int | None = None) -> None:
         self.model = model.eval()
-        self.peaks = peaks or PeakConfig()
+        if isinstance(peaks, dict):
+            missing = set(KEYPOINT_TYPES) - set(peaks)
+            if missing:
+                raise ValueError(f"no peak decoder for node types {sorted(missing)}")
+            self.peaks_by_type = {k: peaks[k] for k in KEYPOINT_TYPES}
+        else:
+            self.peaks_by_type = dict.fromkeys(KEYPOINT_TYPES, peaks or PeakConfig())
         if threads is not None:
             torch.set_num_threads(threads)
 
     @staticmethod
-    def load(weights_dir: Path | None = None, peaks: PeakConfig | None = None,
+    def load(weights_dir: Path | None = None,
+             peaks: PeakConfig | dict[str, PeakConfig] | None = None,
              threads: int | None = None) -> Perceiver:
         """The network from ``weights_dir/perception.pt`` (default: the committed weights);
-        the decoder settings stored with it unless ``peaks`` is given."""
+        the decoder settings stored with it (per type where it has them) unless ``peaks`` is
+        given."""
         path = Path(weights_dir or WEIGHTS_DIR) / WEIGHTS_FILE
         if not path.is_file():
             raise FileNotFoundError(f"no perception weights at {path}; train them with "
                                     "`topofold train perception --data DIR`")
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-        stored = ckpt.get("extra", {}).get("peaks")
-        if peaks is None and stored:
-            peaks = PeakConfig(**stored)
+        extra = ckpt.get("extra", {})
+        if peaks is None and extra.get("peaks_by_type"):
+            peaks = {k: PeakConfig(**v) for k, v in extra["peaks_by_type"].items()}
+        elif peaks is None and extra.get("peaks"):
+            peaks = PeakConfig(**extra["peaks"])
         return Perceiver(from_checkpoint(ckpt), peaks, threads)
 
     @property
@@ -74,7 +86,8 @@ class Perceiver:
 
     @torch.no_grad()
     def forward(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(heatmaps [3, S/4, S/4] in [0, 1], layer logits [5, H, W]) for one image."""
+        """(heatmaps [3, S/r, S/r] in [0, 1] (r: the model's ``heatmap_stride``), layer
+        logits [5, H, W]) for one image."""
         arr = check_image(rgb)
         h, w = arr.shape[:2]
         x = torch.from_numpy(arr).permute(2, 0, 1)[None].float() / 255.0
@@ -94,7 +107,7 @@ class Perceiver:
         su, sv = w / heat.shape[2], h / heat.shape[1]
         keypoints = []
         for k, kind in enumerate(KEYPOINT_TYPES):
-            for peak in decode_peaks(heat[k], self.peaks):
+            for peak in decode_peaks(heat[k], self.peaks_by_type[kind]):
                 u, _ = to_image_pixels(peak.x, peak.y, su)
                 _, v = to_image_pixels(peak.x, peak.y, sv)
                 keypoints.append(Keypoint(type=kind, u=float(u), v=float(v),

@@ -25,9 +25,10 @@ tokens of a small-width ViT at a fraction of the cost, and keep fine detail for 
 ("early convolutions help transformers see better", Xiao et al., 2021).
 
 Shapes: input ``rgb`` [B, 3, S, S] float in [0, 1] (S = ``image_px``, default 256), outputs
-``heatmaps`` [B, 3, S/4, S/4] (logits; sigmoid gives the heatmap in [0, 1]) and ``layers``
-[B, 5, S/2, S/2] (logits). The input normalisation lives in buffers, and the configuration is
-a plain dict, so ``torch.load(weights_only=True)`` restores a checkpoint.
+``heatmaps`` [B, 3, S/r, S/r] (r = ``heatmap_stride``, 4 or 2; logits; sigmoid gives the
+heatmap in [0, 1]) and ``layers`` [B, 5, S/4, S/4] (logits). The input normalisation lives
+in buffers, and the configuration is a plain dict, so ``torch.load(weights_only=True)``
+restores a checkpoint.
 """
 
 from __future__ import annotations
@@ -55,6 +56,13 @@ class ModelConfig:
     heads: int = 3
     mlp_ratio: float = 2.0
     decoder_channels: tuple[int, int] = (48, 32)  # at S/8, S/4
+    # Image pixels per heatmap pixel: 4 (the heatmaps at S/4, ViTPose's two deconvolutions)
+    # or 2 (a third deconvolution to S/2, fused with a stride-2 convolution of the image).
+    heatmap_stride: int = 4
+    stem2_channels: int = 16  # the S/2 skip's channels (heatmap_stride 2 only)
+    # Residual 3x3 blocks before each head (0: none, the heads see only 1x1 convolutions
+    # after the last upsampling): local context at the heads' resolution.
+    head_blocks: int = 0
 
     def __post_init__(self) -> None:
         if self.image_px % 16 or self.image_px < 64:
@@ -63,6 +71,10 @@ class ModelConfig:
             raise ValueError(f"width {self.width} must be divisible by heads {self.heads}")
         if self.depth < 1 or self.mlp_ratio <= 0:
             raise ValueError("depth must be >= 1 and mlp_ratio > 0")
+        if self.head_blocks < 0:
+            raise ValueError(f"head_blocks {self.head_blocks} must be >= 0")
+        if self.heatmap_stride not in (2, 4):
+            raise ValueError(f"heatmap_stride {self.heatmap_stride} must be 2 or 4")
 
     @property
     def tokens_per_side(self) -> int:
@@ -86,6 +98,21 @@ def _deconv_bn(cin: int, cout: int) -> nn.Sequential:
     """ViTPose's upsampling block: 4x4 transposed convolution, stride 2, BN, ReLU."""
     return nn.Sequential(nn.ConvTranspose2d(cin, cout, 4, 2, 1, bias=False),
                          nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+class ResidualConvBlock(nn.Module):
+    """x + BN(conv3x3(ReLU(BN(conv3x3(x))))): [B, C, h, w] -> same. The last BN's scale
+    starts at 0, so a new block is the identity (a warm start keeps the network's function)."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        self.body = nn.Sequential(_conv_bn(channels, channels),
+                                  nn.Conv2d(channels, channels, 3, 1, 1, bias=False),
+                                  nn.BatchNorm2d(channels))
+        nn.init.zeros_(self.body[-1].weight)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.body(x)
 
 
 class Block(nn.Module):
@@ -152,6 +179,16 @@ class PerceptionNet(nn.Module):
         self.fuse1 = _conv_bn(d1 + c2, d1, k=1)
         self.up2 = _deconv_bn(d1, d2)
         self.fuse2 = _conv_bn(d2 + c1, d2, k=1)
+        if self.cfg.heatmap_stride == 2:
+            # Keypoint-only refinement to S/2: localisation at 2 px instead of 4 (the layer
+            # head stays at S/4; its boundaries come from the bilinear upsampling).
+            self.stem2 = _conv_bn(3, self.cfg.stem2_channels, stride=2)
+            self.up3 = _deconv_bn(d2, d2)
+            self.fuse3 = _conv_bn(d2 + self.cfg.stem2_channels, d2, k=1)
+        self.kp_blocks = nn.Sequential(*[ResidualConvBlock(d2)
+                                         for _ in range(self.cfg.head_blocks)])
+        self.seg_blocks = nn.Sequential(*[ResidualConvBlock(d2)
+                                          for _ in range(self.cfg.head_blocks)])
         # One private 1x1 layer per task, then the outputs.
         self.kp_head = nn.Sequential(_conv_bn(d2, d2, k=1),
                                      nn.Conv2d(d2, len(KEYPOINT_TYPES), 1))
@@ -161,13 +198,17 @@ class PerceptionNet(nn.Module):
         nn.init.constant_(self.kp_head[-1].bias, -4.6)
 
     def forward(self, rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """[B, 3, S, S] in [0, 1] -> (heatmap logits [B, 3, S/4, S/4],
-        layer logits [B, 5, S/4, S/4])."""
+        """[B, 3, S, S] in [0, 1] -> (heatmap logits [B, 3, S/r, S/r] with r =
+        ``heatmap_stride``, layer logits [B, 5, S/4, S/4])."""
         x = (rgb - self.rgb_mean) / self.rgb_std
         tokens, s4, s8 = self.encoder(x)
         f8 = self.fuse1(torch.cat([self.up1(tokens), s8], 1))
         f4 = self.fuse2(torch.cat([self.up2(f8), s4], 1))
-        return self.kp_head(f4), self.seg_head(f4)
+        kp = self.kp_blocks(f4)
+        seg = self.seg_head(self.seg_blocks(f4))
+        if self.cfg.heatmap_stride == 2:
+            kp = self.fuse3(torch.cat([self.up3(kp), self.stem2(x)], 1))
+        return self.kp_head(kp), seg
 
 
 def parameter_count(model: nn.Module) -> int:
@@ -181,9 +222,30 @@ def checkpoint(model: PerceptionNet, extra: dict | None = None) -> dict:
             "extra": dict(extra or {})}
 
 
-def from_checkpoint(ckpt: dict) -> PerceptionNet:
+def from_checkpoint(ckpt: dict, cfg: ModelConfig | None = None) -> PerceptionNet:
+    """The network of ``ckpt``. With ``cfg`` (another configuration: a finer
+    ``heatmap_stride``, a greater ``depth``): that network, with every weight ``ckpt`` has for
+    it, its new modules freshly initialised (a warm start; transformer blocks beyond the
+    checkpoint's depth start as the identity, so the network computes what the checkpoint
+    did); a weight of another shape is an error."""
     if ckpt.get("format") != "topofold_perception/PerceptionNet":
         raise ValueError(f"not a PerceptionNet checkpoint (format {ckpt.get('format')!r})")
-    model = PerceptionNet(ModelConfig.from_dict(ckpt["config"]))
-    model.load_state_dict(ckpt["state_dict"])
+    stored = ModelConfig.from_dict(ckpt["config"])
+    if cfg is None or cfg == stored:
+        model = PerceptionNet(stored)
+        model.load_state_dict(ckpt["state_dict"])
+        return model.eval()
+    model = PerceptionNet(cfg)
+    try:
+        result = model.load_state_dict(ckpt["state_dict"], strict=False)
+    except RuntimeError as err:
+        raise ValueError(f"the checkpoint's weights do not fit {cfg}: {err}") from err
+    if result.unexpected_keys:
+        raise ValueError(f"the checkpoint has weights that {cfg} lacks: "
+                         f"{result.unexpected_keys[:4]}")
+    with torch.no_grad():
+        for block in model.encoder.blocks[stored.depth:]:
+            for layer in (block.attn.out_proj, block.mlp[-1]):  # residual branches -> 0
+                layer.weight.zero_()
+                layer.bias.zero_()
     return model.eval()

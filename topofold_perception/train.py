@@ -1,18 +1,23 @@
 """Training of the shared keypoint + segmentation network (``topofold train perception``).
 
-Losses: heatmaps by binary cross-entropy against Gaussian targets (sigma ``heatmap_sigma_px``
-heatmap pixels, centred at the nodes' sub-pixel positions; pixels near a node weighted up, so
-the sparse peaks are not drowned by the background), layers by cross-entropy on the bilinearly
-upsampled logits at half the image resolution, with class weights from the training split's
-pixel frequencies (inverse square root, so the rare 2+-layer class counts). AdamW, linear
+Losses: heatmaps against Gaussian targets (sigma ``heatmap_sigma_px`` heatmap pixels, centred
+at the nodes' sub-pixel positions), either by binary cross-entropy with the pixels near a node
+weighted up (``heatmap_loss="bce"``, so the sparse peaks are not drowned by the background) or
+by CenterNet's penalty-reduced focal loss (``"focal"``, Zhou et al., 2019: the cell nearest each
+node is the positive, its neighbours' penalty reduced by (1 - target)^beta, normalised by the
+positives of each node type, so the rare crease counts as much as the vertex and each node is
+one sharp peak); layers by cross-entropy on the bilinearly upsampled logits at half the image
+resolution, with class weights from the training split's pixel frequencies (inverse power
+``seg_weight_power``, default the square root, so the rare 2+-layer class counts). AdamW, linear
 warm-up then cosine decay, a fixed number of steps. Augmentation: horizontal and vertical flips
 (the node types have no left/right), colour jitter (brightness, contrast, saturation, an RGB
-channel permutation, noise). Everything seeded; a checkpoint every ``checkpoint_every`` steps
-lets ``--resume`` continue a stopped run where it was.
+channel permutation, noise), and optionally a rotation and zoom about the image centre.
+Everything seeded; a checkpoint every ``checkpoint_every`` steps lets ``--resume`` continue a
+stopped run where it was.
 
 After training, the peak decoder's threshold and k_h are chosen on the validation split (a
-small grid, best mean F1 at 8 px) and stored with the weights. Writes ``perception.pt``, the
-training curve ``perception_curves.png`` and ``train.json`` next to it.
+small grid, best F1 at 8 px, per node type) and stored with the weights. Writes
+``perception.pt``, the training curve ``perception_curves.png`` and ``train.json`` next to it.
 """
 
 from __future__ import annotations
@@ -39,6 +44,8 @@ from topofold_perception.models import (
 from topofold_perception.peaks import PeakConfig, decode_peaks, to_image_pixels
 from topofold_perception.types import KEYPOINT_TYPES, LAYER_CLASSES
 
+HEATMAP_LOSSES = ("bce", "focal")
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -57,12 +64,25 @@ class TrainConfig:
     checkpoint_every: int = 50
     threads: int = 1
     max_train_frames: int = 0  # 0 = all
+    heatmap_loss: str = "bce"  # "bce" (weighted binary cross-entropy) or "focal" (CenterNet)
+    focal_alpha: float = 2.0  # CenterNet's exponents
+    focal_beta: float = 4.0
+    seg_weight_power: float = 0.5  # layer class weight = frequency ** -power
+    time_limit_s: float = 0.0  # stop early after this much training time (0: none)
+    rotate_deg: float = 0.0  # augmentation: a rotation by up to +-rotate_deg (0 = none)
+    scale_jitter: float = 0.0  # and a zoom by a factor in [1 - s, 1 + s] (0 = none)
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch < 1 or self.lr <= 0:
             raise ValueError("steps, batch and lr must be positive")
         if self.heatmap_sigma_px <= 0:
             raise ValueError("heatmap_sigma_px must be positive")
+        if self.heatmap_loss not in HEATMAP_LOSSES:
+            raise ValueError(f"heatmap_loss {self.heatmap_loss!r}: use one of {HEATMAP_LOSSES}")
+        if self.seg_weight_power < 0:
+            raise ValueError("seg_weight_power must be >= 0")
+        if not 0 <= self.rotate_deg <= 180 or not 0 <= self.scale_jitter < 1:
+            raise ValueError("rotate_deg must lie in [0, 180] and scale_jitter in [0, 1)")
 
 
 @dataclass
@@ -75,10 +95,11 @@ class History:
     val_miou: list[float] = field(default_factory=list)
 
 
-def heatmap_targets(keypoints: list[np.ndarray], size: int, stride_px: float, sigma: float
-                    ) -> np.ndarray:
+def heatmap_targets(keypoints: list[np.ndarray], size: int, stride_px: float, sigma: float,
+                    peak_cells: bool = False) -> np.ndarray:
     """[B, 3, size, size] Gaussian targets (max over nodes) from per-frame [K, 3]
-    (u, v, type) image-pixel keypoints."""
+    (u, v, type) image-pixel keypoints. ``peak_cells``: the cell nearest each node is set to
+    exactly 1 (the focal loss's positives)."""
     out = np.zeros((len(keypoints), len(KEYPOINT_TYPES), size, size), np.float32)
     grid = np.arange(size, dtype=np.float32)
     for b, kp in enumerate(keypoints):
@@ -87,16 +108,65 @@ def heatmap_targets(keypoints: list[np.ndarray], size: int, stride_px: float, si
             gx = np.exp(-((grid - x) ** 2) / (2 * sigma**2))
             gy = np.exp(-((grid - y) ** 2) / (2 * sigma**2))
             np.maximum(out[b, int(t)], gy[:, None] * gx[None, :], out=out[b, int(t)])
+            if peak_cells:
+                col, row = int(round(x)), int(round(y))
+                if 0 <= col < size and 0 <= row < size:
+                    out[b, int(t), row, col] = 1.0
     return out
 
 
+def focal_heatmap_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float, beta: float,
+                       type_weights: torch.Tensor) -> torch.Tensor:
+    """CenterNet's penalty-reduced pixel-wise focal loss. ``logits``, ``target`` [B, T, h, w]
+    (target 1 exactly at the positives); each type's sum is divided by that type's positives
+    in the batch (at least 1), then weighted by ``type_weights`` [T] and summed over types."""
+    pos = target.ge(1.0).to(logits.dtype)
+    log_p = functional.logsigmoid(logits)
+    log_not_p = functional.logsigmoid(-logits)
+    p = log_p.exp()
+    pos_loss = -((1 - p) ** alpha) * log_p * pos
+    neg_loss = -((1 - target) ** beta) * (p ** alpha) * log_not_p * (1 - pos)
+    per_type = (pos_loss + neg_loss).sum((0, 2, 3)) / pos.sum((0, 2, 3)).clamp(min=1.0)
+    return (per_type * type_weights).sum() / type_weights.sum()
+
+
+def rotate_and_scale(rgb: np.ndarray, layers: np.ndarray, keypoints: np.ndarray,
+                     angle_deg: float, scale: float
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One frame turned by ``angle_deg`` and zoomed by ``scale`` about the image centre:
+    rgb [H, W, 3] (bilinear, borders replicated: the table goes on), layers [H, W]
+    (nearest, background outside), keypoints [K, 3] (u, v, type) moved, those that leave the
+    image dropped."""
+    import cv2
+
+    h, w = layers.shape
+    m = cv2.getRotationMatrix2D((w / 2, h / 2), angle_deg, scale)  # on corner-origin pixels
+    # cv2 puts pixel centres at integers, ours are at +0.5: the same map in its coordinates.
+    mc = m.copy()
+    mc[:, 2] += m[:, :2].sum(1) * 0.5 - 0.5
+    rgb = cv2.warpAffine(rgb, mc, (w, h), flags=cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)
+    layers = cv2.warpAffine(layers, mc, (w, h), flags=cv2.INTER_NEAREST,
+                            borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    uv = keypoints[:, :2] @ m[:, :2].T + m[:, 2]
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    out = np.c_[uv, keypoints[:, 2]].astype(np.float32)[inside]
+    return rgb, layers, out
+
+
 def augment(rgb: np.ndarray, layers: np.ndarray, keypoints: list[np.ndarray],
-            rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor, list[np.ndarray]]:
-    """Flips and colour jitter of a batch: rgb [B, H, W, 3] uint8 -> [B, 3, H, W] float,
-    layers [B, H, W] -> long, keypoints flipped to match."""
+            rng: np.random.Generator, rotate_deg: float = 0.0, scale_jitter: float = 0.0
+            ) -> tuple[torch.Tensor, torch.Tensor, list[np.ndarray]]:
+    """Flips, (optionally) rotation and zoom, and colour jitter of a batch: rgb [B, H, W, 3]
+    uint8 -> [B, 3, H, W] float, layers [B, H, W] -> long, keypoints moved to match."""
     b, h, w, _ = rgb.shape
     rgb, layers, kps = rgb.copy(), layers.copy(), [k.copy() for k in keypoints]
     for i in range(b):
+        if rotate_deg > 0 or scale_jitter > 0:  # no draws when off: the old stream stays
+            angle = float(rng.uniform(-rotate_deg, rotate_deg))
+            scale = float(rng.uniform(1 - scale_jitter, 1 + scale_jitter))
+            rgb[i], layers[i], kps[i] = rotate_and_scale(rgb[i], layers[i], kps[i], angle,
+                                                         scale)
         if rng.random() < 0.5:
             rgb[i], layers[i] = rgb[i, :, ::-1], layers[i, :, ::-1]
             kps[i][:, 0] = w - kps[i][:, 0]
@@ -119,10 +189,11 @@ def augment(rgb: np.ndarray, layers: np.ndarray, keypoints: list[np.ndarray],
     return x.clamp(0, 1), torch.from_numpy(layers.astype(np.int64)), kps
 
 
-def class_weights(layers: np.ndarray) -> np.ndarray:
+def class_weights(layers: np.ndarray, power: float = 0.5) -> np.ndarray:
+    """Layer class weights frequency ** -power (1 / sqrt by default), mean 1."""
     counts = np.bincount(layers.ravel(), minlength=len(LAYER_CLASSES)).astype(float)
     freq = counts / counts.sum()
-    w = 1.0 / np.sqrt(np.maximum(freq, 1e-4))
+    w = np.maximum(freq, 1e-4) ** -power
     return (w / w.mean()).astype(np.float32)
 
 
@@ -131,11 +202,16 @@ def losses(model: PerceptionNet, x: torch.Tensor, layers: torch.Tensor,
            ) -> tuple[torch.Tensor, torch.Tensor]:
     heat, logits = model(x)
     size = heat.shape[-1]
+    focal = cfg.heatmap_loss == "focal"
     target = torch.from_numpy(heatmap_targets(keypoints, size, x.shape[-1] / size,
-                                              cfg.heatmap_sigma_px))
-    per_type = torch.tensor(cfg.type_weights, dtype=heat.dtype).view(1, -1, 1, 1)
-    kp = functional.binary_cross_entropy_with_logits(
-        heat, target, weight=(1.0 + cfg.peak_weight * target) * per_type)
+                                              cfg.heatmap_sigma_px, peak_cells=focal))
+    if focal:
+        kp = focal_heatmap_loss(heat, target, cfg.focal_alpha, cfg.focal_beta,
+                                torch.tensor(cfg.type_weights, dtype=heat.dtype))
+    else:
+        per_type = torch.tensor(cfg.type_weights, dtype=heat.dtype).view(1, -1, 1, 1)
+        kp = functional.binary_cross_entropy_with_logits(
+            heat, target, weight=(1.0 + cfg.peak_weight * target) * per_type)
     # At half the image resolution: 4x cheaper than full, and still finer than the logits.
     half = layers[:, ::2, ::2]
     up = functional.interpolate(logits, size=half.shape[-2:], mode="bilinear",
@@ -160,14 +236,19 @@ def predict(model: PerceptionNet, rgb: np.ndarray, batch: int = 16
     return np.concatenate(heats), np.concatenate(segs)
 
 
-def score(heats: np.ndarray, segs: np.ndarray, data: ArraySplit, peaks: PeakConfig,
-          image_px: int) -> tuple[KeypointScore, SegmentationScore]:
+def score(heats: np.ndarray, segs: np.ndarray, data: ArraySplit,
+          peaks: PeakConfig | dict[str, PeakConfig], image_px: int
+          ) -> tuple[KeypointScore, SegmentationScore]:
+    """Keypoint and layer scores of predictions on ``data``; ``peaks``: one decoder for all
+    types or one per type."""
     ks, ss = KeypointScore(), SegmentationScore()
     stride = image_px / heats.shape[-1]
+    by_type = peaks if isinstance(peaks, dict) else dict.fromkeys(KEYPOINT_TYPES, peaks)
     for i in range(len(heats)):
         pred = {}
         for t, kind in enumerate(KEYPOINT_TYPES):
-            pts = [to_image_pixels(p.x, p.y, stride) for p in decode_peaks(heats[i, t], peaks)]
+            pts = [to_image_pixels(p.x, p.y, stride)
+                   for p in decode_peaks(heats[i, t], by_type[kind])]
             pred[kind] = np.asarray(pts).reshape(-1, 2)
         ks.add(pred, truth_by_type(data.keypoints[i]))
         ss.add(segs[i], data.layers[i])
@@ -178,17 +259,45 @@ def mean_f1(ks: KeypointScore, radius: float = 8.0) -> float:
     return float(np.mean([ks.prf(t, radius)[2] for t in KEYPOINT_TYPES]))
 
 
+PEAK_THRESHOLDS = (0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6)
+PEAK_K_H = (0.1, 0.15, 0.2, 0.3, 0.5, 0.8)
+
+
 def tune_peaks(heats: np.ndarray, segs: np.ndarray, data: ArraySplit, image_px: int
                ) -> tuple[PeakConfig, float]:
     """The (threshold, k_h) of a small grid with the best mean F1 at 8 px on ``data``."""
     best = (PeakConfig(), -1.0)
-    for threshold in (0.2, 0.3, 0.4, 0.5, 0.6):
-        for k_h in (0.1, 0.15, 0.2, 0.3, 0.5, 0.8):
+    for threshold in PEAK_THRESHOLDS:
+        for k_h in PEAK_K_H:
             cfg = PeakConfig(threshold=threshold, k_h=k_h)
             f1 = mean_f1(score(heats, segs, data, cfg, image_px)[0])
             if f1 > best[1]:
                 best = (cfg, f1)
     return best
+
+
+def tune_peaks_by_type(heats: np.ndarray, data: ArraySplit, image_px: int
+                       ) -> dict[str, PeakConfig]:
+    """Per node type, the (threshold, k_h) of the grid with the best F1 at 8 px on ``data``
+    (ties: the first in grid order). ``heats`` [F, 3, h, w]."""
+    stride = image_px / heats.shape[-1]
+    truths = [truth_by_type(k) for k in data.keypoints]
+    out = {}
+    for t, kind in enumerate(KEYPOINT_TYPES):
+        best = (PeakConfig(), -1.0)
+        for threshold in PEAK_THRESHOLDS:
+            for k_h in PEAK_K_H:
+                cfg = PeakConfig(threshold=threshold, k_h=k_h)
+                ks = KeypointScore()
+                for i in range(len(heats)):
+                    pts = [to_image_pixels(p.x, p.y, stride)
+                           for p in decode_peaks(heats[i, t], cfg)]
+                    ks.add({kind: np.asarray(pts).reshape(-1, 2)}, truths[i])
+                f1 = ks.prf(kind, 8.0)[2]
+                if f1 > best[1]:
+                    best = (cfg, f1)
+        out[kind] = best[0]
+    return out
 
 
 def _lr(step: int, cfg: TrainConfig) -> float:
@@ -218,11 +327,11 @@ def train(data_dirs: Path | list[Path], out_dir: Path, model_cfg: ModelConfig | 
     """Train on the train splits of ``data_dirs`` (validate on their val splits), tune the
     decoder, save ``out_dir/perception.pt`` and the curves; returns a summary. ``work_dir``
     keeps the resumable checkpoint (default runs/perception/train). ``init``: start from the
-    weights of this ``perception.pt`` (a second stage: a warm restart of the schedule)."""
+    weights of this ``perception.pt`` (a second stage: a warm restart of the schedule), with
+    its configuration, or with ``model_cfg`` if given (new modules start fresh)."""
     from tqdm import tqdm
 
     cfg = cfg or TrainConfig()
-    model_cfg = model_cfg or ModelConfig()
     work_dir = Path(work_dir or "runs/perception/train")
     work_dir.mkdir(parents=True, exist_ok=True)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -231,17 +340,20 @@ def train(data_dirs: Path | list[Path], out_dir: Path, model_cfg: ModelConfig | 
     previous: dict = {}
     if init is not None:
         ckpt = torch.load(init, map_location="cpu", weights_only=True)
-        model_cfg = from_checkpoint(ckpt).cfg
+        model = from_checkpoint(ckpt, model_cfg)
+        model_cfg = model.cfg
         previous = ckpt.get("extra", {}).get("summary", {})
+    else:
+        model_cfg = model_cfg or ModelConfig()
+        model = PerceptionNet(model_cfg)
     t_load = time.monotonic()
     size = model_cfg.image_px
     data_dirs = [Path(data_dirs)] if isinstance(data_dirs, str | Path) else list(data_dirs)
     train_set = load_splits(data_dirs, "train", size, cfg.max_train_frames)
     val_set = load_splits(data_dirs, "val", size, cfg.val_frames)
     load_s = time.monotonic() - t_load
-    seg_w_np = class_weights(train_set.layers)
+    seg_w_np = class_weights(train_set.layers, cfg.seg_weight_power)
     seg_w = torch.from_numpy(seg_w_np)
-    model = PerceptionNet(model_cfg) if init is None else from_checkpoint(ckpt)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng(cfg.seed)
     history = History()
@@ -265,7 +377,8 @@ def train(data_dirs: Path | list[Path], out_dir: Path, model_cfg: ModelConfig | 
             g["lr"] = _lr(step, cfg)
         idx = rng.integers(0, n, cfg.batch)
         x, layers, kps = augment(train_set.rgb[idx], train_set.layers[idx],
-                                 [train_set.keypoints[i] for i in idx], rng)
+                                 [train_set.keypoints[i] for i in idx], rng,
+                                 cfg.rotate_deg, cfg.scale_jitter)
         kp_loss, seg_loss = losses(model, x, layers, kps, cfg, seg_w)
         loss = kp_loss + cfg.seg_weight * seg_loss
         opt.zero_grad(set_to_none=True)
@@ -285,32 +398,93 @@ def train(data_dirs: Path | list[Path], out_dir: Path, model_cfg: ModelConfig | 
             history.val_miou.append(ss.mean_iou())
             bar.write(f"step {done}: val mean F1@8px {history.val_f1_8px[-1]:.3f}, "
                       f"mean IoU {history.val_miou[-1]:.3f}")
-        if done % cfg.checkpoint_every == 0 or done == cfg.steps:
+        out_of_time = (cfg.time_limit_s > 0
+                       and wall_before + time.monotonic() - t0 > cfg.time_limit_s)
+        if done % cfg.checkpoint_every == 0 or done == cfg.steps or out_of_time:
             torch.save({"model": model.state_dict(), "opt": opt.state_dict(),
                         "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
                         "history": asdict(history), "step": done,
                         "wall_s": wall_before + time.monotonic() - t0}, state_path)
+        if out_of_time:
+            bar.write(f"time limit {cfg.time_limit_s:.0f} s reached after {done} steps")
+            break
     bar.close()
     wall = wall_before + time.monotonic() - t0
     heats, segs = predict(model, val_set.rgb)
-    peaks, val_f1 = tune_peaks(heats, segs, val_set, size)
-    _, ss = score(heats, segs, val_set, peaks, size)
+    peaks, _ = tune_peaks(heats, segs, val_set, size)
+    peaks_by_type = tune_peaks_by_type(heats, val_set, size)
+    ks, ss = score(heats, segs, val_set, peaks_by_type, size)
+    val_f1 = mean_f1(ks)
     summary = {
-        "command": f"topofold train perception --data {' '.join(map(str, data_dirs))} "
-                   f"--out {out_dir} --steps {cfg.steps} --batch {cfg.batch} --seed {cfg.seed}",
+        "command": train_command(data_dirs, out_dir, cfg, model_cfg, init),
         "data": [str(d) for d in data_dirs],
         "train_frames": n, "val_frames": len(val_set.rgb), "parameters": parameter_count(model),
+        "steps_done": history.step[-1] + 1 if history.step else start,
         "train_wall_s": wall, "load_wall_s": load_s, "threads": cfg.threads,
         "val_mean_f1_8px": val_f1, "val_mean_iou": ss.mean_iou(),
         "train": asdict(cfg), "model": model_cfg.as_dict(), "class_weights": seg_w_np.tolist(),
         "init": str(init) if init else None, "previous_stages": _stages(previous),
     }
-    torch.save(checkpoint(model, {"peaks": asdict(peaks), "summary": _plain(summary)}),
+    # "peaks" (one decoder for every type) stays for readers of older checkpoints.
+    torch.save(checkpoint(model, {"peaks": asdict(peaks),
+                                  "peaks_by_type": {k: asdict(v)
+                                                    for k, v in peaks_by_type.items()},
+                                  "summary": _plain(summary)}),
                out_dir / "perception.pt")
     (out_dir / "train.json").write_text(json.dumps({**summary, "history": asdict(history)},
                                                    indent=1))
     plot_curves(history, out_dir / "perception_curves.png")
-    return {**summary, "peaks": asdict(peaks)}
+    return {**summary, "peaks": {k: asdict(v) for k, v in peaks_by_type.items()}}
+
+
+def retune_decoder(weights: Path, data_dirs: Path | list[Path], out_dir: Path,
+                   frames: int = 0, threads: int = 1) -> dict:
+    """Choose the peak decoder of the checkpoint ``weights`` (a perception.pt) again, per
+    node type, on the val splits of ``data_dirs`` (at most ``frames`` frames; 0 = all: the
+    training run tunes on its ``val_frames`` only); the network is unchanged. Writes
+    ``out_dir/perception.pt`` (and updates ``out_dir/train.json`` if there is one)."""
+    torch.set_num_threads(threads)
+    ckpt = torch.load(weights, map_location="cpu", weights_only=True)
+    model = from_checkpoint(ckpt)
+    data_dirs = [Path(data_dirs)] if isinstance(data_dirs, str | Path) else list(data_dirs)
+    val_set = load_splits(data_dirs, "val", model.cfg.image_px, frames)
+    heats, segs = predict(model, val_set.rgb)
+    peaks, _ = tune_peaks(heats, segs, val_set, model.cfg.image_px)
+    peaks_by_type = tune_peaks_by_type(heats, val_set, model.cfg.image_px)
+    ks, ss = score(heats, segs, val_set, peaks_by_type, model.cfg.image_px)
+    decoder = {"command": f"topofold train perception --data "
+                          f"{' '.join(map(str, data_dirs))} --init {weights} --out {out_dir} "
+                          f"--tune-decoder-only --val-frames {frames}",
+               "val_frames": len(val_set.rgb), "val_mean_f1_8px": mean_f1(ks),
+               "val_mean_iou": ss.mean_iou(),
+               "peaks_by_type": {k: asdict(v) for k, v in peaks_by_type.items()}}
+    extra = dict(ckpt.get("extra", {}))
+    extra.update(peaks=asdict(peaks), peaks_by_type=decoder["peaks_by_type"])
+    extra["summary"] = _plain({**extra.get("summary", {}), "decoder": decoder})
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.save(checkpoint(model, extra), out_dir / "perception.pt")
+    log = out_dir / "train.json"
+    if log.is_file():
+        log.write_text(json.dumps({**json.loads(log.read_text()), "decoder": decoder},
+                                  indent=1))
+    return decoder
+
+
+def train_command(data_dirs: list[Path], out_dir: Path, cfg: TrainConfig,
+                  model_cfg: ModelConfig, init: Path | None) -> str:
+    """The ``topofold train perception`` command line that reproduces this run."""
+    parts = [f"topofold train perception --data {' '.join(map(str, data_dirs))}",
+             f"--out {out_dir} --steps {cfg.steps} --batch {cfg.batch} --seed {cfg.seed}",
+             f"--lr {cfg.lr:g} --sigma {cfg.heatmap_sigma_px:g}",
+             f"--heatmap-loss {cfg.heatmap_loss} --heatmap-stride {model_cfg.heatmap_stride}",
+             f"--depth {model_cfg.depth} --head-blocks {model_cfg.head_blocks}",
+             f"--rotate-deg {cfg.rotate_deg:g} --scale-jitter {cfg.scale_jitter:g}",
+             f"--seg-weight-power {cfg.seg_weight_power:g}"]
+    if cfg.time_limit_s > 0:
+        parts.append(f"--time-limit-min {cfg.time_limit_s / 60:g}")
+    if init is not None:
+        parts.append(f"--init {init}")
+    return " ".join(parts)
 
 
 def _stages(previous: dict) -> list[dict]:
