@@ -26,11 +26,12 @@ def gaussian_map(shape: tuple[int, int], peaks: list[tuple[float, float, float]]
     return out
 
 
-# Floors for the committed weights on two fresh frames (measured there: F1@8px vertex 0.67,
-# sleeve 0.21, mean IoU 0.64; a random network scores ~0): they catch a broken checkpoint,
-# decoder or pixel convention, not the goals (README, Perception, Measured).
-FLOOR_F1_8PX = 0.1
-FLOOR_MEAN_IOU = 0.4
+# Floors for the committed weights on two fresh frames (measured there: F1@8px vertex 0.79,
+# sleeve 0.67, mean IoU 0.67; the previous weights 0.86, 0.48, 0.67; a random network scores
+# ~0): they catch a broken checkpoint, decoder or pixel convention, not the goals (README,
+# Perception, Measured).
+FLOOR_F1_8PX = 0.3
+FLOOR_MEAN_IOU = 0.5
 
 
 # --- peak decoding -----------------------------------------------------------------------
