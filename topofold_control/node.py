@@ -49,6 +49,7 @@ from topofold_control.planner import PlannerConfig
 from topofold_sim import panda
 
 FINGER_NAMES = ("panda_finger_joint1", "panda_finger_joint2")
+NO_GRAPH_WAIT_S = 0.5  # the most a tick waits while no graph has ever arrived
 
 
 @dataclass(frozen=True)
@@ -174,8 +175,12 @@ class ControllerNode(Node):
         if current and self.cfg.jacobian_wait and self._holding_node and \
                 self._graph.source != "truth":
             current = self._jacobian is not None and self._jacobian.stamp_ns >= now_ns - 1000
-        wait = self.cfg.input_wait_s if self._counts["ticks"] or self._graph is not None \
-            else max(self.cfg.input_wait_s, float(self.cfg.start_wait_s))
+        if self._graph is not None:
+            wait = self.cfg.input_wait_s
+        elif not self._counts["ticks"]:
+            wait = max(self.cfg.input_wait_s, float(self.cfg.start_wait_s))
+        else:  # no graph yet (perception has not extracted one): do not stall the sim on it
+            wait = min(self.cfg.input_wait_s, NO_GRAPH_WAIT_S)
         if not current and time.monotonic() - self._due_since < wait:
             return
         if not current:
