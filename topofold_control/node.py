@@ -17,8 +17,8 @@ every frame in which the action it has holds a node, so every tick of the fold u
 frame's J_f. The action and status are published before the command, so they reach the
 dynamics node before the frame that command produces. ``open_loop`` is the controller's
 open-loop baseline (``ControllerConfig.open_loop``). With ``exit_when_done`` the node exits
-``done_hold_s`` (sim time) after the fold is done (the launcher's ``exit_shuts_down`` ends the
-run there).
+``done_hold_s`` (sim time) after the fold is done, or gives up at ``max_sim_s`` (the
+launcher's ``exit_shuts_down`` ends the run there).
 """
 
 from __future__ import annotations
@@ -63,6 +63,9 @@ class ControllerNodeConfig:
     open_loop: bool = False
     exit_when_done: bool = False
     done_hold_s: float = 0.5
+    # with exit_when_done: give up (exit, not done) at this much sim time (0 = never), e.g. a
+    # perception that never extracts a graph
+    max_sim_s: float = 0.0
     # the first tick waits this long (wall) for a first graph: the nodes of the graph come up
     # in their own time, and in lockstep the sim waits for this node's first command
     start_wait_s: float = 0.0
@@ -199,6 +202,11 @@ class ControllerNode(Node):
             and self._graph is not None and \
             any(n.id == out.action.grasped_node for n in self._graph.nodes)
         self._publish(out)
+        if self.cfg.exit_when_done and self.cfg.max_sim_s and now >= self.cfg.max_sim_s \
+                and not out.status.done and not self.finished.done():
+            self.get_logger().warning(f"{now:.1f} s of sim time and not done "
+                                      f"({out.status.message or out.status.stage}): giving up")
+            self.finished.set_result(False)
         if self.cfg.exit_when_done and out.status.done:
             self._done_at_s = now if self._done_at_s is None else self._done_at_s
             if now - self._done_at_s >= float(self.cfg.done_hold_s) and \

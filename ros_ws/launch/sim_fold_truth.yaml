@@ -12,5 +12,6 @@ nodes:
   - name: controller
     module: topofold_control.node
     parameters: {use_sim_time: true, graph_topic: /topofold/graph, jacobian_wait: true,
-                 exit_when_done: true, start_wait_s: 25.0, input_wait_s: 5.0}
+                 exit_when_done: true, start_wait_s: 25.0, input_wait_s: 5.0,
+                 max_sim_s: 150.0}
     exit_shuts_down: true
