@@ -34,7 +34,7 @@ def run_trial(seed: int, mode: str, max_folds: int, garment: str, ros: bool,
         return _ros_trial(seed, mode, max_folds, garment, domain_id)
     from topofold.foldrun import trial_success
     from topofold.system import run_system
-    from topofold_sim.node import garment_params
+    from topofold_sim.garment import garment_params
 
     r, src = run_system(seed, mode, max_folds=max_folds, garment=garment_params(garment),
                         perception_weights=perception_weights)

@@ -10,6 +10,7 @@ red) on the camera images at the fold's key instants, and ``animation`` writes a
 
 from __future__ import annotations
 
+import bisect
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,9 +31,6 @@ ACTION_TOPIC = "/topofold/action"
 JSON_TOPICS = (STATUS_TOPIC, GRAPH_TOPIC, TRUTH_TOPIC, ACTION_TOPIC)
 SUCCESS_AREA_RATIO = 0.40  # of the flat area, after at most MAX_FOLDS pick-and-places
 MAX_FOLDS = 4
-# The sim's overhead camera (topofold_sim.camera; the perception nodes' default table pose).
-R_CAM_TABLE = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
-T_CAM_TABLE = np.array([0.0, 0.0, 1.1])
 
 GREY, BLUE, GREEN, RED = (170, 170, 170), (30, 80, 255), (30, 210, 60), (235, 30, 30)
 
@@ -56,14 +54,11 @@ class FoldLog:
     wall_s: float = 0.0
     invalid_payloads: int = 0
 
-    def truth_at(self, stamp_ns: int) -> GarmentTruth | None:
-        """The sim's truth at ``stamp_ns`` or the latest before it."""
-        keys = [k for k in self.truths if k <= stamp_ns]
-        return self.truths[max(keys)] if keys else None
-
     def graph_at(self, stamp_ns: int) -> TopoGraph | None:
-        keys = [k for k in self.graphs if k <= stamp_ns]
-        return self.graphs[max(keys)] if keys else None
+        """The controller's graph at ``stamp_ns`` or the latest before it."""
+        keys = sorted(self.graphs)
+        k = bisect.bisect_right(keys, stamp_ns)
+        return self.graphs[keys[k - 1]] if k else None
 
 
 def read_fold(bag: Path) -> FoldLog:
@@ -192,10 +187,15 @@ def fold_report(log: FoldLog) -> dict[str, Any]:
 
 # --- pictures -----------------------------------------------------------------------------
 
-def _project(points: np.ndarray, K: np.ndarray) -> np.ndarray:
-    p = (R_CAM_TABLE @ np.atleast_2d(points).T).T + T_CAM_TABLE
-    uvw = (K @ p.T).T
-    return uvw[:, :2] / uvw[:, 2:3]
+def _camera(K: np.ndarray):
+    """The sim's overhead camera with the recorded intrinsics (CameraInfo has no pose)."""
+    from topofold_perception.types import CameraModel
+    from topofold_sim.camera import CameraConfig
+
+    cam = CameraConfig()
+    return CameraModel(width=cam.width_px, height=cam.height_px, K=K,
+                       R_cam_table=np.asarray(cam.R_cam_table),
+                       t_cam_table=np.asarray(cam.t_cam_table))
 
 
 def draw_plan(rgb: np.ndarray, graph: TopoGraph | None, status: FoldStatus | None,
@@ -205,8 +205,10 @@ def draw_plan(rgb: np.ndarray, graph: TopoGraph | None, status: FoldStatus | Non
     img = cv2.resize(np.ascontiguousarray(rgb), None, fx=scale, fy=scale,
                      interpolation=cv2.INTER_LINEAR)
 
+    camera = _camera(K)
+
     def px(p) -> tuple[int, int]:
-        uv = _project(np.asarray(p, float), K)[0] * scale
+        uv = camera.project(np.asarray(p, float))[0] * scale
         return int(round(uv[0])), int(round(uv[1]))
 
     if graph is not None:

@@ -67,7 +67,7 @@ def _check_garment(text: str) -> None:
     if not text:
         return
     from topofold_sim.errors import SimError
-    from topofold_sim.node import garment_params
+    from topofold_sim.garment import garment_params
 
     try:
         garment_params(text)

@@ -38,7 +38,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import String
 
-from msgs_json import DecodeError, KeypointSet, TopoGraph, decode, encode
+from msgs_json import DecodeError, FoldStatus, KeypointSet, TopoGraph, decode, encode
 from topofold.ros.common import declare_config, run_node
 from topofold_perception.assembly import AssemblyConfig, assemble, draw_graph
 from topofold_perception.bridge import (
@@ -185,7 +185,8 @@ class ExtractorNode(_PerceptionNode):
     """Image -> keypoints, segmentation, observed graph, debug overlay."""
 
     def __init__(self) -> None:
-        super().__init__("extractor", ("dropped_infos", "dropped_truths", "extractions",
+        super().__init__("extractor", ("dropped_infos", "dropped_truths", "dropped_statuses",
+                                       "extractions",
                                        "failed_extractions"))
         self.cfg = cfg = declare_config(self, ExtractorNodeConfig)
         self._pose = self._table_pose(cfg)
@@ -221,25 +222,27 @@ class ExtractorNode(_PerceptionNode):
             self.get_logger().info(f"ground-truth perception: keypoints from "
                                    f"/sim/garment_truth, layers from {cfg.truth_layers_topic}")
 
-    def _on_truth(self, msg: String) -> None:
+    def _decoded(self, msg: String, kind: type, counter: str, topic: str):
+        """The payload as ``kind``, or None with the reason dropped and counted."""
         try:
-            truth = decode(msg.data)
+            value = decode(msg.data)
         except DecodeError as err:
-            self._drop("dropped_truths", f"dropped a garment truth: {err}")
-            return
-        if not isinstance(truth, TopoGraph):
-            self._drop("dropped_truths", f"dropped a {type(truth).__name__} on "
-                                         f"/sim/garment_truth")
-            return
-        self._truth = truth
+            self._drop(counter, f"dropped a message on {topic}: {err}")
+            return None
+        if not isinstance(value, kind):
+            self._drop(counter, f"dropped a {type(value).__name__} on {topic}")
+            return None
+        return value
+
+    def _on_truth(self, msg: String) -> None:
+        truth = self._decoded(msg, TopoGraph, "dropped_truths", "/sim/garment_truth")
+        if truth is not None:
+            self._truth = truth
 
     def _on_status(self, msg: String) -> None:
-        try:
-            status = decode(msg.data)
-        except DecodeError as err:
-            self._drop("dropped_truths", f"dropped a fold status: {err}")
-            return
-        self._fold_stage = getattr(status, "stage", self._fold_stage)
+        status = self._decoded(msg, FoldStatus, "dropped_statuses", "/topofold/fold_status")
+        if status is not None:
+            self._fold_stage = status.stage
 
     def _on_layers(self, msg: Image) -> None:
         try:

@@ -13,6 +13,7 @@ Sizes are a child's jacket: the ~500-node mesh that PyBullet's mass-spring cloth
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -364,3 +365,16 @@ def write_obj(mesh: JacketMesh, path: Path, positions: np.ndarray | None = None)
     lines += [f"f {a + 1}/{a + 1} {b + 1}/{b + 1} {c + 1}/{c + 1}" for a, b, c in mesh.triangles]
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def garment_params(text: str) -> JacketParams | None:
+    """JacketParams from JSON of some of its fields (the others at JacketParams' defaults),
+    None if empty; a SimError saying which fields exist otherwise."""
+    if not text:
+        return None
+    try:
+        values = json.loads(text) if isinstance(text, str) else dict(text)
+        return JacketParams(**values)
+    except (ValueError, TypeError) as err:
+        raise SimError(f"garment {text!r}: {err}; give JSON of JacketParams fields: "
+                       f"{', '.join(f.name for f in fields(JacketParams))}") from err

@@ -34,7 +34,7 @@ from msgs_json import encode
 from topofold.ros.common import declare_config, run_node
 from topofold_sim import panda
 from topofold_sim.errors import SimError
-from topofold_sim.garment import JacketParams
+from topofold_sim.garment import JacketParams, garment_params
 from topofold_sim.scenarios import FlingConfig
 from topofold_sim.session import Observation, SessionConfig, SimSession
 
@@ -63,19 +63,6 @@ class SimNodeConfig:
     def __post_init__(self) -> None:
         if self.lockstep_timeout_s <= 0:
             raise SimError("lockstep_timeout_s must be > 0")
-
-
-def garment_params(text: str) -> JacketParams | None:
-    """JacketParams from JSON of some of its fields (the others at JacketParams' defaults),
-    None if empty; a SimError saying which fields exist otherwise."""
-    if not text:
-        return None
-    try:
-        values = json.loads(text) if isinstance(text, str) else dict(text)
-        return JacketParams(**values)
-    except (ValueError, TypeError) as err:
-        raise SimError(f"garment {text!r}: {err}; give JSON of JacketParams fields: "
-                       f"{', '.join(f.name for f in fields(JacketParams))}") from err
 
 
 class SimNode(Node):
