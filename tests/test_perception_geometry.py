@@ -189,6 +189,30 @@ def test_rule2_crease_in_the_band_keeps_two_regions_joined() -> None:
     assert not far.ok and far.failure.reason == "unassigned_keypoint"
 
 
+def test_surplus_sleeve_detections_are_thinned_into_one_run() -> None:
+    """A sleeve's heatmap is a ridge: more peaks than the sleeve has nodes split its run in two,
+    the outer part hanging free (a disconnected graph, seen on 7 of 20 fresh flings); joined to
+    the run it continues and thinned to max_run_nodes, it is one sleeve from armhole to cuff."""
+    seg = _canvas()
+    seg[60:200, 60:180] = BODY_0
+    seg[120:137, 180:262] = SLEEVE
+    corners = [kp("vertex", 61, 61), kp("vertex", 179, 61), kp("vertex", 179, 199),
+               kp("vertex", 61, 199)]
+    us = [181, 197, 203, 212, 221, 236, 251, 259]
+    sleeve = [Keypoint(type="sleeve", u=float(u), v=128.0, score=s, visible=True)
+              for u, s in zip(us, [1.0, 0.9, 0.5, 0.8, 0.9, 0.9, 0.6, 1.0], strict=True)]
+    unjoined = assemble(corners + sleeve, seg, CAMERA, AssemblyConfig(join_runs=False))
+    assert unjoined.failure is not None and unjoined.failure.reason == "disconnected"
+    ex = assemble(corners + sleeve, seg, CAMERA)
+    assert ex.ok, ex.failure
+    runs = [r for r in ex.graph.regions if r.kind == "sleeve"]
+    assert len(runs) == 1 and len(runs[0].nodes) == AssemblyConfig().max_run_nodes
+    ends = [ex.graph.node(runs[0].nodes[k]).pixel[0] for k in (0, -1)]
+    assert ends == [181.0, 259.0]  # the armhole and the cuff are never thinned
+    assert len(ex.dropped) == len(us) - 4 and all("surplus" in d for d in ex.dropped)
+    assert any("(203.0" in d for d in ex.dropped)  # the weak duplicate went
+
+
 def test_failures_say_why() -> None:
     ex = assemble([kp("vertex", 10, 10)], _canvas(), CAMERA)
     assert ex.failure.reason == "no_garment" and "no garment" in ex.failure.message

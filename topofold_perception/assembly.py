@@ -71,6 +71,8 @@ class AssemblyConfig:
     run_cost_px: float = 60.0  # cost of one more run, as path length (above any one step)
     max_run_nodes: int = 4  # sleeve nodes per run: the sleeve's samples, armhole to cuff
     max_cover_nodes: int = 12  # exact run cover up to this many sleeve keypoints
+    join_runs: bool = True  # join sleeve runs that do not start at an armhole to their sleeve
+    max_thinning_passes: int = 2  # assemblies again without surplus sleeve detections
     sleeve_gap_px: float = 60.0  # the longest step between two nodes of one sleeve run
     fabric_fraction: float = 0.6  # of a sleeve step's segment that must lie on sleeve fabric
     off_garment_px: float = 8.0  # keypoints farther than this from the garment are dropped
@@ -277,16 +279,35 @@ def assemble(keypoints: Sequence[Keypoint], segmentation: np.ndarray, camera: Ca
         kept.append(kp)
     pieces = find_pieces(seg, cfg.min_piece_px)
     ctx = _Ctx(cfg, seg, pieces)
-    uv = np.array([[k.u, k.v] for k in kept], dtype=float).reshape(-1, 2)
-    types = [k.type for k in kept]
     body = [p for p in pieces if p.cls in BODY_CLASSES]
     if not body:
         return _fail("no_garment", "the segmentation shows no body fabric, only sleeves",
                      kept, dropped)
     for p in body:
         ctx.body_dist[p.index] = _distance_to(p.mask)
-    groups, links = _body_regions(ctx, body, uv, types)
-    return _build(ctx, groups, links, uv, types, kept, dropped, camera, stamp_ns, seq)
+    for _ in range(cfg.max_thinning_passes + 1):
+        uv = np.array([[k.u, k.v] for k in kept], dtype=float).reshape(-1, 2)
+        types = [k.type for k in kept]
+        groups, links = _body_regions(ctx, body, uv, types)
+        result = _build(ctx, groups, links, uv, types, kept, dropped, camera, stamp_ns, seq)
+        if not isinstance(result, _Surplus):
+            return result
+        # a detached piece of a sleeve was joined to its run and the run held more nodes than
+        # a sleeve has: assemble again without the surplus detections
+        for i in sorted(result.indices, reverse=True):
+            k = kept.pop(i)
+            dropped.append(f"sleeve keypoint at ({k.u:.1f}, {k.v:.1f}): a surplus detection "
+                           f"on a sleeve run of more than {cfg.max_run_nodes} nodes")
+    return _fail("disconnected", f"the sleeve runs still held surplus detections after "
+                                 f"{cfg.max_thinning_passes} thinning passes: retry on the "
+                                 f"next frame", kept, dropped)
+
+
+@dataclass(frozen=True)
+class _Surplus:
+    """Keypoint indices to leave out before assembling again (see :func:`_join_detached`)."""
+
+    indices: tuple[int, ...]
 
 
 def _fail(reason: FailureReason, message: str, kept: Sequence[Keypoint] = (),
@@ -371,7 +392,7 @@ def _region_mask(ctx: _Ctx, group: list[Piece]) -> np.ndarray:
 
 def _build(ctx: _Ctx, groups: list[list[Piece]], links: dict[int, tuple[int, int]],
            uv: np.ndarray, types: list[str], kept: list[Keypoint], dropped: list[str],
-           camera: CameraModel, stamp_ns: int, seq: int) -> Extraction:
+           camera: CameraModel, stamp_ns: int, seq: int) -> Extraction | _Surplus:
     cfg = ctx.cfg
     masks = [_region_mask(ctx, g) for g in groups]
     outlines = [outer_contour(m) for m in masks]
@@ -395,7 +416,12 @@ def _build(ctx: _Ctx, groups: list[list[Piece]], links: dict[int, tuple[int, int
     # sleeve runs
     sleeve_ids = [i for i, t in enumerate(types) if t == "sleeve"] + sleeve_creases
     silhouette = outer_contour(ctx.seg > BACKGROUND)
-    runs, run_root_group = _sleeve_runs(ctx, sleeve_ids, uv, types, outlines, silhouette)
+    runs, run_root_group, root_dist = _sleeve_runs(ctx, sleeve_ids, uv, types, outlines,
+                                                   silhouette)
+    surplus = [] if not ctx.cfg.join_runs else _join_detached(runs, run_root_group, root_dist, uv, types,
+                             np.array([k.score for k in kept]), ctx.seg == SLEEVE, ctx.cfg)
+    if surplus:
+        return _Surplus(tuple(surplus))
     for run, g in zip(runs, run_root_group, strict=True):
         if g is not None:
             members[g].append(run[0])
@@ -475,9 +501,9 @@ def _on_fabric(garment: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
 
 def _sleeve_runs(ctx: _Ctx, ids: list[int], uv: np.ndarray, types: list[str],
                  filled_outlines: list[np.ndarray], silhouette: np.ndarray
-                 ) -> tuple[list[list[int]], list[int | None]]:
-    """Sleeve keypoints grouped by distance into runs, root first, and the body region each
-    run joins (None: no body outline near).
+                 ) -> tuple[list[list[int]], list[int | None], list[float]]:
+    """Sleeve keypoints grouped by distance into runs, root first, the body region each run
+    joins (None: no body outline near) and its root's distance (px) from that outline.
 
     Two sleeve keypoints may be consecutive when they are at most ``sleeve_gap_px`` apart over
     sleeve fabric; the runs are the cheapest cover of the keypoints by such paths of at most
@@ -490,6 +516,7 @@ def _sleeve_runs(ctx: _Ctx, ids: list[int], uv: np.ndarray, types: list[str],
     cfg = ctx.cfg
     runs = sleeve_path_cover(ids, uv, types, ctx.seg == SLEEVE, cfg)
     groups: list[int | None] = []
+    root_dist: list[float] = []
     for r, run in enumerate(runs):
         def score(i: int) -> tuple[float, float, int]:
             d_body = [_outline_distance(f, uv[i]) for f in filled_outlines]
@@ -503,7 +530,65 @@ def _sleeve_runs(ctx: _Ctx, ids: list[int], uv: np.ndarray, types: list[str],
         if root != run[0]:
             runs[r] = run[::-1]
         groups.append(g if d_body <= cfg.attach_px else None)
-    return runs, groups
+        root_dist.append(d_body)
+    return runs, groups, root_dist
+
+
+def _join_detached(runs: list[list[int]], groups: list[int | None], root_dist: list[float],
+                   uv: np.ndarray, types: list[str], scores: np.ndarray, fabric: np.ndarray,
+                   cfg: AssemblyConfig) -> list[int]:
+    """Join each sleeve run that does not start at an armhole to the attached run whose cuff end
+    it continues, and return the surplus sleeve detections of runs that then hold more than
+    ``max_run_nodes`` nodes (``runs``, ``groups`` and ``root_dist`` are updated in place).
+
+    The heatmap of a sleeve is a ridge along the sleeve's axis, so the decoder may find more
+    peaks on one sleeve than the sleeve has nodes; the cover then needs two runs for it and the
+    outer one hangs free (or, near the body's side, is taken for a sleeve of its own). A run
+    hanging free joins the attached run whose tip is nearest one of its ends, within
+    ``sleeve_gap_px`` over sleeve fabric; an attached run whose root lies farther from the body
+    than another run's root (by more than ``on_outline_px``) may join that run's tip by its own
+    root (not by its tip: two cuffs meeting on the body are two sleeves). A run too long is thinned: the closer of two neighbouring sleeve
+    detections is a duplicate; of such a pair the weaker is left out (never the root, never the
+    cuff end, never a crease)."""
+    while True:
+        best: tuple[float, int, int, bool] | None = None
+        for d, run in enumerate(runs):
+            detached = groups[d] is None
+            for a, tip_run in enumerate(runs):
+                if a == d or groups[a] is None or \
+                        not (detached or root_dist[d] > root_dist[a] + cfg.on_outline_px):
+                    continue  # an attached run continues one nearer the body, or is a sleeve
+                tip = uv[tip_run[-1]]
+                # an attached run continues by its root (two cuffs meeting on the body are
+                # two sleeves); a detached one by either end
+                for flip, end in ((False, run[0]), (True, run[-1]))[:2 if detached else 1]:
+                    gap = float(np.linalg.norm(uv[end] - tip))
+                    if gap <= cfg.sleeve_gap_px and \
+                            _on_fabric(fabric, tip, uv[end]) >= cfg.fabric_fraction and \
+                            (best is None or gap < best[0]):
+                        best = (gap, d, a, flip)
+        if best is None:
+            break
+        _, d, a, flip = best
+        runs[a] = runs[a] + (runs[d][::-1] if flip else runs[d])
+        del runs[d], groups[d], root_dist[d]
+    surplus: list[int] = []
+    for run in runs:
+        run = list(run)
+        while sum(types[i] == "sleeve" for i in run) > cfg.max_run_nodes:
+            pairs = [(float(np.linalg.norm(uv[run[k + 1]] - uv[run[k]])), k)
+                     for k in range(len(run) - 1)]
+            choice = None
+            for _, k in sorted(pairs):
+                cands = [m for m in (k, k + 1) if 0 < m < len(run) - 1
+                         and types[run[m]] == "sleeve"]
+                if cands:
+                    choice = min(cands, key=lambda m: scores[run[m]])
+                    break
+            if choice is None:
+                break
+            surplus.append(run.pop(choice))
+    return surplus
 
 
 def _outline_distance(outline: np.ndarray, uv: np.ndarray) -> float:
