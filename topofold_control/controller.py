@@ -29,7 +29,13 @@ from msgs_json import DeformationJacobian, FoldStatus, RobotAction, TopoGraph
 from msgs_json.types import ControlMode, FoldStage
 from topofold_control.arm import POSTURE_Q_RAD, DiffIK
 from topofold_control.law import LawConfig, jacobian_velocity
-from topofold_control.planner import FoldPlan, PlannerConfig, max_diameter, plan_next
+from topofold_control.planner import (
+    LONG_SLEEVE_FIRST_HALF,
+    FoldPlan,
+    PlannerConfig,
+    max_diameter,
+    plan_next,
+)
 from topofold_control.trajectory import PLACE_PATHS, FoldTrajectory
 from topofold_sim import panda
 
@@ -71,7 +77,12 @@ class ControllerConfig:
     # point that cannot follow its path, e.g. out of reach: seen stuck for minutes, seed 4):
     # the cloth is released where it is; the drag after the place path is bounded by it too
     stall_timeout_s: float = 10.0
-    max_sleeve_attempts: int = 2  # a sleeve still out after this many folds is left (seed 4)
+    # Each sleeve is folded once (a long sleeve's first half does not count): a sleeve seen out
+    # again after its fold is left. The trial allows 4 pick-and-places, two for the sleeves and
+    # two for the body; a re-extraction after a sleeve fold often reads the folded sleeve as
+    # still out (full perception, 7 of 12 failures at 457f47d), and a second sleeve fold then
+    # costs the body fold that halves the area. 2 brings back the retry (seed 4, truth).
+    max_sleeve_attempts: int = 1
     release_ticks: int = 3
     settle_s: float = 0.5  # after reaching home, before planning from a new graph
     home_tolerance_rad: float = 0.02
@@ -243,7 +254,7 @@ class FoldController:
             self.message = "done: the garment is small enough" if self.folds_done < \
                 self.cfg.planner.max_folds else "done: out of folds"
             return self.home
-        if plan.kind != "body":
+        if plan.kind != "body" and plan.note != LONG_SLEEVE_FIRST_HALF:
             self.sleeve_attempts[plan.kind] = self.sleeve_attempts.get(plan.kind, 0) + 1
         self._start(plan, g)
         return None

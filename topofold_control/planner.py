@@ -28,6 +28,8 @@ import numpy as np
 from msgs_json import TopoGraph
 from msgs_json.types import FoldKind
 
+LONG_SLEEVE_FIRST_HALF = "long sleeve: first half"  # FoldPlan.note of a long sleeve's first fold
+
 
 @dataclass(frozen=True)
 class PlannerConfig:
@@ -163,7 +165,7 @@ def sleeve_plans(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray
             f1 = tuple(nodes[mid + 1:])
             t1 = _targets(half, np.array([pos[n] for n in f1]), cfg)
             plans.append(FoldPlan(kind, cuff, half, f1, t1,
-                                  _reachable(t1, base_xy, cfg), note="long sleeve: first half"))
+                                  _reachable(t1, base_xy, cfg), note=LONG_SLEEVE_FIRST_HALF))
         plans.append(FoldPlan(kind, cuff, crease, feature, targets,
                               _reachable(targets, base_xy, cfg)))
     return plans

@@ -418,8 +418,9 @@ def _build(ctx: _Ctx, groups: list[list[Piece]], links: dict[int, tuple[int, int
     silhouette = outer_contour(ctx.seg > BACKGROUND)
     runs, run_root_group, root_dist = _sleeve_runs(ctx, sleeve_ids, uv, types, outlines,
                                                    silhouette)
-    surplus = [] if not ctx.cfg.join_runs else _join_detached(runs, run_root_group, root_dist, uv, types,
-                             np.array([k.score for k in kept]), ctx.seg == SLEEVE, ctx.cfg)
+    surplus = [] if not ctx.cfg.join_runs else _join_detached(
+        runs, run_root_group, root_dist, uv, types, np.array([k.score for k in kept]),
+        ctx.seg == SLEEVE, ctx.cfg)
     if surplus:
         return _Surplus(tuple(surplus))
     for run, g in zip(runs, run_root_group, strict=True):
@@ -547,9 +548,9 @@ def _join_detached(runs: list[list[int]], groups: list[int | None], root_dist: l
     hanging free joins the attached run whose tip is nearest one of its ends, within
     ``sleeve_gap_px`` over sleeve fabric; an attached run whose root lies farther from the body
     than another run's root (by more than ``on_outline_px``) may join that run's tip by its own
-    root (not by its tip: two cuffs meeting on the body are two sleeves). A run too long is thinned: the closer of two neighbouring sleeve
-    detections is a duplicate; of such a pair the weaker is left out (never the root, never the
-    cuff end, never a crease)."""
+    root (not by its tip: two cuffs meeting on the body are two sleeves). A run too long is
+    thinned: the closer of two neighbouring sleeve detections is a duplicate; of such a pair
+    the weaker is left out (never the root, never the cuff end, never a crease)."""
     while True:
         best: tuple[float, int, int, bool] | None = None
         for d, run in enumerate(runs):
