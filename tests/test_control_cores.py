@@ -13,7 +13,14 @@ from msgs_json.types import GraphEdge, GraphNode, Region
 from topofold_control.arm import POSTURE_Q_RAD, DiffIK
 from topofold_control.controller import ControllerConfig, ControllerInput, FoldController
 from topofold_control.law import LawConfig, jacobian_velocity
-from topofold_control.planner import Crease, PlannerConfig, body_plan, max_diameter, sleeve_plans
+from topofold_control.planner import (
+    LONG_SLEEVE_FIRST_HALF,
+    Crease,
+    PlannerConfig,
+    body_plan,
+    max_diameter,
+    sleeve_plans,
+)
 from topofold_control.trajectory import FoldTrajectory
 from topofold_sim import panda
 
@@ -369,6 +376,30 @@ def _sleeve_graph(stamp_ns: int) -> TopoGraph:
            5: (0.15, 0.0), 6: (0.2, 0.0)}
     return _graph(pts, [("body", [0, 1, 2, 3, 4]), ("sleeve", [2, 5, 6])],
                   types={2: "sleeve", 5: "sleeve", 6: "sleeve"}, stamp_ns=stamp_ns)
+
+
+def test_each_sleeve_is_folded_once_and_a_long_sleeves_first_half_does_not_count() -> None:
+    """The next plan from a graph that still shows the sleeve out after its fold: the body by
+    default (a re-extraction can misread a folded sleeve), the sleeve again when two attempts
+    are allowed; a long sleeve's first half is followed by its second however many."""
+    q = np.array(panda.HOME_Q_RAD)
+    long_pts = {0: (-0.1, -0.1), 1: (0.1, -0.1), 2: (0.1, 0.0), 3: (0.1, 0.1), 4: (-0.1, 0.1),
+                5: (0.2, 0.0), 6: (0.3, 0.0), 7: (0.4, 0.0)}
+    long_sleeve = _graph(long_pts, [("body", [0, 1, 2, 3, 4]), ("sleeve", [2, 5, 6, 7])],
+                         types={2: "sleeve", 5: "sleeve", 6: "sleeve", 7: "sleeve"},
+                         stamp_ns=int(1e9))
+    for attempts, graph, first_note, second_kind in (
+            (1, _sleeve_graph(int(1e9)), "", "body"),
+            (2, _sleeve_graph(int(1e9)), "", "sleeve"),
+            (1, long_sleeve, LONG_SLEEVE_FIRST_HALF, "sleeve")):
+        ctrl = FoldController(ControllerConfig(settle_s=0.0, max_sleeve_attempts=attempts,
+                                               planner=PlannerConfig(done_diameter_m=0.0)))
+        inp = ControllerInput(1.0, q, np.zeros(7), False, graph)
+        assert ctrl._extract(inp, q) is None and ctrl.plan.kind.startswith("sleeve")
+        assert ctrl.plan.note == first_note
+        ctrl.folds_done = 1  # the fold ended; the next graph still shows the sleeve out
+        assert ctrl._extract(inp, q) is None
+        assert ctrl.plan.kind.startswith(second_kind), (attempts, ctrl.plan)
 
 
 def test_watchdog_brakes_within_one_tick_of_stale_input() -> None:
