@@ -550,7 +550,10 @@ def _join_detached(runs: list[list[int]], groups: list[int | None], root_dist: l
     than another run's root (by more than ``on_outline_px``) may join that run's tip by its own
     root (not by its tip: two cuffs meeting on the body are two sleeves). A run too long is
     thinned: the closer of two neighbouring sleeve detections is a duplicate; of such a pair
-    the weaker is left out (never the root, never the cuff end, never a crease)."""
+    the weaker is left out (never the root, never the cuff end, never a crease). Fabric here
+    reaches ``off_garment_px`` beyond the sleeve's label, as keypoints do (a cuff detected just
+    past the label's end is the cuff)."""
+    fabric = _dilate(fabric, max(1, int(round(cfg.off_garment_px))))
     while True:
         best: tuple[float, int, int, bool] | None = None
         for d, run in enumerate(runs):

@@ -19,6 +19,10 @@ def add_data_arguments(verbs: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--workers", type=int, default=1,
                    help="sim processes (spawned); one per free core")
+    p.add_argument("--split", choices=("train", "val", "test"), default=None,
+                   help="only this split's episodes, the same ones (and frames) the full "
+                        "dataset of this seed holds, until --frames (e.g. --frames 183 "
+                        "--split test: the committed card's test split in ~3 min)")
     p.set_defaults(func=run_data)
 
 
@@ -26,7 +30,7 @@ def run_data(args: argparse.Namespace) -> int:
     from topofold_perception.data import PerceptionDataError, generate
 
     try:
-        card = generate(args.out, args.frames, args.seed, args.workers)
+        card = generate(args.out, args.frames, args.seed, args.workers, split=args.split)
     except PerceptionDataError as err:
         raise SystemExit(f"topofold data perception: {err}") from err
     print(f"{card['frames']} frames from {card['episodes']} episodes in "

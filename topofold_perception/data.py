@@ -263,9 +263,13 @@ def _worker(args: tuple[int, int, str]) -> EpisodeSummary:
 
 
 def generate(out_dir: Path, frames: int, seed: int = 0, workers: int = 1,
-             progress: bool = True) -> dict:
+             progress: bool = True, split: str | None = None) -> dict:
     """Episodes k = 0, 1, ... (seeds seed * SEED_STRIDE + k), in order, until ``frames``
-    frames; the last episode is cut to make the count exact. Writes the card."""
+    frames; the last episode is cut to make the count exact. Writes the card. ``split``: only
+    the episodes k of that split (:func:`split_of_episode`), each the same as in the full
+    dataset of this seed."""
+    if split is not None and split not in SPLITS:
+        raise PerceptionDataError(f"split {split!r}: use one of {SPLITS}")
     from tqdm import tqdm
 
     if frames < 1:
@@ -278,7 +282,8 @@ def generate(out_dir: Path, frames: int, seed: int = 0, workers: int = 1,
     summaries: list[EpisodeSummary] = []
     total = 0
     ctx = mp.get_context("spawn")  # a fresh interpreter per worker: no shared sim state
-    jobs = ((seed * SEED_STRIDE + k, k, str(out_dir)) for k in range(frames))
+    jobs = ((seed * SEED_STRIDE + k, k, str(out_dir)) for k in range(frames * 10)
+            if split is None or split_of_episode(k) == split)
     bar = tqdm(total=frames, desc="perception frames", unit="frame", disable=not progress)
     with ctx.Pool(processes=max(1, workers)) as pool:
         for summary in pool.imap(_worker, jobs):  # ordered: the same episodes every run
@@ -298,7 +303,7 @@ def generate(out_dir: Path, frames: int, seed: int = 0, workers: int = 1,
         if extra.stem not in kept:  # finished by a worker after the count was reached
             extra.unlink()
     wall = time.monotonic() - t0
-    card = _card(out_dir, frames, seed, workers, summaries, wall)
+    card = _card(out_dir, frames, seed, workers, summaries, wall, split)
     (out_dir / "card.json").write_text(json.dumps(card, indent=1))
     (out_dir / "CARD.md").write_text(card_markdown(card))
     return card
@@ -315,7 +320,7 @@ def _truncate(out_dir: Path, seed: int, keep: int) -> None:
 
 
 def _card(out_dir: Path, frames: int, seed: int, workers: int,
-          summaries: list[EpisodeSummary], wall: float) -> dict:
+          summaries: list[EpisodeSummary], wall: float, split: str | None = None) -> dict:
     from topofold_sim.garment import JACKET_RANGES
 
     kinds: dict[str, dict[str, int]] = {sp: {} for sp in SPLITS}
@@ -326,7 +331,7 @@ def _card(out_dir: Path, frames: int, seed: int, workers: int,
     per_split = {sp: sum(s.frames for s in summaries if s.split == sp) for sp in SPLITS}
     return {
         "command": f"topofold data perception --frames {frames} --seed {seed} --out {out_dir}"
-                   f" --workers {workers}",
+                   f" --workers {workers}" + (f" --split {split}" if split else ""),
         "frames": sum(s.frames for s in summaries),
         "episodes": len(summaries),
         "frames_per_split": per_split,
