@@ -211,6 +211,12 @@ def test_surplus_sleeve_detections_are_thinned_into_one_run() -> None:
     assert ends == [181.0, 259.0]  # the armhole and the cuff are never thinned
     assert len(ex.dropped) == len(us) - 4 and all("surplus" in d for d in ex.dropped)
     assert any("(203.0" in d for d in ex.dropped)  # the weak duplicate went
+    # a cuff detected just past the label's end (within off_garment_px) is the run's tip
+    past = [*sleeve[:-1], Keypoint(type="sleeve", u=267.0, v=128.0, score=1.0, visible=True)]
+    ex2 = assemble(corners + past, seg, CAMERA)
+    assert ex2.ok, ex2.failure
+    run = next(r for r in ex2.graph.regions if r.kind == "sleeve")
+    assert ex2.graph.node(run.nodes[-1]).pixel[0] == 267.0
 
 
 def test_failures_say_why() -> None:

@@ -20,6 +20,10 @@ Steps (pixels are full-resolution image pixels, ``topofold_perception.types``):
    region with the nearest outline; sleeve keypoints by distance into runs (a run's root is the
    node on a body outline, and the next node is the nearest one joined to the run's tip over
    garment fabric); a crease keypoint inside a sleeve splits its run into two sleeve regions.
+   A run that does not start at an armhole is joined to the run whose cuff end it continues,
+   and a run with more sleeve nodes than a sleeve has (``max_run_nodes``: the decoder finds
+   extra peaks along a sleeve's ridge-like heatmap) is thinned, the weaker of the closest
+   pair of detections left out, and the graph assembled again without them.
 4. **Connection along contours**: a body region's nodes are ordered along its outline (with the
    regions folded over it: its own crease nodes lie on the flap's edge) and joined in a ring; a
    sleeve run is a chain, root first.
