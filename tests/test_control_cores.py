@@ -263,6 +263,49 @@ def test_sleeve_plan_mirrors_the_sleeve_about_its_root_line() -> None:
                         PlannerConfig(), BASE_XY) == []
 
 
+def test_a_sleeve_flung_down_the_body_side_is_folded_about_a_turned_line_onto_the_body() -> None:
+    """A sleeve leaving the right side 20 degrees off it, down towards the hem: mirrored about
+    the seam its cuff lands 6 cm below the hem; the planner turns the line about the root so
+    the whole sleeve lands on the body (a sleeve that fits about the seam keeps the seam:
+    test_sleeve_plan_mirrors_the_sleeve_about_its_root_line)."""
+    from topofold_control.planner import _distance_outside
+
+    ax = np.array([math.sin(math.radians(20)), -math.cos(math.radians(20))])
+    pts = {0: (-0.15, -0.17), 1: (0.15, -0.17), 2: (0.15, 0.05), 3: (0.15, 0.17),
+           4: (-0.15, 0.17)}
+    for k, node in enumerate((5, 6, 7), start=1):
+        pts[node] = tuple(np.array(pts[2]) + 0.1 * k * ax)
+    g = _graph(pts, [("body", [0, 1, 2, 3, 4]), ("sleeve", [2, 5, 6, 7])],
+               types={i: "sleeve" for i in (2, 5, 6, 7)})
+    body = np.array([pts[i] + (0.0,) for i in range(5)])
+    seam = sleeve_plans(g, PlannerConfig(sleeve_crease_max_deg=0.0), BASE_XY, 2)
+    assert len(seam) == 1 and _distance_outside(body, seam[0].targets[-1]) > 0.05
+    (plan,) = sleeve_plans(g, PlannerConfig(), BASE_XY, 2)
+    assert np.allclose(plan.crease.point[:2], pts[2])
+    assert abs(plan.crease.direction[0]) > 0.05  # turned off the vertical seam
+    assert max(_distance_outside(body, t) for t in plan.targets) <= 0.01
+
+
+def test_long_sleeves_are_split_only_while_the_fold_budget_leaves_the_body_its_fold() -> None:
+    """Two long sleeves (cuffs landing 10 and 5 cm past the body when folded at the root): a
+    first-half fold each when the budget holds 2 + 2 + 1 folds, for the farther one only with
+    4, for neither with 3 (each sleeve once, then the body)."""
+    pts = {0: (-0.1, -0.1), 1: (0.1, -0.1), 2: (0.1, 0.0), 3: (0.1, 0.1), 4: (-0.1, 0.1),
+           8: (-0.1, 0.0), 5: (0.2, 0.0), 6: (0.3, 0.0), 7: (0.4, 0.0),
+           9: (-0.18, 0.0), 10: (-0.27, 0.0), 11: (-0.35, 0.0)}
+    g = _graph(pts, [("body", [0, 1, 2, 3, 4, 8]), ("sleeve", [2, 5, 6, 7]),
+                     ("sleeve", [8, 9, 10, 11])],
+               types={i: "sleeve" for i in (2, 5, 6, 7, 8, 9, 10, 11)})
+
+    def firsts(folds_left):
+        plans = sleeve_plans(g, PlannerConfig(), BASE_XY, folds_left)
+        return [p.grasp_node for p in plans if p.note == LONG_SLEEVE_FIRST_HALF], len(plans)
+
+    assert firsts(None) == ([7, 11], 4) and firsts(5) == ([7, 11], 4)
+    assert firsts(4) == ([7], 3)
+    assert firsts(3) == ([], 2) and firsts(1) == ([], 2)
+
+
 # --- trajectory ------------------------------------------------------------------------------
 
 def _trajectory(place_path: str = "line") -> tuple[FoldTrajectory, np.ndarray]:

@@ -3,10 +3,14 @@ where, from a topological graph alone (DESIGN.md section 1, step 5).
 
 - **Sleeves first.** A sleeve region's nodes run root (shared with the body) to cuff. Its fold
   line passes through the root, along the body contour there (the root's two body neighbours:
-  armpit and shoulder). Grasp the cuff; the feature nodes are the sleeve's other nodes; their
+  armpit and shoulder), turned about the root where that lays the sleeve more on the body
+  (a sleeve flung down along the body's side). Grasp the cuff; the feature nodes are the sleeve's other nodes; their
   targets are their mirror images about the line. A sleeve whose cuff would land beyond the
   body (too long for one fold) is folded twice: first at a new crease halfway along the sleeve,
-  then at the root. A sleeve whose cuff already lies on the body's side of its line is done.
+  then at the root, when the fold budget allows it (every sleeve's folds and one body fold
+  within ``max_folds``; the sleeves whose cuffs land farthest past the body are split first);
+  otherwise once, at the root. A sleeve whose cuff already lies on the body's side of its line
+  is done.
 - **Then the body**: the crease, among lines through the body (a grid of directions plus those
   of the body's contour edges), that minimises the garment's
   maximum diameter after folding (nodes on the folded side mirrored); grasp the node farthest
@@ -52,6 +56,11 @@ class PlannerConfig:
     split_hem_fold: bool = False
     split_min_span_m: float = 0.15
     long_sleeve_margin_m: float = 0.02  # a cuff landing this far past the body: two folds
+    # A sleeve's fold line may turn about its root from the seam line by up to this much to lay
+    # the sleeve on the body (see _sleeve_crease); 0: always the seam line.
+    sleeve_crease_max_deg: float = 45.0
+    sleeve_crease_step_deg: float = 5.0
+    sleeve_crease_tie_m: float = 0.01
     reach_m: float = 0.80  # grasp-point reach from the base axis (horizontal)
 
 
@@ -120,9 +129,13 @@ def _body(graph: TopoGraph):
     return bodies
 
 
-def sleeve_plans(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray
-                 ) -> list[FoldPlan]:
-    """Fold plans of the sleeves still lying outside the body (see the module doc)."""
+def sleeve_plans(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
+                 folds_left: int | None = None) -> list[FoldPlan]:
+    """Fold plans of the sleeves still lying outside the body (see the module doc).
+
+    ``folds_left`` (None: no limit) is the pick-and-places still allowed: a long sleeve gets its
+    extra first-half fold only while every sleeve's folds and one body fold fit in it (seed 1's
+    long sleeves: two folds each used all four, the body was never folded, area 0.74)."""
     pos = positions(graph)
     body_nodes: list[int] = []
     for r in _body(graph):
@@ -130,7 +143,7 @@ def sleeve_plans(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray
     body_set = set(body_nodes)
     body_pts = np.array([pos[n] for n in body_set])
     centre = body_pts.mean(axis=0)
-    plans = []
+    per_sleeve: list[tuple[float, FoldPlan | None, FoldPlan]] = []  # (past, first half, root)
     sleeves = sorted((r for r in graph.regions if r.kind == "sleeve"), key=lambda r: r.id)
     for region in sleeves:
         nodes = list(region.nodes)
@@ -153,9 +166,11 @@ def sleeve_plans(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray
             continue  # the cuff already lies on the body's side: folded
         kind: FoldKind = _sleeve_kind(region.id, pos[root], centre, base_xy)
         feature = tuple(n for n in nodes[1:])
+        crease = _sleeve_crease(crease, np.array([pos[n] for n in feature]), body_pts, cfg)
         targets = _targets(crease, np.array([pos[n] for n in feature]), cfg)
         landing = targets[-1]
         past = _distance_outside(body_pts, landing)
+        first = None
         if past > cfg.long_sleeve_margin_m and len(nodes) >= 3:
             # Too long for one fold: first fold the outer half about a crease halfway along.
             mid = len(nodes) // 2
@@ -164,11 +179,59 @@ def sleeve_plans(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray
             half = Crease(point=pm.copy(), direction=np.array([-axis[1], axis[0], 0.0]))
             f1 = tuple(nodes[mid + 1:])
             t1 = _targets(half, np.array([pos[n] for n in f1]), cfg)
-            plans.append(FoldPlan(kind, cuff, half, f1, t1,
-                                  _reachable(t1, base_xy, cfg), note=LONG_SLEEVE_FIRST_HALF))
-        plans.append(FoldPlan(kind, cuff, crease, feature, targets,
-                              _reachable(targets, base_xy, cfg)))
+            first = FoldPlan(kind, cuff, half, f1, t1, _reachable(t1, base_xy, cfg),
+                             note=LONG_SLEEVE_FIRST_HALF)
+        per_sleeve.append((past, first, FoldPlan(kind, cuff, crease, feature, targets,
+                                                 _reachable(targets, base_xy, cfg))))
+    spare = None if folds_left is None else folds_left - len(per_sleeve) - 1  # 1: the body
+    split: set[int] = set()
+    for k in sorted((k for k, s in enumerate(per_sleeve) if s[1] is not None),
+                    key=lambda k: -per_sleeve[k][0]):
+        if spare is None or spare > 0:
+            split.add(k)
+            spare = None if spare is None else spare - 1
+    plans = []
+    for k, (_, first, root_plan) in enumerate(per_sleeve):
+        if k in split:
+            plans.append(first)
+        plans.append(root_plan)
     return plans
+
+
+def _sleeve_crease(seam: Crease, sleeve: np.ndarray, body_pts: np.ndarray,
+                   cfg: PlannerConfig) -> Crease:
+    """The sleeve's fold line through its root: the seam line (along the body contour there)
+    unless a line turned by up to ``sleeve_crease_max_deg`` lays the sleeve ``sleeve`` [K, 3]
+    (root excluded) more on the body. Folding a strip about a line through its root lays it
+    turned by twice the line's angle: a sleeve flung down along the body's side, folded about
+    the seam, lands along that side and past the hem (seen: seed 1, the left sleeve's targets
+    off the body, the fold undone). Score: the summed distance of the mirrored sleeve nodes
+    outside the body's hull; the whole sleeve must stay on the line's far side from the body;
+    scores within ``sleeve_crease_tie_m`` of the best go to the smallest turn."""
+    side = np.sign(seam.signed_distance(sleeve))
+
+    def outside(c: Crease) -> float:
+        return sum(_distance_outside(body_pts, t) for t in c.mirror(sleeve))
+
+    best = (outside(seam), 0.0, seam)
+    if best[0] <= cfg.sleeve_crease_tie_m or cfg.sleeve_crease_max_deg <= 0:
+        return seam
+    steps = max(1, int(cfg.sleeve_crease_max_deg // cfg.sleeve_crease_step_deg))
+    found = [best]
+    for k in range(-steps, steps + 1):
+        if k == 0:
+            continue
+        th = math.radians(k * cfg.sleeve_crease_step_deg)
+        d = seam.direction
+        turned = np.array([d[0] * math.cos(th) - d[1] * math.sin(th),
+                           d[0] * math.sin(th) + d[1] * math.cos(th), 0.0])
+        c = Crease(point=seam.point, direction=turned)
+        if not np.all(np.sign(c.signed_distance(sleeve)) == side):
+            continue  # the line would cut the sleeve
+        found.append((outside(c), abs(th), c))
+    lowest = min(f[0] for f in found)
+    return min((f for f in found if f[0] <= lowest + cfg.sleeve_crease_tie_m),
+               key=lambda f: f[1])[2]
 
 
 def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray) -> FoldPlan:
@@ -303,8 +366,9 @@ def plan_next(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
     Sleeve folds whose kind is in ``given_up`` (tried too often) are not planned again."""
     if folds_done >= cfg.max_folds:
         return None
-    sleeves = [] if body_folded else [s for s in sleeve_plans(graph, cfg, base_xy)
-                                      if s.kind not in given_up]
+    sleeves = [] if body_folded else [
+        s for s in sleeve_plans(graph, cfg, base_xy, cfg.max_folds - folds_done)
+        if s.kind not in given_up]
     if sleeves:
         return sleeves[0]
     pts = np.array([n.p for n in graph.nodes])
