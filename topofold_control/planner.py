@@ -3,14 +3,14 @@ where, from a topological graph alone (DESIGN.md section 1, step 5).
 
 - **Sleeves first.** A sleeve region's nodes run root (shared with the body) to cuff. Its fold
   line passes through the root, along the body contour there (the root's two body neighbours:
-  armpit and shoulder), turned about the root where that lays the sleeve more on the body
-  (a sleeve flung down along the body's side). Grasp the cuff; the feature nodes are the sleeve's other nodes; their
-  targets are their mirror images about the line. A sleeve whose cuff would land beyond the
-  body (too long for one fold) is folded twice: first at a new crease halfway along the sleeve,
-  then at the root, when the fold budget allows it (every sleeve's folds and one body fold
-  within ``max_folds``; the sleeves whose cuffs land farthest past the body are split first);
-  otherwise once, at the root. A sleeve whose cuff already lies on the body's side of its line
-  is done.
+  armpit and shoulder), turned about the root where that lays the sleeve more on the body (a
+  sleeve flung down along the body's side). Grasp the cuff; the feature nodes are the sleeve's
+  other nodes; their targets are their mirror images about the line. A sleeve whose cuff would
+  land beyond the body (too long for one fold) is folded twice: first at a new crease halfway
+  along the sleeve, then at the root, when the fold budget allows it (every sleeve's folds and
+  one body fold within ``max_folds``; the sleeves whose cuffs land farthest past the body are
+  split first); otherwise once, at the root. A sleeve whose cuff already lies on the body's
+  side of its line is done.
 - **Then the body**: the crease, among lines through the body (a grid of directions plus those
   of the body's contour edges), that minimises the garment's
   maximum diameter after folding (nodes on the folded side mirrored); grasp the node farthest
