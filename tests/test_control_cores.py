@@ -146,6 +146,32 @@ def test_planner_folds_a_long_rectangle_across_its_long_axis() -> None:
     assert plan.grasp_node in plan.feature_nodes and len(plan.feature_nodes) == 2
 
 
+def test_a_body_grasp_the_arm_failed_to_reach_gives_way_to_the_next_best_fold() -> None:
+    """The rectangle above folded with a grasp the approach timed out on: the planner picks a
+    fold whose grasp point lies away from it (the other half, or another line); the controller
+    records the unreached point when its approach times out."""
+    pts = {0: (-0.2, -0.1), 1: (0.2, -0.1), 2: (0.2, 0.1), 3: (-0.2, 0.1)}
+    g = _graph(pts, [("body", [0, 1, 2, 3])])
+    cfg = PlannerConfig(split_hem_fold=False)
+    first = body_plan(g, cfg, BASE_XY)
+
+    def grasp_xy(plan):
+        ids = plan.grasp_between or (plan.grasp_node,)
+        return np.mean([pts[i] for i in ids], axis=0)
+
+    again = body_plan(g, cfg, BASE_XY, avoid_xy=(grasp_xy(first),))
+    assert np.linalg.norm(grasp_xy(again) - grasp_xy(first)) > cfg.avoid_radius_m
+    far = body_plan(g, cfg, BASE_XY, avoid_xy=(np.array([5.0, 5.0]),))
+    assert far.grasp_node == first.grasp_node and far.grasp_between == first.grasp_between
+    ctrl = FoldController(ControllerConfig(settle_s=0.0, approach_timeout_s=0.0))
+    ctrl.plan = first
+    ctrl._waypoints = [np.array([0.0, 0.1, 0.05]), np.array([0.1, 0.2, 0.0])]
+    ctrl._ticks_in_stage = 1
+    ctrl._approach(ControllerInput(0.0, np.array(panda.HOME_Q_RAD), np.zeros(7), False, g),
+                   np.zeros(3))
+    assert ctrl.stage == "leave" and np.allclose(ctrl.unreached_xy, [[0.1, 0.2]])
+
+
 def _folded_diameter(poly: np.ndarray, point: np.ndarray, direction: np.ndarray) -> float:
     """Oracle: clip the polygon by the line (Sutherland-Hodgman), mirror one side onto the
     other, and measure the diameter of both pieces, for either side folded (the smaller)."""

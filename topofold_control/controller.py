@@ -162,6 +162,7 @@ class FoldController:
         self._first_area: float | None = None
         self.slips = 0
         self.body_folded = False
+        self.unreached_xy: list[np.ndarray] = []  # grasp points the approach timed out on
         self.sleeve_attempts: dict[str, int] = {}  # by fold kind: a split sleeve changes cuff
         self._posture = np.asarray(POSTURE_Q_RAD, dtype=float)
         self._to_posture = False
@@ -244,7 +245,7 @@ class FoldController:
             given_up = frozenset(n for n, k in self.sleeve_attempts.items()
                                  if k >= self.cfg.max_sleeve_attempts)
             plan = plan_next(g, self.cfg.planner, self.base_xy, self.folds_done,
-                             self.body_folded, given_up)
+                             self.body_folded, given_up, tuple(self.unreached_xy))
         except ValueError as exc:
             self.message = f"no plan from this graph ({exc}); waiting for the next one"
             return self.home
@@ -299,6 +300,7 @@ class FoldController:
         if self._ticks_in_stage > self.cfg.approach_timeout_s * self.cfg.rate_hz:
             self.message = (f"could not reach the grasp node {self.plan.grasp_node} in "
                             f"{self.cfg.approach_timeout_s:.0f} s: fold abandoned")
+            self.unreached_xy.append(self._waypoints[-1][:2].copy())
             self._closed = False
             self._enter("leave")
             return np.zeros(3)

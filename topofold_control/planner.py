@@ -62,6 +62,9 @@ class PlannerConfig:
     sleeve_crease_step_deg: float = 5.0
     sleeve_crease_tie_m: float = 0.01
     reach_m: float = 0.80  # grasp-point reach from the base axis (horizontal)
+    # A body grasp this close to one the arm failed to reach is not planned again (seed 1: the
+    # same hem corner by the robot's base, twice unreached, two folds spent).
+    avoid_radius_m: float = 0.06
 
 
 @dataclass(frozen=True)
@@ -234,8 +237,11 @@ def _sleeve_crease(seam: Crease, sleeve: np.ndarray, body_pts: np.ndarray,
                key=lambda f: f[1])[2]
 
 
-def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray) -> FoldPlan:
-    """The diameter-minimising body fold (see the module doc)."""
+def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
+              avoid_xy: tuple[np.ndarray, ...] = ()) -> FoldPlan:
+    """The diameter-minimising body fold (see the module doc). A fold whose grasp point lies
+    within ``avoid_radius_m`` of a point of ``avoid_xy`` (grasps the arm failed to reach) gives
+    way to the next best one that does not."""
     pos = positions(graph)
     ids = np.array(sorted(pos))
     pts = np.array([pos[i] for i in ids])
@@ -277,7 +283,36 @@ def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray) -> Fold
     # the flap fall back open; area unchanged).
     close = [c for c in candidates if c[4] and c[0] <= d_min + cfg.contour_tie_m] or \
         [c for c in candidates if c[0] <= d_min + cfg.crease_tie_m]
-    _, _, crease, folded, _ = min(close, key=lambda c: (c[1], c[0]))
+    ranked = sorted(close, key=lambda c: (c[1], c[0])) + \
+        sorted((c for c in candidates if not any(c is k for k in close)),
+               key=lambda c: (c[0], c[1]))
+    choice = None
+    for _, _, crease, folded, _ in ranked:
+        grasp, between = _body_grasp(graph, crease, folded, ids, pts, body_ids, cfg)
+        at = (pos[between[0]] + pos[between[1]]) / 2 if between else pos[grasp]
+        if choice is None:
+            choice = (crease, folded, grasp, between)
+        if all(float(np.linalg.norm(at[:2] - np.asarray(a)[:2])) > cfg.avoid_radius_m
+               for a in avoid_xy):
+            choice = (crease, folded, grasp, between)
+            break
+    crease, folded, grasp, between = choice
+    folded_ids = ids[folded]
+    vertex_ids = {n.id for n in graph.nodes if n.type == "vertex"}
+    feature = tuple(int(i) for i in folded_ids if int(i) in vertex_ids) or (grasp,)
+    targets = _targets(crease, np.array([pos[i] for i in feature]), cfg)
+    reachable = _reachable(targets, base_xy, cfg)
+    if between is not None and cfg.split_hem_fold and float(np.linalg.norm(
+            (pos[between[0]] - pos[between[1]])[:2])) >= cfg.split_min_span_m:
+        return split_corner_plans(crease, between, feature, targets, pos, reachable)
+    return FoldPlan("body", grasp, crease, feature, targets, reachable, grasp_between=between)
+
+
+def _body_grasp(graph: TopoGraph, crease: Crease, folded: np.ndarray, ids: np.ndarray,
+                pts: np.ndarray, body_ids: set[int], cfg: PlannerConfig
+                ) -> tuple[int, tuple[int, int] | None]:
+    """The grasp of a body fold: the folded side's body node farthest from the crease, or
+    between it and an adjacent node nearly as far (``grasp_tie_m``)."""
     dist = np.abs(crease.signed_distance(pts))
     # Grasp the body: a sleeve node lying across the body lifts the sleeve alone (seed 9).
     graspable = folded & np.isin(ids, sorted(body_ids))
@@ -292,15 +327,7 @@ def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray) -> Fold
         if dist[graspable][order[0]] - dist[graspable][order[1]] <= cfg.grasp_tie_m and \
                 _adjacent(graph, grasp, second):
             between = (grasp, second)
-    folded_ids = ids[folded]
-    vertex_ids = {n.id for n in graph.nodes if n.type == "vertex"}
-    feature = tuple(int(i) for i in folded_ids if int(i) in vertex_ids) or (grasp,)
-    targets = _targets(crease, np.array([pos[i] for i in feature]), cfg)
-    reachable = _reachable(targets, base_xy, cfg)
-    if between is not None and cfg.split_hem_fold and float(np.linalg.norm(
-            (pos[between[0]] - pos[between[1]])[:2])) >= cfg.split_min_span_m:
-        return split_corner_plans(crease, between, feature, targets, pos, reachable)
-    return FoldPlan("body", grasp, crease, feature, targets, reachable, grasp_between=between)
+    return grasp, between
 
 
 def split_corner_plans(crease: Crease, corners: tuple[int, int], feature: tuple[int, ...],
@@ -360,10 +387,12 @@ def _adjacent(graph: TopoGraph, a: int, b: int) -> bool:
 
 def plan_next(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
               folds_done: int, body_folded: bool = False,
-              given_up: frozenset[str] = frozenset()) -> FoldPlan | None:
+              given_up: frozenset[str] = frozenset(),
+              avoid_xy: tuple[np.ndarray, ...] = ()) -> FoldPlan | None:
     """The next fold, or None when the garment is done (small enough, or out of folds).
     Once the body has been folded the sleeves went over with it: no sleeve folds after.
-    Sleeve folds whose kind is in ``given_up`` (tried too often) are not planned again."""
+    Sleeve folds whose kind is in ``given_up`` (tried too often) are not planned again; a body
+    fold avoids grasp points near ``avoid_xy`` (see body_plan)."""
     if folds_done >= cfg.max_folds:
         return None
     sleeves = [] if body_folded else [
@@ -374,7 +403,7 @@ def plan_next(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
     pts = np.array([n.p for n in graph.nodes])
     if max_diameter(pts) <= cfg.done_diameter_m:
         return None
-    return body_plan(graph, cfg, base_xy)
+    return body_plan(graph, cfg, base_xy, avoid_xy)
 
 
 def _cuts(crease: Crease, rings: list[np.ndarray]) -> np.ndarray:
