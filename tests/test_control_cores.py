@@ -312,6 +312,17 @@ def test_a_sleeve_flung_down_the_body_side_is_folded_about_a_turned_line_onto_th
     assert max(_distance_outside(body, t) for t in plan.targets) <= 0.01
 
 
+def test_a_sleeve_stub_is_not_folded() -> None:
+    """A 4 cm sleeve run (a folded sleeve's edge read as a sleeve) plans no fold; 10 cm does."""
+    pts = {0: (-0.1, -0.1), 1: (0.1, -0.1), 2: (0.1, 0.0), 3: (0.1, 0.1), 4: (-0.1, 0.1),
+           5: (0.12, 0.0), 6: (0.14, 0.0)}
+    regions = [("body", [0, 1, 2, 3, 4]), ("sleeve", [2, 5, 6])]
+    types = {2: "sleeve", 5: "sleeve", 6: "sleeve"}
+    assert sleeve_plans(_graph(pts, regions, types=types), PlannerConfig(), BASE_XY) == []
+    pts[5], pts[6] = (0.15, 0.0), (0.2, 0.0)
+    assert len(sleeve_plans(_graph(pts, regions, types=types), PlannerConfig(), BASE_XY)) == 1
+
+
 def test_long_sleeves_are_split_only_while_the_fold_budget_leaves_the_body_its_fold() -> None:
     """Two long sleeves (cuffs landing 10 and 5 cm past the body when folded at the root): a
     first-half fold each when the budget holds 2 + 2 + 1 folds, for the farther one only with

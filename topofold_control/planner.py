@@ -10,7 +10,7 @@ where, from a topological graph alone (DESIGN.md section 1, step 5).
   along the sleeve, then at the root, when the fold budget allows it (every sleeve's folds and
   one body fold within ``max_folds``; the sleeves whose cuffs land farthest past the body are
   split first); otherwise once, at the root. A sleeve whose cuff already lies on the body's
-  side of its line is done.
+  side of its line, or shorter than ``min_sleeve_length_m`` (a folded sleeve's edge), is done.
 - **Then the body**: the crease, among lines through the body (a grid of directions plus those
   of the body's contour edges), that minimises the garment's
   maximum diameter after folding (nodes on the folded side mirrored); grasp the node farthest
@@ -56,6 +56,9 @@ class PlannerConfig:
     split_hem_fold: bool = False
     split_min_span_m: float = 0.15
     long_sleeve_margin_m: float = 0.02  # a cuff landing this far past the body: two folds
+    # A sleeve run shorter than this (root to cuff along its nodes) is not folded: jackets'
+    # sleeves are 0.22-0.34 m, half that after a long sleeve's first fold.
+    min_sleeve_length_m: float = 0.08
     # A sleeve's fold line may turn about its root from the seam line by up to this much to lay
     # the sleeve on the body (see _sleeve_crease); 0: always the seam line.
     sleeve_crease_max_deg: float = 45.0
@@ -158,6 +161,10 @@ def sleeve_plans(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
         ring = _ring_of(graph, root)
         if ring is None:
             continue
+        run = np.array([pos[n] for n in nodes])
+        if float(np.linalg.norm(np.diff(run[:, :2], axis=0), axis=1).sum()) < \
+                cfg.min_sleeve_length_m:
+            continue  # a stub: a folded sleeve's edge read as a sleeve (seed 4), not worth a fold
         i = ring.index(root)
         a, b = pos[ring[i - 1]], pos[ring[(i + 1) % len(ring)]]
         direction = _unit(b - a)
