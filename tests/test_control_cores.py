@@ -172,6 +172,22 @@ def test_a_body_grasp_the_arm_failed_to_reach_gives_way_to_the_next_best_fold() 
     assert ctrl.stage == "leave" and np.allclose(ctrl.unreached_xy, [[0.1, 0.2]])
 
 
+def test_a_body_grasp_inside_the_arms_inner_reach_gives_way() -> None:
+    """A square body lying close to the robot: its hem (the near-side grasp the planner
+    prefers) lies inside the inner reach (``min_reach_m``), so another fold is chosen whose
+    grasp point the arm can take; without the inner reach the hem is grasped."""
+    pts = {0: (-0.15, -0.32), 1: (0.15, -0.32), 2: (0.15, 0.02), 3: (-0.15, 0.02)}
+    g = _graph(pts, [("body", [0, 1, 2, 3])])
+
+    def grasp_distance(cfg):
+        plan = body_plan(g, cfg, BASE_XY)
+        ids = plan.grasp_between or (plan.grasp_node,)
+        return float(np.linalg.norm(np.mean([pts[i] for i in ids], axis=0) - BASE_XY))
+
+    assert grasp_distance(PlannerConfig(min_reach_m=0.0)) < 0.28
+    assert grasp_distance(PlannerConfig()) >= PlannerConfig().min_reach_m
+
+
 def _folded_diameter(poly: np.ndarray, point: np.ndarray, direction: np.ndarray) -> float:
     """Oracle: clip the polygon by the line (Sutherland-Hodgman), mirror one side onto the
     other, and measure the diameter of both pieces, for either side folded (the smaller)."""

@@ -65,6 +65,10 @@ class PlannerConfig:
     sleeve_crease_step_deg: float = 5.0
     sleeve_crease_tie_m: float = 0.01
     reach_m: float = 0.80  # grasp-point reach from the base axis (horizontal)
+    # The inner reach: with the gripper pointing down the grasp point stays this far from the
+    # base at table height (the controller's IK from its posture, 10 cm x 2.5 cm grid: nothing
+    # within 0.26 m of the base reached, everything from 0.27 m; from home: 0.39 m).
+    min_reach_m: float = 0.28
     # A body grasp this close to one the arm failed to reach is not planned again (seed 1: the
     # same hem corner by the robot's base, twice unreached, two folds spent).
     avoid_radius_m: float = 0.06
@@ -293,22 +297,25 @@ def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
     ranked = sorted(close, key=lambda c: (c[1], c[0])) + \
         sorted((c for c in candidates if not any(c is k for k in close)),
                key=lambda c: (c[0], c[1]))
-    choice = None
+    # The first of these in rank order whose grasp the arm can take (within its reach, not
+    # near a grasp it failed to reach) and whose targets it can reach; else the first with a
+    # graspable point; else the best.
+    vertex_ids = {n.id for n in graph.nodes if n.type == "vertex"}
+    choice: dict[int, tuple] = {}
     for _, _, crease, folded, _ in ranked:
         grasp, between = _body_grasp(graph, crease, folded, ids, pts, body_ids, cfg)
         at = (pos[between[0]] + pos[between[1]]) / 2 if between else pos[grasp]
-        if choice is None:
-            choice = (crease, folded, grasp, between)
-        if all(float(np.linalg.norm(at[:2] - np.asarray(a)[:2])) > cfg.avoid_radius_m
-               for a in avoid_xy):
-            choice = (crease, folded, grasp, between)
+        feature = tuple(int(i) for i in ids[folded] if int(i) in vertex_ids) or (grasp,)
+        targets = _targets(crease, np.array([pos[i] for i in feature]), cfg)
+        takeable = _reachable(at[None, :], base_xy, cfg) and all(
+            float(np.linalg.norm(at[:2] - np.asarray(a)[:2])) > cfg.avoid_radius_m
+            for a in avoid_xy)
+        reachable = _reachable(targets, base_xy, cfg)
+        rank = 0 if takeable and reachable else 1 if takeable else 2
+        choice.setdefault(rank, (crease, grasp, between, feature, targets, reachable))
+        if rank == 0:
             break
-    crease, folded, grasp, between = choice
-    folded_ids = ids[folded]
-    vertex_ids = {n.id for n in graph.nodes if n.type == "vertex"}
-    feature = tuple(int(i) for i in folded_ids if int(i) in vertex_ids) or (grasp,)
-    targets = _targets(crease, np.array([pos[i] for i in feature]), cfg)
-    reachable = _reachable(targets, base_xy, cfg)
+    crease, grasp, between, feature, targets, reachable = choice[min(choice)]
     if between is not None and cfg.split_hem_fold and float(np.linalg.norm(
             (pos[between[0]] - pos[between[1]])[:2])) >= cfg.split_min_span_m:
         return split_corner_plans(crease, between, feature, targets, pos, reachable)
@@ -433,7 +440,9 @@ def _targets(crease: Crease, pts: np.ndarray, cfg: PlannerConfig) -> np.ndarray:
 
 
 def _reachable(targets: np.ndarray, base_xy: np.ndarray, cfg: PlannerConfig) -> bool:
-    return bool((np.linalg.norm(targets[:, :2] - base_xy, axis=1) <= cfg.reach_m).all())
+    """Every point [K, 3] between the arm's inner and outer reach (horizontal, from the base)."""
+    d = np.linalg.norm(np.atleast_2d(targets)[:, :2] - base_xy, axis=1)
+    return bool(((d >= cfg.min_reach_m) & (d <= cfg.reach_m)).all())
 
 
 def _distance_outside(body_pts: np.ndarray, p: np.ndarray) -> float:
