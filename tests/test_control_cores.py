@@ -188,6 +188,28 @@ def test_a_body_grasp_inside_the_arms_inner_reach_gives_way() -> None:
     assert grasp_distance(PlannerConfig()) >= PlannerConfig().min_reach_m
 
 
+def test_the_grasp_descent_ends_on_contact_a_few_mm_above_a_folded_stack() -> None:
+    """Fingers resting on a stack 5 mm above the grasp goal close once stalled for
+    contact_stall_s; 3 cm above (not on the cloth yet) they keep descending."""
+    cfg = ControllerConfig(settle_s=0.0)
+    q = np.array(panda.HOME_Q_RAD)
+    goal = np.array([0.1, -0.1, 0.013])
+    for offset, closes in ((np.array([0.002, 0.0, 0.005]), True),
+                           (np.array([0.0, 0.0, 0.03]), False)):
+        ctrl = FoldController(cfg)
+        ctrl.plan = body_plan(_graph({0: (-0.2, -0.1), 1: (0.2, -0.1), 2: (0.2, 0.1),
+                                      3: (-0.2, 0.1)}, [("body", [0, 1, 2, 3])]),
+                              PlannerConfig(), BASE_XY)
+        ctrl._waypoints = [goal.copy()]
+        inp = ControllerInput(0.0, q, np.zeros(7), False, None)
+        for tick in range(int(cfg.contact_stall_s * cfg.rate_hz) + 3):
+            ctrl._ticks_in_stage = tick
+            ctrl._approach(inp, goal + offset)
+            if ctrl._closed:
+                break
+        assert ctrl._closed == closes, offset
+
+
 def _folded_diameter(poly: np.ndarray, point: np.ndarray, direction: np.ndarray) -> float:
     """Oracle: clip the polygon by the line (Sutherland-Hodgman), mirror one side onto the
     other, and measure the diameter of both pieces, for either side folded (the smaller)."""

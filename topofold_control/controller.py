@@ -73,6 +73,10 @@ class ControllerConfig:
     max_lag_m: float = 0.03  # the stage clock waits while the grasp lags more than this
     close_ticks: int = 3
     approach_timeout_s: float = 20.0
+    # The descent to the grasp point ends on contact: stalled this long, within this height of
+    # the goal (see FoldController._touched).
+    contact_stall_s: float = 0.5
+    contact_depth_m: float = 0.02
     # a lift or place still going this long after its planned duration has stalled (a grasp
     # point that cannot follow its path, e.g. out of reach: seen stuck for minutes, seed 4):
     # the cloth is released where it is; the drag after the place path is bounded by it too
@@ -156,6 +160,7 @@ class FoldController:
         self._seq = 0
         self._ticks_in_stage = 0
         self._waypoints: list[np.ndarray] = []
+        self._descent: tuple[float, int] | None = None  # lowest grasp z in the descent, tick
         self._closed = False
         self._home_since: float | None = None
         self._jacobian_seen = False
@@ -289,6 +294,7 @@ class FoldController:
         self._waypoints = [np.array([g[0], g[1], grasp_z + height]),
                            np.array([g[0], g[1], grasp_z])]
         self._grasp_offset = np.array([0.0, 0.0, grasp_z - g[2]])
+        self._descent = None
         self._enter("approach")
         self._to_posture = True
         self.message = f"fold {self.folds_done + 1}: {plan.kind}" + (
@@ -309,7 +315,8 @@ class FoldController:
                 self._enter("lift")
             return np.zeros(3)
         goal = self._waypoints[0]
-        if np.linalg.norm(goal - grasp_now) < 0.004:
+        if np.linalg.norm(goal - grasp_now) < 0.004 or (
+                len(self._waypoints) == 1 and self._touched(goal, grasp_now)):
             if len(self._waypoints) > 1:
                 self._waypoints.pop(0)
             else:
@@ -317,6 +324,20 @@ class FoldController:
                 self._ticks_in_stage = 0
                 return np.zeros(3)
         return self._towards(goal, grasp_now, self.cfg.transit_speed_m_s)
+
+    def _touched(self, goal: np.ndarray, grasp_now: np.ndarray) -> bool:
+        """The last descent to the grasp point stalled on the cloth: above the goal by less than
+        ``contact_depth_m``, on it horizontally, and no lower for ``contact_stall_s`` (a guarded
+        move: on a folded stack the fingers rest on the top layer a few mm above the goal they
+        cannot press into; seen: seed 0's second body fold stopped 5 mm up for 20 s and was
+        abandoned)."""
+        tick = self._ticks_in_stage
+        if self._descent is None or grasp_now[2] < self._descent[0] - 0.001:
+            self._descent = (float(grasp_now[2]), tick)
+            return False
+        return bool(np.linalg.norm((goal - grasp_now)[:2]) < 0.006
+                    and grasp_now[2] - goal[2] < self.cfg.contact_depth_m
+                    and tick - self._descent[1] >= self.cfg.contact_stall_s * self.cfg.rate_hz)
 
     def _fold(self, inp: ControllerInput, grasp_now: np.ndarray) -> np.ndarray:
         assert self.traj is not None and self.plan is not None
