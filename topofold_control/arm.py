@@ -134,11 +134,8 @@ class DiffIK:
         jjt = task @ task.T + self.cfg.damping ** 2 * np.eye(5)
         jpinv = task.T @ np.linalg.solve(jjt, np.eye(5))
         qd = jpinv @ twist
-        # The posture in the task's exact null space: projected with the damped inverse it
-        # leaks into the task, and the grasp point settled ~5 mm off its goal against the
-        # position gain, short of the 4 mm the approach needs (seed 0: a body grasp abandoned).
-        null = np.eye(panda.NUM_JOINTS) - np.linalg.pinv(task, rcond=1e-6) @ task
-        qd += null @ (self.cfg.posture_gain_per_s * (np.asarray(POSTURE_Q_RAD) - q))
+        qd += (np.eye(panda.NUM_JOINTS) - jpinv @ task) @ (
+            self.cfg.posture_gain_per_s * (np.asarray(POSTURE_Q_RAD) - q))
         qd, limited = self.limit(q, qd_prev, qd, dt)
         return IKCommand(qd=qd, condition_number=cond, singularity_scale=scale,
                          limited_joints=limited, workspace_clipped=clipped)
