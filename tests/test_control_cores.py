@@ -172,6 +172,30 @@ def test_a_body_grasp_the_arm_failed_to_reach_gives_way_to_the_next_best_fold() 
     assert ctrl.stage == "leave" and np.allclose(ctrl.unreached_xy, [[0.1, 0.2]])
 
 
+def test_the_planners_inner_reach_is_the_iks() -> None:
+    """``min_reach_m`` is what the controller's IK reaches at table height from its posture,
+    gripper down: points ahead of and beside the base just beyond it are reached to 1 mm; one
+    well inside it (0.22 m) is not."""
+    ik = DiffIK()
+    base = np.array(panda.BASE_XYZ_M)
+
+    def reaches(direction_deg: float, distance_m: float) -> bool:
+        th = math.radians(direction_deg)
+        goal = base + [distance_m * math.sin(th), distance_m * math.cos(th), 0.0]
+        goal[2] = 0.01
+        q, qd = np.array(POSTURE_Q_RAD, dtype=float), np.zeros(7)
+        for _ in range(240):  # 8 s at 30 Hz, the approach's speed and gain
+            v = 6.0 * (goal - ik.model.grasp_position(q))
+            v *= min(1.0, 0.3 / max(float(np.linalg.norm(v)), 1e-12))
+            qd = ik.command(q, qd, v, 1.0 / 30.0).qd
+            q = q + qd / 30.0
+        return float(np.linalg.norm(goal - ik.model.grasp_position(q))) < 0.001
+
+    inner = PlannerConfig().min_reach_m
+    assert all(reaches(d, inner + 0.01) for d in (-40.0, 0.0, 40.0))
+    assert not reaches(0.0, 0.22)
+
+
 def test_a_body_grasp_inside_the_arms_inner_reach_gives_way() -> None:
     """A square body lying close to the robot: its hem (the near-side grasp the planner
     prefers) lies inside the inner reach (``min_reach_m``), so another fold is chosen whose
@@ -188,9 +212,9 @@ def test_a_body_grasp_inside_the_arms_inner_reach_gives_way() -> None:
     assert grasp_distance(PlannerConfig()) >= PlannerConfig().min_reach_m
 
 
-def test_the_grasp_descent_ends_on_contact_a_few_mm_above_a_folded_stack() -> None:
-    """Fingers resting on a stack 5 mm above the grasp goal close once stalled for
-    contact_stall_s; 3 cm above (not on the cloth yet) they keep descending."""
+def test_the_grasp_descent_ends_where_it_stalls_a_few_mm_above_its_goal() -> None:
+    """A descent stalled 5 mm above the grasp goal (fingers on a stack, or the IK's offset)
+    closes after contact_stall_s; 3 cm above it keeps descending."""
     cfg = ControllerConfig(settle_s=0.0)
     q = np.array(panda.HOME_Q_RAD)
     goal = np.array([0.1, -0.1, 0.013])

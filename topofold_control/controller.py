@@ -326,11 +326,14 @@ class FoldController:
         return self._towards(goal, grasp_now, self.cfg.transit_speed_m_s)
 
     def _touched(self, goal: np.ndarray, grasp_now: np.ndarray) -> bool:
-        """The last descent to the grasp point stalled on the cloth: above the goal by less than
+        """The last descent to the grasp point stalled: above the goal by less than
         ``contact_depth_m``, on it horizontally, and no lower for ``contact_stall_s`` (a guarded
-        move: on a folded stack the fingers rest on the top layer a few mm above the goal they
-        cannot press into; seen: seed 0's second body fold stopped 5 mm up for 20 s and was
-        abandoned)."""
+        move; on a real arm, fingers resting on a folded stack). In the sim, where the arm does
+        not collide with the cloth, what stalls it is the IK: its posture term, projected with
+        the damped inverse, leaks into the task and held seed 0's second body grasp 5 mm above
+        its goal for 20 s, short of the 4 mm the approach needs, and the fold was abandoned.
+        Projecting the posture exactly removes the offset but lowered the bench from 9 to 7 of
+        20 (README), so the guard stays and the IK is unchanged."""
         tick = self._ticks_in_stage
         if self._descent is None or grasp_now[2] < self._descent[0] - 0.001:
             self._descent = (float(grasp_now[2]), tick)

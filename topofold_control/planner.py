@@ -67,7 +67,8 @@ class PlannerConfig:
     reach_m: float = 0.80  # grasp-point reach from the base axis (horizontal)
     # The inner reach: with the gripper pointing down the grasp point stays this far from the
     # base at table height (the controller's IK from its posture, 10 cm x 2.5 cm grid: nothing
-    # within 0.26 m of the base reached, everything from 0.27 m; from home: 0.39 m).
+    # within 0.26 m of the base reached, everything from 0.27 m; from home: 0.39 m; pinned by
+    # tests/test_control_cores.py::test_the_planners_inner_reach_is_the_iks).
     min_reach_m: float = 0.28
     # A body grasp this close to one the arm failed to reach is not planned again (seed 1: the
     # same hem corner by the robot's base, twice unreached, two folds spent).
@@ -152,6 +153,7 @@ def sleeve_plans(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
         body_nodes += list(r.nodes)
     body_set = set(body_nodes)
     body_pts = np.array([pos[n] for n in body_set])
+    hull = _hull_equations(body_pts)
     centre = body_pts.mean(axis=0)
     per_sleeve: list[tuple[float, FoldPlan | None, FoldPlan]] = []  # (past, first half, root)
     sleeves = sorted((r for r in graph.regions if r.kind == "sleeve"), key=lambda r: r.id)
@@ -180,10 +182,9 @@ def sleeve_plans(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
             continue  # the cuff already lies on the body's side: folded
         kind: FoldKind = _sleeve_kind(region.id, pos[root], centre, base_xy)
         feature = tuple(n for n in nodes[1:])
-        crease = _sleeve_crease(crease, np.array([pos[n] for n in feature]), body_pts, cfg)
+        crease = _sleeve_crease(crease, np.array([pos[n] for n in feature]), hull, cfg)
         targets = _targets(crease, np.array([pos[n] for n in feature]), cfg)
-        landing = targets[-1]
-        past = _distance_outside(body_pts, landing)
+        past = float(_outside(hull, targets[-1:])[0])  # the cuff's landing
         first = None
         if past > cfg.long_sleeve_margin_m and len(nodes) >= 3:
             # Too long for one fold: first fold the outer half about a crease halfway along.
@@ -197,13 +198,10 @@ def sleeve_plans(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
                              note=LONG_SLEEVE_FIRST_HALF)
         per_sleeve.append((past, first, FoldPlan(kind, cuff, crease, feature, targets,
                                                  _reachable(targets, base_xy, cfg))))
-    spare = None if folds_left is None else folds_left - len(per_sleeve) - 1  # 1: the body
-    split: set[int] = set()
-    for k in sorted((k for k, s in enumerate(per_sleeve) if s[1] is not None),
-                    key=lambda k: -per_sleeve[k][0]):
-        if spare is None or spare > 0:
-            split.add(k)
-            spare = None if spare is None else spare - 1
+    long_ones = sorted((k for k, s in enumerate(per_sleeve) if s[1] is not None),
+                       key=lambda k: -per_sleeve[k][0])  # farthest overhang first
+    spare = len(long_ones) if folds_left is None else folds_left - len(per_sleeve) - 1  # body
+    split = set(long_ones[:max(0, spare)])
     plans = []
     for k, (_, first, root_plan) in enumerate(per_sleeve):
         if k in split:
@@ -212,37 +210,33 @@ def sleeve_plans(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
     return plans
 
 
-def _sleeve_crease(seam: Crease, sleeve: np.ndarray, body_pts: np.ndarray,
+def _sleeve_crease(seam: Crease, sleeve: np.ndarray, hull: np.ndarray,
                    cfg: PlannerConfig) -> Crease:
     """The sleeve's fold line through its root: the seam line (along the body contour there)
     unless a line turned by up to ``sleeve_crease_max_deg`` lays the sleeve ``sleeve`` [K, 3]
-    (root excluded) more on the body. Folding a strip about a line through its root lays it
-    turned by twice the line's angle: a sleeve flung down along the body's side, folded about
-    the seam, lands along that side and past the hem (seen: seed 1, the left sleeve's targets
-    off the body, the fold undone). Score: the summed distance of the mirrored sleeve nodes
-    outside the body's hull; the whole sleeve must stay on the line's far side from the body;
-    scores within ``sleeve_crease_tie_m`` of the best go to the smallest turn."""
-    side = np.sign(seam.signed_distance(sleeve))
-
+    (root excluded) more on the body (``hull``: its convex hull, :func:`_hull_equations`).
+    Folding a strip about a line through its root lays it turned by twice the line's angle: a
+    sleeve flung down along the body's side, folded about the seam, lands along that side and
+    past the hem (seen: seed 1, the left sleeve's targets off the body, the fold undone).
+    Score: the summed distance of the mirrored sleeve nodes outside the body's hull; the whole
+    sleeve must stay on the line's far side from the body; scores within
+    ``sleeve_crease_tie_m`` of the best go to the smallest turn."""
     def outside(c: Crease) -> float:
-        return sum(_distance_outside(body_pts, t) for t in c.mirror(sleeve))
+        return float(_outside(hull, c.mirror(sleeve)).sum())
 
-    best = (outside(seam), 0.0, seam)
-    if best[0] <= cfg.sleeve_crease_tie_m or cfg.sleeve_crease_max_deg <= 0:
+    if cfg.sleeve_crease_max_deg <= 0 or outside(seam) <= cfg.sleeve_crease_tie_m:
         return seam
+    side = np.sign(seam.signed_distance(sleeve))
     steps = max(1, int(cfg.sleeve_crease_max_deg // cfg.sleeve_crease_step_deg))
-    found = [best]
+    found = []  # (score, turn, line); k = 0 is the seam itself
     for k in range(-steps, steps + 1):
-        if k == 0:
-            continue
         th = math.radians(k * cfg.sleeve_crease_step_deg)
+        c, s = math.cos(th), math.sin(th)
         d = seam.direction
-        turned = np.array([d[0] * math.cos(th) - d[1] * math.sin(th),
-                           d[0] * math.sin(th) + d[1] * math.cos(th), 0.0])
-        c = Crease(point=seam.point, direction=turned)
-        if not np.all(np.sign(c.signed_distance(sleeve)) == side):
-            continue  # the line would cut the sleeve
-        found.append((outside(c), abs(th), c))
+        line = Crease(point=seam.point,
+                      direction=np.array([d[0] * c - d[1] * s, d[0] * s + d[1] * c, 0.0]))
+        if np.all(np.sign(line.signed_distance(sleeve)) == side):  # else it cuts the sleeve
+            found.append((outside(line), abs(th), line))
     lowest = min(f[0] for f in found)
     return min((f for f in found if f[0] <= lowest + cfg.sleeve_crease_tie_m),
                key=lambda f: f[1])[2]
@@ -294,15 +288,18 @@ def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
     # the flap fall back open; area unchanged).
     close = [c for c in candidates if c[4] and c[0] <= d_min + cfg.contour_tie_m] or \
         [c for c in candidates if c[0] <= d_min + cfg.crease_tie_m]
-    ranked = sorted(close, key=lambda c: (c[1], c[0])) + \
-        sorted((c for c in candidates if not any(c is k for k in close)),
-               key=lambda c: (c[0], c[1]))
+    def ranked():  # the rest is sorted only if no close line will do
+        yield from sorted(close, key=lambda c: (c[1], c[0]))
+        in_close = {id(c) for c in close}
+        yield from sorted((c for c in candidates if id(c) not in in_close),
+                          key=lambda c: (c[0], c[1]))
+
     # The first of these in rank order whose grasp the arm can take (within its reach, not
     # near a grasp it failed to reach) and whose targets it can reach; else the first with a
     # graspable point; else the best.
     vertex_ids = {n.id for n in graph.nodes if n.type == "vertex"}
     choice: dict[int, tuple] = {}
-    for _, _, crease, folded, _ in ranked:
+    for _, _, crease, folded, _ in ranked():
         grasp, between = _body_grasp(graph, crease, folded, ids, pts, body_ids, cfg)
         at = (pos[between[0]] + pos[between[1]]) / 2 if between else pos[grasp]
         feature = tuple(int(i) for i in ids[folded] if int(i) in vertex_ids) or (grasp,)
@@ -445,14 +442,23 @@ def _reachable(targets: np.ndarray, base_xy: np.ndarray, cfg: PlannerConfig) -> 
     return bool(((d >= cfg.min_reach_m) & (d <= cfg.reach_m)).all())
 
 
-def _distance_outside(body_pts: np.ndarray, p: np.ndarray) -> float:
-    """How far ``p`` lies outside the convex hull of the body nodes (0 inside), in xy."""
+def _hull_equations(body_pts: np.ndarray) -> np.ndarray:
+    """[F, 3] half-planes a x + b y + c <= 0 (inside, (a, b) unit) of the body nodes' convex
+    hull in xy."""
     from scipy.spatial import ConvexHull
 
-    xy = body_pts[:, :2]
-    hull = ConvexHull(xy)
-    eq = hull.equations  # a x + b y + c <= 0 inside, (a, b) unit
-    return float(max(0.0, (eq[:, :2] @ p[:2] + eq[:, 2]).max()))
+    return ConvexHull(body_pts[:, :2]).equations
+
+
+def _outside(hull: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """[K] how far each point [K, 3] lies outside ``hull`` (:func:`_hull_equations`), 0 inside."""
+    d = np.atleast_2d(pts)[:, :2] @ hull[:, :2].T + hull[:, 2]
+    return np.maximum(d.max(axis=1), 0.0)
+
+
+def _distance_outside(body_pts: np.ndarray, p: np.ndarray) -> float:
+    """How far ``p`` lies outside the convex hull of the body nodes (0 inside), in xy."""
+    return float(_outside(_hull_equations(body_pts), p)[0])
 
 
 def _ring_of(graph: TopoGraph, node: int) -> list[int] | None:
