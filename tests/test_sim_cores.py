@@ -148,3 +148,23 @@ def test_compiled_rasterizer_equals_the_numpy_reference_on_a_jacket() -> None:
     assert np.array_equal(fast.top, ref.top)
     assert np.allclose(fast.depth, ref.depth)
     assert np.allclose(fast.bary, ref.bary, atol=1e-6)
+
+
+def test_a_pinch_takes_the_grasped_vertex_with_its_ring_and_nothing_from_above() -> None:
+    from topofold_sim.cloth import unique_edges
+    from topofold_sim.scene import Grasp, GraspConfig
+
+    cfg = GraspConfig()
+    pos = MESH.rest + np.array([0.0, 0.0, 0.002])  # the flat jacket on the table
+    corner = int(np.argmin(pos[:, 0] + pos[:, 1]))  # a hem corner
+    taken = Grasp(cfg).select(pos, pos[corner])
+    # the vertex and its neighbours on the 2.5 cm mesh: a patch, not a ball joint
+    edges = unique_edges(MESH.triangles)
+    ring = set(edges[edges[:, 0] == corner, 1].tolist()) | \
+        set(edges[edges[:, 1] == corner, 0].tolist())
+    assert corner in taken and ring <= set(taken.tolist())
+    assert np.all(np.linalg.norm(pos[taken, :2] - pos[corner, :2], axis=1) <= cfg.pin_radius_m)
+    # fingertips closing 16 mm above the fabric's top there take nothing
+    near = np.linalg.norm(pos[:, :2] - pos[corner, :2], axis=1) <= cfg.pin_radius_m
+    above = np.array([*pos[corner, :2], pos[near, 2].max() + 0.016])
+    assert len(Grasp(cfg).select(pos, above)) == 0

@@ -33,9 +33,19 @@ from topofold_sim.render import ClothPainter, composite
 
 @dataclass(frozen=True)
 class GraspConfig:
-    """Cloth vertices within ``pin_radius_m`` of the grasp point are pinned when closing."""
+    """Cloth vertices within ``pin_radius_m`` of the grasp point (horizontally) and
+    ``pin_height_m`` of it (vertically) are pinned when closing."""
 
-    pin_radius_m: float = 0.012
+    # The patch a pinch holds: the fabric the closing fingertips gather (the Franka Hand opens
+    # 8 cm) and clamp between 2 cm pads, which holds the patch's orientation too. On the
+    # 2.5 cm mesh, 3 cm takes the grasped vertex and its ring of neighbours. 12 mm took one
+    # vertex at a corner (a ball joint the flap swung about; seed 3's body fold sprang back
+    # open on release): `topofold bench fold --seeds 0..19` folded 9 of 20 jackets with it
+    # (open loop 7), 14 of 20 with 3 cm (open loop 9; README, "The whole fold").
+    pin_radius_m: float = 0.03
+    # Fabric this far above or below the fingertips is not reached (a gripper closing 16 mm
+    # above a single layer takes nothing).
+    pin_height_m: float = 0.012
     min_pinned_vertices: int = 1
     # Pin the fabric stack within the radius down to this depth below its top: what a pinch
     # from above takes (both layers of a cuff; at the hem the back and both front halves).
@@ -168,7 +178,7 @@ class Grasp:
         if self._cfg.top_layer_only:
             near = np.nonzero(np.linalg.norm(positions[:, :2] - point[:2], axis=1)
                               <= self._cfg.pin_radius_m)[0]
-            near = near[np.abs(positions[near, 2] - point[2]) <= self._cfg.pin_radius_m]
+            near = near[np.abs(positions[near, 2] - point[2]) <= self._cfg.pin_height_m]
             if len(near):
                 top = positions[near, 2].max()
                 near = near[positions[near, 2] >= top - self._cfg.top_layer_depth_m]
