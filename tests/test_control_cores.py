@@ -234,6 +234,34 @@ def test_the_grasp_descent_ends_where_it_stalls_a_few_mm_above_its_goal() -> Non
         assert ctrl._closed == closes, offset
 
 
+def test_a_close_on_nothing_regrasps_lower_then_gives_the_fold_up() -> None:
+    """The gripper reports nothing held after closing: it opens and goes regrasp_step_m lower
+    (not below the table's fabric height), at most max_regrasps times; then the fold is left at
+    once (before: it waited the 20 s approach timeout and logged the point unreachable)."""
+    cfg = ControllerConfig(settle_s=0.0)
+    ctrl = FoldController(cfg)
+    ctrl.plan = body_plan(_graph({0: (-0.2, -0.1), 1: (0.2, -0.1), 2: (0.2, 0.1),
+                                  3: (-0.2, 0.1)}, [("body", [0, 1, 2, 3])]),
+                          PlannerConfig(), BASE_XY)
+    ctrl._enter("approach")
+    goal = np.array([0.1, -0.1, 0.02])
+    ctrl._waypoints = [goal.copy()]
+    ctrl._grasp_offset = np.zeros(3)
+    inp = ControllerInput(0.0, np.array(panda.HOME_Q_RAD), np.zeros(7), False, None)
+    heights = []
+    for _ in range(200):
+        if ctrl.stage != "approach":
+            break
+        here = ctrl._waypoints[-1].copy()  # the arm at its goal
+        ctrl._approach(inp, here)
+        if ctrl._closed:
+            heights.append(round(float(here[2]), 4))
+        ctrl._ticks_in_stage += 1
+    assert sorted(set(heights), reverse=True) == [0.02, 0.012, 0.004]
+    assert ctrl.stage == "leave" and "closed on nothing" in ctrl.message
+    assert not ctrl.unreached_xy and np.isclose(ctrl._grasp_offset[2], -0.016)
+
+
 def _folded_diameter(poly: np.ndarray, point: np.ndarray, direction: np.ndarray) -> float:
     """Oracle: clip the polygon by the line (Sutherland-Hodgman), mirror one side onto the
     other, and measure the diameter of both pieces, for either side folded (the smaller)."""

@@ -39,6 +39,8 @@ from topofold_control.planner import (
 from topofold_control.trajectory import PLACE_PATHS, FoldTrajectory
 from topofold_sim import panda
 
+TABLE_FABRIC_Z_M = 0.002  # the lowest grasp point: a single layer's middle on the table
+
 
 @dataclass(frozen=True)
 class ControllerConfig:
@@ -73,6 +75,13 @@ class ControllerConfig:
     max_lag_m: float = 0.03  # the stage clock waits while the grasp lags more than this
     close_ticks: int = 3
     approach_timeout_s: float = 20.0
+    # A close that holds nothing (the gripper reports no fabric after this many ticks: a graph
+    # node read 1-2 cm above a single layer puts the fingertips over it) opens and goes down
+    # regrasp_step_m lower, at most max_regrasps times, not below the table's fabric height;
+    # then the fold is given up at once instead of at the approach timeout.
+    empty_close_ticks: int = 6
+    regrasp_step_m: float = 0.008
+    max_regrasps: int = 2
     # The descent to the grasp point ends on contact: stalled this long, within this height of
     # the goal (see FoldController._touched).
     contact_stall_s: float = 0.5
@@ -161,6 +170,7 @@ class FoldController:
         self._ticks_in_stage = 0
         self._waypoints: list[np.ndarray] = []
         self._descent: tuple[float, int] | None = None  # lowest grasp z in the descent, tick
+        self._regrasps = 0  # empty closes of this grasp so far
         self._closed = False
         self._home_since: float | None = None
         self._jacobian_seen = False
@@ -290,11 +300,12 @@ class FoldController:
             g[:2] += self.cfg.grasp_inset_m * inward[:2]
         elif plan.kind == "body":
             height = self.cfg.body_approach_height_m
-        grasp_z = max(g[2] - self.cfg.grasp_depth_m, 0.002)
+        grasp_z = max(g[2] - self.cfg.grasp_depth_m, TABLE_FABRIC_Z_M)
         self._waypoints = [np.array([g[0], g[1], grasp_z + height]),
                            np.array([g[0], g[1], grasp_z])]
         self._grasp_offset = np.array([0.0, 0.0, grasp_z - g[2]])
         self._descent = None
+        self._regrasps = 0
         self._enter("approach")
         self._to_posture = True
         self.message = f"fold {self.folds_done + 1}: {plan.kind}" + (
@@ -313,6 +324,8 @@ class FoldController:
         if self._closed:
             if self._ticks_in_stage >= self.cfg.close_ticks and inp.gripper_closed:
                 self._enter("lift")
+            elif self._ticks_in_stage >= self.cfg.empty_close_ticks and not inp.gripper_closed:
+                self._regrasp(grasp_now)
             return np.zeros(3)
         goal = self._waypoints[0]
         if np.linalg.norm(goal - grasp_now) < 0.004 or (
@@ -324,6 +337,25 @@ class FoldController:
                 self._ticks_in_stage = 0
                 return np.zeros(3)
         return self._towards(goal, grasp_now, self.cfg.transit_speed_m_s)
+
+    def _regrasp(self, grasp_now: np.ndarray) -> None:
+        """The close took nothing: open and try again lower, or give the fold up."""
+        goal = self._waypoints[-1]
+        lower = max(goal[2] - self.cfg.regrasp_step_m, TABLE_FABRIC_Z_M)
+        self._closed = False
+        self._ticks_in_stage = 0
+        if self._regrasps >= self.cfg.max_regrasps or lower >= goal[2] - 1e-4:
+            self.message = (f"fold {self.folds_done + 1}: the gripper closed on nothing at the "
+                            f"grasp node {self.plan.grasp_node} ({self._regrasps} regrasps, "
+                            f"down to {goal[2] * 100:.1f} cm): fold abandoned")
+            self._enter("leave")
+            return
+        self._regrasps += 1
+        self._waypoints = [np.array([goal[0], goal[1], lower])]
+        self._grasp_offset = self._grasp_offset + [0.0, 0.0, lower - goal[2]]
+        self._descent = None
+        self.message = (f"fold {self.folds_done + 1}: the gripper closed on nothing, regrasp "
+                        f"{self._regrasps} {(goal[2] - lower) * 1000:.0f} mm lower")
 
     def _touched(self, goal: np.ndarray, grasp_now: np.ndarray) -> bool:
         """The last descent to the grasp point stalled: above the goal by less than
