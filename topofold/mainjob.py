@@ -37,9 +37,10 @@ class MainJobError(TopofoldError):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--seed", type=int, default=2,
-                        help="the jacket's seed (default 2: one the committed weights fold in "
-                             "the bench; the rate over 20 seeds is in the README)")
+    parser.add_argument("--seed", type=int, default=13,
+                        help="the jacket's seed (default 13: one the committed weights fold "
+                             "through the node graph and in the bench; the rate over 20 seeds "
+                             "is in the README)")
     parser.add_argument("--mode", choices=sorted(MODES), default="full",
                         help="full: learned perception + dynamics + control (default); truth: "
                              "the sim's ground-truth graph instead of perception; open_loop*: "
