@@ -78,7 +78,9 @@ class ControllerConfig:
     # A close that holds nothing (the gripper reports no fabric after this many ticks: a graph
     # node read 1-2 cm above a single layer puts the fingertips over it) opens and goes down
     # regrasp_step_m lower, at most max_regrasps times, not below the table's fabric height;
-    # then the fold is given up at once instead of at the approach timeout.
+    # then the fold is given up at once instead of at the approach timeout. "Holds nothing":
+    # the sim reports the gripper closed only while it pins fabric; on a real Franka Hand this
+    # is the grasp action's result (a width outside its epsilon: closed on air).
     empty_close_ticks: int = 6
     regrasp_step_m: float = 0.008
     max_regrasps: int = 2
@@ -325,7 +327,7 @@ class FoldController:
             if self._ticks_in_stage >= self.cfg.close_ticks and inp.gripper_closed:
                 self._enter("lift")
             elif self._ticks_in_stage >= self.cfg.empty_close_ticks and not inp.gripper_closed:
-                self._regrasp(grasp_now)
+                self._regrasp()
             return np.zeros(3)
         goal = self._waypoints[0]
         if np.linalg.norm(goal - grasp_now) < 0.004 or (
@@ -338,7 +340,7 @@ class FoldController:
                 return np.zeros(3)
         return self._towards(goal, grasp_now, self.cfg.transit_speed_m_s)
 
-    def _regrasp(self, grasp_now: np.ndarray) -> None:
+    def _regrasp(self) -> None:
         """The close took nothing: open and try again lower, or give the fold up."""
         goal = self._waypoints[-1]
         lower = max(goal[2] - self.cfg.regrasp_step_m, TABLE_FABRIC_Z_M)
