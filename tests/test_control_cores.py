@@ -384,7 +384,7 @@ def test_a_sleeve_flung_down_the_body_side_is_folded_about_a_turned_line_onto_th
     the seam its cuff lands 6 cm below the hem; the planner turns the line about the root so
     the whole sleeve lands on the body (a sleeve that fits about the seam keeps the seam:
     test_sleeve_plan_mirrors_the_sleeve_about_its_root_line)."""
-    from topofold_control.planner import _distance_outside
+    from topofold_control.planner import _hull_equations, _outside
 
     ax = np.array([math.sin(math.radians(20)), -math.cos(math.radians(20))])
     pts = {0: (-0.15, -0.17), 1: (0.15, -0.17), 2: (0.15, 0.05), 3: (0.15, 0.17),
@@ -393,13 +393,13 @@ def test_a_sleeve_flung_down_the_body_side_is_folded_about_a_turned_line_onto_th
         pts[node] = tuple(np.array(pts[2]) + 0.1 * k * ax)
     g = _graph(pts, [("body", [0, 1, 2, 3, 4]), ("sleeve", [2, 5, 6, 7])],
                types={i: "sleeve" for i in (2, 5, 6, 7)})
-    body = np.array([pts[i] + (0.0,) for i in range(5)])
+    hull = _hull_equations(np.array([pts[i] + (0.0,) for i in range(5)]))
     seam = sleeve_plans(g, PlannerConfig(sleeve_crease_max_deg=0.0), BASE_XY, 2)
-    assert len(seam) == 1 and _distance_outside(body, seam[0].targets[-1]) > 0.05
+    assert len(seam) == 1 and _outside(hull, seam[0].targets[-1])[0] > 0.05
     (plan,) = sleeve_plans(g, PlannerConfig(), BASE_XY, 2)
     assert np.allclose(plan.crease.point[:2], pts[2])
     assert abs(plan.crease.direction[0]) > 0.05  # turned off the vertical seam
-    assert max(_distance_outside(body, t) for t in plan.targets) <= 0.01
+    assert _outside(hull, plan.targets).max() <= 0.01
 
 
 def test_a_sleeve_stub_is_not_folded() -> None:

@@ -49,25 +49,25 @@ def kp(t: str, u: float, v: float) -> Keypoint:
 # --- sim frames (one seeded fling, folded by the sim's scripted folds) --------------------
 
 
-@pytest.fixture(scope="module")
-def sim_run():
+def _frames_by_kind(seed: int, **kw) -> dict:
     from topofold_sim.session import SimSession
 
     session = SimSession()
+    try:
+        return {f.kind: f for f in sim_frames(seed, session, **kw)}
+    finally:
+        session.close()
+
+
+@pytest.fixture(scope="module")
+def sim_run():
     ticks: list[TrackedFrame] = []
-    frames = sim_frames(0, session, on_tick=ticks.append, max_ticks=240)
-    session.close()
-    return {f.kind: f for f in frames}, ticks
+    return _frames_by_kind(0, on_tick=ticks.append, max_ticks=240), ticks
 
 
 @pytest.fixture(scope="module")
 def sim_run_seed3():
-    from topofold_sim.session import SimSession
-
-    session = SimSession()
-    frames = sim_frames(3, session, max_ticks=0)
-    session.close()
-    return {f.kind: f for f in frames}
+    return _frames_by_kind(3, kinds=("body_folded",))
 
 
 # Since the sim's pinch holds a 3 cm patch (b19b291), seed 0's scripted body fold lands a crease

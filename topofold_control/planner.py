@@ -456,11 +456,6 @@ def _outside(hull: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return np.maximum(d.max(axis=1), 0.0)
 
 
-def _distance_outside(body_pts: np.ndarray, p: np.ndarray) -> float:
-    """How far ``p`` lies outside the convex hull of the body nodes (0 inside), in xy."""
-    return float(_outside(_hull_equations(body_pts), p)[0])
-
-
 def _ring_of(graph: TopoGraph, node: int) -> list[int] | None:
     for r in graph.regions:
         if r.kind == "body" and node in r.nodes:
