@@ -259,7 +259,9 @@ def test_a_close_on_nothing_regrasps_lower_then_gives_the_fold_up() -> None:
         ctrl._ticks_in_stage += 1
     assert sorted(set(heights), reverse=True) == [0.02, 0.012, 0.004]
     assert ctrl.stage == "leave" and "closed on nothing" in ctrl.message
-    assert not ctrl.unreached_xy and np.isclose(ctrl._grasp_offset[2], -0.016)
+    assert np.isclose(ctrl._grasp_offset[2], -0.016)
+    # ... and the next body fold grasps elsewhere.
+    assert np.allclose(ctrl.unreached_xy, [goal[:2]])
 
 
 def _folded_diameter(poly: np.ndarray, point: np.ndarray, direction: np.ndarray) -> float:

@@ -179,7 +179,9 @@ class FoldController:
         self._first_area: float | None = None
         self.slips = 0
         self.body_folded = False
-        self.unreached_xy: list[np.ndarray] = []  # grasp points the approach timed out on
+        # Grasp points the approach timed out on or closed on nothing at: later body folds
+        # grasp elsewhere (seed 5: a node perceived off the fabric, tried for all 4 folds).
+        self.unreached_xy: list[np.ndarray] = []
         self.sleeve_attempts: dict[str, int] = {}  # by fold kind: a split sleeve changes cuff
         self._posture = np.asarray(POSTURE_Q_RAD, dtype=float)
         self._to_posture = False
@@ -350,6 +352,7 @@ class FoldController:
             self.message = (f"fold {self.folds_done + 1}: the gripper closed on nothing at the "
                             f"grasp node {self.plan.grasp_node} ({self._regrasps} regrasps, "
                             f"down to {goal[2] * 100:.1f} cm): fold abandoned")
+            self.unreached_xy.append(goal[:2].copy())
             self._enter("leave")
             return
         self._regrasps += 1

@@ -70,8 +70,9 @@ class PlannerConfig:
     # within 0.26 m of the base reached, everything from 0.27 m; from home: 0.39 m; pinned by
     # tests/test_control_cores.py::test_the_planners_inner_reach_is_the_iks).
     min_reach_m: float = 0.28
-    # A body grasp this close to one the arm failed to reach is not planned again (seed 1: the
-    # same hem corner by the robot's base, twice unreached, two folds spent).
+    # A body grasp this close to one the arm failed to reach, or closed on nothing at, is not
+    # planned again (seed 1: the same hem corner by the robot's base, twice unreached, two
+    # folds spent; seed 5: a node perceived off the fabric, four empty closes).
     avoid_radius_m: float = 0.06
 
 
@@ -245,8 +246,8 @@ def _sleeve_crease(seam: Crease, sleeve: np.ndarray, hull: np.ndarray,
 def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
               avoid_xy: tuple[np.ndarray, ...] = ()) -> FoldPlan:
     """The diameter-minimising body fold (see the module doc). A fold whose grasp point lies
-    within ``avoid_radius_m`` of a point of ``avoid_xy`` (grasps the arm failed to reach) gives
-    way to the next best one that does not."""
+    within ``avoid_radius_m`` of a point of ``avoid_xy`` (grasps the arm failed to reach or
+    found no fabric at) gives way to the next best one that does not."""
     pos = positions(graph)
     ids = np.array(sorted(pos))
     pts = np.array([pos[i] for i in ids])
