@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from topofold_sim.cloth import (
@@ -94,3 +96,22 @@ def test_jacket_layers_keep_their_order_after_a_drop() -> None:
     front = (mesh.layer == 1) & ~mesh.stitched
     back = (mesh.layer == 0) & ~mesh.stitched
     assert cloth.x[front, 2].mean() > cloth.x[back, 2].mean() + 0.5 * cloth.cfg.thickness_m
+
+
+def test_a_released_folded_stack_stays_where_it_was_laid() -> None:
+    """Seed 11's jacket, folded three times and let go (tests/golden: the state a quarter
+    second after the release, layers interpenetrating where the stack is thick): self-collision
+    contacts between the layers must not push it across the table. With table-resting fabric
+    locked out of the contact correction only the upper layer moved, along tilted triangles'
+    normals: this stack slid 11 cm in 2 s (in the bench it went off the table)."""
+    state = np.load(Path(__file__).parent / "golden" / "released_stack_seed11.npz")
+    cloth = PBDCloth(state["triangles"], state["rest"], state["x"])
+    cloth.v[:] = state["v"]
+    start = cloth.x[:, :2].mean(axis=0)
+    for _ in range(60):  # 2 s at the sim's 240 Hz
+        cloth.step(1 / 30, 8)
+    drift = float(np.linalg.norm(cloth.x[:, :2].mean(axis=0) - start))
+    assert drift < 0.005, f"the released stack moved {drift * 100:.1f} cm"
+    x = cloth.x.copy()
+    cloth.step(1 / 30, 8)
+    assert np.abs(cloth.x - x).max() < 1e-3  # and it is at rest

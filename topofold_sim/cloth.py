@@ -186,12 +186,15 @@ class PBDCloth:
         for _ in range(cfg.iterations):
             kernels.solve_distances(p, self.w, self._i, self._j, self._rest, self._k)
             np.maximum(p[:, 2], cfg.radius_m, out=p[:, 2])
-            # Fabric lying on the table cannot be pushed into it: it takes no share of a
-            # self-collision correction (otherwise the table pushes it back through the top).
-            w_eff = np.where(p[:, 2] <= cfg.radius_m + 1e-4, 0.0, self.w)
+            # Both sides of a contact take their mass-weighted share of the correction, fabric
+            # on the table too, so a contact moves the pair's centre of mass nowhere; the table
+            # then takes back what went into it. (Locking table-resting fabric out of the
+            # correction pushed only the upper layer, along the tilted triangle's normal: a
+            # released folded stack crept across the table and off it, seed 11.)
             self.contacts = kernels.solve_self_collisions(
-                p, w_eff, self.triangles, ver, tri, side, cfg.thickness_m, self._contact,
+                p, self.w, self.triangles, ver, tri, side, cfg.thickness_m, self._contact,
                 self._normals, self._barys)
+            np.maximum(p[:, 2], cfg.radius_m, out=p[:, 2])
         kernels.solve_table(p, x, self.w, predicted_z, cfg.radius_m, cfg.table_friction,
                             self._touching)
         v = (p - x) / h
