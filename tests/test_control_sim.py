@@ -20,3 +20,5 @@ def test_a_sleeve_fold_places_the_feature_nodes_within_2_cm() -> None:
     assert fold.settled_error_m <= 0.02, fold
     assert fold.modes.get("jacobian", 0) > 0.3 * sum(fold.modes.values())  # J_f drove it
     assert result.area_ratio < 0.95
+    # the fold's own record of the garment's area: what it started from, what it left
+    assert fold.area_after == result.area_ratio < fold.area_before - 0.05

@@ -11,6 +11,7 @@ In process (default) each trial runs the node graph's cores in lockstep order
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -45,7 +46,15 @@ def run_trial(seed: int, mode: str, max_folds: int, garment: str, ros: bool,
             "sim_s": r.sim_time_s, "wall_s": time.monotonic() - t0, "message": r.message,
             "extractions": src.counts["extractions"],
             "failed_extractions": src.counts["failed_extractions"],
-            "extraction_failures": src.failures}
+            "extraction_failures": src.failures,
+            "folds": [{"kind": f.kind, "area_before": _finite(f.area_before),
+                       "area_after": _finite(f.area_after),
+                       "placed_error_m": _finite(f.placed_error_m)} for f in r.folds]}
+
+
+def _finite(x: float) -> float | None:
+    """JSON has no NaN: a value not measured (a fold abandoned before its place) is null."""
+    return float(x) if math.isfinite(x) else None
 
 
 def _ros_trial(seed: int, mode: str, max_folds: int, garment: str, domain_id: int

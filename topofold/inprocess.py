@@ -41,6 +41,10 @@ class FoldRecord:
     settled_errors_m: tuple[float, ...] = ()
     slips: int = 0
     modes: dict[str, int] = field(default_factory=dict)
+    # The garment's area ratio (the sim's truth) when the fold began and once it settled
+    # (the next fold's start, or the end): which folds helped and which undid earlier ones.
+    area_before: float = float("nan")
+    area_after: float = float("nan")
 
 
 @dataclass
@@ -121,10 +125,13 @@ def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
             result.tick_ms.append((time.perf_counter() - t1) * 1e3)
             source.after_tick(out)
             if ctrl.stage == "approach" and last_stage != "approach" and ctrl.plan is not None:
-                if current is not None and source.truth_ids:
-                    _settled(current, obs.truth, ctrl)
+                if current is not None:
+                    current.area_after = float(obs.truth.area_ratio)
+                    if source.truth_ids:
+                        _settled(current, obs.truth, ctrl)
                 current = FoldRecord(ctrl.plan.kind, ctrl.plan.grasp_node,
-                                     ctrl.plan.feature_nodes, ctrl.plan.note)
+                                     ctrl.plan.feature_nodes, ctrl.plan.note,
+                                     area_before=float(obs.truth.area_ratio))
                 result.folds.append(current)
                 log(f"seed {seed}: {ctrl.message} at sim {session.sim_time_s:.1f} s")
             if current is not None:
@@ -139,8 +146,10 @@ def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
                 on_tick(session, ctrl)
             session.step(out.qd, out.close_gripper)
         final = session.observe(render=False)
-        if current is not None and source.truth_ids:
-            _settled(current, final.truth, ctrl)
+        if current is not None:
+            current.area_after = float(final.truth.area_ratio)
+            if source.truth_ids:
+                _settled(current, final.truth, ctrl)
         result.area_ratio = final.truth.area_ratio
         result.max_diameter_m = final.truth.max_diameter_m
         from topofold.foldrun import on_table

@@ -56,7 +56,7 @@ def add_train_arguments(verbs: argparse._SubParsersAction) -> None:
                    help="train on every N-th transition (validation uses all)")
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--noise-mm", type=float, default=0.5,
+    p.add_argument("--noise-mm", type=float, default=1.0,
                    help="f_forward's training noise on input positions (0 = off)")
     p.add_argument("--rollout-steps", type=int, default=0,
                    help="f_forward: also train on open-loop rollouts of this many ticks (0 = off)")

@@ -57,9 +57,11 @@ class TrainConfig:
     # f_forward: random-walk noise on the input positions (previous position sigma, then a
     # step of sigma_step to the current one), so the model learns to correct the velocity of
     # its own errors in a rollout (as graph network simulators are trained); the target keeps
-    # the current position's noise: p_{t+1} + n_t. 0 = off.
-    noise_m: float = 0.0005
-    noise_step_m: float = 0.0003
+    # the current position's noise: p_{t+1} + n_t. 0 = off. With 0.5 mm, f_forward trained on
+    # the dataset regenerated after the self-collision fix diverged in 8 of 39 test-fold
+    # rollouts (to 1e13 mm; another seed: 1 fold to 0.3 m); with 1 mm none did.
+    noise_m: float = 0.001
+    noise_step_m: float = 0.0006
     # f_forward: also train on open-loop rollouts of this many ticks (the model's own
     # predictions fed back, back-propagated through all of them), windows every
     # rollout_every-th tick of a segment, weighted rollout_weight against the one-step loss;
