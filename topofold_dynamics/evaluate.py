@@ -174,7 +174,7 @@ def _rollouts(report: Report, episodes: list[Episode], models: dict[str, Forward
     table = report.table(f"open-loop rollout over whole folds ({len(segs)} folds, "
                          f"{sum(len(s) for _, s in segs)} ticks)",
                          ["model", "mean_error_mm", "final_error_mm", "worst_fold_mean_mm",
-                          "grasped_final_mm"])
+                          "grasped_final_mm", "folds_past_0_2m"])
     steps_fn["kinematic (grasped regions rigid)"] = None
     for name, fn in steps_fn.items():
         means, finals, grasped_final = [], [], []
@@ -194,7 +194,9 @@ def _rollouts(report: Report, episodes: list[Episode], models: dict[str, Forward
                 grasped_final.append(float(err[-1, rows].mean()))
         table.add(model=name, mean_error_mm=float(np.mean(means)),
                   final_error_mm=float(np.mean(finals)), worst_fold_mean_mm=float(np.max(means)),
-                  grasped_final_mm=float(np.mean(grasped_final)) if grasped_final else None)
+                  grasped_final_mm=float(np.mean(grasped_final)) if grasped_final else None,
+                  # a rollout that ran away (mean error past 0.2 m or not finite)
+                  folds_past_0_2m=int(sum(not m <= 200.0 for m in means)))
 
 
 def _feedback(report: Report, episodes: list[Episode], name: str, model: FeedbackModel
