@@ -4,6 +4,7 @@ graphs whose answer is known, the trajectory equations, the law and the watchdog
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -704,3 +705,27 @@ def test_a_stalled_fold_is_released_after_the_stall_timeout() -> None:
         ticks += 1
     assert ctrl.stage == "leave" and "stalled" in ctrl.message
     assert ticks <= limit_s * 30 + 5
+
+
+def test_among_close_diameters_the_body_fold_halves_the_outline() -> None:
+    """Seed 3 after its right sleeve's fold (the sim's truth graph the body fold was planned
+    from, tests/golden): the left sleeve, left out, sets the diameter, so hem-parallel lines at
+    any height come within contour_tie_m of the best. The planner must take the one that halves
+    the folded outline, not the 4 cm strip at the hem nearest the robot (chosen before: hull
+    area 0.090 -> 0.067 m^2, and two body folds took the area ratio only from 0.72 to 0.63)."""
+    from scipy.spatial import ConvexHull
+
+    from msgs_json.codec import decode
+
+    text = (Path(__file__).parent / "golden" / "seed3_after_sleeve_fold.TopoGraph.json")
+    g = decode(text.read_text(), TopoGraph)
+    plan = body_plan(g, PlannerConfig(), BASE_XY)
+    pos = {n.id: np.asarray(n.p) for n in g.nodes}
+    pts = np.array([pos[i] for i in sorted(pos)])
+    side = plan.crease.signed_distance(pts)
+    folded = np.sign(side) == np.sign(plan.crease.signed_distance(pos[plan.grasp_node])[0])
+    after = pts.copy()
+    after[folded] = plan.crease.mirror(pts[folded])
+    ratio = ConvexHull(after[:, :2]).volume / ConvexHull(pts[:, :2]).volume
+    assert ratio < 0.6, f"the body fold leaves {ratio:.2f} of the outline"
+    assert plan.grasp_between is not None  # the hem's two corners, lifted together

@@ -13,7 +13,9 @@ where, from a topological graph alone (DESIGN.md section 1, step 5).
   side of its line, or shorter than ``min_sleeve_length_m`` (a folded sleeve's edge), is done.
 - **Then the body**: the crease, among lines through the body (a grid of directions plus those
   of the body's contour edges), that minimises the garment's
-  maximum diameter after folding (nodes on the folded side mirrored); grasp the node farthest
+  maximum diameter after folding (nodes on the folded side mirrored); among lines close to
+  that diameter (contour-parallel ones first), the one leaving the smallest folded outline,
+  near-ties to the side nearer the robot; grasp the node farthest
   from it on that side (the middle of the edge between two adjacent nodes that are equally far,
   such as a hem's corners); feature nodes are that side's vertex nodes, targets their mirrors.
 - **Done** when the maximum diameter is below ``done_diameter_m``; a trial succeeds when the area
@@ -48,6 +50,12 @@ class PlannerConfig:
     contour_edge_min_m: float = 0.08
     # A contour-parallel crease this close to the best diameter is preferred (see body_plan).
     contour_tie_m: float = 0.03
+    # Among those close lines, the one leaving the smallest folded outline (convex hull area of
+    # the folded nodes) wins, and lines within this fraction of it count as ties, which go to
+    # the side nearer the robot. (Nearness first picked a 4 cm strip at the hem over the half
+    # fold whenever a sleeve left out set the diameter: seed 3, two body folds, area 0.72 ->
+    # 0.63.)
+    area_tie_frac: float = 0.05
     grasp_tie_m: float = 0.04  # two farthest nodes this close: grasp between them
     # Two tied corners at least this far apart (a hem) are folded one after the other, each
     # grasped itself, about the same crease (see body_plan); False (default): one grasp
@@ -272,13 +280,15 @@ def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
                 after = pts.copy()
                 after[folded] = crease.mirror(pts[folded])
                 # The fold line's ends on the body contour bound the folded garment too.
-                d = max_diameter(np.vstack([after, _cuts(crease, rings)]))
+                outline = np.vstack([after, _cuts(crease, rings)])
+                d = max_diameter(outline)
                 # Near-ties (a jacket is nearly symmetric) go to the side nearer
                 # the robot, folded away from it: the flap is laid over the far half, which
                 # then holds still under it (folded towards the robot, the pull at the end of
                 # the place line slid the whole garment towards the arm: seen in seed 5).
                 near = float(np.linalg.norm(pts[folded][:, :2].mean(axis=0) - base_xy))
-                candidates.append((d, near, crease, folded, along_contour))
+                candidates.append((d, near, crease, folded, along_contour,
+                                   _hull_area(outline)))
     if not candidates:
         raise ValueError("no line through the body folds it: is the body region empty?")
     d_min = min(c[0] for c in candidates)
@@ -289,8 +299,15 @@ def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
     # the flap fall back open; area unchanged).
     close = [c for c in candidates if c[4] and c[0] <= d_min + cfg.contour_tie_m] or \
         [c for c in candidates if c[0] <= d_min + cfg.crease_tie_m]
+    # Then the smallest folded outline; its near-ties go to the side nearer the robot.
+    area_cap = min(c[5] for c in close) * (1 + cfg.area_tie_frac)
+
+    def close_rank(c):
+        tied = c[5] <= area_cap
+        return (not tied, c[1] if tied else c[5], c[0])
+
     def ranked():  # the rest is sorted only if no close line will do
-        yield from sorted(close, key=lambda c: (c[1], c[0]))
+        yield from sorted(close, key=close_rank)
         in_close = {id(c) for c in close}
         yield from sorted((c for c in candidates if id(c) not in in_close),
                           key=lambda c: (c[0], c[1]))
@@ -300,7 +317,7 @@ def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
     # graspable point; else the best.
     vertex_ids = {n.id for n in graph.nodes if n.type == "vertex"}
     choice: dict[int, tuple] = {}
-    for _, _, crease, folded, _ in ranked():
+    for _, _, crease, folded, _, _ in ranked():
         grasp, between = _body_grasp(graph, crease, folded, ids, pts, body_ids, cfg)
         at = (pos[between[0]] + pos[between[1]]) / 2 if between else pos[grasp]
         feature = tuple(int(i) for i in ids[folded] if int(i) in vertex_ids) or (grasp,)
@@ -441,6 +458,16 @@ def _reachable(targets: np.ndarray, base_xy: np.ndarray, cfg: PlannerConfig) -> 
     """Every point [K, 3] between the arm's inner and outer reach (horizontal, from the base)."""
     d = np.linalg.norm(np.atleast_2d(targets)[:, :2] - base_xy, axis=1)
     return bool(((d >= cfg.min_reach_m) & (d <= cfg.reach_m)).all())
+
+
+def _hull_area(pts: np.ndarray) -> float:
+    """Area (m^2) of the convex hull of points [K, 3] in xy (0 when they are collinear)."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        return float(ConvexHull(np.asarray(pts)[:, :2]).volume)
+    except (QhullError, ValueError):
+        return 0.0
 
 
 def _hull_equations(body_pts: np.ndarray) -> np.ndarray:
