@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from msgs_json import DeformationJacobian, TopoGraph
+from msgs_json.codec import decode
 from msgs_json.types import GraphEdge, GraphNode, Region
 from topofold_control.arm import POSTURE_Q_RAD, DiffIK
 from topofold_control.controller import ControllerConfig, ControllerInput, FoldController
@@ -715,8 +716,6 @@ def test_among_close_diameters_the_body_fold_halves_the_outline() -> None:
     area 0.090 -> 0.067 m^2, and two body folds took the area ratio only from 0.72 to 0.63)."""
     from scipy.spatial import ConvexHull
 
-    from msgs_json.codec import decode
-
     text = (Path(__file__).parent / "golden" / "seed3_after_sleeve_fold.TopoGraph.json")
     g = decode(text.read_text(), TopoGraph)
     plan = body_plan(g, PlannerConfig(), BASE_XY)
@@ -729,3 +728,23 @@ def test_among_close_diameters_the_body_fold_halves_the_outline() -> None:
     ratio = ConvexHull(after[:, :2]).volume / ConvexHull(pts[:, :2]).volume
     assert ratio < 0.6, f"the body fold leaves {ratio:.2f} of the outline"
     assert plan.grasp_between is not None  # the hem's two corners, lifted together
+
+
+def test_a_body_grasp_lies_far_enough_from_its_crease_to_carry_the_flap() -> None:
+    """Seed 9 after its first body fold (the sim's truth graph, tests/golden): the best line by
+    diameter folds the sleeve lying beyond the body, but the body nodes on that side lie 1-4 cm
+    from it, and the grasp must be on the body; grasped there, the fold moved one node 3 cm and
+    left the area as it was. The planner must take a fold whose grasp lies at least
+    min_grasp_lever_frac of the flap's extent from its crease."""
+    text = (Path(__file__).parent / "golden" / "seed9_after_body_fold.TopoGraph.json")
+    g = decode(text.read_text(), TopoGraph)
+    cfg = PlannerConfig()
+    plan = body_plan(g, cfg, BASE_XY)
+    pos = {n.id: np.asarray(n.p) for n in g.nodes}
+    at = np.mean([pos[i] for i in (plan.grasp_between or (plan.grasp_node,))], axis=0)
+    pts = np.array([pos[i] for i in sorted(pos)])
+    side = plan.crease.signed_distance(pts)
+    folded = np.sign(side) == np.sign(plan.crease.signed_distance(at)[0])
+    lever = abs(plan.crease.signed_distance(at)[0])
+    assert lever >= cfg.min_grasp_lever_frac * np.abs(side[folded]).max()
+    assert lever > 0.08  # it was 0.024

@@ -56,6 +56,11 @@ class PlannerConfig:
     # fold whenever a sleeve left out set the diameter: seed 3, two body folds, area 0.72 ->
     # 0.63.)
     area_tie_frac: float = 0.05
+    # A body grasp must lie at least this fraction of the flap's extent (its node farthest
+    # from the crease) from the crease, or the fold cannot carry the flap over: seed 9's second
+    # body fold grasped 2-4 cm from its crease for a flap of sleeve nodes reaching 12 cm, moved
+    # one node 3 cm and left the area as it was (second body folds: area x0.94 on average).
+    min_grasp_lever_frac: float = 0.6
     grasp_tie_m: float = 0.04  # two farthest nodes this close: grasp between them
     # Two tied corners at least this far apart (a hem) are folded one after the other, each
     # grasped itself, about the same crease (see body_plan); False (default): one grasp
@@ -322,9 +327,11 @@ def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
         at = (pos[between[0]] + pos[between[1]]) / 2 if between else pos[grasp]
         feature = tuple(int(i) for i in ids[folded] if int(i) in vertex_ids) or (grasp,)
         targets = _targets(crease, np.array([pos[i] for i in feature]), cfg)
+        lever = abs(float(crease.signed_distance(at)[0]))
+        flap = float(np.abs(crease.signed_distance(pts[folded])).max())
         takeable = _reachable(at[None, :], base_xy, cfg) and all(
             float(np.linalg.norm(at[:2] - np.asarray(a)[:2])) > cfg.avoid_radius_m
-            for a in avoid_xy)
+            for a in avoid_xy) and lever >= cfg.min_grasp_lever_frac * flap
         reachable = _reachable(targets, base_xy, cfg)
         rank = 0 if takeable and reachable else 1 if takeable else 2
         choice.setdefault(rank, (crease, grasp, between, feature, targets, reachable))
