@@ -56,3 +56,22 @@ def test_percentiles_and_flag() -> None:
     parser = argparse.ArgumentParser()
     add_json_flag(parser)
     assert parser.parse_args(["--json"]).json is True
+
+
+def test_bench_fold_reports_what_each_kind_of_fold_did_to_the_area() -> None:
+    from topofold.benchfold import _fold_effects
+
+    def fold(kind, before, after, placed=0.01):
+        return {"kind": kind, "area_before": before, "area_after": after,
+                "placed_error_m": placed}
+
+    rows = [{"mode": "full", "folds": [fold("sleeve_left", 1.0, 0.8), fold("body", 0.8, 0.4),
+                                       fold("body", 0.4, 0.38)]},
+            {"mode": "full", "folds": [fold("body", 0.9, 0.6), fold("body", 0.6, 0.6, None)]}]
+    r = Report(command="topofold bench fold")
+    _fold_effects(r, rows, ["full"])
+    got = {row["fold"]: row for row in r.tables[0].rows}
+    assert got["sleeve"]["placed"] == 1 and got["sleeve"]["area_ratio_mean"] == pytest.approx(0.8)
+    assert got["first body"]["placed"] == 2 and got["first body"]["halved_or_better"] == 1
+    assert got["first body"]["area_ratio_mean"] == pytest.approx((0.5 + 2 / 3) / 2)
+    assert got["later body"]["placed"] == 1 and got["later body"]["given_up"] == 1

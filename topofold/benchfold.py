@@ -130,6 +130,7 @@ def bench_fold(seeds: list[int], modes: list[str], max_folds: int = 4, garment: 
                     max_diameter_cm_mean=float(np.mean([r["max_diameter_m"] for r in rs])) * 100,
                     wall_s_mean=float(np.mean([r["wall_s"] for r in rs])))
         report.figure(f"{m}_success_rate", float(np.mean([r["success"] for r in rs])))
+    _fold_effects(report, [rows[(s, m)] for m in modes for s in seeds], modes)
     per = report.table("per trial", ["seed", "mode", "success", "area_ratio", "folds_used",
                                      "max_diameter_m", "sim_s", "wall_s", "message"])
     for m in modes:
@@ -139,6 +140,34 @@ def bench_fold(seeds: list[int], modes: list[str], max_folds: int = 4, garment: 
                     folds_used=r["folds_used"], max_diameter_m=r["max_diameter_m"],
                     sim_s=r["sim_s"], wall_s=r["wall_s"], message=r["message"])
     return report
+
+
+def _fold_effects(report: Report, rows: list[dict[str, Any]], modes: list[str]) -> None:
+    """What each kind of pick-and-place did to the area (in-process rows, the sim's truth):
+    the mean of area_after / area_before over the folds that were placed (a fold given up
+    before its place is counted apart). Rows from ``--ros`` carry no folds."""
+    table = report.table("fold effect: area after / area before, per pick-and-place",
+                         ["mode", "fold", "placed", "area_ratio_mean", "halved_or_better",
+                          "given_up"])
+    for m in modes:
+        groups: dict[str, list[float]] = {"sleeve": [], "first body": [], "later body": []}
+        given_up = dict.fromkeys(groups, 0)
+        for r in (r for r in rows if r["mode"] == m):
+            bodies = 0
+            for f in r.get("folds", []):
+                key = "sleeve" if f["kind"] != "body" else \
+                    "first body" if bodies == 0 else "later body"
+                bodies += f["kind"] == "body"
+                if f["placed_error_m"] is None or not f["area_after"] or not f["area_before"]:
+                    given_up[key] += 1
+                else:
+                    groups[key].append(f["area_after"] / f["area_before"])
+        for key, q in groups.items():
+            if q or given_up[key]:
+                table.add(mode=m, fold=key, placed=len(q),
+                          area_ratio_mean=float(np.mean(q)) if q else None,
+                          halved_or_better=int(sum(x <= 0.55 for x in q)),
+                          given_up=given_up[key])
 
 
 def _row_file(out: Path, seed: int, mode: str, ros: bool) -> Path:
