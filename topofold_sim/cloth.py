@@ -13,7 +13,9 @@ Per substep of length h (Macklin et al., "Small Steps in Physics Simulation", 20
 2. ``iterations`` Gauss-Seidel sweeps over the distance constraints (stretch along mesh edges,
    bending across the two triangles of each interior edge);
 3. self-collision: vertex-triangle pairs found with a k-d tree; a vertex keeps the side of the
-   triangle it was on at the start of the substep, at least ``thickness_m`` away;
+   triangle it was on at the start of the substep, at least ``thickness_m`` away, both sides
+   moving by their inverse masses (fabric on the table too: momentum is conserved), then
+   ``z >= radius_m`` again;
 4. the table: ``z >= radius_m`` with Coulomb friction on the tangential displacement;
 5. ``v = (p - x) / h``, ``x = p``.
 
