@@ -708,6 +708,22 @@ def test_a_stalled_fold_is_released_after_the_stall_timeout() -> None:
     assert ticks <= limit_s * 30 + 5
 
 
+def _golden_graph(name: str) -> TopoGraph:
+    return decode((Path(__file__).parent / "golden" / f"{name}.TopoGraph.json").read_text(),
+                  TopoGraph)
+
+
+def _fold_as_planned(g: TopoGraph, plan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The graph's node positions [N, 3] (id order), which of them the plan folds (the grasp's
+    side of the crease) and the grasp point [3]."""
+    pos = {n.id: np.asarray(n.p) for n in g.nodes}
+    at = np.mean([pos[i] for i in (plan.grasp_between or (plan.grasp_node,))], axis=0)
+    pts = np.array([pos[i] for i in sorted(pos)])
+    folded = np.sign(plan.crease.signed_distance(pts)) == \
+        np.sign(plan.crease.signed_distance(at)[0])
+    return pts, folded, at
+
+
 def test_among_close_diameters_the_body_fold_halves_the_outline() -> None:
     """Seed 3 after its right sleeve's fold (the sim's truth graph the body fold was planned
     from, tests/golden): the left sleeve, left out, sets the diameter, so hem-parallel lines at
@@ -716,13 +732,9 @@ def test_among_close_diameters_the_body_fold_halves_the_outline() -> None:
     area 0.090 -> 0.067 m^2, and two body folds took the area ratio only from 0.72 to 0.63)."""
     from scipy.spatial import ConvexHull
 
-    text = (Path(__file__).parent / "golden" / "seed3_after_sleeve_fold.TopoGraph.json")
-    g = decode(text.read_text(), TopoGraph)
+    g = _golden_graph("seed3_after_sleeve_fold")
     plan = body_plan(g, PlannerConfig(), BASE_XY)
-    pos = {n.id: np.asarray(n.p) for n in g.nodes}
-    pts = np.array([pos[i] for i in sorted(pos)])
-    side = plan.crease.signed_distance(pts)
-    folded = np.sign(side) == np.sign(plan.crease.signed_distance(pos[plan.grasp_node])[0])
+    pts, folded, _ = _fold_as_planned(g, plan)
     after = pts.copy()
     after[folded] = plan.crease.mirror(pts[folded])
     ratio = ConvexHull(after[:, :2]).volume / ConvexHull(pts[:, :2]).volume
@@ -736,15 +748,11 @@ def test_a_body_grasp_lies_far_enough_from_its_crease_to_carry_the_flap() -> Non
     from it, and the grasp must be on the body; grasped there, the fold moved one node 3 cm and
     left the area as it was. The planner must take a fold whose grasp lies at least
     min_grasp_lever_frac of the flap's extent from its crease."""
-    text = (Path(__file__).parent / "golden" / "seed9_after_body_fold.TopoGraph.json")
-    g = decode(text.read_text(), TopoGraph)
+    g = _golden_graph("seed9_after_body_fold")
     cfg = PlannerConfig()
     plan = body_plan(g, cfg, BASE_XY)
-    pos = {n.id: np.asarray(n.p) for n in g.nodes}
-    at = np.mean([pos[i] for i in (plan.grasp_between or (plan.grasp_node,))], axis=0)
-    pts = np.array([pos[i] for i in sorted(pos)])
-    side = plan.crease.signed_distance(pts)
-    folded = np.sign(side) == np.sign(plan.crease.signed_distance(at)[0])
+    pts, folded, at = _fold_as_planned(g, plan)
     lever = abs(plan.crease.signed_distance(at)[0])
-    assert lever >= cfg.min_grasp_lever_frac * np.abs(side[folded]).max()
+    assert lever >= cfg.min_grasp_lever_frac * np.abs(
+        plan.crease.signed_distance(pts[folded])).max()
     assert lever > 0.08  # it was 0.024

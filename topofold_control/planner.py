@@ -293,8 +293,7 @@ def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
                 # then holds still under it (folded towards the robot, the pull at the end of
                 # the place line slid the whole garment towards the arm: seen in seed 5).
                 near = float(np.linalg.norm(pts[folded][:, :2].mean(axis=0) - base_xy))
-                candidates.append((d, near, crease, folded, along_contour,
-                                   _hull_area(outline)))
+                candidates.append((d, near, crease, folded, along_contour, outline))
     if not candidates:
         raise ValueError("no line through the body folds it: is the body region empty?")
     d_min = min(c[0] for c in candidates)
@@ -305,12 +304,14 @@ def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
     # the flap fall back open; area unchanged).
     close = [c for c in candidates if c[4] and c[0] <= d_min + cfg.contour_tie_m] or \
         [c for c in candidates if c[0] <= d_min + cfg.crease_tie_m]
-    # Then the smallest folded outline; its near-ties go to the side nearer the robot.
-    area_cap = min(c[5] for c in close) * (1 + cfg.area_tie_frac)
+    # Then the smallest folded outline (measured on the close lines only); its near-ties go to
+    # the side nearer the robot.
+    area = {id(c): _hull_area(c[5]) for c in close}
+    area_cap = min(area.values()) * (1 + cfg.area_tie_frac)
 
     def close_rank(c):
-        tied = c[5] <= area_cap
-        return (not tied, c[1] if tied else c[5], c[0])
+        tied = area[id(c)] <= area_cap
+        return (not tied, c[1] if tied else area[id(c)], c[0])
 
     def ranked():  # the rest is sorted only if no close line will do
         yield from sorted(close, key=close_rank)
