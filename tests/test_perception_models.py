@@ -26,10 +26,11 @@ def gaussian_map(shape: tuple[int, int], peaks: list[tuple[float, float, float]]
     return out
 
 
-# Floors for the committed weights on two fresh frames (measured there: F1@8px vertex 0.67,
-# sleeve 0.46 since the sim's 3 cm pinch changed the scripted sleeve fold (b19b291; before:
-# 0.79, 0.67; mean IoU 0.67 both); a random network scores ~0): they catch a broken checkpoint,
-# decoder or pixel convention, not the goals (README, Perception, Measured). Creases are not
+# Floors for the committed weights on two fresh frames (measured there: F1@8px vertex 0.73,
+# sleeve 0.69, mean IoU 0.67 since the sim's self-collision fix (81c0d44); with the 3 cm pinch
+# before it 0.67, 0.46; with the one-vertex pinch 0.79, 0.67; a random network scores ~0): they
+# catch a broken checkpoint, decoder or pixel convention, not the goals (README, Perception,
+# Measured). Creases are not
 # floored: the network's crease F1@8px is 0.08 over the test split, and the one crease the
 # sleeve fold now leaves in the truth graph is missed.
 FLOOR_F1_8PX = 0.3
