@@ -119,7 +119,9 @@ def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
             obs = session.observe(render=source.render)
             graph, jac = source.frame(session, obs, ctrl)
             t1 = time.perf_counter()
-            out = ctrl.tick(ControllerInput(now_s=session.sim_time_s, q=obs.q_rad,
+            # now as the node reads it: the frame's nanosecond stamp (the /clock), not the
+            # running float sum of periods, so both decide time comparisons alike
+            out = ctrl.tick(ControllerInput(now_s=obs.stamp_ns * 1e-9, q=obs.q_rad,
                                             qd=obs.qd_rad_s, gripper_closed=obs.gripper_closed,
                                             graph=graph, jacobian=jac))
             result.tick_ms.append((time.perf_counter() - t1) * 1e3)

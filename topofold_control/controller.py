@@ -249,9 +249,7 @@ class FoldController:
         if self._home_since is None:
             self._home_since = inp.now_s
         g = inp.graph
-        # (1 us of slack: a graph stamped exactly settle_s after the arrival counts in process,
-        # where now is a running sum of periods, and through ROS, where it is the clock's ns.)
-        if g is None or g.stamp_ns * 1e-9 < self._home_since + self.cfg.settle_s - 1e-6:
+        if g is None or g.stamp_ns * 1e-9 < self._home_since + self.cfg.settle_s:
             return self.home
         if self.done:
             return self.home
