@@ -106,7 +106,10 @@ def test_bridge_extractor_tracker_flow(ros_env, sim_frame, tmp_path) -> None:
                    for t in tracks.tracks)
         seg = got["seg"][-1]
         assert seg.encoding == "mono8" and max(seg.data) <= 4
-        assert got["keypoints"][-1].image_width == 256 and got["debug"]
+        # the debug image is published after the graph: wait for it (under load it can lag)
+        assert spin_until(node, lambda: got["keypoints"] and got["debug"], 30), \
+            f"no keypoints or debug image: diagnostics {diags}"
+        assert got["keypoints"][-1].image_width == 256
         # malformed inputs are dropped, counted and do not stop the nodes
         for _ in range(3):
             image_pub.publish(Image(height=2, width=2, encoding="16UC1", step=4,
