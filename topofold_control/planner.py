@@ -40,7 +40,11 @@ LONG_SLEEVE_FIRST_HALF = "long sleeve: first half"  # FoldPlan.note of a long sl
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    done_diameter_m: float = 0.30
+    # The graph's nodes sit at the outline's corners and under-read a folded stack's extent
+    # (its bulged edges, a sleeve tucked past them): at 0.30, seeds 7, 8, 9 and 19 stopped as
+    # small enough with folds left, at silhouette diameters of 0.34-0.38 m and areas of
+    # 0.40-0.46. At 0.26 they fold on: `bench fold --seeds 0..19 --mode truth` 15 -> 17 of 20.
+    done_diameter_m: float = 0.26
     success_area_ratio: float = 0.40
     max_folds: int = 4
     place_height_m: float = 0.012  # targets: the folded fabric lies this high
