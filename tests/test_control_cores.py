@@ -756,3 +756,17 @@ def test_a_body_grasp_lies_far_enough_from_its_crease_to_carry_the_flap() -> Non
     assert lever >= cfg.min_grasp_lever_frac * np.abs(
         plan.crease.signed_distance(pts[folded])).max()
     assert lever > 0.08  # it was 0.024
+
+
+def test_a_body_fold_grasps_a_node_the_camera_sees() -> None:
+    """Seed 19 before its fourth fold (ground-truth mode; the graph the controller planned
+    from, tests/golden): the flap of the best crease shows no node, its hem corners lie under
+    the stack, where the corrective model still put them where they had been before the third
+    fold moved them 22 cm; grasped there, the gripper closed on bare table. The grasp must be
+    on visible nodes, the fold taken about another crease."""
+    g = _golden_graph("seed19_before_fourth_fold")
+    seen = {n.id for n in g.nodes if n.visible}
+    assert not {2, 3} & seen  # the pair grasped before
+    plan = body_plan(g, PlannerConfig(), BASE_XY)
+    assert set(plan.grasp_between or (plan.grasp_node,)) <= seen
+    assert plan.reachable

@@ -327,9 +327,11 @@ def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
     # near a grasp it failed to reach) and whose targets it can reach; else the first with a
     # graspable point; else the best.
     vertex_ids = {n.id for n in graph.nodes if n.type == "vertex"}
+    seen = {n.id for n in graph.nodes if n.visible}
+    visible = np.array([int(i) in seen for i in ids])
     choice: dict[int, tuple] = {}
     for _, _, crease, folded, _, _ in ranked():
-        grasp, between = _body_grasp(graph, crease, folded, ids, pts, body_ids, cfg)
+        grasp, between = _body_grasp(graph, crease, folded, ids, pts, visible, body_ids, cfg)
         at = (pos[between[0]] + pos[between[1]]) / 2 if between else pos[grasp]
         feature = tuple(int(i) for i in ids[folded] if int(i) in vertex_ids) or (grasp,)
         targets = _targets(crease, np.array([pos[i] for i in feature]), cfg)
@@ -337,7 +339,8 @@ def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
         flap = float(np.abs(crease.signed_distance(pts[folded])).max())
         takeable = _reachable(at[None, :], base_xy, cfg) and all(
             float(np.linalg.norm(at[:2] - np.asarray(a)[:2])) > cfg.avoid_radius_m
-            for a in avoid_xy) and lever >= cfg.min_grasp_lever_frac * flap
+            for a in avoid_xy) and lever >= cfg.min_grasp_lever_frac * flap and \
+            all(int(i) in seen for i in (between or (grasp,)))
         reachable = _reachable(targets, base_xy, cfg)
         rank = 0 if takeable and reachable else 1 if takeable else 2
         choice.setdefault(rank, (crease, grasp, between, feature, targets, reachable))
@@ -351,15 +354,19 @@ def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
 
 
 def _body_grasp(graph: TopoGraph, crease: Crease, folded: np.ndarray, ids: np.ndarray,
-                pts: np.ndarray, body_ids: set[int], cfg: PlannerConfig
+                pts: np.ndarray, visible: np.ndarray, body_ids: set[int], cfg: PlannerConfig
                 ) -> tuple[int, tuple[int, int] | None]:
-    """The grasp of a body fold: the folded side's body node farthest from the crease, or
-    between it and an adjacent node nearly as far (``grasp_tie_m``)."""
+    """The grasp of a body fold: the folded side's visible body node farthest from the
+    crease, or between it and an adjacent visible node nearly as far (``grasp_tie_m``)."""
     dist = np.abs(crease.signed_distance(pts))
     # Grasp the body: a sleeve node lying across the body lifts the sleeve alone (seed 9).
-    graspable = folded & np.isin(ids, sorted(body_ids))
-    if not graspable.any():
-        graspable = folded
+    # And a node the camera sees: an occluded one lies under other fabric, and where it is
+    # comes from the corrective model's memory: seed 19's fourth fold (truth mode) grasped
+    # between two nodes under the stack that the graph still put where they were before the
+    # third fold moved them 22 cm, and closed on bare table.
+    body = folded & np.isin(ids, sorted(body_ids))
+    # A fold whose flap shows no such node is left to the next crease (body_plan: not takeable).
+    graspable = next((m for m in (body & visible, folded & visible, body) if m.any()), folded)
     folded_ids = ids[graspable]
     order = np.argsort(-dist[graspable])
     grasp = int(folded_ids[order[0]])
