@@ -61,11 +61,12 @@ def test_percentiles_and_flag() -> None:
 def test_bench_fold_reports_what_each_kind_of_fold_did_to_the_area() -> None:
     from topofold.benchfold import _fold_effects
 
-    def fold(kind, before, after, placed=0.01):
+    def fold(kind, before, after, placed=0.01, outline=None):
         return {"kind": kind, "area_before": before, "area_after": after,
-                "placed_error_m": placed}
+                "placed_error_m": placed, "outline_ratio": outline}
 
-    rows = [{"mode": "full", "folds": [fold("sleeve_left", 1.0, 0.8), fold("body", 0.8, 0.4),
+    rows = [{"mode": "full", "folds": [fold("sleeve_left", 1.0, 0.8), fold("body", 0.8, 0.4,
+                                                                           outline=0.5),
                                        fold("body", 0.4, 0.38)]},
             {"mode": "full", "folds": [fold("body", 0.9, 0.6), fold("body", 0.6, 0.6, None)]}]
     r = Report(command="topofold bench fold")
@@ -75,3 +76,5 @@ def test_bench_fold_reports_what_each_kind_of_fold_did_to_the_area() -> None:
     assert got["first body"]["placed"] == 2 and got["first body"]["halved_or_better"] == 1
     assert got["first body"]["area_ratio_mean"] == pytest.approx((0.5 + 2 / 3) / 2)
     assert got["later body"]["placed"] == 1 and got["later body"]["given_up"] == 1
+    assert got["first body"]["planned_mean"] == pytest.approx(0.5)  # the one that has it
+    assert got["sleeve"]["planned_mean"] is None

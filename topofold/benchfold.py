@@ -49,6 +49,7 @@ def run_trial(seed: int, mode: str, max_folds: int, garment: str, ros: bool,
             "extraction_failures": src.failures,
             "folds": [{"kind": f.kind, "area_before": _finite(f.area_before),
                        "area_after": _finite(f.area_after),
+                       "outline_ratio": _finite(f.outline_ratio),
                        "placed_error_m": _finite(f.placed_error_m)} for f in r.folds]}
 
 
@@ -145,12 +146,15 @@ def bench_fold(seeds: list[int], modes: list[str], max_folds: int = 4, garment: 
 def _fold_effects(report: Report, rows: list[dict[str, Any]], modes: list[str]) -> None:
     """What each kind of pick-and-place did to the area (in-process rows, the sim's truth):
     the mean of area_after / area_before over the folds that were placed (a fold given up
-    before its place is counted apart). Rows from ``--ros`` carry no folds."""
+    before its place is counted apart), and beside it what the planner expected of the body
+    folds (FoldPlan.outline_ratio, the folded outline of the graph's nodes over the outline
+    before). Rows from ``--ros`` carry no folds."""
     table = report.table("fold effect: area after / area before, per pick-and-place",
-                         ["mode", "fold", "placed", "area_ratio_mean", "halved_or_better",
-                          "given_up"])
+                         ["mode", "fold", "placed", "area_ratio_mean", "planned_mean",
+                          "halved_or_better", "given_up"])
     for m in modes:
         groups: dict[str, list[float]] = {"sleeve": [], "first body": [], "later body": []}
+        planned: dict[str, list[float]] = {k: [] for k in groups}
         given_up = dict.fromkeys(groups, 0)
         for r in (r for r in rows if r["mode"] == m):
             bodies = 0
@@ -162,10 +166,13 @@ def _fold_effects(report: Report, rows: list[dict[str, Any]], modes: list[str]) 
                     given_up[key] += 1
                 else:
                     groups[key].append(f["area_after"] / f["area_before"])
+                    if f.get("outline_ratio") is not None:
+                        planned[key].append(f["outline_ratio"])
         for key, q in groups.items():
             if q or given_up[key]:
                 table.add(mode=m, fold=key, placed=len(q),
                           area_ratio_mean=float(np.mean(q)) if q else None,
+                          planned_mean=float(np.mean(planned[key])) if planned[key] else None,
                           halved_or_better=int(sum(x <= 0.55 for x in q)),
                           given_up=given_up[key])
 

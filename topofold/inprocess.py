@@ -45,6 +45,7 @@ class FoldRecord:
     # (the next fold's start, or the end): which folds helped and which undid earlier ones.
     area_before: float = float("nan")
     area_after: float = float("nan")
+    outline_ratio: float = float("nan")  # what the plan expected of the area (FoldPlan)
 
 
 @dataclass
@@ -133,7 +134,8 @@ def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
                         _settled(current, obs.truth, ctrl)
                 current = FoldRecord(ctrl.plan.kind, ctrl.plan.grasp_node,
                                      ctrl.plan.feature_nodes, ctrl.plan.note,
-                                     area_before=float(obs.truth.area_ratio))
+                                     area_before=float(obs.truth.area_ratio),
+                                     outline_ratio=float(ctrl.plan.outline_ratio))
                 result.folds.append(current)
                 log(f"seed {seed}: {ctrl.message} at sim {session.sim_time_s:.1f} s")
             if current is not None:

@@ -137,6 +137,10 @@ class FoldPlan:
     then: FoldPlan | None = None
     # Feature nodes an earlier part of the same fold already placed: held at their targets.
     held_nodes: tuple[int, ...] = ()
+    # A body fold's folded outline (the convex hull of the nodes, the folded side mirrored,
+    # and the crease's ends on the contour) over the outline before: what the planner expects
+    # of the area. NaN for sleeve folds.
+    outline_ratio: float = float("nan")
 
 
 def positions(graph: TopoGraph) -> dict[int, np.ndarray]:
@@ -330,7 +334,7 @@ def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
     seen = {n.id for n in graph.nodes if n.visible}
     visible = np.array([int(i) in seen for i in ids])
     choice: dict[int, tuple] = {}
-    for _, _, crease, folded, _, _ in ranked():
+    for _, _, crease, folded, _, outline in ranked():
         grasp, between = _body_grasp(graph, crease, folded, ids, pts, visible, body_ids, cfg)
         at = (pos[between[0]] + pos[between[1]]) / 2 if between else pos[grasp]
         feature = tuple(int(i) for i in ids[folded] if int(i) in vertex_ids) or (grasp,)
@@ -343,14 +347,16 @@ def body_plan(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
             all(int(i) in seen for i in (between or (grasp,)))
         reachable = _reachable(targets, base_xy, cfg)
         rank = 0 if takeable and reachable else 1 if takeable else 2
-        choice.setdefault(rank, (crease, grasp, between, feature, targets, reachable))
+        choice.setdefault(rank, (crease, grasp, between, feature, targets, reachable, outline))
         if rank == 0:
             break
-    crease, grasp, between, feature, targets, reachable = choice[min(choice)]
+    crease, grasp, between, feature, targets, reachable, outline = choice[min(choice)]
+    ratio = _hull_area(outline) / max(_hull_area(pts), 1e-12)
     if between is not None and cfg.split_hem_fold and float(np.linalg.norm(
             (pos[between[0]] - pos[between[1]])[:2])) >= cfg.split_min_span_m:
         return split_corner_plans(crease, between, feature, targets, pos, reachable)
-    return FoldPlan("body", grasp, crease, feature, targets, reachable, grasp_between=between)
+    return FoldPlan("body", grasp, crease, feature, targets, reachable, grasp_between=between,
+                    outline_ratio=ratio)
 
 
 def _body_grasp(graph: TopoGraph, crease: Crease, folded: np.ndarray, ids: np.ndarray,
