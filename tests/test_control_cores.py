@@ -576,6 +576,27 @@ def test_each_sleeve_is_folded_once_and_a_long_sleeves_first_half_does_not_count
         assert ctrl.plan.kind.startswith(second_kind), (attempts, ctrl.plan)
 
 
+def test_a_sleeve_that_lay_on_the_body_at_first_is_not_folded_later() -> None:
+    """First graph: one sleeve out; after its fold the next graph shows the other sleeve out
+    (full perception misreads folded jackets so: seeds 4 and 8). The next plan is the body;
+    with ``sleeves_from_first_graph`` off, that sleeve."""
+    q = np.array(panda.HOME_Q_RAD)
+    first = _sleeve_graph(int(1e9))
+    mirrored = {i: (-x, y) for i, (x, y) in ((n.id, n.p[:2]) for n in first.nodes)}
+    other = _graph(mirrored, [("body", [0, 1, 2, 3, 4]), ("sleeve", [2, 5, 6])],
+                   types={2: "sleeve", 5: "sleeve", 6: "sleeve"}, stamp_ns=int(2e9))
+    for from_first, second_kind in ((True, "body"), (False, "sleeve")):
+        ctrl = FoldController(ControllerConfig(settle_s=0.0,
+                                               sleeves_from_first_graph=from_first,
+                                               planner=PlannerConfig(done_diameter_m=0.0)))
+        assert ctrl._extract(ControllerInput(1.0, q, np.zeros(7), False, first), q) is None
+        first_kind = ctrl.plan.kind
+        assert first_kind.startswith("sleeve") and ctrl.sleeves_out == {first_kind}
+        ctrl.folds_done = 1
+        assert ctrl._extract(ControllerInput(2.0, q, np.zeros(7), False, other), q) is None
+        assert ctrl.plan.kind.startswith(second_kind) and ctrl.plan.kind != first_kind
+
+
 def test_watchdog_brakes_within_one_tick_of_stale_input() -> None:
     ctrl = FoldController(ControllerConfig(settle_s=0.0))
     q, qd, t = np.array(panda.HOME_Q_RAD), np.zeros(7), 0.0

@@ -35,6 +35,7 @@ from topofold_control.planner import (
     PlannerConfig,
     max_diameter,
     plan_next,
+    sleeve_plans,
 )
 from topofold_control.trajectory import PLACE_PATHS, FoldTrajectory
 from topofold_sim import panda
@@ -98,6 +99,11 @@ class ControllerConfig:
     # still out (full perception, 7 of 12 failures at 457f47d), and a second sleeve fold then
     # costs the body fold that halves the area. 2 brings back the retry (seed 4, truth).
     max_sleeve_attempts: int = 1
+    # A sleeve that lay on the body in the first graph is not folded later: folding the other
+    # sleeve or the body does not take it out, but the perception of a folded jacket often
+    # reads one out (full perception, seeds 4 and 8 at c97c8f0: a second sleeve fold that
+    # grew the area, 0.705 -> 0.748 and 0.739 -> 0.747, and cost the fold the body needed).
+    sleeves_from_first_graph: bool = True
     release_ticks: int = 3
     settle_s: float = 0.5  # after reaching home, before planning from a new graph
     home_tolerance_rad: float = 0.02
@@ -183,6 +189,9 @@ class FoldController:
         # grasp elsewhere (seed 5: a node perceived off the fabric, tried for all 4 folds).
         self.unreached_xy: list[np.ndarray] = []
         self.sleeve_attempts: dict[str, int] = {}  # by fold kind: a split sleeve changes cuff
+        # The sleeves out in the first graph planned from (by fold kind); only these are ever
+        # folded (see ControllerConfig.sleeves_from_first_graph). None until the first plan.
+        self.sleeves_out: frozenset[str] | None = None
         self._posture = np.asarray(POSTURE_Q_RAD, dtype=float)
         self._to_posture = False
         self._rise_goal: np.ndarray | None = None
@@ -261,8 +270,13 @@ class FoldController:
         if self.cfg.open_loop and self.belief is None:
             self.belief = g  # the only graph open loop ever plans from
         try:
+            if self.sleeves_out is None:
+                self.sleeves_out = frozenset(
+                    p.kind for p in sleeve_plans(g, self.cfg.planner, self.base_xy))
             given_up = frozenset(n for n, k in self.sleeve_attempts.items()
                                  if k >= self.cfg.max_sleeve_attempts)
+            if self.cfg.sleeves_from_first_graph:
+                given_up |= frozenset({"sleeve_left", "sleeve_right"} - self.sleeves_out)
             plan = plan_next(g, self.cfg.planner, self.base_xy, self.folds_done,
                              self.body_folded, given_up, tuple(self.unreached_xy))
         except ValueError as exc:
