@@ -16,9 +16,10 @@ where, from a topological graph alone (DESIGN.md section 1, step 5).
   maximum diameter after folding (nodes on the folded side mirrored); among lines close to
   that diameter (contour-parallel ones first), the one leaving the smallest folded outline,
   near-ties to the side nearer the robot, and whose grasp lies far enough from the line to
-  carry the flap (``min_grasp_lever_frac``); grasp the node farthest
-  from it on that side (the middle of the edge between two adjacent nodes that are equally far,
-  such as a hem's corners); feature nodes are that side's vertex nodes, targets their mirrors.
+  carry the flap (``min_grasp_lever_frac``); grasp the visible node farthest from it on that
+  side (the middle of the edge between two adjacent ones that are equally far, such as a hem's
+  corners; an occluded node lies under other fabric, and a flap that shows none is left to the
+  next line); feature nodes are that side's vertex nodes, targets their mirrors.
 - **Done** when the maximum diameter is below ``done_diameter_m``; a trial succeeds when the area
   ratio is at most ``success_area_ratio`` after at most ``max_folds`` folds.
 
