@@ -119,6 +119,9 @@ TRACK_SEEDS = (90_000, 90_001)  # fling seeds of the tracking folds: no dataset 
 GOAL_F1_8PX = 0.90
 GOAL_MEAN_IOU = 0.80
 GOAL_EXTRACTION = 0.90
+# "Clearly above the baseline on occluded states": by at least this much success rate (on the
+# 99 occluded test frames, 4 successes against none is 0.04 and no evidence either way).
+GOAL_EXTRACTION_GAIN = 0.10
 
 
 def _pred_by_type(out) -> dict[str, np.ndarray]:
@@ -294,7 +297,8 @@ def _goals(report, kp_score: KeypointScore, seg_score: SegmentationScore,
     if "occluded" in ours:
         gain = ours["occluded"] - tpl.get("occluded", 0.0)
         table.add(goal="extraction success over the template (occluded)", measured=gain,
-                  target="> 0, clearly", met=bool(gain > 0))
+                  target=f">= +{GOAL_EXTRACTION_GAIN}",
+                  met=bool(gain >= GOAL_EXTRACTION_GAIN))
         report.figure("extraction_success_gain_occluded", gain)
     met = [r["met"] for r in table.rows if isinstance(r["met"], bool)]
     report.figure("goals_met", f"{sum(met)}/{len(met)}")
