@@ -21,6 +21,7 @@ from topofold_control.planner import (
     PlannerConfig,
     body_plan,
     max_diameter,
+    plan_next,
     sleeve_plans,
 )
 from topofold_control.trajectory import FoldTrajectory
@@ -372,8 +373,6 @@ def test_sleeve_plan_mirrors_the_sleeve_about_its_root_line() -> None:
     plan = plans[0]
     assert plan.grasp_node == 6 and plan.feature_nodes == (5, 6)
     assert np.allclose(plan.targets[:, :2], [[0.05, 0.0], [0.0, 0.0]])
-    from topofold_control.planner import plan_next
-
     given_up = plan_next(g, PlannerConfig(done_diameter_m=0.0), BASE_XY, 0,
                          given_up=frozenset({plans[0].kind}))
     assert given_up is not None and given_up.kind == "body"  # the sleeve was tried enough
@@ -639,12 +638,15 @@ def test_stale_jacobian_holds_and_a_wrong_one_falls_back() -> None:
 def test_the_second_part_of_a_split_fold_follows_the_first_without_replanning() -> None:
     """A kinematic world (the grasped corner moves with the gripper, the rest lies still):
     part 1 carries its corner to its target, part 2 (the plan's ``then``, not a new plan from
-    the changed graph) carries the other corner about the same crease, and the two parts
-    count as one fold."""
+    the changed graph) carries the other corner about the same crease, and each part counts
+    as a pick-and-place; with one left, the fold is not split."""
     pts = {0: (0.15, -0.12), 1: (0.15, 0.22), 2: (-0.15, 0.22), 3: (-0.15, -0.12)}
     world = {i: np.array(p + (0.002,)) for i, p in pts.items()}
+    one_left = plan_next(_graph(pts, [("body", [0, 1, 2, 3])]),
+                         PlannerConfig(max_folds=2, split_hem_fold=True), BASE_XY, 1)
+    assert one_left is not None and one_left.then is None and one_left.grasp_between
     ctrl = FoldController(ControllerConfig(settle_s=0.0, planner=PlannerConfig(
-        max_folds=1, split_hem_fold=True)))
+        max_folds=2, split_hem_fold=True)))
     q, qd, t, closed = np.array(panda.HOME_Q_RAD), np.zeros(7), 0.0, False
     held: int | None = None
     parts: list = []
@@ -665,7 +667,7 @@ def test_the_second_part_of_a_split_fold_follows_the_first_without_replanning() 
         q, qd, t = q + out.qd * DT, out.qd, t + DT
         if ctrl.done:
             break
-    assert ctrl.done and ctrl.folds_done == 1 and len(parts) == 2
+    assert ctrl.done and ctrl.folds_done == 2 and len(parts) == 2
     first, second = parts
     assert first.then is second and second.held_nodes == first.feature_nodes
     for plan in parts:  # each corner was carried to its target

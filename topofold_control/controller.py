@@ -525,9 +525,11 @@ class FoldController:
             return self._towards(self._rise_goal, grasp_now, self.cfg.transit_speed_m_s), None
         if np.abs(q - self.home).max() <= self.cfg.home_tolerance_rad:
             self._rise_goal = None
-            if self._then is None:  # the parts of a two-part fold count as one fold
-                self.folds_done += 1
-                self.body_folded |= self.plan is not None and self.plan.kind == "body"
+            # Each pick-and-place counts against max_folds, the parts of a two-part fold too
+            # (a trial succeeds after at most 4 pick-and-places; plan_next splits a fold only
+            # while both parts fit).
+            self.folds_done += 1
+            self.body_folded |= self.plan is not None and self.plan.kind == "body"
             self.plan, self.traj = None, None
             self._enter("extract")
             return np.zeros(3), self.home

@@ -29,7 +29,7 @@ Targets outside the arm's reach are reported (``FoldPlan.reachable``), not silen
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -459,7 +459,10 @@ def plan_next(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
     pts = np.array([n.p for n in graph.nodes])
     if max_diameter(pts) <= cfg.done_diameter_m:
         return None
-    return body_plan(graph, cfg, base_xy, avoid_xy)
+    plan = body_plan(graph, cfg, base_xy, avoid_xy)
+    if plan.then is not None and cfg.max_folds - folds_done < 2:  # one pick-and-place left
+        plan = body_plan(graph, replace(cfg, split_hem_fold=False), base_xy, avoid_xy)
+    return plan
 
 
 def _cuts(crease: Crease, rings: list[np.ndarray]) -> np.ndarray:
