@@ -590,7 +590,8 @@ def test_a_sleeve_that_lay_on_the_body_at_first_is_not_folded_later() -> None:
                                                planner=PlannerConfig(done_diameter_m=0.0)))
         assert ctrl._extract(ControllerInput(1.0, q, np.zeros(7), False, first), q) is None
         first_kind = ctrl.plan.kind
-        assert first_kind.startswith("sleeve") and ctrl.sleeves_out == {first_kind}
+        assert first_kind.startswith("sleeve")
+        assert ctrl.sleeves_out == ({first_kind} if from_first else None)  # kept only when used
         ctrl.folds_done = 1
         assert ctrl._extract(ControllerInput(2.0, q, np.zeros(7), False, other), q) is None
         assert ctrl.plan.kind.startswith(second_kind) and ctrl.plan.kind != first_kind

@@ -22,11 +22,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from typing import get_args
 
 import numpy as np
 
 from msgs_json import DeformationJacobian, FoldStatus, RobotAction, TopoGraph
-from msgs_json.types import ControlMode, FoldStage
+from msgs_json.types import ControlMode, FoldKind, FoldStage
 from topofold_control.arm import POSTURE_Q_RAD, DiffIK
 from topofold_control.law import LawConfig, jacobian_velocity
 from topofold_control.planner import (
@@ -40,6 +41,7 @@ from topofold_control.planner import (
 from topofold_control.trajectory import PLACE_PATHS, FoldTrajectory
 from topofold_sim import panda
 
+SLEEVE_KINDS = frozenset(k for k in get_args(FoldKind) if k.startswith("sleeve"))
 TABLE_FABRIC_Z_M = 0.002  # the lowest grasp point: a single layer's middle on the table
 
 
@@ -270,13 +272,13 @@ class FoldController:
         if self.cfg.open_loop and self.belief is None:
             self.belief = g  # the only graph open loop ever plans from
         try:
-            if self.sleeves_out is None:
-                self.sleeves_out = frozenset(
-                    p.kind for p in sleeve_plans(g, self.cfg.planner, self.base_xy))
             given_up = frozenset(n for n, k in self.sleeve_attempts.items()
                                  if k >= self.cfg.max_sleeve_attempts)
             if self.cfg.sleeves_from_first_graph:
-                given_up |= frozenset({"sleeve_left", "sleeve_right"} - self.sleeves_out)
+                if self.sleeves_out is None:
+                    self.sleeves_out = frozenset(
+                        p.kind for p in sleeve_plans(g, self.cfg.planner, self.base_xy))
+                given_up |= SLEEVE_KINDS - self.sleeves_out
             plan = plan_next(g, self.cfg.planner, self.base_xy, self.folds_done,
                              self.body_folded, given_up, tuple(self.unreached_xy))
         except ValueError as exc:

@@ -459,10 +459,9 @@ def plan_next(graph: TopoGraph, cfg: PlannerConfig, base_xy: np.ndarray,
     pts = np.array([n.p for n in graph.nodes])
     if max_diameter(pts) <= cfg.done_diameter_m:
         return None
-    plan = body_plan(graph, cfg, base_xy, avoid_xy)
-    if plan.then is not None and cfg.max_folds - folds_done < 2:  # one pick-and-place left
-        plan = body_plan(graph, replace(cfg, split_hem_fold=False), base_xy, avoid_xy)
-    return plan
+    if cfg.split_hem_fold and cfg.max_folds - folds_done < 2:  # both parts must fit
+        cfg = replace(cfg, split_hem_fold=False)
+    return body_plan(graph, cfg, base_xy, avoid_xy)
 
 
 def _cuts(crease: Crease, rings: list[np.ndarray]) -> np.ndarray:
