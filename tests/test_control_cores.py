@@ -732,6 +732,56 @@ def test_a_stalled_fold_is_released_after_the_stall_timeout() -> None:
     assert ticks <= limit_s * 30 + 5
 
 
+def _on_path(ctrl: FoldController, stamp_ns: int, bump: np.ndarray | None = None,
+             visible: bool = True) -> TopoGraph:
+    """The sleeve graph with the fold's feature nodes where the path wants them now, node 5
+    moved by ``bump`` and seen or not."""
+    from dataclasses import replace
+
+    want = ctrl.traj.lift(ctrl.tau) if ctrl.stage == "lift" else ctrl.traj.place(ctrl.tau)
+    on_path = {i: want[k] for k, i in enumerate(ctrl._rows)}
+    nodes = []
+    for n in _sleeve_graph(stamp_ns).nodes:
+        p, seen = np.asarray(on_path.get(n.id, n.p), float), n.visible
+        if n.id == 5 and bump is not None:
+            p, seen = p + bump, visible
+        nodes.append(replace(n, p=tuple(float(x) for x in p), visible=seen))
+    return replace(_sleeve_graph(stamp_ns), nodes=tuple(nodes))
+
+
+def test_a_slip_is_a_seen_node_off_its_path_for_several_ticks_not_one_noisy_reading() -> None:
+    """Slip refinement (the paper's s_f(τ) restarted at τ_0) is for fabric that slipped, not
+    for perception noise: a node read 4 cm off its path on every other tick, or off it on
+    every tick while the camera does not see it (its position is the corrective model's
+    memory), restarts nothing; seen off it ``slip_confirm_ticks`` ticks in a row, it does."""
+    cfg = ControllerConfig(settle_s=0.0)
+    ctrl = FoldController(cfg)
+    q, qd, t = np.array(panda.HOME_Q_RAD), np.zeros(7), 0.0
+
+    def tick(graph: TopoGraph) -> None:
+        nonlocal q, qd, t
+        out = ctrl.tick(ControllerInput(t, q, qd, ctrl._closed, graph))
+        q, qd, t = q + out.qd * DT, out.qd, t + DT
+
+    for _ in range(3000):
+        tick(_sleeve_graph(int(t * 1e9)) if ctrl.stage != "lift" else
+             _on_path(ctrl, int(t * 1e9)))
+        if ctrl.stage == "lift" and ctrl.tau > 0.05:
+            break
+    assert ctrl.stage == "lift" and 5 in ctrl.plan.feature_nodes
+    bump = np.array([0.0, 0.0, 0.04])
+    slips = ctrl.slips
+    for k in range(10):  # noise: off on every other tick
+        tick(_on_path(ctrl, int(t * 1e9), bump if k % 2 else None))
+    assert ctrl.slips == slips
+    for _ in range(8):  # off on every tick, unseen
+        tick(_on_path(ctrl, int(t * 1e9), bump, visible=False))
+    assert ctrl.slips == slips
+    for _ in range(cfg.slip_confirm_ticks + 2):  # off and seen: a slip
+        tick(_on_path(ctrl, int(t * 1e9), bump))
+    assert ctrl.stage == "lift" and ctrl.slips == slips + 1
+
+
 def _golden_graph(name: str) -> TopoGraph:
     return decode((Path(__file__).parent / "golden" / f"{name}.TopoGraph.json").read_text(),
                   TopoGraph)

@@ -22,3 +22,24 @@ def test_a_sleeve_fold_places_the_feature_nodes_within_2_cm() -> None:
     assert result.area_ratio < 0.95
     # the fold's own record of the garment's area: what it started from, what it left
     assert fold.area_after == result.area_ratio < fold.area_before - 0.05
+    # a sleeve fold leaves the body lying where it was (the fabric past the crease)
+    assert fold.base_shift_m < 0.02, fold
+    assert not result.exploded
+
+
+def test_a_cloth_that_explodes_ends_the_trial_and_says_so(monkeypatch) -> None:
+    """The solver's blow-ups (cloth_is_sane) end the trial as the sim's failure, not the fold's:
+    not done, and the message names it."""
+    import topofold.inprocess as inprocess
+
+    ticks = []
+
+    def sane_for_a_while(positions, mesh=None) -> bool:
+        ticks.append(1)
+        return len(ticks) < 5
+
+    monkeypatch.setattr(inprocess, "cloth_is_sane", sane_for_a_while)
+    result = run_fold(7, jacobian="none", max_sim_s=5.0)
+    assert result.exploded and not result.done
+    assert "exploded" in result.message
+    assert len(ticks) == 5 and len(result.tick_ms) == 5 * inprocess.SANITY_EVERY_TICKS

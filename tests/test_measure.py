@@ -61,13 +61,13 @@ def test_percentiles_and_flag() -> None:
 def test_bench_fold_reports_what_each_kind_of_fold_did_to_the_area() -> None:
     from topofold.benchfold import _fold_effects
 
-    def fold(kind, before, after, placed=0.01, outline=None):
+    def fold(kind, before, after, placed=0.01, outline=None, shift=0.01):
         return {"kind": kind, "area_before": before, "area_after": after,
-                "placed_error_m": placed, "outline_ratio": outline}
+                "placed_error_m": placed, "outline_ratio": outline, "base_shift_m": shift}
 
     rows = [{"mode": "full", "folds": [fold("sleeve_left", 1.0, 0.8), fold("body", 0.8, 0.4,
                                                                            outline=0.5),
-                                       fold("body", 0.4, 0.38)]},
+                                       fold("body", 0.4, 0.38, shift=0.12)]},
             {"mode": "full", "folds": [fold("body", 0.9, 0.6), fold("body", 0.6, 0.6, None)]}]
     r = Report(command="topofold bench fold")
     _fold_effects(r, rows, ["full"])
@@ -78,3 +78,4 @@ def test_bench_fold_reports_what_each_kind_of_fold_did_to_the_area() -> None:
     assert got["later body"]["placed"] == 1 and got["later body"]["given_up"] == 1
     assert got["first body"]["planned_mean"] == pytest.approx(0.5)  # the one that has it
     assert got["sleeve"]["planned_mean"] is None
+    assert got["later body"]["base_shift_cm"] == pytest.approx(12.0)  # the placed one only

@@ -44,13 +44,16 @@ def run_trial(seed: int, mode: str, max_folds: int, garment: str, ros: bool,
             "area_ratio": r.area_ratio, "folds_used": r.folds_used,
             "max_diameter_m": r.max_diameter_m, "done": r.done, "on_table": r.on_table,
             "sim_s": r.sim_time_s, "wall_s": time.monotonic() - t0, "message": r.message,
+            "exploded": r.exploded,
             "extractions": src.counts["extractions"],
             "failed_extractions": src.counts["failed_extractions"],
             "extraction_failures": src.failures,
             "folds": [{"kind": f.kind, "area_before": _finite(f.area_before),
                        "area_after": _finite(f.area_after),
                        "outline_ratio": _finite(f.outline_ratio),
-                       "placed_error_m": _finite(f.placed_error_m)} for f in r.folds]}
+                       "placed_error_m": _finite(f.placed_error_m),
+                       "base_shift_m": _finite(f.base_shift_m),
+                       "slips": f.slips} for f in r.folds]}
 
 
 def _finite(x: float) -> float | None:
@@ -121,7 +124,8 @@ def bench_fold(seeds: list[int], modes: list[str], max_folds: int = 4, garment: 
                   f"{row['folds_used']} folds, {row['wall_s']:.0f} s wall "
                   f"({time.monotonic() - t0:.0f} s elapsed)", flush=True)
     summary = report.table("per mode", ["mode", "trials", "success_rate", "area_ratio_mean",
-                                        "folds_mean", "max_diameter_cm_mean", "wall_s_mean"])
+                                        "folds_mean", "max_diameter_cm_mean", "wall_s_mean",
+                                        "cloth_exploded"])
     for m in modes:
         rs = [rows[(s, m)] for s in seeds]
         summary.add(mode=m, trials=len(rs), success_rate=float(np.mean([r["success"]
@@ -129,7 +133,8 @@ def bench_fold(seeds: list[int], modes: list[str], max_folds: int = 4, garment: 
                     area_ratio_mean=float(np.mean([r["area_ratio"] for r in rs])),
                     folds_mean=float(np.mean([r["folds_used"] for r in rs])),
                     max_diameter_cm_mean=float(np.mean([r["max_diameter_m"] for r in rs])) * 100,
-                    wall_s_mean=float(np.mean([r["wall_s"] for r in rs])))
+                    wall_s_mean=float(np.mean([r["wall_s"] for r in rs])),
+                    cloth_exploded=sum(bool(r.get("exploded")) for r in rs))
         report.figure(f"{m}_success_rate", float(np.mean([r["success"] for r in rs])))
     _fold_effects(report, [rows[(s, m)] for m in modes for s in seeds], modes)
     per = report.table("per trial", ["seed", "mode", "success", "area_ratio", "folds_used",
@@ -148,13 +153,15 @@ def _fold_effects(report: Report, rows: list[dict[str, Any]], modes: list[str]) 
     the mean of area_after / area_before over the folds that were placed (a fold given up
     before its place is counted apart), and beside it what the planner expected of the body
     folds (FoldPlan.outline_ratio, the folded outline of the graph's nodes over the outline
-    before). Rows from ``--ros`` carry no folds."""
+    before), and the median of how far the folds dragged the fabric they should have left
+    lying (FoldRecord.base_shift_m, cm). Rows from ``--ros`` carry no folds."""
     table = report.table("fold effect: area after / area before, per pick-and-place",
                          ["mode", "fold", "placed", "area_ratio_mean", "planned_mean",
-                          "halved_or_better", "given_up"])
+                          "halved_or_better", "given_up", "base_shift_cm"])
     for m in modes:
         groups: dict[str, list[float]] = {"sleeve": [], "first body": [], "later body": []}
         planned: dict[str, list[float]] = {k: [] for k in groups}
+        shifts: dict[str, list[float]] = {k: [] for k in groups}
         given_up = dict.fromkeys(groups, 0)
         for r in (r for r in rows if r["mode"] == m):
             bodies = 0
@@ -168,13 +175,16 @@ def _fold_effects(report: Report, rows: list[dict[str, Any]], modes: list[str]) 
                     groups[key].append(f["area_after"] / f["area_before"])
                     if f.get("outline_ratio") is not None:
                         planned[key].append(f["outline_ratio"])
+                    if f.get("base_shift_m") is not None:
+                        shifts[key].append(100 * f["base_shift_m"])
         for key, q in groups.items():
             if q or given_up[key]:
                 table.add(mode=m, fold=key, placed=len(q),
                           area_ratio_mean=float(np.mean(q)) if q else None,
                           planned_mean=float(np.mean(planned[key])) if planned[key] else None,
                           halved_or_better=int(sum(x <= 0.55 for x in q)),
-                          given_up=given_up[key])
+                          given_up=given_up[key],
+                          base_shift_cm=float(np.median(shifts[key])) if shifts[key] else None)
 
 
 def _row_file(out: Path, seed: int, mode: str, ros: bool) -> Path:

@@ -24,6 +24,7 @@ from topofold_control.controller import (
     FoldController,
 )
 from topofold_sim.probe import finite_difference_jacobian
+from topofold_sim.scenarios import cloth_is_sane
 from topofold_sim.session import SessionConfig, SimSession
 
 
@@ -46,6 +47,42 @@ class FoldRecord:
     area_before: float = float("nan")
     area_after: float = float("nan")
     outline_ratio: float = float("nan")  # what the plan expected of the area (FoldPlan)
+    # How far the fold dragged the fabric it should have left lying: the median horizontal
+    # displacement (m) of the cloth vertices more than BASE_MARGIN_M on the crease's far side
+    # from the grasp, between the fold's start and once it settled (the sim's truth).
+    base_shift_m: float = float("nan")
+    _base: tuple | None = field(default=None, repr=False, compare=False)
+
+
+BASE_MARGIN_M = 0.05
+
+
+def _base_start(record: FoldRecord, session: SimSession, ctrl: FoldController,
+                graph: TopoGraph | None) -> None:
+    """Remember the cloth vertices the fold should leave lying (see base_shift_m)."""
+    plan = ctrl.plan
+    pos = session.bench.cloth_positions()
+    at = None
+    if graph is not None:
+        nodes = {n.id: np.asarray(n.p) for n in graph.nodes}
+        ids = plan.grasp_between or (plan.grasp_node,)
+        if all(i in nodes for i in ids):
+            at = np.mean([nodes[i] for i in ids], axis=0)
+    if at is None:
+        return
+    side = np.sign(plan.crease.signed_distance(at)[0])
+    base = np.nonzero(-side * plan.crease.signed_distance(pos) > BASE_MARGIN_M)[0]
+    if len(base):
+        record._base = (base, pos[base, :2].copy())
+
+
+def _base_end(record: FoldRecord, session: SimSession) -> None:
+    if record._base is None:
+        return
+    idx, xy0 = record._base
+    xy = session.bench.cloth_positions()[idx, :2]
+    record.base_shift_m = float(np.median(np.linalg.norm(xy - xy0, axis=1)))
+    record._base = None
 
 
 @dataclass
@@ -56,12 +93,18 @@ class RunResult:
     max_diameter_m: float = float("nan")
     done: bool = False
     on_table: bool = True
-    folds_used: int = 0  # pick-and-places started (the parts of a two-part fold count once)
+    folds_used: int = 0  # pick-and-places started (each part of a two-part fold counts)
     sim_time_s: float = 0.0
     wall_s: float = 0.0
     tick_ms: list[float] = field(default_factory=list)
     message: str = ""
+    # The simulated cloth blew up (cloth_is_sane): the trial ends there, a failure of the sim's
+    # solver rather than of the fold (seed 16, full perception: a folded stack released at
+    # 44 s flew off the table 2 s later, the arm touching nothing).
+    exploded: bool = False
 
+
+SANITY_EVERY_TICKS = 3  # the cloth's sanity is checked at 10 Hz
 
 JACOBIAN_SOURCES = ("sim_fd", "learned", "none")
 
@@ -130,12 +173,15 @@ def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
             if ctrl.stage == "approach" and last_stage != "approach" and ctrl.plan is not None:
                 if current is not None:
                     current.area_after = float(obs.truth.area_ratio)
+                    _base_end(current, session)
                     if source.truth_ids:
                         _settled(current, obs.truth, ctrl)
                 current = FoldRecord(ctrl.plan.kind, ctrl.plan.grasp_node,
                                      ctrl.plan.feature_nodes, ctrl.plan.note,
                                      area_before=float(obs.truth.area_ratio),
                                      outline_ratio=float(ctrl.plan.outline_ratio))
+                _base_start(current, session, ctrl,
+                            ctrl.belief if ctrl.cfg.open_loop else graph)
                 result.folds.append(current)
                 log(f"seed {seed}: {ctrl.message} at sim {session.sim_time_s:.1f} s")
             if current is not None:
@@ -149,9 +195,14 @@ def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
             if on_tick is not None:
                 on_tick(session, ctrl)
             session.step(out.qd, out.close_gripper)
+            if len(result.tick_ms) % SANITY_EVERY_TICKS == 0 and not cloth_is_sane(
+                    session.bench.cloth_positions(), session.mesh):
+                result.exploded = True
+                break
         final = session.observe(render=False)
         if current is not None:
             current.area_after = float(final.truth.area_ratio)
+            _base_end(current, session)
             if source.truth_ids:
                 _settled(current, final.truth, ctrl)
         result.area_ratio = final.truth.area_ratio
@@ -161,7 +212,9 @@ def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
         result.on_table = on_table(final.truth)
         result.folds_used = ctrl.folds_done + (ctrl.plan is not None)
         result.done = ctrl.done
-        result.message = ctrl.message
+        result.message = ctrl.message if not result.exploded else (
+            f"the simulated cloth exploded at sim {session.sim_time_s:.1f} s (a solver "
+            f"failure, not the fold's; last status: {ctrl.message})")
         result.sim_time_s = session.sim_time_s
     finally:
         session.close()

@@ -74,6 +74,14 @@ class ControllerConfig:
     body_place_drag_m: float = 0.03
     place_dwell_s: float = 0.0
     slip_threshold_m: float = 0.015
+    # A slip (the refinement of the paper's s_f(τ), s_pf(τ)) is a feature node off its path by
+    # more than slip_threshold_m on this many ticks in a row, counting only the nodes the camera
+    # sees (an occluded node's position is the corrective model's memory, not a measurement)
+    # and the grasped point. Counting every tick's reading of every node, perception noise of
+    # 1-3 cm restarted the trajectory every few ticks (seed 10, full perception: 30 restarts
+    # in one body fold) and the law chased the noise: the fingers went down to the table and
+    # 6 cm sideways, dragging the folded jacket open (area 0.32 -> 0.53).
+    slip_confirm_ticks: int = 5
     lag_gain: float = 1.0  # of the grasp point's lag behind its path, removed per tick
     max_lag_m: float = 0.03  # the stage clock waits while the grasp lags more than this
     close_ticks: int = 3
@@ -186,6 +194,7 @@ class FoldController:
         self._jacobian_seen = False
         self._first_area: float | None = None
         self.slips = 0
+        self._slip_run = 0  # ticks in a row with a measured node off its path
         self.body_folded = False
         # Grasp points the approach timed out on or closed on nothing at: later body folds
         # grasp elsewhere (seed 5: a node perceived off the fabric, tried for all 4 folds).
@@ -413,13 +422,20 @@ class FoldController:
         lift_len, place_len = self.traj.path_length_m()
         duration = max(1.0, (lift_len if lift else place_len) / self.cfg.fold_speed_m_s)
         want = self.traj.lift(self.tau) if lift else self.traj.place(self.tau)
-        observed = np.array([pos.get(i, want[k]) for k, i in enumerate(self._rows)])
+        seen = {n.id for n in graph.nodes if n.visible}
+        measured = np.array([i in pos and i in seen for i in self._rows])
+        # A node not measured this tick stays on its path.
+        observed = np.array([pos[i] if measured[k] else want[k]
+                             for k, i in enumerate(self._rows)])
         # The grasped point is where the gripper holds it (a point between two nodes is not
         # observed at all; their mean hangs below the gripper).
         observed[self._grasp_row] = grasp_now - self._grasp_offset
-        if not self.cfg.open_loop and \
-                np.abs(observed - want).max() > self.cfg.slip_threshold_m:
+        measured[self._grasp_row] = True
+        off = np.abs(observed - want).max(axis=1) > self.cfg.slip_threshold_m
+        self._slip_run = self._slip_run + 1 if (off & measured).any() else 0
+        if not self.cfg.open_loop and self._slip_run >= self.cfg.slip_confirm_ticks:
             self.slips += 1
+            self._slip_run = 0
             (self.traj.refine_lift if lift else self.traj.refine_place)(self.tau, observed)
             want = observed
         grasp_want = want[self._grasp_row] + self._grasp_offset
@@ -570,6 +586,7 @@ class FoldController:
             self.stage = stage  # type: ignore[assignment]
         self._finish_goal = None
         self._ticks_in_stage = 0
+        self._slip_run = 0
         self.tau = 0.0
 
     def _towards(self, goal: np.ndarray, now: np.ndarray, speed: float) -> np.ndarray:
