@@ -48,41 +48,31 @@ class FoldRecord:
     area_after: float = float("nan")
     outline_ratio: float = float("nan")  # what the plan expected of the area (FoldPlan)
     # How far the fold dragged the fabric it should have left lying: the median horizontal
-    # displacement (m) of the cloth vertices more than BASE_MARGIN_M on the crease's far side
-    # from the grasp, between the fold's start and once it settled (the sim's truth).
+    # displacement (m) of the cloth vertices more than BASE_MARGIN_M on the crease's side where
+    # the targets lie (away from the grasp), between the fold's start and once it settled (the
+    # sim's truth).
     base_shift_m: float = float("nan")
-    _base: tuple | None = field(default=None, repr=False, compare=False)
 
 
 BASE_MARGIN_M = 0.05
 
 
-def _base_start(record: FoldRecord, session: SimSession, ctrl: FoldController,
-                graph: TopoGraph | None) -> None:
-    """Remember the cloth vertices the fold should leave lying (see base_shift_m)."""
+def _base_start(session: SimSession, ctrl: FoldController) -> tuple[np.ndarray, np.ndarray]:
+    """The cloth vertices the fold should leave lying (see FoldRecord.base_shift_m), on the
+    side of its crease where its targets lie, and their xy [K, 2]."""
     plan = ctrl.plan
     pos = session.bench.cloth_positions()
-    at = None
-    if graph is not None:
-        nodes = {n.id: np.asarray(n.p) for n in graph.nodes}
-        ids = plan.grasp_between or (plan.grasp_node,)
-        if all(i in nodes for i in ids):
-            at = np.mean([nodes[i] for i in ids], axis=0)
-    if at is None:
-        return
-    side = np.sign(plan.crease.signed_distance(at)[0])
-    base = np.nonzero(-side * plan.crease.signed_distance(pos) > BASE_MARGIN_M)[0]
-    if len(base):
-        record._base = (base, pos[base, :2].copy())
+    side = np.sign(plan.crease.signed_distance(plan.targets.mean(axis=0))[0])
+    base = np.nonzero(side * plan.crease.signed_distance(pos) > BASE_MARGIN_M)[0]
+    return base, pos[base, :2].copy()
 
 
-def _base_end(record: FoldRecord, session: SimSession) -> None:
-    if record._base is None:
-        return
-    idx, xy0 = record._base
+def _base_shift(start: tuple[np.ndarray, np.ndarray], session: SimSession) -> float:
+    idx, xy0 = start
+    if not len(idx):
+        return float("nan")
     xy = session.bench.cloth_positions()[idx, :2]
-    record.base_shift_m = float(np.median(np.linalg.norm(xy - xy0, axis=1)))
-    record._base = None
+    return float(np.median(np.linalg.norm(xy - xy0, axis=1)))
 
 
 @dataclass
@@ -158,6 +148,7 @@ def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
         session.reset(seed, garment)
         ctrl = FoldController(controller_cfg)
         current: FoldRecord | None = None
+        base = (np.zeros(0, dtype=np.int64), np.zeros((0, 2)))  # the fold's base (_base_start)
         last_stage = ctrl.stage
         while not ctrl.done and session.sim_time_s < max_sim_s:
             obs = session.observe(render=source.render)
@@ -173,15 +164,14 @@ def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
             if ctrl.stage == "approach" and last_stage != "approach" and ctrl.plan is not None:
                 if current is not None:
                     current.area_after = float(obs.truth.area_ratio)
-                    _base_end(current, session)
+                    current.base_shift_m = _base_shift(base, session)
                     if source.truth_ids:
                         _settled(current, obs.truth, ctrl)
                 current = FoldRecord(ctrl.plan.kind, ctrl.plan.grasp_node,
                                      ctrl.plan.feature_nodes, ctrl.plan.note,
                                      area_before=float(obs.truth.area_ratio),
                                      outline_ratio=float(ctrl.plan.outline_ratio))
-                _base_start(current, session, ctrl,
-                            ctrl.belief if ctrl.cfg.open_loop else graph)
+                base = _base_start(session, ctrl)
                 result.folds.append(current)
                 log(f"seed {seed}: {ctrl.message} at sim {session.sim_time_s:.1f} s")
             if current is not None:
@@ -202,7 +192,7 @@ def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
         final = session.observe(render=False)
         if current is not None:
             current.area_after = float(final.truth.area_ratio)
-            _base_end(current, session)
+            current.base_shift_m = _base_shift(base, session)
             if source.truth_ids:
                 _settled(current, final.truth, ctrl)
         result.area_ratio = final.truth.area_ratio

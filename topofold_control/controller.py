@@ -78,9 +78,9 @@ class ControllerConfig:
     # more than slip_threshold_m on this many ticks in a row, counting only the nodes the camera
     # sees (an occluded node's position is the corrective model's memory, not a measurement)
     # and the grasped point. Counting every tick's reading of every node, perception noise of
-    # 1-3 cm restarted the trajectory every few ticks (seed 10, full perception: 30 restarts
-    # in one body fold) and the law chased the noise: the fingers went down to the table and
-    # 6 cm sideways, dragging the folded jacket open (area 0.32 -> 0.53).
+    # 1-3 cm restarted the trajectory every few ticks (seed 10, full perception: 50 restarts
+    # in one body fold's 4.5 s) and the law chased the noise: the fingers went down to the
+    # table and ended 4 cm to the side, dragging the folded jacket open (area 0.32 -> 0.53).
     slip_confirm_ticks: int = 5
     lag_gain: float = 1.0  # of the grasp point's lag behind its path, removed per tick
     max_lag_m: float = 0.03  # the stage clock waits while the grasp lags more than this

@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, fields
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -155,6 +156,19 @@ class JacketMesh:
     @property
     def num_vertices(self) -> int:
         return int(self.uv.shape[0])
+
+    @cached_property
+    def edges(self) -> np.ndarray:
+        """[E, 2] sorted vertex pairs of the triangles' edges (computed once)."""
+        from topofold_sim.cloth import unique_edges
+
+        return unique_edges(self.triangles)
+
+    @cached_property
+    def edge_rest_m(self) -> np.ndarray:
+        """[E] the edges' lengths in the flat rest state."""
+        e = self.edges
+        return np.linalg.norm(self.rest[e[:, 0]] - self.rest[e[:, 1]], axis=1)
 
     def flat_area_m2(self) -> float:
         """Area of the flat garment's outline seen from above (one layer), m^2."""

@@ -126,20 +126,12 @@ def cloth_is_sane(positions: np.ndarray, mesh: JacketMesh | None = None,
               and z.max() <= z_range_m[1]
               and np.ptp(positions[:, :2], axis=0).max() <= max_extent_m)
     if ok and mesh is not None:
-        edges = mesh_edges(mesh)
-        rest = np.linalg.norm(mesh.rest[edges[:, 0]] - mesh.rest[edges[:, 1]], axis=1)
+        edges = mesh.edges
         now = np.linalg.norm(positions[edges[:, 0]] - positions[edges[:, 1]], axis=1)
-        ratio = now / np.maximum(rest, 1e-9)
+        ratio = now / np.maximum(mesh.edge_rest_m, 1e-9)
         ok = bool(ratio.max() <= max_edge_stretch
                   and (ratio > overstretch).mean() <= max_overstretched_fraction)
     return ok
-
-
-def mesh_edges(mesh: JacketMesh) -> np.ndarray:
-    """[E, 2] unique vertex pairs of the mesh's triangle edges."""
-    t = mesh.triangles
-    e = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1)
-    return np.unique(e, axis=0)
 
 
 def fling(make_bench: Callable[[], Bench], seed: int, params: JacketParams | None = None,
