@@ -94,6 +94,26 @@ def test_limits_hold_under_adversarial_targets(ik: DiffIK) -> None:
     assert np.all(q <= panda.Q_MAX_RAD)
 
 
+def test_a_joint_on_its_limit_is_locked_and_the_others_carry_on(ik: DiffIK) -> None:
+    """Seed 31's lift from the arm's inner reach: the elbow (joint 4) on its lower limit and
+    the solution pushing it further. Scaling the whole command stopped the arm dead for 10 s;
+    locking the elbow, the other six joints raise the grasp on its path, every command within
+    the limits."""
+    q = np.array([-0.503, 0.044, 0.058, ik.q_lo[3], 0.242, 3.164, 0.776])
+    qd = np.zeros(7)
+    v = np.array([-0.109, 0.023, 0.224])
+    start = ik.model.grasp_position(q)
+    first = ik.command(q, qd, v, DT)
+    assert 3 in first.limited_joints and first.qd[3] == 0.0 and np.abs(first.qd).max() > 0.1
+    for _ in range(30):
+        cmd = ik.command(q, qd, v, DT)
+        assert ik.admissible(q, qd, cmd.qd, DT)
+        q, qd = q + cmd.qd * DT, cmd.qd
+        assert np.all(q >= ik.q_lo - 1e-9) and np.all(q <= ik.q_hi + 1e-9)
+    moved = ik.model.grasp_position(q) - start
+    assert moved[2] > 0.15 and float(moved @ v) / (np.linalg.norm(moved) * np.linalg.norm(v)) > 0.97
+
+
 def test_singularity_scale_follows_moveit_servo_thresholds(ik: DiffIK) -> None:
     assert ik._singularity_scale(5.0) == 1.0
     assert ik._singularity_scale(23.5) == pytest.approx(0.5)

@@ -14,7 +14,8 @@ Frames: the table frame of DESIGN.md (z up, metres); the arm's base stands at
 The guards, in order: the workspace box (no velocity that leaves it), the singularity scale
 (MoveIt Servo's: full speed below a condition number of 17, slowing linearly to a stop at 30),
 damped least squares on the grasp point's position and the gripper axis pointing down (yaw
-free), with a posture task in the null space,
+free), with a posture task in the null space (a joint on a position limit that the solution
+would push further is locked and the task solved again with the others),
 then per joint the intersection of the velocity limit, the acceleration limit from the previous
 command and the speed from which the joint can still stop before its position limit. Every
 command that leaves :meth:`DiffIK.command` satisfies all of them (checked, not assumed).
@@ -131,14 +132,34 @@ class DiffIK:
         rot_err = np.cross(rot[:, 2], np.array([0.0, 0.0, -1.0]))  # table frame
         task = jac[:5]  # linear x, y, z; angular x, y
         twist = np.concatenate([v * scale, self.cfg.orientation_gain_per_s * rot_err[:2]])
-        jjt = task @ task.T + self.cfg.damping ** 2 * np.eye(5)
-        jpinv = task.T @ np.linalg.solve(jjt, np.eye(5))
-        qd = jpinv @ twist
-        qd += (np.eye(panda.NUM_JOINTS) - jpinv @ task) @ (
-            self.cfg.posture_gain_per_s * (np.asarray(POSTURE_Q_RAD) - q))
+        posture = self.cfg.posture_gain_per_s * (np.asarray(POSTURE_Q_RAD) - q)
+        lo, hi = self.bounds(q, qd_prev, dt)
+        # A joint at a position limit whose solution would push it further is locked there and
+        # the task solved again with the others (the saturation step of Flacco et al.'s SNS):
+        # scaling the whole command down instead stopped the arm dead with the elbow on its
+        # limit and the other six joints free (seed 31, a lift from the arm's inner reach).
+        free = np.ones(panda.NUM_JOINTS, dtype=bool)
+        locked = np.zeros(panda.NUM_JOINTS)
+        while True:
+            qd = locked.copy()
+            qd[free] = self._solve(task[:, free], twist - task[:, ~free] @ locked[~free],
+                                   posture[free])
+            blocked = free & (((qd < lo) & (lo >= 0.0)) | ((qd > hi) & (hi <= 0.0)))
+            if not blocked.any() or free.sum() - blocked.sum() < len(twist):
+                break
+            locked[blocked] = np.clip(0.0, lo[blocked], hi[blocked])
+            free &= ~blocked
         qd, limited = self.limit(q, qd_prev, qd, dt)
+        limited = tuple(sorted(set(limited) | {int(i) for i in np.nonzero(~free)[0]}))
         return IKCommand(qd=qd, condition_number=cond, singularity_scale=scale,
                          limited_joints=limited, workspace_clipped=clipped)
+
+    def _solve(self, task: np.ndarray, twist: np.ndarray, posture: np.ndarray) -> np.ndarray:
+        """Damped least squares of the task, the posture velocity in its null space."""
+        rows = task.shape[0]
+        jpinv = task.T @ np.linalg.solve(task @ task.T + self.cfg.damping ** 2 * np.eye(rows),
+                                         np.eye(rows))
+        return jpinv @ twist + (np.eye(task.shape[1]) - jpinv @ task) @ posture
 
     def joint_command(self, q: np.ndarray, qd_prev: np.ndarray, qd_wanted: np.ndarray,
                       dt: float) -> np.ndarray:
