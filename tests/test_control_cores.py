@@ -111,7 +111,8 @@ def test_a_joint_on_its_limit_is_locked_and_the_others_carry_on(ik: DiffIK) -> N
         q, qd = q + cmd.qd * DT, cmd.qd
         assert np.all(q >= ik.q_lo - 1e-9) and np.all(q <= ik.q_hi + 1e-9)
     moved = ik.model.grasp_position(q) - start
-    assert moved[2] > 0.15 and float(moved @ v) / (np.linalg.norm(moved) * np.linalg.norm(v)) > 0.97
+    cosine = float(moved @ v) / (np.linalg.norm(moved) * np.linalg.norm(v))
+    assert moved[2] > 0.15 and cosine > 0.97
 
 
 def test_singularity_scale_follows_moveit_servo_thresholds(ik: DiffIK) -> None:
