@@ -34,6 +34,7 @@ from topofold_sim import panda
 GRASP_FRAME = "panda_grasptarget"
 # A posture over the table that the null-space task pulls towards (elbow up, wrist down).
 POSTURE_Q_RAD = (0.0, 0.2, 0.0, -2.0, 0.0, 2.2, math.pi / 4)
+LIMIT_CONTACT_RAD = 1e-3  # a joint this close to a position limit (margin included) is on it
 
 
 @dataclass(frozen=True)
@@ -138,13 +139,15 @@ class DiffIK:
         # the task solved again with the others (the saturation step of Flacco et al.'s SNS):
         # scaling the whole command down instead stopped the arm dead with the elbow on its
         # limit and the other six joints free (seed 31, a lift from the arm's inner reach).
+        at_lo = q - self.q_lo <= LIMIT_CONTACT_RAD
+        at_hi = self.q_hi - q <= LIMIT_CONTACT_RAD
         free = np.ones(panda.NUM_JOINTS, dtype=bool)
         locked = np.zeros(panda.NUM_JOINTS)
         while True:
             qd = locked.copy()
             qd[free] = self._solve(task[:, free], twist - task[:, ~free] @ locked[~free],
                                    posture[free])
-            blocked = free & (((qd < lo) & (lo >= 0.0)) | ((qd > hi) & (hi <= 0.0)))
+            blocked = free & (((qd < lo) & at_lo) | ((qd > hi) & at_hi))
             if not blocked.any() or free.sum() - blocked.sum() < len(twist):
                 break
             locked[blocked] = np.clip(0.0, lo[blocked], hi[blocked])
