@@ -6,6 +6,9 @@ root and middle nodes still hang 3.5-3.7 cm off and then fall into place: 0.6-0.
 
 from __future__ import annotations
 
+import numpy as np
+import pytest
+
 from topofold.inprocess import run_fold
 from topofold_control.controller import ControllerConfig
 from topofold_control.planner import PlannerConfig
@@ -28,9 +31,9 @@ def test_a_sleeve_fold_places_the_feature_nodes_within_2_cm() -> None:
 
 
 def test_a_cloth_that_explodes_ends_the_trial_and_says_so(monkeypatch) -> None:
-    """The solver's blow-ups (cloth_is_sane) end the trial as the sim's failure, not the fold's:
-    not done, and the message names it."""
-    import topofold.inprocess as inprocess
+    """The solver's blow-ups (cloth_is_sane, checked by the session at 10 Hz) end the trial as
+    the sim's failure, not the fold's: not done, and the message names it and when."""
+    import topofold_sim.session as session_module
 
     ticks = []
 
@@ -38,8 +41,31 @@ def test_a_cloth_that_explodes_ends_the_trial_and_says_so(monkeypatch) -> None:
         ticks.append(1)
         return len(ticks) < 5
 
-    monkeypatch.setattr(inprocess, "cloth_is_sane", sane_for_a_while)
+    monkeypatch.setattr(session_module, "cloth_is_sane", sane_for_a_while)
     result = run_fold(7, jacobian="none", max_sim_s=5.0)
     assert result.exploded and not result.done
-    assert "exploded" in result.message
-    assert len(ticks) == 5 and len(result.tick_ms) == 5 * inprocess.SANITY_EVERY_TICKS
+    assert "exploded at sim" in result.message
+    every = session_module.SessionConfig().sanity_every_ticks
+    assert len(ticks) == 5 and len(result.tick_ms) == 5 * every
+
+
+def test_the_session_freezes_a_cloth_that_exploded(monkeypatch) -> None:
+    """Once the check fails the cloth stays where it was (the ROS sim node goes on stepping
+    the arm and reports the explosion in its diagnostics) and the time still runs."""
+    import topofold_sim.session as session_module
+
+    monkeypatch.setattr(session_module, "cloth_is_sane", lambda positions, mesh=None: False)
+    session = session_module.SimSession()
+    session.reset(7)
+    try:
+        qd, start = np.zeros(7), session.sim_time_s
+        for _ in range(3):
+            session.step(qd, False)
+        assert session.exploded_at_s == pytest.approx(start + 0.1)
+        frozen = session.bench.cloth_positions()
+        for _ in range(6):
+            session.step(qd, False)
+        assert np.array_equal(session.bench.cloth_positions(), frozen)
+        assert session.sim_time_s == pytest.approx(start + 0.3)
+    finally:
+        session.close()

@@ -82,7 +82,8 @@ def _ros_trial(seed: int, mode: str, max_folds: int, garment: str, domain_id: in
             "area_ratio": rep["area_ratio"], "folds_used": rep["folds_used"],
             "max_diameter_m": rep["max_diameter_m"], "done": rep["done"],
             "on_table": rep["on_table"], "sim_s": rep["sim_time_s"],
-            "wall_s": time.monotonic() - t0, "message": rep["message"]}
+            "wall_s": time.monotonic() - t0, "message": rep["message"],
+            "exploded": rep["cloth_exploded_at_s"] is not None}
 
 
 def bench_fold(seeds: list[int], modes: list[str], max_folds: int = 4, garment: str = "",

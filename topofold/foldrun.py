@@ -28,6 +28,7 @@ STATUS_TOPIC = "/topofold/fold_status"
 GRAPH_TOPIC = "/topofold/graph"
 TRUTH_TOPIC = "/sim/garment_truth"
 ACTION_TOPIC = "/topofold/action"
+DIAGNOSTICS_TOPIC = "/diagnostics"
 JSON_TOPICS = (STATUS_TOPIC, GRAPH_TOPIC, TRUTH_TOPIC, ACTION_TOPIC)
 SUCCESS_AREA_RATIO = 0.40  # of the flat area, after at most MAX_FOLDS pick-and-places
 MAX_FOLDS = 4
@@ -53,6 +54,9 @@ class FoldLog:
     K: np.ndarray | None = None
     wall_s: float = 0.0
     invalid_payloads: int = 0
+    # From the sim's /diagnostics: when its cloth solver blew up (sim s), or None.
+    cloth_exploded_at_s: float | None = None
+    cloth_exploded_message: str = ""
 
     def graph_at(self, stamp_ns: int) -> TopoGraph | None:
         """The controller's graph at ``stamp_ns`` or the latest before it."""
@@ -66,7 +70,13 @@ def read_fold(bag: Path) -> FoldLog:
     meta = reader.metadata
     log = FoldLog(bag=bag, wall_s=meta.duration_ns / 1e9)
     store = get_typestore(Stores.ROS2_JAZZY)
-    for m in reader.messages([*JSON_TOPICS, IMAGE_TOPIC, "/camera/color/camera_info"]):
+    for m in reader.messages([*JSON_TOPICS, IMAGE_TOPIC, "/camera/color/camera_info",
+                              DIAGNOSTICS_TOPIC]):
+        if m.topic == DIAGNOSTICS_TOPIC:
+            if log.cloth_exploded_at_s is None:
+                _read_explosion(log, store.deserialize_cdr(
+                    m.data, "diagnostic_msgs/msg/DiagnosticArray"))
+            continue
         if m.topic == IMAGE_TOPIC:
             stamp = _header_stamp(store.deserialize_cdr(m.data, "sensor_msgs/msg/Image"))
             log.image_log_ns.setdefault(stamp, m.log_time_ns)
@@ -97,6 +107,16 @@ def read_fold(bag: Path) -> FoldLog:
     if not log.truths:
         raise FoldRunError(f"{bag}: no {TRUTH_TOPIC} messages were recorded")
     return log
+
+
+def _read_explosion(log: FoldLog, array) -> None:
+    from topofold_sim.session import EXPLODED_KEY  # the sim node's diagnostic key
+
+    for status in array.status:
+        for kv in status.values:
+            if status.name == "sim" and kv.key == EXPLODED_KEY:
+                log.cloth_exploded_at_s = float(kv.value)
+                log.cloth_exploded_message = status.message
 
 
 def _header_stamp(msg) -> int:
@@ -153,7 +173,9 @@ def fold_report(log: FoldLog) -> dict[str, Any]:
     events = fold_events(log)
     folds_used = len({e["fold"] for e in events})
     table = on_table(final)
-    success = trial_success(last.done, final.area_ratio, folds_used, table)
+    exploded = log.cloth_exploded_at_s is not None
+    # A trial whose simulated cloth blew up is void: not a success, whatever its area says.
+    success = trial_success(last.done, final.area_ratio, folds_used, table) and not exploded
     ticks = sorted({s.stamp_ns for s in log.statuses})
     fed = sum(1 for t in ticks if t in log.graphs)
     sim_s = (ticks[-1] - ticks[0]) * 1e-9 if len(ticks) > 1 else 0.0
@@ -167,7 +189,9 @@ def fold_report(log: FoldLog) -> dict[str, Any]:
         return float(np.percentile(v, q)) if v else None
 
     return {
-        "success": success, "done": bool(last.done), "message": last.message,
+        "success": success, "done": bool(last.done),
+        "message": log.cloth_exploded_message if exploded else last.message,
+        "cloth_exploded_at_s": log.cloth_exploded_at_s,
         "area_ratio_start": float(first.area_ratio), "area_ratio": float(final.area_ratio),
         "max_diameter_m": float(final.max_diameter_m), "on_table": table,
         "folds_used": folds_used,

@@ -24,7 +24,6 @@ from topofold_control.controller import (
     FoldController,
 )
 from topofold_sim.probe import finite_difference_jacobian
-from topofold_sim.scenarios import cloth_is_sane
 from topofold_sim.session import SessionConfig, SimSession
 
 
@@ -94,7 +93,6 @@ class RunResult:
     exploded: bool = False
 
 
-SANITY_EVERY_TICKS = 3  # the cloth's sanity is checked at 10 Hz
 
 JACOBIAN_SOURCES = ("sim_fd", "learned", "none")
 
@@ -185,8 +183,7 @@ def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
             if on_tick is not None:
                 on_tick(session, ctrl)
             session.step(out.qd, out.close_gripper)
-            if len(result.tick_ms) % SANITY_EVERY_TICKS == 0 and not cloth_is_sane(
-                    session.bench.cloth_positions(), session.mesh):
+            if session.exploded_at_s is not None:
                 result.exploded = True
                 break
         final = session.observe(render=False)
@@ -203,7 +200,7 @@ def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
         result.folds_used = ctrl.folds_done + (ctrl.plan is not None)
         result.done = ctrl.done
         result.message = ctrl.message if not result.exploded else (
-            f"the simulated cloth exploded at sim {session.sim_time_s:.1f} s (a solver "
+            f"the simulated cloth exploded at sim {session.exploded_at_s:.1f} s (a solver "
             f"failure, not the fold's; last status: {ctrl.message})")
         result.sim_time_s = session.sim_time_s
     finally:

@@ -14,6 +14,8 @@ still and counts it; while it waits it publishes the current frame again every `
 (consumers skip a frame whose stamp they already have). Free-running: one control period per
 1/control_hz of wall time.
 Malformed commands (wrong length, NaN/inf) are logged, counted and never reach the physics.
+A cloth that blew up (the session's 10 Hz sanity check) is frozen where it was; the node logs
+it once and its ``/diagnostics`` status turns ERROR with ``cloth_exploded_at_s``.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from topofold_sim import panda
 from topofold_sim.errors import SimError
 from topofold_sim.garment import JacketParams, garment_params
 from topofold_sim.scenarios import FlingConfig
-from topofold_sim.session import Observation, SessionConfig, SimSession
+from topofold_sim.session import EXPLODED_KEY, Observation, SessionConfig, SimSession
 
 CAMERA_FRAME = "camera_color_optical"
 FINGER_JOINT_NAMES = ("panda_finger_joint1", "panda_finger_joint2")
@@ -175,7 +177,15 @@ class SimNode(Node):
             self._counts["lockstep_timeouts"] += 1
             self._qd = np.zeros(panda.NUM_JOINTS)
         self._command_fresh = self._gripper_fresh = False
+        was_sane = self.session.exploded_at_s is None
         report = self.session.step(self._qd, self._close)
+        if was_sane and self.session.exploded_at_s is not None:
+            self._last_reason = (
+                f"the simulated cloth exploded at sim {self.session.exploded_at_s:.1f} s (a "
+                "failure of the cloth solver, not of the fold): the cloth is frozen where it "
+                "was; this run's result is void, run another seed or report it with the bag")
+            self.get_logger().error(self._last_reason)
+            self._publish_diagnostics()
         self._counts["ticks"] += 1
         self._counts["velocity_clamps"] += len(report.velocity_clamped)
         self._counts["position_clamps"] += len(report.position_clamped)
@@ -215,12 +225,15 @@ class SimNode(Node):
         self._truth_pub.publish(String(data=encode(obs.truth)))
 
     def _publish_diagnostics(self) -> None:
-        status = DiagnosticStatus(name="sim", hardware_id="pybullet",
-                                  level=DiagnosticStatus.OK if not self._last_reason
-                                  else DiagnosticStatus.WARN,
+        exploded = self.session.exploded_at_s
+        level = (DiagnosticStatus.ERROR if exploded is not None else
+                 DiagnosticStatus.WARN if self._last_reason else DiagnosticStatus.OK)
+        status = DiagnosticStatus(name="sim", hardware_id="pybullet", level=level,
                                   message=self._last_reason or "ok")
         status.values = [KeyValue(key=k, value=str(v)) for k, v in self._counts.items()]
         status.values.append(KeyValue(key="sim_time_s", value=f"{self.session.sim_time_s:.3f}"))
+        if exploded is not None:
+            status.values.append(KeyValue(key=EXPLODED_KEY, value=f"{exploded:.3f}"))
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = _stamp(int(self.session.sim_time_s * 1e9))
         self._diag_pub.publish(msg)

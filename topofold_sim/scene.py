@@ -247,6 +247,7 @@ class Bench:
         self._background: tuple[tuple, Frame] | None = None
         self.grasp = Grasp(self.cfg.grasp)
         self.cloth: Cloth | None = None
+        self.cloth_frozen = False  # see physics_step
         self.sim_time_s = 0.0
         self._view, self._proj = self.cfg.camera.pybullet_matrices()
         self._light = list(DEFAULT_APPEARANCE.light_direction)
@@ -285,11 +286,13 @@ class Bench:
         return self.cloth.positions()
 
     def physics_step(self) -> None:
-        """One physics step of the cloth with the grasped vertices following the arm."""
+        """One physics step of the cloth with the grasped vertices following the arm (time
+        only, the cloth where it is, once ``cloth_frozen``: set when the solver blew up)."""
         if self.cloth is None:
             raise SimError("no cloth loaded")
-        self.grasp.follow(self.cloth, self.arm.grasp_point())
-        self.cloth.solver.step(self.cfg.physics_dt_s)
+        if not self.cloth_frozen:
+            self.grasp.follow(self.cloth, self.arm.grasp_point())
+            self.cloth.solver.step(self.cfg.physics_dt_s)
         self.sim_time_s += self.cfg.physics_dt_s
 
     def step(self, qd: np.ndarray, close_gripper: bool) -> LimitReport:

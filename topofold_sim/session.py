@@ -18,9 +18,13 @@ from msgs_json import GarmentTruth
 from topofold_sim import panda
 from topofold_sim.garment import JacketMesh, JacketParams
 from topofold_sim.labels import FrameLabels, layer_labels, node_visibility, rasterize_cloth
-from topofold_sim.scenarios import FlingConfig, Scenario, fling
+from topofold_sim.scenarios import FlingConfig, Scenario, cloth_is_sane, fling
 from topofold_sim.scene import Bench, Frame, LimitReport, SimConfig
 from topofold_sim.truth import FoldEvent, TruthGraph
+
+# The sim node's "sim" diagnostic status (level ERROR) carries this key once the cloth solver
+# blew up: SimSession.exploded_at_s (sim s).
+EXPLODED_KEY = "cloth_exploded_at_s"
 
 
 @dataclass(frozen=True)
@@ -32,6 +36,9 @@ class SessionConfig:
     spacing_m: float = 0.025
     # After a release, the fold is judged once the cloth has settled this long.
     fold_settle_s: float = 0.5
+    # The cloth's sanity (scenarios.cloth_is_sane) is checked every this many control periods
+    # (10 Hz); once it fails, the cloth is frozen where it is and ``exploded_at_s`` is set.
+    sanity_every_ticks: int = 3
 
 
 @dataclass(frozen=True)
@@ -62,6 +69,10 @@ class SimSession:
         self._prev_positions: np.ndarray | None = None
         self._grasp_start: np.ndarray | None = None
         self._release_time_s: float | None = None
+        self._ticks = 0
+        # Sim time at which the cloth solver blew up (a failure of the simulation, not of the
+        # fold); None while the cloth is sane.
+        self.exploded_at_s: float | None = None
         self.last_observe_ms: dict[str, float] = {}
 
     def reset(self, seed: int, params: JacketParams | None = None) -> Scenario:
@@ -75,6 +86,8 @@ class SimSession:
         self._prev_positions = self.bench.cloth_positions()
         self._grasp_start = None
         self._release_time_s = None
+        self._ticks = 0
+        self.exploded_at_s = None
         return self.scenario
 
     def close(self) -> None:
@@ -97,6 +110,11 @@ class SimSession:
         was_closed = bench.grasp.closed
         self._prev_positions = bench.cloth_positions()
         report = bench.step(np.asarray(qd_rad_s, dtype=float), close_gripper)
+        self._ticks += 1
+        if (self.exploded_at_s is None and self._ticks % self.cfg.sanity_every_ticks == 0
+                and not cloth_is_sane(bench.cloth_positions(), self.mesh)):
+            self.exploded_at_s = bench.sim_time_s
+            bench.cloth_frozen = True
         if bench.grasp.closed and not was_closed:
             self._grasp_start = self._prev_positions
             self._release_time_s = None
