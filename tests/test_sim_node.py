@@ -83,3 +83,39 @@ def test_sim_node_lockstep(ros_env) -> None:
             proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
             proc.kill()
+
+
+def test_sim_node_reports_a_cloth_that_exploded(ros_env, monkeypatch) -> None:
+    """In process: once the session's sanity check fails, the node's /diagnostics status turns
+    ERROR with the sim time of the blow-up and a message saying what to do, and the cloth is
+    frozen (the arm and the clock go on)."""
+    import numpy as np
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from std_msgs.msg import Float64MultiArray
+
+    import topofold_sim.session as session_module
+    from topofold_sim.node import SimNode
+    from topofold_sim.session import EXPLODED_KEY
+
+    monkeypatch.setattr(session_module, "cloth_is_sane", lambda positions, mesh=None: False)
+    rclpy.init()
+    node = SimNode()
+    sent = []
+    monkeypatch.setattr(node._diag_pub, "publish", sent.append)
+    try:
+        node._publish_diagnostics()
+        assert sent[-1].status[0].level == DiagnosticStatus.OK
+        start = node.session.sim_time_s
+        for _ in range(3):  # lockstep: each command steps one period
+            node._on_command(Float64MultiArray(data=[0.0] * 7))
+        status = sent[-1].status[0]
+        assert status.level == DiagnosticStatus.ERROR and "exploded" in status.message
+        values = {kv.key: kv.value for kv in status.values}
+        assert float(values[EXPLODED_KEY]) == pytest.approx(start + 0.1, abs=1e-3)
+        frozen = node.session.bench.cloth_positions()
+        node._on_command(Float64MultiArray(data=[0.0] * 7))
+        assert np.array_equal(node.session.bench.cloth_positions(), frozen)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
