@@ -112,11 +112,10 @@ def read_fold(bag: Path) -> FoldLog:
 def _read_explosion(log: FoldLog, array) -> None:
     from topofold_sim.session import EXPLODED_KEY  # the sim node's diagnostic key
 
-    for status in array.status:
-        for kv in status.values:
-            if status.name == "sim" and kv.key == EXPLODED_KEY:
-                log.cloth_exploded_at_s = float(kv.value)
-                log.cloth_exploded_message = status.message
+    for status in (s for s in array.status if s.name == "sim"):
+        for kv in (kv for kv in status.values if kv.key == EXPLODED_KEY):
+            log.cloth_exploded_at_s = float(kv.value)
+            log.cloth_exploded_message = status.message
 
 
 def _header_stamp(msg) -> int:

@@ -93,7 +93,6 @@ class RunResult:
     exploded: bool = False
 
 
-
 JACOBIAN_SOURCES = ("sim_fd", "learned", "none")
 
 

@@ -152,7 +152,7 @@ class DiffIK:
                 break
             locked[blocked] = np.clip(0.0, lo[blocked], hi[blocked])
             free &= ~blocked
-        qd, limited = self.limit(q, qd_prev, qd, dt)
+        qd, limited = self.limit(q, qd_prev, qd, dt, (lo, hi))
         limited = tuple(sorted(set(limited) | {int(i) for i in np.nonzero(~free)[0]}))
         return IKCommand(qd=qd, condition_number=cond, singularity_scale=scale,
                          limited_joints=limited, workspace_clipped=clipped)
@@ -207,11 +207,13 @@ class DiffIK:
         hi2[empty] = lo2[empty]
         return lo2, hi2
 
-    def limit(self, q: np.ndarray, qd_prev: np.ndarray, qd: np.ndarray, dt: float
+    def limit(self, q: np.ndarray, qd_prev: np.ndarray, qd: np.ndarray, dt: float,
+              box: tuple[np.ndarray, np.ndarray] | None = None
               ) -> tuple[np.ndarray, tuple[int, ...]]:
-        """Clip ``qd`` into the admissible box; keep the direction where a uniform scale does
-        (a Cartesian motion stays straight), clip per joint otherwise."""
-        lo, hi = self.bounds(q, qd_prev, dt)
+        """Clip ``qd`` into the admissible box (``bounds``, unless given); keep the direction
+        where a uniform scale does (a Cartesian motion stays straight), clip per joint
+        otherwise."""
+        lo, hi = self.bounds(q, qd_prev, dt) if box is None else box
         qd = np.where(np.isfinite(qd), qd, 0.0)
         if np.all(qd >= lo) and np.all(qd <= hi):
             return qd, ()
