@@ -112,6 +112,50 @@ def test_a_released_folded_stack_stays_where_it_was_laid() -> None:
         cloth.step(1 / 30, 8)
     drift = float(np.linalg.norm(cloth.x[:, :2].mean(axis=0) - start))
     assert drift < 0.005, f"the released stack moved {drift * 100:.1f} cm"
-    x = cloth.x.copy()
-    cloth.step(1 / 30, 8)
-    assert np.abs(cloth.x - x).max() < 1e-3  # and it is at rest
+    for _ in range(30):  # the interpenetrating layers come apart within 3 s
+        cloth.step(1 / 30, 8)
+    moves = _tick_moves(cloth, 15)
+    assert np.percentile(moves, 99) < 6e-4 and moves.max() < 3e-3, "the stack is not at rest"
+
+
+def _tick_moves(cloth: PBDCloth, ticks: int) -> np.ndarray:
+    """[ticks, N] how far each vertex moved in each of ``ticks`` 30 Hz ticks."""
+    moves = []
+    for _ in range(ticks):
+        x = cloth.x.copy()
+        cloth.step(1 / 30, 8)
+        moves.append(np.linalg.norm(cloth.x - x, axis=1))
+    return np.array(moves)
+
+
+def _heap(cfg: ClothConfig) -> PBDCloth:
+    state = np.load(Path(__file__).parent / "golden" / "heap_seed16.npz")
+    cloth = PBDCloth(state["triangles"], state["rest"], state["x"], cfg)
+    cloth.v[:] = state["v"]
+    return cloth
+
+
+def _max_stretch(cloth: PBDCloth) -> float:
+    rest = np.load(Path(__file__).parent / "golden" / "heap_seed16.npz")["rest"]
+    e = cloth.edges
+    length = np.linalg.norm(rest[e[:, 0]] - rest[e[:, 1]], axis=1)
+    return float((np.linalg.norm(cloth.x[e[:, 0]] - cloth.x[e[:, 1]], axis=1) / length).max())
+
+
+def test_a_heap_of_folded_fabric_comes_to_rest() -> None:
+    """Seed 16's jacket after its third body fold (fold bench, full perception; tests/golden:
+    the state half a second after the release), a heap 7 cm high where vertices lie pressed
+    between the layers above and below. With each contact corrected in turn (Gauss-Seidel)
+    such a vertex was thrown back and forth by the sum of its 6-16 contacts, the heap gained
+    energy and exploded 2 s later (edges at 3.5x their length: 2 of the 40 closed-loop
+    trials). Averaged contacts without bounce settle it."""
+    cloth = _heap(ClothConfig())
+    for _ in range(90):
+        cloth.step(1 / 30, 8)
+    moves = _tick_moves(cloth, 15)
+    assert np.percentile(moves, 99) < 6e-4 and moves.max() < 3e-3, "the heap is not at rest"
+    assert _max_stretch(cloth) < 1.3
+    old = _heap(ClothConfig(averaged_contacts=False, contact_bounce=True))
+    for _ in range(30):
+        old.step(1 / 30, 8)
+    assert _max_stretch(old) > 1.5  # the solver before: on its way to blowing up (3.5x at 3 s)

@@ -14,10 +14,12 @@ Per substep of length h (Macklin et al., "Small Steps in Physics Simulation", 20
    bending across the two triangles of each interior edge);
 3. self-collision: vertex-triangle pairs found with a k-d tree; a vertex keeps the side of the
    triangle it was on at the start of the substep, at least ``thickness_m`` away, both sides
-   moving by their inverse masses (fabric on the table too: momentum is conserved), then
+   moving by their inverse masses (fabric on the table too: momentum is conserved), every
+   point by the mean of its contacts' corrections (``averaged_contacts``), then
    ``z >= radius_m`` again;
 4. the table: ``z >= radius_m`` with Coulomb friction on the tangential displacement;
-5. ``v = (p - x) / h``, ``x = p``.
+5. ``v = (p - x) / h``, ``x = p``; a self-contact keeps no separating velocity that the solve
+   added (zero restitution, ``contact_bounce=False``), then friction between the layers.
 
 The loops are compiled with numba (:mod:`topofold_sim.cloth_kernels`); candidate pairs come from
 scipy's k-d tree and are re-found only after the cloth moved half a margin.
@@ -58,6 +60,11 @@ class ClothConfig:
     self_friction: float = 0.5  # fraction of relative tangential velocity removed on contact
     max_speed_m_s: float = 6.0  # velocity clamp: a safety net, far above a fold's ~1.5 m/s
     candidate_margin_m: float = 0.016  # collision pairs are re-found after moving half this
+    # Contacts averaged per point (Jacobi) and without bounce. False/True: the Gauss-Seidel
+    # contacts of before, whose heaps of folded fabric gained energy and exploded (seeds 16
+    # and 27 of the fold bench; tests/golden/heap_seed16.npz).
+    averaged_contacts: bool = True
+    contact_bounce: bool = False
 
     def __post_init__(self) -> None:
         if not (0 < self.mass_kg < 5):
@@ -195,11 +202,15 @@ class PBDCloth:
             # released folded stack crept across the table and off it, seed 11.)
             self.contacts = kernels.solve_self_collisions(
                 p, self.w, self.triangles, ver, tri, side, cfg.thickness_m, self._contact,
-                self._normals, self._barys)
+                self._normals, self._barys, cfg.averaged_contacts)
             np.maximum(p[:, 2], cfg.radius_m, out=p[:, 2])
         kernels.solve_table(p, x, self.w, predicted_z, cfg.radius_m, cfg.table_friction,
                             self._touching)
+        v_predicted = v
         v = (p - x) / h
+        if self.contacts and not cfg.contact_bounce:
+            kernels.no_contact_bounce(v, v_predicted, self.w, self.triangles, ver, tri,
+                                      self._contact, self._normals, self._barys)
         if self.contacts and cfg.self_friction > 0:
             kernels.self_friction(v, self.w, self.triangles, ver, tri, self._contact,
                                   self._normals, self._barys, cfg.self_friction)

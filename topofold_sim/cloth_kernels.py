@@ -71,13 +71,24 @@ def triangle_sides(x: np.ndarray, tris: np.ndarray, ver: np.ndarray, tri: np.nda
 @njit(cache=True)
 def solve_self_collisions(p: np.ndarray, w: np.ndarray, tris: np.ndarray, ver: np.ndarray,
                           tri: np.ndarray, side: np.ndarray, thickness: float,
-                          contact: np.ndarray, normals: np.ndarray, barys: np.ndarray) -> int:
+                          contact: np.ndarray, normals: np.ndarray, barys: np.ndarray,
+                          averaged: bool) -> int:
     """Vertex-triangle constraints: a vertex over its triangle stays ``thickness`` away on the
     side it started the substep on. A triangle whose vertices cannot move (lying on the
     table) has nothing under it, so its neighbour goes on top. No point moves further than
-    the penetration (a barely-weighted triangle corner would otherwise jump). Writes which
-    candidates were in contact, their normals and barycentric coordinates; returns the count."""
+    the penetration (a barely-weighted triangle corner would otherwise jump).
+
+    ``averaged``: every point moves by the mean of the corrections its contacts ask for
+    (Jacobi with constraint averaging, Macklin et al. 2014, "Unified Particle Physics",
+    section 4.2) instead of each correction in turn (Gauss-Seidel). In turn, a vertex pressed
+    between the layers above and below it (6-16 contacts pushing opposite ways, in a heap of
+    folded fabric) is thrown back and forth by the whole sum, 5-11 mm a pass, and the heap
+    gains energy until it explodes. Writes which candidates were in contact, their normals
+    (oriented towards the vertex's side) and barycentric coordinates; returns the count."""
     active = 0
+    n = p.shape[0] if averaged else 0
+    dp = np.zeros((n, 3))
+    count = np.zeros(n)
     for c in range(ver.shape[0]):
         contact[c] = False
         v = ver[c]
@@ -132,27 +143,83 @@ def solve_self_collisions(p: np.ndarray, w: np.ndarray, tris: np.ndarray, ver: n
         fx = f * nx
         fy = f * ny
         fz = f * nz
-        p[v, 0] -= wv * fx
-        p[v, 1] -= wv * fy
-        p[v, 2] -= wv * fz
-        p[ia, 0] += wa * b0 * fx
-        p[ia, 1] += wa * b0 * fy
-        p[ia, 2] += wa * b0 * fz
-        p[ib, 0] += wb * b1 * fx
-        p[ib, 1] += wb * b1 * fy
-        p[ib, 2] += wb * b1 * fz
-        p[ic, 0] += wc * b2 * fx
-        p[ic, 1] += wc * b2 * fy
-        p[ic, 2] += wc * b2 * fz
+        if averaged:
+            _add(dp, count, v, -wv, fx, fy, fz)
+            _add(dp, count, ia, wa * b0, fx, fy, fz)
+            _add(dp, count, ib, wb * b1, fx, fy, fz)
+            _add(dp, count, ic, wc * b2, fx, fy, fz)
+        else:
+            _move(p, v, -wv, fx, fy, fz)
+            _move(p, ia, wa * b0, fx, fy, fz)
+            _move(p, ib, wb * b1, fx, fy, fz)
+            _move(p, ic, wc * b2, fx, fy, fz)
         contact[c] = True
-        normals[c, 0] = nx
-        normals[c, 1] = ny
-        normals[c, 2] = nz
+        normals[c, 0] = s * nx
+        normals[c, 1] = s * ny
+        normals[c, 2] = s * nz
         barys[c, 0] = b0
         barys[c, 1] = b1
         barys[c, 2] = b2
         active += 1
+    for i in range(n):
+        if count[i] > 0.0:
+            _move(p, i, 1.0 / count[i], dp[i, 0], dp[i, 1], dp[i, 2])
     return active
+
+
+@njit(cache=True, inline="always")
+def _move(p: np.ndarray, i: int, k: float, fx: float, fy: float, fz: float) -> None:
+    p[i, 0] += k * fx
+    p[i, 1] += k * fy
+    p[i, 2] += k * fz
+
+
+@njit(cache=True, inline="always")
+def _add(dp: np.ndarray, count: np.ndarray, i: int, k: float, fx: float, fy: float,
+         fz: float) -> None:
+    if k != 0.0:
+        _move(dp, i, k, fx, fy, fz)
+        count[i] += 1.0
+
+
+@njit(cache=True)
+def no_contact_bounce(v: np.ndarray, v_pre: np.ndarray, w: np.ndarray, tris: np.ndarray,
+                      ver: np.ndarray, tri: np.ndarray, contact: np.ndarray,
+                      normals: np.ndarray, barys: np.ndarray) -> None:
+    """Zero restitution for self-contacts: a pair may leave the solve separating no faster
+    than it separated before it (``v_pre``, the predicted velocity);
+    what pushing the pair apart added is taken back, shared by inverse mass (momentum is
+    kept). Mueller et al. 2020, "Detailed Rigid Body Simulation with XPBD", eq. 34, e = 0."""
+    for c in range(ver.shape[0]):
+        if not contact[c]:
+            continue
+        vi = ver[c]
+        t0 = tris[tri[c], 0]
+        t1 = tris[tri[c], 1]
+        t2 = tris[tri[c], 2]
+        b0 = barys[c, 0]
+        b1 = barys[c, 1]
+        b2 = barys[c, 2]
+        den = w[vi] + b0 * b0 * w[t0] + b1 * b1 * w[t1] + b2 * b2 * w[t2]
+        if den <= 0.0:
+            continue
+        post = 0.0
+        pre = 0.0
+        for k in range(3):
+            post += (v[vi, k] - b0 * v[t0, k] - b1 * v[t1, k] - b2 * v[t2, k]) * normals[c, k]
+            pre += (v_pre[vi, k] - b0 * v_pre[t0, k] - b1 * v_pre[t1, k]
+                    - b2 * v_pre[t2, k]) * normals[c, k]
+        excess = post - max(pre, 0.0)
+        if excess <= 0.0:
+            continue
+        g = excess / den
+        nx = normals[c, 0] * g
+        ny = normals[c, 1] * g
+        nz = normals[c, 2] * g
+        _move(v, vi, -w[vi], nx, ny, nz)
+        _move(v, t0, w[t0] * b0, nx, ny, nz)
+        _move(v, t1, w[t1] * b1, nx, ny, nz)
+        _move(v, t2, w[t2] * b2, nx, ny, nz)
 
 
 @njit(cache=True)
