@@ -70,21 +70,17 @@ def sim_run_seed1():
     return _frames_by_kind(1, kinds=("sleeve_folded", "body_folded"))
 
 
-# Seed 0's scripted sleeve fold (and seed 3's body fold, since the sim's self-collision fix,
-# 81c0d44) lands a crease endpoint on the silhouette's edge, where the banding rule finds no
-# second layer beside it: "crease keypoint 18 at (128.0, 94.8) belongs to no region" (seed 0's
-# body fold did so with the 3 cm pinch before the fix, b19b291). Over seeds 0..5 (folds run to
-# the end) 8 of 10 folded frames assemble with the truth's structure (misses: seed 0's sleeve
-# fold, seed 3's body fold), and a crease node in both body regions comes out on seed 1's body
-# fold but not on seeds 2, 4 and 5 (their creases in one region or none). Kept as known
-# failures of the occlusion rules; the folded kinds are checked on seed 1 (and seed 0's body
-# fold as its first 240 ticks leave it).
-_CREASE_ON_EDGE = "a crease on the silhouette's edge is assigned to no region (see above)"
+# With the contacts corrected in turn (up to ecfc3b5), seed 0's scripted sleeve fold landed a
+# crease endpoint on the silhouette's edge, where the banding rule finds no second layer beside
+# it ("crease keypoint 18 ... belongs to no region"; over seeds 0..5, 8 of 10 folded frames had
+# the truth's structure, the misses seed 0's sleeve fold and seed 3's body fold). With the
+# averaged contacts the same fold leaves its crease inside the fabric and assembles; the rule's
+# weakness on the silhouette's edge stays. The folded kinds are checked on seeds 0 and 1.
 
 
 @pytest.mark.parametrize("kind", [
     "fling",
-    pytest.param("sleeve_folded", marks=pytest.mark.xfail(strict=True, reason=_CREASE_ON_EDGE)),
+    "sleeve_folded",
     "body_folded",
     "sleeve_folded@1", "body_folded@1"])
 def test_assembly_on_sim_frames_has_the_truth_structure(sim_run, sim_run_seed1,
