@@ -79,8 +79,8 @@ def solve_self_collisions(p: np.ndarray, w: np.ndarray, tris: np.ndarray, ver: n
     the penetration (a barely-weighted triangle corner would otherwise jump).
 
     ``averaged``: every point moves by the mean of the corrections its contacts ask for
-    (Jacobi with constraint averaging, Macklin et al. 2014, "Unified Particle Physics",
-    section 4.2) instead of each correction in turn (Gauss-Seidel). In turn, a vertex pressed
+    (Jacobi with constraint averaging, as in Macklin et al. 2014, "Unified Particle Physics
+    for Real-Time Applications") instead of each correction in turn (Gauss-Seidel). In turn, a vertex pressed
     between the layers above and below it (6-16 contacts pushing opposite ways, in a heap of
     folded fabric) is thrown back and forth by the whole sum, 5-11 mm a pass, and the heap
     gains energy until it explodes. Writes which candidates were in contact, their normals
@@ -187,9 +187,10 @@ def no_contact_bounce(v: np.ndarray, v_pre: np.ndarray, w: np.ndarray, tris: np.
                       ver: np.ndarray, tri: np.ndarray, contact: np.ndarray,
                       normals: np.ndarray, barys: np.ndarray) -> None:
     """Zero restitution for self-contacts: a pair may leave the solve separating no faster
-    than it separated before it (``v_pre``, the predicted velocity);
-    what pushing the pair apart added is taken back, shared by inverse mass (momentum is
-    kept). Mueller et al. 2020, "Detailed Rigid Body Simulation with XPBD", eq. 34, e = 0."""
+    than it separated before it (``v_pre``, the predicted velocity): what pushing the pair
+    apart added is taken back, shared by inverse mass (momentum is kept); the restitution
+    step of Mueller et al. 2020, "Detailed Rigid Body Simulation with Extended Position Based
+    Dynamics", with e = 0."""
     for c in range(ver.shape[0]):
         if not contact[c]:
             continue
