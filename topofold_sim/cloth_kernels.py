@@ -80,11 +80,12 @@ def solve_self_collisions(p: np.ndarray, w: np.ndarray, tris: np.ndarray, ver: n
 
     ``averaged``: every point moves by the mean of the corrections its contacts ask for
     (Jacobi with constraint averaging, as in Macklin et al. 2014, "Unified Particle Physics
-    for Real-Time Applications") instead of each correction in turn (Gauss-Seidel). In turn, a vertex pressed
-    between the layers above and below it (6-16 contacts pushing opposite ways, in a heap of
-    folded fabric) is thrown back and forth by the whole sum, 5-11 mm a pass, and the heap
-    gains energy until it explodes. Writes which candidates were in contact, their normals
-    (oriented towards the vertex's side) and barycentric coordinates; returns the count."""
+    for Real-Time Applications") instead of each correction in turn (Gauss-Seidel). In turn,
+    a vertex pressed between the layers above and below it (6-16 contacts pushing opposite
+    ways, in a heap of folded fabric) is thrown back and forth by the whole sum, 5-11 mm a
+    pass, and the heap gains energy until it explodes. Writes which candidates were in
+    contact, their normals (oriented towards the vertex's side) and barycentric coordinates;
+    returns the count."""
     active = 0
     n = p.shape[0] if averaged else 0
     dp = np.zeros((n, 3))
