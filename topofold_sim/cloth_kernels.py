@@ -183,6 +183,22 @@ def _add(dp: np.ndarray, count: np.ndarray, i: int, k: float, fx: float, fy: flo
         count[i] += 1.0
 
 
+@njit(cache=True, inline="always")
+def _contact_points(w: np.ndarray, tris: np.ndarray, ver: np.ndarray, tri: np.ndarray,
+                    barys: np.ndarray, c: int) -> tuple:
+    """Contact ``c``'s vertex, its triangle's corners, their barycentric weights and the
+    inverse-mass denominator ``w_v + sum b_i^2 w_i`` of an impulse along the contact."""
+    vi = ver[c]
+    t0 = tris[tri[c], 0]
+    t1 = tris[tri[c], 1]
+    t2 = tris[tri[c], 2]
+    b0 = barys[c, 0]
+    b1 = barys[c, 1]
+    b2 = barys[c, 2]
+    den = w[vi] + b0 * b0 * w[t0] + b1 * b1 * w[t1] + b2 * b2 * w[t2]
+    return vi, t0, t1, t2, b0, b1, b2, den
+
+
 @njit(cache=True)
 def no_contact_bounce(v: np.ndarray, v_pre: np.ndarray, w: np.ndarray, tris: np.ndarray,
                       ver: np.ndarray, tri: np.ndarray, contact: np.ndarray,
@@ -195,14 +211,7 @@ def no_contact_bounce(v: np.ndarray, v_pre: np.ndarray, w: np.ndarray, tris: np.
     for c in range(ver.shape[0]):
         if not contact[c]:
             continue
-        vi = ver[c]
-        t0 = tris[tri[c], 0]
-        t1 = tris[tri[c], 1]
-        t2 = tris[tri[c], 2]
-        b0 = barys[c, 0]
-        b1 = barys[c, 1]
-        b2 = barys[c, 2]
-        den = w[vi] + b0 * b0 * w[t0] + b1 * b1 * w[t1] + b2 * b2 * w[t2]
+        vi, t0, t1, t2, b0, b1, b2, den = _contact_points(w, tris, ver, tri, barys, c)
         if den <= 0.0:
             continue
         post = 0.0
@@ -233,14 +242,7 @@ def self_friction(v: np.ndarray, w: np.ndarray, tris: np.ndarray, ver: np.ndarra
     for c in range(ver.shape[0]):
         if not contact[c]:
             continue
-        vi = ver[c]
-        t0 = tris[tri[c], 0]
-        t1 = tris[tri[c], 1]
-        t2 = tris[tri[c], 2]
-        b0 = barys[c, 0]
-        b1 = barys[c, 1]
-        b2 = barys[c, 2]
-        den = w[vi] + b0 * b0 * w[t0] + b1 * b1 * w[t1] + b2 * b2 * w[t2]
+        vi, t0, t1, t2, b0, b1, b2, den = _contact_points(w, tris, ver, tri, barys, c)
         if den <= 0.0:
             continue
         rx = v[vi, 0] - (b0 * v[t0, 0] + b1 * v[t1, 0] + b2 * v[t2, 0])
