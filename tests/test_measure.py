@@ -79,3 +79,24 @@ def test_bench_fold_reports_what_each_kind_of_fold_did_to_the_area() -> None:
     assert got["first body"]["planned_mean"] == pytest.approx(0.5)  # the one that has it
     assert got["sleeve"]["planned_mean"] is None
     assert got["later body"]["base_shift_cm"] == pytest.approx(12.0)  # the placed one only
+
+
+def test_bench_fold_reports_where_the_folds_left_the_feature_nodes_in_truth() -> None:
+    from topofold.benchfold import _truth_errors
+
+    def fold(kind, errors):
+        return {"kind": kind, "truth_errors_m": errors}
+
+    rows = [{"mode": "full", "folds": [fold("sleeve_left", [0.01, 0.03]),
+                                       fold("body", [0.02, 0.06, None]), fold("body", [])]},
+            {"mode": "open_loop", "folds": [fold("body", [0.2])]}]
+    r = Report(command="topofold bench fold")
+    _truth_errors(r, rows, ["full", "open_loop"])
+    got = {(row["mode"], row["fold"]): row for row in r.tables[0].rows}
+    assert set(got) == {("full", "sleeve"), ("full", "first body"), ("open_loop", "first body")}
+    sleeve = got[("full", "sleeve")]
+    assert sleeve["nodes"] == 2 and sleeve["node_error_cm_median"] == pytest.approx(2.0)
+    assert sleeve["fold_max_cm_median"] == pytest.approx(3.0)
+    assert sleeve["nodes_within_2cm"] == pytest.approx(0.5)
+    assert got[("full", "first body")]["nodes_within_5cm"] == pytest.approx(0.5)
+    assert got[("open_loop", "first body")]["nodes_within_5cm"] == 0.0

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from topofold_sim.cloth import (
     ClothConfig,
@@ -159,3 +160,26 @@ def test_a_heap_of_folded_fabric_comes_to_rest() -> None:
     for _ in range(30):
         old.step(1 / 30, 8)
     assert _max_stretch(old) > 1.5  # the solver before: on its way to blowing up (3.5x at 3 s)
+
+
+def test_a_cloth_moved_rigidly_keeps_its_shape_and_stays_at_rest() -> None:
+    """The nudge of ``bench fold --disturb nudge``: seed 11's settled stack slid 8 cm and
+    turned 15 degrees keeps every distance between its vertices and lies as still as before."""
+    state = np.load(Path(__file__).parent / "golden" / "released_stack_seed11.npz")
+    cloth = PBDCloth(state["triangles"], state["rest"], state["x"])
+    cloth.v[:] = state["v"]
+    for _ in range(90):
+        cloth.step(1 / 30, 8)
+    before = cloth.x.copy()
+    c, s = np.cos(np.radians(15)), np.sin(np.radians(15))
+    cloth.move_rigidly(np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]), np.array([0.08, 0, 0]))
+    assert np.allclose(cloth.x.mean(axis=0), before.mean(axis=0) + [0.08, 0, 0])
+    pairs = np.random.default_rng(0).integers(0, len(before), (500, 2))
+    d0 = np.linalg.norm(before[pairs[:, 0]] - before[pairs[:, 1]], axis=1)
+    d1 = np.linalg.norm(cloth.x[pairs[:, 0]] - cloth.x[pairs[:, 1]], axis=1)
+    assert np.allclose(d0, d1, atol=1e-12) and not cloth.v.any()
+    moves = _tick_moves(cloth, 15)
+    assert np.percentile(moves, 99) < 6e-4 and moves.max() < 3e-3, "the moved stack stirred"
+    cloth.pin(np.array([0]), cloth.x[:1])
+    with pytest.raises(ValueError, match="pinned"):
+        cloth.move_rigidly(np.eye(3), np.zeros(3))

@@ -24,7 +24,8 @@ from topofold.measure import Report
 
 
 def run_trial(seed: int, mode: str, max_folds: int, garment: str, ros: bool,
-              domain_id: int, perception_weights: str = "") -> dict[str, Any]:
+              domain_id: int, perception_weights: str = "", disturb: str = "none"
+              ) -> dict[str, Any]:
     """One trial as a JSON-able row."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
@@ -38,13 +39,13 @@ def run_trial(seed: int, mode: str, max_folds: int, garment: str, ros: bool,
     from topofold_sim.garment import garment_params
 
     r, src = run_system(seed, mode, max_folds=max_folds, garment=garment_params(garment),
-                        perception_weights=perception_weights)
+                        perception_weights=perception_weights, disturb=disturb)
     return {"seed": seed, "mode": mode,
             "success": trial_success(r.done, r.area_ratio, r.folds_used, r.on_table),
             "area_ratio": r.area_ratio, "folds_used": r.folds_used,
             "max_diameter_m": r.max_diameter_m, "done": r.done, "on_table": r.on_table,
             "sim_s": r.sim_time_s, "wall_s": time.monotonic() - t0, "message": r.message,
-            "exploded": r.exploded,
+            "exploded": r.exploded, "disturbance": r.disturbance,
             "extractions": src.counts["extractions"],
             "failed_extractions": src.counts["failed_extractions"],
             "extraction_failures": src.failures,
@@ -53,6 +54,8 @@ def run_trial(seed: int, mode: str, max_folds: int, garment: str, ros: bool,
                        "outline_ratio": _finite(f.outline_ratio),
                        "placed_error_m": _finite(f.placed_error_m),
                        "base_shift_m": _finite(f.base_shift_m),
+                       "truth_error_m": _finite(f.truth_error_m),
+                       "truth_errors_m": [_finite(e) for e in f.truth_errors_m],
                        "slips": f.slips} for f in r.folds]}
 
 
@@ -88,20 +91,28 @@ def _ros_trial(seed: int, mode: str, max_folds: int, garment: str, domain_id: in
 
 def bench_fold(seeds: list[int], modes: list[str], max_folds: int = 4, garment: str = "",
                ros: bool = False, workers: int = 1, out: Path | None = None,
-               domain_id: int = 120, perception_weights: str = "") -> Report:
+               domain_id: int = 120, perception_weights: str = "",
+               disturb: str = "none") -> Report:
+    from topofold.inprocess import DISTURBANCES
     from topofold.system import MODES
 
     for m in modes:
         if m not in MODES:
             raise SystemExit(f"topofold bench fold: unknown mode {m!r}; use {sorted(MODES)}")
+    if disturb not in DISTURBANCES:
+        raise SystemExit(f"topofold bench fold: unknown disturbance {disturb!r}; use "
+                         f"{DISTURBANCES}")
+    if disturb != "none" and ros:
+        raise SystemExit("topofold bench fold: --disturb runs in process only; drop --ros")
     flags = f"--seeds {seeds[0]}..{seeds[-1]} --mode {','.join(modes)}" + \
-        (f" --garment '{garment}'" if garment else "") + (" --ros" if ros else "")
+        (f" --garment '{garment}'" if garment else "") + (" --ros" if ros else "") + \
+        (f" --disturb {disturb}" if disturb != "none" else "")
     report = Report(command=f"topofold bench fold {flags}")
     jobs = [(s, m) for m in modes for s in seeds]
     rows: dict[tuple[int, str], dict[str, Any]] = {}
     if out is not None:
         for s, m in jobs:
-            f = _row_file(out, s, m, ros)
+            f = _row_file(out, s, m, ros, disturb)
             if f.exists():
                 rows[(s, m)] = json.loads(f.read_text())
     todo = [j for j in jobs if j not in rows]
@@ -110,14 +121,15 @@ def bench_fold(seeds: list[int], modes: list[str], max_folds: int = 4, garment: 
     t0 = time.monotonic()
     with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
         futures = {pool.submit(run_trial, s, m, max_folds, garment, ros,
-                               domain_id + k % max(1, workers), perception_weights): (s, m)
+                               domain_id + k % max(1, workers), perception_weights,
+                               disturb): (s, m)
                    for k, (s, m) in enumerate(todo)}
         for k, fut in enumerate(as_completed(futures), 1):
             s, m = futures[fut]
             row = fut.result()
             rows[(s, m)] = row
             if out is not None:
-                f = _row_file(out, s, m, ros)
+                f = _row_file(out, s, m, ros, disturb)
                 f.parent.mkdir(parents=True, exist_ok=True)
                 f.write_text(json.dumps(row, indent=1) + "\n")
             print(f"[bench fold] {k}/{len(todo)} seed {s} {m}: "
@@ -138,6 +150,7 @@ def bench_fold(seeds: list[int], modes: list[str], max_folds: int = 4, garment: 
                     cloth_exploded=sum(bool(r.get("exploded")) for r in rs))
         report.figure(f"{m}_success_rate", float(np.mean([r["success"] for r in rs])))
     _fold_effects(report, [rows[(s, m)] for m in modes for s in seeds], modes)
+    _truth_errors(report, [rows[(s, m)] for m in modes for s in seeds], modes)
     per = report.table("per trial", ["seed", "mode", "success", "area_ratio", "folds_used",
                                      "max_diameter_m", "sim_s", "wall_s", "message"])
     for m in modes:
@@ -165,11 +178,8 @@ def _fold_effects(report: Report, rows: list[dict[str, Any]], modes: list[str]) 
         shifts: dict[str, list[float]] = {k: [] for k in groups}
         given_up = dict.fromkeys(groups, 0)
         for r in (r for r in rows if r["mode"] == m):
-            bodies = 0
-            for f in r.get("folds", []):
-                key = "sleeve" if f["kind"] != "body" else \
-                    "first body" if bodies == 0 else "later body"
-                bodies += f["kind"] == "body"
+            folds = r.get("folds", [])
+            for key, f in zip(_fold_group(folds), folds, strict=True):
                 if f["placed_error_m"] is None or not f["area_after"] or not f["area_before"]:
                     given_up[key] += 1
                 else:
@@ -188,5 +198,43 @@ def _fold_effects(report: Report, rows: list[dict[str, Any]], modes: list[str]) 
                           base_shift_cm=float(np.median(shifts[key])) if shifts[key] else None)
 
 
-def _row_file(out: Path, seed: int, mode: str, ros: bool) -> Path:
-    return out / ("ros" if ros else "inprocess") / mode / f"seed{seed}.json"
+def _fold_group(folds: list[dict[str, Any]]) -> list[str]:
+    """sleeve / first body / later body, per fold of one trial."""
+    keys, bodies = [], 0
+    for f in folds:
+        keys.append("sleeve" if f["kind"] != "body" else
+                    "first body" if bodies == 0 else "later body")
+        bodies += f["kind"] == "body"
+    return keys
+
+
+def _truth_errors(report: Report, rows: list[dict[str, Any]], modes: list[str]) -> None:
+    """Where the folds left their feature nodes, in the sim's truth and alike in every mode
+    (FoldRecord.truth_errors_m: the cloth point under each feature node at the fold's start,
+    as the fold let go, against its target), over every pick-and-place that got that far."""
+    table = report.table("feature nodes on their targets as the folds let go (the sim's truth)",
+                         ["mode", "fold", "folds", "nodes", "node_error_cm_median",
+                          "fold_max_cm_median", "nodes_within_2cm", "nodes_within_5cm"])
+    for m in modes:
+        nodes: dict[str, list[float]] = {"sleeve": [], "first body": [], "later body": []}
+        worst: dict[str, list[float]] = {k: [] for k in nodes}
+        for r in (r for r in rows if r["mode"] == m):
+            folds = r.get("folds", [])
+            for key, f in zip(_fold_group(folds), folds, strict=True):
+                err = [e for e in f.get("truth_errors_m") or [] if e is not None]
+                if err:
+                    nodes[key] += [100 * e for e in err]
+                    worst[key].append(100 * max(err))
+        for key, e in nodes.items():
+            if e:
+                a = np.asarray(e)
+                table.add(mode=m, fold=key, folds=len(worst[key]), nodes=len(a),
+                          node_error_cm_median=float(np.median(a)),
+                          fold_max_cm_median=float(np.median(worst[key])),
+                          nodes_within_2cm=float(np.mean(a <= 2.0)),
+                          nodes_within_5cm=float(np.mean(a <= 5.0)))
+
+
+def _row_file(out: Path, seed: int, mode: str, ros: bool, disturb: str = "none") -> Path:
+    folder = mode if disturb == "none" else f"{mode}+{disturb}"
+    return out / ("ros" if ros else "inprocess") / folder / f"seed{seed}.json"

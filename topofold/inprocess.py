@@ -51,9 +51,50 @@ class FoldRecord:
     # the targets lie (away from the grasp), between the fold's start and once it settled (the
     # sim's truth).
     base_shift_m: float = float("nan")
+    # The same question as placed_error_m asked of the sim's truth, in any mode (the graph's
+    # node ids need not be the sim's): per feature node, the distance when the fold let go (or
+    # gave up) between its target and the cloth point that lay under it when the fold started
+    # (the anchor vertex of the sim's graph node nearest where the plan's graph put it, within
+    # MATERIAL_RADIUS_M; else the cloth vertex nearest that place).
+    truth_errors_m: tuple[float, ...] = ()
+    truth_error_m: float = float("nan")  # their max
+    _material: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
 
 
 BASE_MARGIN_M = 0.05
+MATERIAL_RADIUS_M = 0.05
+
+
+def _material_start(session: SimSession, ctrl: FoldController
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """The cloth vertices the plan's feature nodes stand for as the fold starts, and their
+    targets (see FoldRecord.truth_errors_m). The sim's own graph nodes first: under a folded
+    sleeve the topmost fabric at a body corner is the sleeve's, not the corner's."""
+    pos = session.bench.cloth_positions()
+    anchors = np.array(list(session.truth.node_vertices().values()), dtype=np.int64)
+    ids = []
+    for p in ctrl.start_positions:
+        d = np.linalg.norm(pos[anchors, :2] - p[:2], axis=1)
+        k = int(np.argmin(d)) if len(anchors) else -1
+        ids.append(int(anchors[k]) if k >= 0 and d[k] <= MATERIAL_RADIUS_M else
+                   int(np.argmin(np.linalg.norm(pos - p, axis=1))))
+    return np.array(ids, dtype=np.int64), np.asarray(ctrl.plan.targets, dtype=float).copy()
+
+
+def _truth_errors(record: FoldRecord, session: SimSession) -> None:
+    """FoldRecord.truth_errors_m, as the fold lets go."""
+    if record._material is not None:
+        ids, targets = record._material
+        err = np.linalg.norm(session.bench.cloth_positions()[ids] - targets, axis=1)
+        record.truth_errors_m = tuple(float(e) for e in err)
+        record.truth_error_m = float(err.max()) if len(err) else float("nan")
+
+
+def _close_record(record: FoldRecord, session: SimSession, truth,
+                  base: tuple[np.ndarray, np.ndarray]) -> None:
+    """What the fold left once the cloth settled (the sim's truth)."""
+    record.area_after = float(truth.area_ratio)
+    record.base_shift_m = _base_shift(base, session)
 
 
 def _base_start(session: SimSession, ctrl: FoldController) -> tuple[np.ndarray, np.ndarray]:
@@ -91,9 +132,46 @@ class RunResult:
     # solver rather than of the fold (seed 16, full perception: a folded stack released at
     # 44 s flew off the table 2 s later, the arm touching nothing).
     exploded: bool = False
+    disturbance: str = ""  # what a disturbance did (Nudge.describe), "" without one
 
 
 JACOBIAN_SOURCES = ("sim_fd", "learned", "none")
+
+
+class Nudge:
+    """A disturbance the first plan cannot foresee (``topofold bench fold --disturb nudge``):
+    once the arm has let go after its first pick-and-place, the garment is slid on the table
+    as a hand would (:func:`topofold_sim.scene.slide_cloth`), by ``shift_m`` in a seeded random
+    direction and turned by ``rotation_deg`` either way. Used as ``run_fold``'s ``on_tick``."""
+
+    def __init__(self, seed: int, shift_m: tuple[float, float] = (0.06, 0.10),
+                 rotation_deg: tuple[float, float] = (10.0, 20.0), after_folds: int = 1) -> None:
+        rng = np.random.default_rng([seed, 0xD15])
+        angle = rng.uniform(0.0, 2.0 * np.pi)
+        self.shift_xy_m = rng.uniform(*shift_m) * np.array([np.cos(angle), np.sin(angle)])
+        self.rotation_rad = float(np.radians(rng.uniform(*rotation_deg))
+                                  * rng.choice([-1.0, 1.0]))
+        self.after_folds = after_folds
+        self.applied_at_s: float | None = None
+
+    def __call__(self, session: SimSession, ctrl: FoldController) -> None:
+        if self.applied_at_s is not None or ctrl.stage != "leave" or \
+                ctrl.folds_done != self.after_folds - 1 or session.bench.grasp.closed:
+            return
+        from topofold_sim.scene import slide_cloth
+
+        slide_cloth(session.bench, self.shift_xy_m, self.rotation_rad)
+        self.applied_at_s = session.sim_time_s
+
+    def describe(self) -> str:
+        if self.applied_at_s is None:
+            return "nudge: not applied (no pick-and-place was let go)"
+        return (f"nudge at sim {self.applied_at_s:.1f} s: garment slid "
+                f"{100 * np.linalg.norm(self.shift_xy_m):.1f} cm, turned "
+                f"{np.degrees(self.rotation_rad):+.0f} deg")
+
+
+DISTURBANCES = ("none", "nudge")
 
 
 class FeedbackSource:
@@ -160,8 +238,7 @@ def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
             source.after_tick(out)
             if ctrl.stage == "approach" and last_stage != "approach" and ctrl.plan is not None:
                 if current is not None:
-                    current.area_after = float(obs.truth.area_ratio)
-                    current.base_shift_m = _base_shift(base, session)
+                    _close_record(current, session, obs.truth, base)
                     if source.truth_ids:
                         _settled(current, obs.truth, ctrl)
                 current = FoldRecord(ctrl.plan.kind, ctrl.plan.grasp_node,
@@ -169,11 +246,14 @@ def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
                                      area_before=float(obs.truth.area_ratio),
                                      outline_ratio=float(ctrl.plan.outline_ratio))
                 base = _base_start(session, ctrl)
+                current._material = _material_start(session, ctrl)
                 result.folds.append(current)
                 log(f"seed {seed}: {ctrl.message} at sim {session.sim_time_s:.1f} s")
             if current is not None:
                 current.modes[out.status.control_mode] = \
                     current.modes.get(out.status.control_mode, 0) + 1
+                if ctrl.stage == "leave" and last_stage != "leave":
+                    _truth_errors(current, session)  # before a disturbance (Nudge) moves it
                 if last_stage == "place" and ctrl.stage == "leave" and ctrl.place_errors_m:
                     current.placed_error_m = float(ctrl.place_errors_m[-1].max())
                     current.placed_errors_m = tuple(float(e) for e in ctrl.place_errors_m[-1])
@@ -187,8 +267,7 @@ def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
                 break
         final = session.observe(render=False)
         if current is not None:
-            current.area_after = float(final.truth.area_ratio)
-            current.base_shift_m = _base_shift(base, session)
+            _close_record(current, session, final.truth, base)
             if source.truth_ids:
                 _settled(current, final.truth, ctrl)
         result.area_ratio = final.truth.area_ratio

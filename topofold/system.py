@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from msgs_json import DeformationJacobian, TopoGraph, decode, encode
-from topofold.inprocess import FeedbackSource, RunResult, run_fold
+from topofold.inprocess import DISTURBANCES, FeedbackSource, Nudge, RunResult, run_fold
 from topofold_control.controller import ControllerConfig, ControllerOutput, FoldController
 from topofold_control.planner import PlannerConfig
 from topofold_sim.session import SimSession
@@ -156,14 +156,26 @@ class SystemSource(FeedbackSource):
 
 def run_system(seed: int, mode: str = "full", max_folds: int = 4, max_sim_s: float = 150.0,
                log=lambda _m: None, garment=None, perception_weights: str = "",
-               on_tick=None) -> tuple[RunResult, SystemSource]:
-    """One seeded jacket folded by the node graph's cores in ``mode`` (see :data:`MODES`)."""
+               on_tick=None, disturb: str = "none") -> tuple[RunResult, SystemSource]:
+    """One seeded jacket folded by the node graph's cores in ``mode`` (see :data:`MODES`),
+    under the disturbance ``disturb`` (:data:`topofold.inprocess.DISTURBANCES`)."""
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}: use one of {sorted(MODES)}")
+    if disturb not in DISTURBANCES:
+        raise ValueError(f"unknown disturbance {disturb!r}: use one of {DISTURBANCES}")
+    if disturb == "nudge":
+        nudge, outer = Nudge(seed), on_tick
+
+        def on_tick(session, ctrl):  # noqa: F811 (the caller's hook, after the nudge's)
+            nudge(session, ctrl)
+            if outer is not None:
+                outer(session, ctrl)
     perception, open_loop = MODES[mode]
     source = SystemSource(SystemConfig(perception=perception,
                                        perception_weights=perception_weights))
     ctrl_cfg = ControllerConfig(open_loop=open_loop, planner=PlannerConfig(max_folds=max_folds))
     result = run_fold(seed, max_sim_s=max_sim_s, controller_cfg=ctrl_cfg, log=log,
                       source=source, garment=garment, on_tick=on_tick)
+    if disturb == "nudge":
+        result.disturbance = nudge.describe()
     return result, source

@@ -211,6 +211,7 @@ class FoldController:
         self._grasp_row = 0
         self._grasp_offset = np.zeros(3)
         self.place_errors_m: list[np.ndarray] = []
+        self.start_positions = np.zeros((0, 3))  # the plan's feature nodes when it started
         self._finish_goal: np.ndarray | None = None  # the drag's end, once the place path ends
         self._finish_ticks = 0
         self._drag_ticks = 0  # ticks since the place path ended (the drag is bounded too)
@@ -318,6 +319,8 @@ class FoldController:
         self._rows = rows
         self._grasp_row = rows.index(grasp_id)
         self.plan = plan
+        # where the graph the plan came from put the feature nodes (the belief, in open loop)
+        self.start_positions = np.array(feature[:len(plan.feature_nodes)])
         held = np.array([i in plan.held_nodes for i in rows])
         self.traj = FoldTrajectory(plan.crease, np.array(feature), np.array(targets),
                                    theta_top=math.radians(self.cfg.lift_top_deg),

@@ -164,6 +164,24 @@ class PBDCloth:
     def unpin(self) -> None:
         self.pin(np.zeros(0, dtype=np.int64), np.zeros((0, 3)))
 
+    def move_rigidly(self, rotation: np.ndarray, shift_m: np.ndarray) -> None:
+        """Rotate the cloth by ``rotation`` [3, 3] about its centroid and shift it by
+        ``shift_m`` [3], at rest: its shape, layers and contacts as they were."""
+        if len(self._pinned):
+            raise ValueError("the cloth is pinned (held by the grasp): open it before moving "
+                             "the cloth")
+        rotation = np.asarray(rotation, dtype=float)
+        centre = self.x.mean(axis=0)
+
+        def move(x: np.ndarray) -> np.ndarray:
+            return (x - centre) @ rotation.T + centre + np.asarray(shift_m, dtype=float)
+
+        self.x = move(self.x)
+        if self._x_at_candidates is not None:
+            self._x_at_candidates = move(self._x_at_candidates)
+        self._normals = self._normals @ rotation.T
+        self.v = np.zeros_like(self.x)
+
     def fork(self) -> PBDCloth:
         """An independent copy of the state that shares the constant topology (for probing
         the cloth's response, e.g. a finite-difference Jacobian, without touching this one)."""

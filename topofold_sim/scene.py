@@ -405,3 +405,15 @@ def drag_pinned(bench: Bench, vertices: np.ndarray, path_m: np.ndarray,
             solver.step(dt)
             bench.sim_time_s += dt
     solver.unpin()
+
+
+def slide_cloth(bench: Bench, shift_xy_m: np.ndarray, rotation_rad: float) -> None:
+    """Slide the garment on the table as a hand would, without creasing it: turned by
+    ``rotation_rad`` about its centroid and moved by ``shift_xy_m`` [2] (a disturbance the
+    plan did not foresee, for ``topofold bench fold --disturb``)."""
+    if bench.cloth is None:
+        raise SimError("no cloth loaded")
+    if bench.grasp.closed:
+        raise SimError("the arm's grasp is closed; open it before sliding the cloth")
+    shift = np.array([float(shift_xy_m[0]), float(shift_xy_m[1]), 0.0])
+    bench.cloth.solver.move_rigidly(rotation_z(rotation_rad), shift)
