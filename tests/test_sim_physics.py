@@ -111,3 +111,36 @@ def test_same_seed_same_vertex_positions_after_a_fold_in_one_process() -> None:
         finally:
             session.close()
     assert np.array_equal(ends[0], ends[1])
+
+
+def test_the_nudge_slides_the_garment_once_after_the_first_fold_lets_go() -> None:
+    """``bench fold --disturb nudge``: not while the first fold holds the cloth, once when its
+    gripper is open in the leave stage, never again; the same seed, the same nudge."""
+    from types import SimpleNamespace
+
+    from topofold.inprocess import Nudge
+
+    session = SimSession(QUICK)
+    try:
+        session.reset(2)
+        nudge = Nudge(2)
+        assert np.allclose(nudge.shift_xy_m, Nudge(2).shift_xy_m)
+        assert 0.06 <= np.linalg.norm(nudge.shift_xy_m) <= 0.10
+        assert 10 <= abs(np.degrees(nudge.rotation_rad)) <= 20
+        before = session.bench.cloth_positions()
+        for stage, folds_done in (("place", 0), ("leave", 1)):
+            nudge(session, SimpleNamespace(stage=stage, folds_done=folds_done))
+        assert np.array_equal(session.bench.cloth_positions(), before)
+        ctrl = SimpleNamespace(stage="leave", folds_done=0)
+        nudge(session, ctrl)
+        after = session.bench.cloth_positions()
+        assert np.allclose(after.mean(axis=0)[:2] - before.mean(axis=0)[:2], nudge.shift_xy_m)
+        nudge(session, ctrl)
+        assert np.array_equal(session.bench.cloth_positions(), after)
+        assert "slid" in nudge.describe()
+        for _ in range(15):  # it lies as it lay: nothing springs or slides
+            session.step(np.zeros(7), False)
+        drift = np.linalg.norm(session.bench.cloth_positions() - after, axis=1)
+        assert drift.max() < 0.01, f"a vertex moved {drift.max() * 100:.1f} cm after the nudge"
+    finally:
+        session.close()
