@@ -32,6 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--disturb", default="none", choices=("none", "nudge"),
                    help="nudge: once the arm lets go of its first pick-and-place, the garment "
                         "is slid 6-10 cm and turned 10-20 deg (seeded; in process only)")
+    p.add_argument("--hem-fold", choices=("between", "corners"), default="between",
+                   help="a hem's body fold: one grasp between its corners (default) or one "
+                        "pick-and-place per corner (in process only)")
     p.add_argument("--ros", action="store_true",
                    help="run every trial through the ROS node graph (topofold fold's launch)")
     p.add_argument("--workers", type=int, default=1, help="trials in parallel")
@@ -82,7 +85,8 @@ def run(args: argparse.Namespace) -> int:
 
         bench_fold(args.seeds, [m for m in args.mode.split(",") if m], args.max_folds,
                    args.garment, args.ros, args.workers, args.out,
-                   args.domain_id, args.perception_weights, args.disturb).emit(args.json)
+                   args.domain_id, args.perception_weights, args.disturb,
+                   args.hem_fold).emit(args.json)
     elif args.verb == "system":
         from topofold.benchsystem import bench_system
 

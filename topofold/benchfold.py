@@ -24,8 +24,8 @@ from topofold.measure import Report
 
 
 def run_trial(seed: int, mode: str, max_folds: int, garment: str, ros: bool,
-              domain_id: int, perception_weights: str = "", disturb: str = "none"
-              ) -> dict[str, Any]:
+              domain_id: int, perception_weights: str = "", disturb: str = "none",
+              hem_fold: str = "between") -> dict[str, Any]:
     """One trial as a JSON-able row."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
@@ -39,7 +39,8 @@ def run_trial(seed: int, mode: str, max_folds: int, garment: str, ros: bool,
     from topofold_sim.garment import garment_params
 
     r, src = run_system(seed, mode, max_folds=max_folds, garment=garment_params(garment),
-                        perception_weights=perception_weights, disturb=disturb)
+                        perception_weights=perception_weights, disturb=disturb,
+                        split_hem_fold=hem_fold == "corners")
     return {"seed": seed, "mode": mode,
             "success": trial_success(r.done, r.area_ratio, r.folds_used, r.on_table),
             "area_ratio": r.area_ratio, "folds_used": r.folds_used,
@@ -92,7 +93,7 @@ def _ros_trial(seed: int, mode: str, max_folds: int, garment: str, domain_id: in
 def bench_fold(seeds: list[int], modes: list[str], max_folds: int = 4, garment: str = "",
                ros: bool = False, workers: int = 1, out: Path | None = None,
                domain_id: int = 120, perception_weights: str = "",
-               disturb: str = "none") -> Report:
+               disturb: str = "none", hem_fold: str = "between") -> Report:
     from topofold.inprocess import DISTURBANCES
     from topofold.system import MODES
 
@@ -106,13 +107,20 @@ def bench_fold(seeds: list[int], modes: list[str], max_folds: int = 4, garment: 
         raise SystemExit("topofold bench fold: --disturb runs in process only; drop --ros")
     flags = f"--seeds {seeds[0]}..{seeds[-1]} --mode {','.join(modes)}" + \
         (f" --garment '{garment}'" if garment else "") + (" --ros" if ros else "") + \
-        (f" --disturb {disturb}" if disturb != "none" else "")
+        (f" --disturb {disturb}" if disturb != "none" else "") + \
+        (f" --hem-fold {hem_fold}" if hem_fold != "between" else "")
+    if hem_fold not in ("between", "corners"):
+        raise SystemExit(f"topofold bench fold: --hem-fold {hem_fold!r}: use between or corners")
+    if hem_fold != "between" and ros:
+        raise SystemExit("topofold bench fold: --hem-fold runs in process only; drop --ros")
+    variant = "+".join([*([disturb] if disturb != "none" else []),
+                        *([hem_fold] if hem_fold != "between" else [])])
     report = Report(command=f"topofold bench fold {flags}")
     jobs = [(s, m) for m in modes for s in seeds]
     rows: dict[tuple[int, str], dict[str, Any]] = {}
     if out is not None:
         for s, m in jobs:
-            f = _row_file(out, s, m, ros, disturb)
+            f = _row_file(out, s, m, ros, variant)
             if f.exists():
                 rows[(s, m)] = json.loads(f.read_text())
     todo = [j for j in jobs if j not in rows]
@@ -122,14 +130,14 @@ def bench_fold(seeds: list[int], modes: list[str], max_folds: int = 4, garment: 
     with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
         futures = {pool.submit(run_trial, s, m, max_folds, garment, ros,
                                domain_id + k % max(1, workers), perception_weights,
-                               disturb): (s, m)
+                               disturb, hem_fold): (s, m)
                    for k, (s, m) in enumerate(todo)}
         for k, fut in enumerate(as_completed(futures), 1):
             s, m = futures[fut]
             row = fut.result()
             rows[(s, m)] = row
             if out is not None:
-                f = _row_file(out, s, m, ros, disturb)
+                f = _row_file(out, s, m, ros, variant)
                 f.parent.mkdir(parents=True, exist_ok=True)
                 f.write_text(json.dumps(row, indent=1) + "\n")
             print(f"[bench fold] {k}/{len(todo)} seed {s} {m}: "
@@ -235,6 +243,7 @@ def _truth_errors(report: Report, rows: list[dict[str, Any]], modes: list[str]) 
                           nodes_within_5cm=float(np.mean(a <= 5.0)))
 
 
-def _row_file(out: Path, seed: int, mode: str, ros: bool, disturb: str = "none") -> Path:
-    folder = mode if disturb == "none" else f"{mode}+{disturb}"
+def _row_file(out: Path, seed: int, mode: str, ros: bool, variant: str = "") -> Path:
+    """Where a trial's row goes; ``variant`` (e.g. "nudge") keeps other conditions apart."""
+    folder = f"{mode}+{variant}" if variant else mode
     return out / ("ros" if ros else "inprocess") / folder / f"seed{seed}.json"

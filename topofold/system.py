@@ -156,9 +156,11 @@ class SystemSource(FeedbackSource):
 
 def run_system(seed: int, mode: str = "full", max_folds: int = 4, max_sim_s: float = 150.0,
                log=lambda _m: None, garment=None, perception_weights: str = "",
-               on_tick=None, disturb: str = "none") -> tuple[RunResult, SystemSource]:
+               on_tick=None, disturb: str = "none", split_hem_fold: bool = False
+               ) -> tuple[RunResult, SystemSource]:
     """One seeded jacket folded by the node graph's cores in ``mode`` (see :data:`MODES`),
-    under the disturbance ``disturb`` (:data:`topofold.inprocess.DISTURBANCES`)."""
+    under the disturbance ``disturb`` (:data:`topofold.inprocess.DISTURBANCES`), the hem's
+    body fold in one grasp between its corners or (``split_hem_fold``) one per corner."""
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}: use one of {sorted(MODES)}")
     if disturb not in DISTURBANCES:
@@ -173,7 +175,8 @@ def run_system(seed: int, mode: str = "full", max_folds: int = 4, max_sim_s: flo
     perception, open_loop = MODES[mode]
     source = SystemSource(SystemConfig(perception=perception,
                                        perception_weights=perception_weights))
-    ctrl_cfg = ControllerConfig(open_loop=open_loop, planner=PlannerConfig(max_folds=max_folds))
+    ctrl_cfg = ControllerConfig(open_loop=open_loop, planner=PlannerConfig(
+        max_folds=max_folds, split_hem_fold=split_hem_fold))
     result = run_fold(seed, max_sim_s=max_sim_s, controller_cfg=ctrl_cfg, log=log,
                       source=source, garment=garment, on_tick=on_tick)
     if disturb == "nudge":
