@@ -181,21 +181,19 @@ def _fold_effects(report: Report, rows: list[dict[str, Any]], modes: list[str]) 
                          ["mode", "fold", "placed", "area_ratio_mean", "planned_mean",
                           "halved_or_better", "given_up", "base_shift_cm"])
     for m in modes:
-        groups: dict[str, list[float]] = {"sleeve": [], "first body": [], "later body": []}
-        planned: dict[str, list[float]] = {k: [] for k in groups}
-        shifts: dict[str, list[float]] = {k: [] for k in groups}
-        given_up = dict.fromkeys(groups, 0)
-        for r in (r for r in rows if r["mode"] == m):
-            folds = r.get("folds", [])
-            for key, f in zip(_fold_group(folds), folds, strict=True):
-                if f["placed_error_m"] is None or not f["area_after"] or not f["area_before"]:
-                    given_up[key] += 1
-                else:
-                    groups[key].append(f["area_after"] / f["area_before"])
-                    if f.get("outline_ratio") is not None:
-                        planned[key].append(f["outline_ratio"])
-                    if f.get("base_shift_m") is not None:
-                        shifts[key].append(100 * f["base_shift_m"])
+        groups: dict[str, list[float]] = {k: [] for k in FOLD_GROUPS}
+        planned: dict[str, list[float]] = {k: [] for k in FOLD_GROUPS}
+        shifts: dict[str, list[float]] = {k: [] for k in FOLD_GROUPS}
+        given_up = dict.fromkeys(FOLD_GROUPS, 0)
+        for key, f in _grouped_folds(rows, m):
+            if f["placed_error_m"] is None or not f["area_after"] or not f["area_before"]:
+                given_up[key] += 1
+            else:
+                groups[key].append(f["area_after"] / f["area_before"])
+                if f.get("outline_ratio") is not None:
+                    planned[key].append(f["outline_ratio"])
+                if f.get("base_shift_m") is not None:
+                    shifts[key].append(100 * f["base_shift_m"])
         for key, q in groups.items():
             if q or given_up[key]:
                 table.add(mode=m, fold=key, placed=len(q),
@@ -206,14 +204,17 @@ def _fold_effects(report: Report, rows: list[dict[str, Any]], modes: list[str]) 
                           base_shift_cm=float(np.median(shifts[key])) if shifts[key] else None)
 
 
-def _fold_group(folds: list[dict[str, Any]]) -> list[str]:
-    """sleeve / first body / later body, per fold of one trial."""
-    keys, bodies = [], 0
-    for f in folds:
-        keys.append("sleeve" if f["kind"] != "body" else
-                    "first body" if bodies == 0 else "later body")
-        bodies += f["kind"] == "body"
-    return keys
+FOLD_GROUPS = ("sleeve", "first body", "later body")
+
+
+def _grouped_folds(rows: list[dict[str, Any]], mode: str):
+    """(group, fold) for every fold of ``mode``'s rows: sleeve / first body / later body."""
+    for r in (r for r in rows if r["mode"] == mode):
+        bodies = 0
+        for f in r.get("folds", []):
+            yield ("sleeve" if f["kind"] != "body" else
+                   "first body" if bodies == 0 else "later body"), f
+            bodies += f["kind"] == "body"
 
 
 def _truth_errors(report: Report, rows: list[dict[str, Any]], modes: list[str]) -> None:
@@ -224,15 +225,13 @@ def _truth_errors(report: Report, rows: list[dict[str, Any]], modes: list[str]) 
                          ["mode", "fold", "folds", "nodes", "node_error_cm_median",
                           "fold_max_cm_median", "nodes_within_2cm", "nodes_within_5cm"])
     for m in modes:
-        nodes: dict[str, list[float]] = {"sleeve": [], "first body": [], "later body": []}
-        worst: dict[str, list[float]] = {k: [] for k in nodes}
-        for r in (r for r in rows if r["mode"] == m):
-            folds = r.get("folds", [])
-            for key, f in zip(_fold_group(folds), folds, strict=True):
-                err = [e for e in f.get("truth_errors_m") or [] if e is not None]
-                if err:
-                    nodes[key] += [100 * e for e in err]
-                    worst[key].append(100 * max(err))
+        nodes: dict[str, list[float]] = {k: [] for k in FOLD_GROUPS}
+        worst: dict[str, list[float]] = {k: [] for k in FOLD_GROUPS}
+        for key, f in _grouped_folds(rows, m):
+            err = [e for e in f.get("truth_errors_m") or [] if e is not None]
+            if err:
+                nodes[key] += [100 * e for e in err]
+                worst[key].append(100 * max(err))
         for key, e in nodes.items():
             if e:
                 a = np.asarray(e)

@@ -81,7 +81,7 @@ def _material_start(session: SimSession, ctrl: FoldController
     return np.array(ids, dtype=np.int64), np.asarray(ctrl.plan.targets, dtype=float).copy()
 
 
-def _truth_errors(record: FoldRecord, session: SimSession) -> None:
+def _measure_truth_errors(record: FoldRecord, session: SimSession) -> None:
     """FoldRecord.truth_errors_m, as the fold lets go."""
     if record._material is not None:
         ids, targets = record._material
@@ -253,7 +253,7 @@ def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
                 current.modes[out.status.control_mode] = \
                     current.modes.get(out.status.control_mode, 0) + 1
                 if ctrl.stage == "leave" and last_stage != "leave":
-                    _truth_errors(current, session)  # before a disturbance (Nudge) moves it
+                    _measure_truth_errors(current, session)  # before a Nudge moves the cloth
                 if last_stage == "place" and ctrl.stage == "leave" and ctrl.place_errors_m:
                     current.placed_error_m = float(ctrl.place_errors_m[-1].max())
                     current.placed_errors_m = tuple(float(e) for e in ctrl.place_errors_m[-1])

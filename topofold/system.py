@@ -165,20 +165,19 @@ def run_system(seed: int, mode: str = "full", max_folds: int = 4, max_sim_s: flo
         raise ValueError(f"unknown mode {mode!r}: use one of {sorted(MODES)}")
     if disturb not in DISTURBANCES:
         raise ValueError(f"unknown disturbance {disturb!r}: use one of {DISTURBANCES}")
-    if disturb == "nudge":
-        nudge, outer = Nudge(seed), on_tick
+    nudge = Nudge(seed) if disturb == "nudge" else None
+    hooks = [h for h in (nudge, on_tick) if h is not None]  # the nudge first, then the caller's
 
-        def on_tick(session, ctrl):  # noqa: F811 (the caller's hook, after the nudge's)
-            nudge(session, ctrl)
-            if outer is not None:
-                outer(session, ctrl)
+    def each_tick(session, ctrl) -> None:
+        for hook in hooks:
+            hook(session, ctrl)
     perception, open_loop = MODES[mode]
     source = SystemSource(SystemConfig(perception=perception,
                                        perception_weights=perception_weights))
     ctrl_cfg = ControllerConfig(open_loop=open_loop, planner=PlannerConfig(
         max_folds=max_folds, split_hem_fold=split_hem_fold))
     result = run_fold(seed, max_sim_s=max_sim_s, controller_cfg=ctrl_cfg, log=log,
-                      source=source, garment=garment, on_tick=on_tick)
-    if disturb == "nudge":
+                      source=source, garment=garment, on_tick=each_tick if hooks else None)
+    if nudge is not None:
         result.disturbance = nudge.describe()
     return result, source
