@@ -118,6 +118,69 @@ def test_fast_tensor_path_equals_the_message_path() -> None:
     assert torch.equal(fast.grasped, slow.grasped) and torch.allclose(fast.robot, slow.robot)
 
 
+def test_compiled_pass_equals_the_torch_modules() -> None:
+    """The numba pass (topofold_dynamics.compiled) the node and the evaluation run gives the
+    torch modules' numbers: f_forward with and without the region step, on one graph and on a
+    batch, with and without tangents, and f_feedback."""
+    from topofold_dynamics.graphs import batch
+
+    g = synthetic_graph(24, seed=3)
+    t = to_tensors(g, _action(g.nodes[-1].id))
+    rows = [0, 4, 9, 23]
+    for regions in (True, False):
+        model = _model(4, regions=regions)
+        with torch.no_grad():
+            assert torch.allclose(model.predict(t), model(t), atol=1e-6)
+            two = batch([t, t])
+            assert torch.allclose(model.predict(two), model(two), atol=1e-6)
+        pred, jac = model.predict_with_jacobian(t, rows)
+        pred_t, jac_t = model.predict_with_jacobian(t, rows, compiled=False)
+        assert torch.allclose(pred, pred_t, atol=1e-6) and torch.allclose(jac, jac_t, atol=1e-5)
+        assert float(jac.abs().max()) > 1e-4
+    topo = Topology.of(g)
+    hist = ObservationHistory(topo, history=3)
+    pos = np.array([n.p for n in g.nodes])
+    vis = np.ones(24, bool)
+    vis[[2, 7]] = False
+    hist.push(pos, np.ones(24, bool))
+    hist.push(pos + [0.01, 0.0, 0.0], vis)
+    torch.manual_seed(5)
+    fb = FeedbackModel(ModelConfig(history=3)).eval()
+    o = hist.tensors(_action(g.nodes[-1].id))
+    with torch.no_grad():
+        for fast, slow in zip(fb.infer(o), fb(o), strict=True):
+            assert fast.shape == slow.shape and torch.allclose(fast, slow, atol=1e-6)
+
+
+def test_compiled_pass_follows_a_training_step() -> None:
+    """The compiled snapshot of the weights is rebuilt when a parameter changes."""
+    g = synthetic_graph(16)
+    t = to_tensors(g, _action(g.nodes[-1].id))
+    model = _model(6)
+    before = model.predict(t)
+    opt = torch.optim.SGD(model.parameters(), lr=0.5)
+    model(t).pow(2).sum().backward()
+    opt.step()
+    with torch.no_grad():
+        assert not torch.allclose(model.predict(t), before, atol=1e-6)
+        assert torch.allclose(model.predict(t), model(t), atol=1e-6)
+
+
+def test_topology_region_centres_equal_the_graph_features() -> None:
+    """The per-topology matrix gives graphs.region_centres, a node in no region included."""
+    from topofold_dynamics.graphs import region_centres
+
+    g = synthetic_graph(16, seed=1)
+    topo = Topology.of(g)
+    keep = topo.member_node != 5  # node 5 left out of every region
+    topo = dataclasses.replace(topo, member_node=topo.member_node[keep],
+                               member_region=topo.member_region[keep])
+    pos = np.random.default_rng(2).normal(0.0, 0.2, (16, 3))
+    want = region_centres(pos, topo.member_node, topo.member_region, len(topo.region_ids))
+    assert np.allclose(topo.region_centres(pos), want, atol=1e-12)
+    assert np.allclose(topo.region_centres(pos)[5], pos[5])
+
+
 def _tracks(g, seq: int, graph_seq: int = 0, shift=(0.0, 0.0, 0.0), hidden=()) -> NodeTracks:
     return NodeTracks(stamp_ns=seq, frame_id="table", seq=seq, graph_seq=graph_seq, tracks=tuple(
         NodeTrack(node_id=n.id, pixel=(0.0, 0.0), p=tuple(np.add(n.p, shift)),

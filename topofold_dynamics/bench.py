@@ -1,12 +1,14 @@
 """``topofold bench dynamics``: time per frame of correct + predict + Jacobian on the CPU, for
-graphs of 16, 32, 64 and 128 nodes, against the autograd Jacobian in the same run.
+graphs of 16, 32, 64 and 128 nodes, against the torch modules and the autograd Jacobian in the
+same run.
 
 Graphs are synthetic ladders of quad regions (valid TopoGraphs with vertex, crease and sleeve
 nodes, every node in one or two regions, edges along the region contours): the model's cost
 depends on the node, edge and membership counts, not on the garment. The committed weights are
 used when present (timing does not depend on the weights). Each size: the whole frame through
 ``DynamicsPipeline.frame`` with tracks (one frame of 30 Hz feedback), with the Jacobian of 8
-feature nodes, split into its parts; and, for comparison, the autograd Jacobian alone.
+feature nodes, split into its parts; and, for comparison, predict + Jacobian through the torch
+modules (the batched tangents without the compiled pass) and the autograd Jacobian alone.
 """
 
 from __future__ import annotations
@@ -79,10 +81,10 @@ def bench_dynamics(frames: int = 200, weights_dir: Path | None = None,
     report.figure("weights", which)
     report.figure("torch_threads", threads)
     table = report.table("time per frame (ms, CPU): correct + predict + Jacobian of 8 feature "
-                         "nodes; the autograd Jacobian alone for comparison",
+                         "nodes; the torch modules and the autograd Jacobian alone for comparison",
                          ["nodes", "edges", "frame_p50", "frame_p95", "correct_p50",
-                          "predict_jacobian_p50", "messages_p50", "autograd_jacobian_p50",
-                          "speedup_vs_autograd"])
+                          "predict_jacobian_p50", "messages_p50", "torch_modules_p50",
+                          "autograd_jacobian_p50", "speedup_vs_torch", "speedup_vs_autograd"])
     rng = np.random.default_rng(0)
     for n in SIZES:
         graph = synthetic_graph(n)
@@ -120,19 +122,30 @@ def bench_dynamics(frames: int = 200, weights_dir: Path | None = None,
         g = to_tensors(graph, RobotAction(stamp_ns=0, frame_id="table", seq=0,
                                           p_robot=tuple(base[grasp]), gripper=1,
                                           grasped_node=grasp))
-        auto = []
+        auto, eager, compiled = [], [], []
         for _ in range(max(10, frames // 10)):
             t0 = time.perf_counter()
             deformation_jacobian(forward, g, list(range(8)))
-            auto.append((time.perf_counter() - t0) * 1e3)
+            t1 = time.perf_counter()
+            forward.predict_with_jacobian(g, list(range(8)), compiled=False)
+            t2 = time.perf_counter()
+            forward.predict_with_jacobian(g, list(range(8)))
+            t3 = time.perf_counter()
+            auto.append((t1 - t0) * 1e3)
+            eager.append((t2 - t1) * 1e3)
+            compiled.append((t3 - t2) * 1e3)
         p50 = {k: percentiles(v[5:], k, "ms") for k, v in parts.items()}
         pj = p50["predict_jacobian"]["predict_jacobian_ms_p50"]
-        auto50 = float(np.median(auto))
+        auto50, eager50 = float(np.median(auto)), float(np.median(eager))
         table.add(nodes=n, edges=len(graph.edges), frame_p50=p50["frame"]["frame_ms_p50"],
                   frame_p95=p50["frame"]["frame_ms_p95"],
                   correct_p50=p50["correct"]["correct_ms_p50"], predict_jacobian_p50=pj,
                   messages_p50=p50["messages"]["messages_ms_p50"],
-                  autograd_jacobian_p50=auto50, speedup_vs_autograd=auto50 / max(pj, 1e-9))
+                  torch_modules_p50=eager50, autograd_jacobian_p50=auto50,
+                  speedup_vs_torch=eager50 / max(float(np.median(compiled)), 1e-9),
+                  speedup_vs_autograd=auto50 / max(pj, 1e-9))
     report.figure("note", "frame = inputs + correct + predict + Jacobian (compute); messages "
-                  "= building the published TopoGraph/Jacobian payloads, listed apart")
+                  "= building the published TopoGraph/Jacobian payloads, listed apart; "
+                  "torch_modules = predict + Jacobian through the torch modules instead of the "
+                  "compiled pass, interleaved with it on the same graph (speedup_vs_torch)")
     return report

@@ -167,7 +167,7 @@ def _one_step(report: Report, episodes: list[Episode], models: dict[str, Forward
 def _rollouts(report: Report, episodes: list[Episode], models: dict[str, ForwardModel],
               progress: bool) -> None:
     steps = {name: model for name, model in models.items()}
-    steps_fn = {name: (lambda g, m=m: m(g)) for name, m in steps.items()}
+    steps_fn = {name: (lambda g, m=m: m.predict(g)) for name, m in steps.items()}
     steps_fn["zero motion"] = lambda g: g.positions().clone()
     steps_fn["constant velocity"] = lambda g: g.positions() + g.x[:, 3:6] / 30.0
     segs = [(ep, s) for ep in episodes for s in _fold_segments(ep)]
@@ -207,7 +207,7 @@ def _feedback(report: Report, episodes: list[Episode], name: str, model: Feedbac
         for k in range(0, len(samples), 256):
             chunk = samples[k:k + 256]
             o = batch_observed([s[0] for s in chunk])
-            p, d, _ = model(o)
+            p, d, _ = model.infer(o)
             before_p.append(o.current_estimate)
             after_p.append(p)
             true_p.append(torch.cat([s[1] for s in chunk]))

@@ -62,10 +62,10 @@ class GraphTensors:
 
 def region_centres(positions: np.ndarray, member_node: np.ndarray, member_region: np.ndarray,
                    num_regions: int) -> np.ndarray:
-    """Each node's mean of its regions' centres (region centre = mean of its nodes), [N, 3];
-    a node in no region gets its own position."""
+    """Each node's mean of its regions' centres (region centre = mean of its nodes), [N, D]
+    for positions [N, D]; a node in no region gets its own position."""
     positions = np.asarray(positions, dtype=float)
-    sums = np.zeros((num_regions, 3))
+    sums = np.zeros((num_regions, positions.shape[1]))
     np.add.at(sums, member_region, positions[member_node])
     counts = np.bincount(member_region, minlength=num_regions).clip(min=1)
     centres = sums / counts[:, None]

@@ -44,6 +44,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
+from topofold_dynamics.compiled import CompiledCore
 from topofold_dynamics.graphs import (
     EDGE_FEATURES,
     NODE_FEATURES,
@@ -201,8 +202,7 @@ class ForwardModel(nn.Module):
         return node, edge
 
     def _decode(self, h: torch.Tensor) -> torch.Tensor:
-        out = run_mlp(self.decoder, h) * self.dp_scale  # [T, N, 3]
-        return torch.cat([out[:1] + self.dp_mean, out[1:]])
+        return self._decode_scaled(run_mlp(self.decoder, h))  # [T, N, 3]
 
     def forward(self, g: GraphTensors, robot: torch.Tensor | None = None) -> torch.Tensor:
         """Predicted next node positions [N, 3]. ``robot`` [N, 3] overrides ``g.robot`` (to
@@ -212,16 +212,38 @@ class ForwardModel(nn.Module):
         h, _ = self.core(node, edge, g)
         return g.positions() + self._decode(h)[0]
 
-    def predict_with_jacobian(self, g: GraphTensors, feature_rows: list[int]
-                              ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(next positions [N, 3], J_f [3K, 3]) in one batched-tangent pass (no autograd).
-        J_f's rows are feature k's x, y, z at 3k..3k+2; columns the grasp's x, y, z."""
+    def predict(self, g: GraphTensors) -> torch.Tensor:
+        """``forward(g)`` for inference, through the compiled pass (no autograd)."""
+        with torch.no_grad():
+            node, edge = self._stack(g, g.robot, tangents=False)
+            return g.positions() + self._compiled_decode(node, edge, g)[0]
+
+    def _compiled_decode(self, node: torch.Tensor, edge: torch.Tensor, g: GraphTensors
+                         ) -> torch.Tensor:
+        """``_decode(core(node, edge))`` [T, N, 3] through :mod:`topofold_dynamics.compiled`."""
+        cc = CompiledCore.for_module(self, self.core, (self.decoder,))
+        stack, n = node.shape[:2]
+        h, _ = cc.run(node, edge, g)
+        return self._decode_scaled(torch.from_numpy(cc.decode(h, 0, n).reshape(stack, n, 3)))
+
+    def _decode_scaled(self, out: torch.Tensor) -> torch.Tensor:
+        out = out * self.dp_scale
+        return torch.cat([out[:1] + self.dp_mean, out[1:]])
+
+    def predict_with_jacobian(self, g: GraphTensors, feature_rows: list[int],
+                              compiled: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+        """(next positions [N, 3], J_f [3K, 3]) in one batched-tangent pass (no autograd),
+        compiled (default) or through the torch modules. J_f's rows are feature k's x, y, z at
+        3k..3k+2; columns the grasp's x, y, z."""
         if int(g.grasped.sum()) != 1:
             raise ValueError("the Jacobian needs exactly one grasped node")
         with torch.no_grad():
             node, edge = self._stack(g, g.robot, tangents=True)
-            h, _ = self.core(node, edge, g)
-            out = self._decode(h)
+            if compiled:
+                out = self._compiled_decode(node, edge, g)
+            else:
+                h, _ = self.core(node, edge, g)
+                out = self._decode(h)
         jac = out[1:, feature_rows].permute(1, 2, 0).reshape(-1, 3)
         return g.positions() + out[0], jac
 
@@ -266,6 +288,22 @@ class FeedbackModel(nn.Module):
         _set_normalisation(self, stats)
 
     def forward(self, o: ObservedTensors) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        node, edge = self._inputs(o)
+        h, e = self.core(node, edge, o.graph)
+        return self._outputs(o, run_mlp(self.node_decoder, h)[0],
+                             run_mlp(self.edge_decoder, e)[0])
+
+    def infer(self, o: ObservedTensors) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``forward(o)`` for inference, through the compiled pass (no autograd)."""
+        with torch.no_grad():
+            node, edge = self._inputs(o)
+            cc = CompiledCore.for_module(self, self.core,
+                                         (self.node_decoder, self.edge_decoder))
+            h, e = cc.run(node, edge, o.graph)
+            return self._outputs(o, torch.from_numpy(cc.decode(h, 0, node.shape[1])),
+                                 torch.from_numpy(cc.decode(e, 1, edge.shape[1])))
+
+    def _inputs(self, o: ObservedTensors) -> tuple[torch.Tensor, torch.Tensor]:
         g = o.graph
         grasped = g.grasped.unsqueeze(1).to(g.robot.dtype)
         x = normalise(g.x, self.x_mean, self.x_scale)
@@ -274,10 +312,12 @@ class FeedbackModel(nn.Module):
             self.robot_rel_scale
         node = torch.cat([x, self.type_embedding(g.node_type),
                           self.gripper_embedding(g.grasped), r, rel], dim=1).unsqueeze(0)
-        edge = normalise(g.edge_attr, self.e_mean, self.e_scale).unsqueeze(0)
-        h, e = self.core(node, edge, g)
-        dp = run_mlp(self.node_decoder, h)[0] * self.dp_scale + self.dp_mean
-        out = run_mlp(self.edge_decoder, e)[0] * self.edge_out_scale + self.edge_out_mean
+        return node, normalise(g.edge_attr, self.e_mean, self.e_scale).unsqueeze(0)
+
+    def _outputs(self, o: ObservedTensors, node_out: torch.Tensor, edge_out: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        dp = node_out * self.dp_scale + self.dp_mean
+        out = edge_out * self.edge_out_scale + self.edge_out_mean
         out = (out + out[o.reverse_edge]) / 2  # one answer per undirected edge
         d_ij = o.observed_max_length + out[:, 0]
         p_ij = o.edge_midpoint + out[:, 1:4]

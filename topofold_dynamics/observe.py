@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import torch
@@ -72,9 +73,33 @@ class Topology:
                 self.member_node.tobytes(), self.member_region.tobytes(), self.region_ids)
 
     def region_centres(self, positions: np.ndarray) -> np.ndarray:
-        """Each node's mean of its regions' centres (the p_c feature), [N, 3]."""
-        return region_centres(positions, self.member_node, self.member_region,
+        """Each node's mean of its regions' centres (the p_c feature), [N, 3]: graphs.py's
+        ``region_centres`` as one product with a matrix kept per topology (tested equal)."""
+        return self._centre_matrix @ np.asarray(positions, dtype=float)
+
+    @cached_property
+    def _centre_matrix(self) -> np.ndarray:
+        return region_centres(np.eye(self.num_nodes), self.member_node, self.member_region,
                               len(self.region_ids))
+
+    @cached_property
+    def directed(self) -> tuple[np.ndarray, np.ndarray]:
+        """(src, dst) [2E]: each edge as (i, j) then (j, i), so edge k's reverse is k ^ 1."""
+        i, j = self.edges.T
+        return np.stack([i, j], axis=1).reshape(-1), np.stack([j, i], axis=1).reshape(-1)
+
+    @cached_property
+    def constant_tensors(self) -> dict[str, torch.Tensor]:
+        """The GraphTensors fields fixed by the topology (built once, shared by every frame's
+        tensors: the models only read them)."""
+        src, dst = self.directed
+        n = self.num_nodes
+        return {"node_type": torch.as_tensor(self.node_types),
+                "edge_index": torch.as_tensor(np.stack([src, dst])),
+                "member_node": torch.as_tensor(self.member_node),
+                "member_region": torch.as_tensor(self.member_region),
+                "graph_of_node": torch.zeros(n, dtype=torch.long),
+                "reverse_edge": torch.arange(len(src)) ^ 1}
 
 
 class ObservationHistory:
@@ -131,9 +156,7 @@ class ObservationHistory:
         for e_k, v_k in reversed(frames[:-1]):
             cols += [e_k - est, v_k[:, None].astype(float)]
         x = np.concatenate(cols, axis=1)
-        i, j = topo.edges.T
-        src = np.stack([i, j], axis=1).reshape(-1)  # (i, j), (j, i) pairs: reverse = k ^ 1
-        dst = np.stack([j, i], axis=1).reshape(-1)
+        src, dst = topo.directed  # (i, j), (j, i) pairs: reverse = k ^ 1
         lengths = np.linalg.norm(est[dst] - est[src], axis=1)
         max_len = np.repeat(self.max_length, 2)
         both = (vis[src] & vis[dst]).astype(float)
@@ -141,25 +164,24 @@ class ObservationHistory:
                                     both[:, None]], axis=1)
         grasped = np.zeros(n, dtype=np.int64)
         robot = np.zeros((n, 3))
-        index = {nid: k for k, nid in enumerate(topo.node_ids)}
-        if action is not None and action.gripper and action.grasped_node in index:
-            grasped[index[action.grasped_node]] = 1
-            robot[index[action.grasped_node]] = action.p_robot
+        if action is not None and action.gripper and action.grasped_node in topo.node_ids:
+            k = topo.node_ids.index(action.grasped_node)
+            grasped[k] = 1
+            robot[k] = action.p_robot
         f32 = torch.float32
+        const = topo.constant_tensors
         g = GraphTensors(
-            x=torch.as_tensor(x, dtype=f32), node_type=torch.as_tensor(topo.node_types),
+            x=torch.as_tensor(x, dtype=f32), node_type=const["node_type"],
             grasped=torch.as_tensor(grasped), robot=torch.as_tensor(robot, dtype=f32),
-            edge_index=torch.as_tensor(np.stack([src, dst])),
-            edge_attr=torch.as_tensor(edge_attr, dtype=f32),
-            member_node=torch.as_tensor(topo.member_node),
-            member_region=torch.as_tensor(topo.member_region),
+            edge_index=const["edge_index"], edge_attr=torch.as_tensor(edge_attr, dtype=f32),
+            member_node=const["member_node"], member_region=const["member_region"],
             num_regions=len(topo.region_ids), node_ids=list(topo.node_ids),
-            graph_of_node=torch.zeros(n, dtype=torch.long))
+            graph_of_node=const["graph_of_node"])
         return ObservedTensors(
             graph=g, current_estimate=torch.as_tensor(est, dtype=f32),
             observed_max_length=torch.as_tensor(max_len, dtype=f32),
             edge_midpoint=torch.as_tensor((est[src] + est[dst]) / 2, dtype=f32),
-            reverse_edge=torch.arange(len(src)) ^ 1)
+            reverse_edge=const["reverse_edge"])
 
 
 def simulate_estimates(graphs: list[TopoGraph], pixel_to_table, rng: np.random.Generator,

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from msgs_json import DeformationJacobian, FoldStatus, NodeTracks, RobotAction, TopoGraph
-from topofold_dynamics.graphs import GraphTensors, region_centres
+from topofold_dynamics.graphs import GraphTensors
 from topofold_dynamics.model import FeedbackModel, ForwardModel
 from topofold_dynamics.observe import ObservationHistory, Topology, graph_from_estimates
 
@@ -59,8 +59,7 @@ def forward_tensors(topo: Topology, pos: np.ndarray, prev: np.ndarray, d_ij: np.
     x[:, 3:6] = (pos - prev) * 30.0
     x[:, 6] = np.maximum(pos[:, 2], 0.0)
     x[np.arange(n), 7 + topo.node_types] = 1.0
-    x[:, 10:13] = region_centres(pos, topo.member_node, topo.member_region,
-                                 len(topo.region_ids))
+    x[:, 10:13] = topo.region_centres(pos)
     i, j = topo.edges.T
     a, b = pos[i], pos[j]
     ab = b - a
@@ -73,8 +72,6 @@ def forward_tensors(topo: Topology, pos: np.ndarray, prev: np.ndarray, d_ij: np.
     r = np.where(norm > 1e-6, off / np.maximum(norm, 1e-12), 0.0)
     feat = np.concatenate([length[:, None], (length / d)[:, None], p_ij - (a + b) / 2, r],
                           axis=1)
-    src = np.stack([i, j], axis=1).reshape(-1)
-    dst = np.stack([j, i], axis=1).reshape(-1)
     grasped = np.zeros(n, dtype=np.int64)
     robot = np.zeros((n, 3))
     if action is not None and action.gripper and action.grasped_node in topo.node_ids:
@@ -82,14 +79,15 @@ def forward_tensors(topo: Topology, pos: np.ndarray, prev: np.ndarray, d_ij: np.
         grasped[k] = 1
         robot[k] = action.p_robot
     f32 = torch.float32
+    const = topo.constant_tensors
     return GraphTensors(
-        x=torch.as_tensor(x, dtype=f32), node_type=torch.as_tensor(topo.node_types),
+        x=torch.as_tensor(x, dtype=f32), node_type=const["node_type"],
         grasped=torch.as_tensor(grasped), robot=torch.as_tensor(robot, dtype=f32),
-        edge_index=torch.as_tensor(np.stack([src, dst])),
+        edge_index=const["edge_index"],
         edge_attr=torch.as_tensor(np.repeat(feat, 2, axis=0), dtype=f32),
-        member_node=torch.as_tensor(topo.member_node),
-        member_region=torch.as_tensor(topo.member_region), num_regions=len(topo.region_ids),
-        node_ids=list(topo.node_ids), graph_of_node=torch.zeros(n, dtype=torch.long))
+        member_node=const["member_node"], member_region=const["member_region"],
+        num_regions=len(topo.region_ids), node_ids=list(topo.node_ids),
+        graph_of_node=const["graph_of_node"])
 
 
 def jacobian_message(j: np.ndarray, stamp_ns: int, grasp_node: int, feature_nodes,
@@ -192,8 +190,7 @@ class DynamicsPipeline:
         topo, hist = self.topology, self.history
         t1 = time.perf_counter()
         if self.feedback is not None:
-            with torch.no_grad():
-                p, d, pij = self.feedback(hist.tensors(self.action))
+            p, d, pij = self.feedback.infer(hist.tensors(self.action))
             pos, d_ij, p_ij = p.double().numpy(), d[::2].double().numpy(), \
                 pij[::2].double().numpy()
         else:
@@ -212,8 +209,7 @@ class DynamicsPipeline:
         if grasped:
             nxt, jac = self.forward.predict_with_jacobian(g, rows)
         else:
-            with torch.no_grad():
-                nxt, jac = self.forward(g), None
+            nxt, jac = self.forward.predict(g), None
         nxt = nxt.double().numpy()
         if not np.isfinite(nxt).all() or (jac is not None and not torch.isfinite(jac).all()):
             raise ModelError("f_forward gave a non-finite output: frame dropped")
