@@ -865,3 +865,25 @@ def test_a_body_fold_grasps_a_node_the_camera_sees() -> None:
     plan = body_plan(g, PlannerConfig(), BASE_XY)
     assert set(plan.grasp_between or (plan.grasp_node,)) <= seen
     assert plan.reachable
+
+
+def test_a_node_unseen_as_the_fold_lets_go_is_unmeasured_not_placed() -> None:
+    """The placement measured at release counts only what the graph sees then: a feature node
+    hidden (here node 5, the sleeve's middle, under the folded fabric) is NaN, not the distance
+    of its path's end from its target (which read 0.2 cm where the sim's truth put a sleeve's
+    worst node 7 cm off); the cuff, held by the gripper, is measured."""
+    ctrl = FoldController(ControllerConfig(settle_s=0.0))
+    q, qd, t = np.array(panda.HOME_Q_RAD), np.zeros(7), 0.0
+    for _ in range(6000):
+        if ctrl.stage in ("lift", "place"):
+            hide = ctrl.stage == "place"
+            graph = _on_path(ctrl, int(t * 1e9), np.zeros(3) if hide else None, visible=False)
+        else:
+            graph = _sleeve_graph(int(t * 1e9))
+        out = ctrl.tick(ControllerInput(t, q, qd, ctrl._closed, graph))
+        q, qd, t = q + out.qd * DT, out.qd, t + DT
+        if ctrl.stage == "leave":
+            break
+    assert ctrl.stage == "leave" and ctrl.plan.feature_nodes == (5, 6)
+    errors = ctrl.place_errors_m[-1]
+    assert np.isnan(errors[0]) and np.isfinite(errors[1]) and errors[1] < 0.02

@@ -54,10 +54,17 @@ def run_trial(seed: int, mode: str, max_folds: int, garment: str, ros: bool,
                        "area_after": _finite(f.area_after),
                        "outline_ratio": _finite(f.outline_ratio),
                        "placed_error_m": _finite(f.placed_error_m),
+                       "placed_unmeasured": f.placed_unmeasured, "released": f.released,
                        "base_shift_m": _finite(f.base_shift_m),
                        "truth_error_m": _finite(f.truth_error_m),
                        "truth_errors_m": [_finite(e) for e in f.truth_errors_m],
                        "slips": f.slips} for f in r.folds]}
+
+
+def _released(fold: dict[str, Any]) -> bool:
+    """Whether a fold row let go as planned (rows written before "released" was recorded:
+    a placement error was measured)."""
+    return bool(fold.get("released", fold.get("placed_error_m") is not None))
 
 
 def _finite(x: float) -> float | None:
@@ -186,7 +193,7 @@ def _fold_effects(report: Report, rows: list[dict[str, Any]], modes: list[str]) 
         shifts: dict[str, list[float]] = {k: [] for k in FOLD_GROUPS}
         given_up = dict.fromkeys(FOLD_GROUPS, 0)
         for key, f in _grouped_folds(rows, m):
-            if f["placed_error_m"] is None or not f["area_after"] or not f["area_before"]:
+            if not _released(f) or not f["area_after"] or not f["area_before"]:
                 given_up[key] += 1
             else:
                 groups[key].append(f["area_after"] / f["area_before"])

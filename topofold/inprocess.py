@@ -35,7 +35,11 @@ class FoldRecord:
     grasp_node: int
     feature_nodes: tuple[int, ...]
     note: str = ""  # the plan's note, e.g. "hem corner 1 of 2"
-    placed_error_m: float = float("nan")  # max feature-target distance at release
+    # The max feature-target distance at release over the nodes the graph saw then (NaN if it
+    # saw none, or the fold never released); placed_unmeasured counts the nodes it did not see.
+    placed_error_m: float = float("nan")
+    placed_unmeasured: int = 0
+    released: bool = False  # the fold let go as planned (False: given up before its place)
     settled_error_m: float = float("nan")  # the same once the cloth settled, arm home
     placed_errors_m: tuple[float, ...] = ()  # per feature node, in feature_nodes order
     settled_errors_m: tuple[float, ...] = ()
@@ -255,8 +259,13 @@ def run_fold(seed: int, jacobian: str = "sim_fd", max_sim_s: float = 150.0,
                 if ctrl.stage == "leave" and last_stage != "leave":
                     _measure_truth_errors(current, session)  # before a Nudge moves the cloth
                 if last_stage == "place" and ctrl.stage == "leave" and ctrl.place_errors_m:
-                    current.placed_error_m = float(ctrl.place_errors_m[-1].max())
-                    current.placed_errors_m = tuple(float(e) for e in ctrl.place_errors_m[-1])
+                    errors = ctrl.place_errors_m[-1]
+                    seen = np.isfinite(errors)
+                    current.released = True
+                    current.placed_error_m = float(errors[seen].max()) if seen.any() else \
+                        float("nan")
+                    current.placed_unmeasured = int((~seen).sum())
+                    current.placed_errors_m = tuple(float(e) for e in errors)
                     current.slips = ctrl.slips
             last_stage = ctrl.stage
             if on_tick is not None:

@@ -70,14 +70,17 @@ def _one(args: argparse.Namespace) -> int:
     report = Report(command=f"topofold control fold --seed {args.seed} "
                             f"--jacobian {args.jacobian}")
     table = report.table("folds", ["fold", "kind", "part", "features", "placed_error_m",
-                                   "settled_error_m", "within_2cm", "placed_within_2cm",
+                                   "placed_unmeasured", "settled_error_m", "within_2cm",
+                                   "placed_within_2cm",
                                    "settled_node_errors_cm", "jacobian_share", "slips"])
     for k, f in enumerate(r.folds):
         ticks = sum(f.modes.values()) or 1
         table.add(fold=k + 1, kind=f.kind, part=f.note, features=len(f.feature_nodes),
                   placed_error_m=f.placed_error_m, settled_error_m=f.settled_error_m,
                   within_2cm=bool(f.settled_error_m <= PLACE_TOLERANCE_M),
-                  placed_within_2cm=bool(f.placed_error_m <= PLACE_TOLERANCE_M),
+                  placed_unmeasured=f.placed_unmeasured,
+                  placed_within_2cm=bool(f.placed_error_m <= PLACE_TOLERANCE_M
+                                         and f.placed_unmeasured == 0),
                   settled_node_errors_cm=_node_errors_cm(f.feature_nodes, f.settled_errors_m),
                   jacobian_share=f.modes.get("jacobian", 0) / ticks, slips=f.slips)
     report.figure("seed", args.seed)

@@ -210,6 +210,7 @@ class FoldController:
         self._rows: list[int] = []
         self._grasp_row = 0
         self._grasp_offset = np.zeros(3)
+        # per released fold, each feature node's distance from its target (NaN: unseen)
         self.place_errors_m: list[np.ndarray] = []
         self.start_positions = np.zeros((0, 3))  # the plan's feature nodes when it started
         self._finish_goal: np.ndarray | None = None  # the drag's end, once the place path ends
@@ -417,16 +418,19 @@ class FoldController:
         graph = inp.graph
         pos = _positions(graph, self.plan)
         k = len(self.plan.feature_nodes)
+        seen = {n.id for n in graph.nodes if n.visible}
+        measured = np.array([i in pos and i in seen for i in self._rows])
         if self._finish_goal is not None:
-            observed = np.array([pos.get(i, self.traj.targets[j])
+            observed = np.array([pos[i] if measured[j] else self.traj.targets[j]
                                  for j, i in enumerate(self._rows)])
-            return self._finish_place(grasp_now, observed, k)
+            if not measured[self._grasp_row]:  # held: the arm knows where it is
+                observed[self._grasp_row] = grasp_now - self._grasp_offset
+            measured[self._grasp_row] = True
+            return self._finish_place(grasp_now, observed, k, measured)
         lift = self.stage == "lift"
         lift_len, place_len = self.traj.path_length_m()
         duration = max(1.0, (lift_len if lift else place_len) / self.cfg.fold_speed_m_s)
         want = self.traj.lift(self.tau) if lift else self.traj.place(self.tau)
-        seen = {n.id for n in graph.nodes if n.visible}
-        measured = np.array([i in pos and i in seen for i in self._rows])
         # A node not measured this tick stays on its path.
         observed = np.array([pos[i] if measured[k] else want[k]
                              for k, i in enumerate(self._rows)])
@@ -448,7 +452,7 @@ class FoldController:
                             f"cannot follow its path): released where it is")
             self._finish_goal = grasp_now.copy()
             self._finish_ticks = self._drag_ticks = 0
-            return self._finish_place(grasp_now, observed, k)
+            return self._finish_place(grasp_now, observed, k, measured)
         if np.linalg.norm(grasp_want - grasp_now) <= self.cfg.max_lag_m:
             self.tau = min(1.0, self.tau + self.dt / duration)
         nxt = self.traj.lift(self.tau) if lift else self.traj.place(self.tau)
@@ -481,7 +485,7 @@ class FoldController:
             else:
                 self._finish_goal = grasp_now + self._drag_vector()
                 self._finish_ticks = self._drag_ticks = 0
-                return self._finish_place(grasp_now, observed, k)
+                return self._finish_place(grasp_now, observed, k, measured)
         return v
 
     def _drag_vector(self) -> np.ndarray:
@@ -494,9 +498,12 @@ class FoldController:
             self.cfg.place_drag_m
         return drag * away
 
-    def _finish_place(self, grasp_now: np.ndarray, observed: np.ndarray, k: int
-                      ) -> np.ndarray:
-        """Drag on (if configured), dwell, then release and measure the placement."""
+    def _finish_place(self, grasp_now: np.ndarray, observed: np.ndarray, k: int,
+                      measured: np.ndarray) -> np.ndarray:
+        """Drag on (if configured), dwell, then release and measure the placement: per feature
+        node its distance from its target, NaN for a node the graph did not see as it let go
+        (unmeasured, not "on its path": a sleeve fold's worst node read 0.2 cm that way while
+        the sim's truth put it 7 cm off)."""
         assert self._finish_goal is not None and self.traj is not None
         self.mode = "fallback"
         self._drag_ticks += 1
@@ -507,7 +514,8 @@ class FoldController:
         self._finish_ticks += 1
         if self._finish_ticks <= round(self.cfg.place_dwell_s * self.cfg.rate_hz):
             return np.zeros(3)
-        self.place_errors_m.append(np.linalg.norm(observed[:k] - self.traj.targets[:k], axis=1))
+        err = np.linalg.norm(observed[:k] - self.traj.targets[:k], axis=1)
+        self.place_errors_m.append(np.where(measured[:k], err, np.nan))
         self.last_fold_targets = (self.plan.feature_nodes, self.traj.targets[:k].copy())
         self._then = self.plan.then  # released as planned: the fold's next part is due
         if self.cfg.open_loop:
