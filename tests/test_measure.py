@@ -100,3 +100,26 @@ def test_bench_fold_reports_where_the_folds_left_the_feature_nodes_in_truth() ->
     assert sleeve["nodes_within_2cm"] == pytest.approx(0.5)
     assert got[("full", "first body")]["nodes_within_5cm"] == pytest.approx(0.5)
     assert got[("open_loop", "first body")]["nodes_within_5cm"] == 0.0
+
+
+def test_bench_fold_compares_modes_seed_by_seed() -> None:
+    """The Wilson interval of a rate, and the paired table: seeds only one mode folds (sign
+    test) and the area each leaves on the same seed (Wilcoxon)."""
+    from topofold.benchfold import _paired, wilson_interval
+
+    lo, hi = wilson_interval(20, 20)
+    assert lo == pytest.approx(0.839, abs=1e-3) and hi == 1.0
+    lo, hi = wilson_interval(17, 20)
+    assert lo == pytest.approx(0.640, abs=1e-3) and hi == pytest.approx(0.948, abs=1e-3)
+    seeds = list(range(12))
+    rows = {}
+    for s in seeds:
+        rows[(s, "full")] = {"success": True, "area_ratio": 0.25 + 0.001 * s}
+        rows[(s, "open_loop")] = {"success": s >= 8, "area_ratio": 0.45 + 0.001 * s}
+    r = Report(command="topofold bench fold")
+    _paired(r, rows, seeds, ["full", "open_loop"])
+    row = r.tables[0].rows[0]
+    assert (row["both"], row["only_first"], row["only_second"]) == (4, 8, 0)
+    assert row["sign_test_p"] == pytest.approx(2 * 0.5 ** 8)
+    assert row["first_less_area"] == 12 and row["area_diff_mean"] == pytest.approx(-0.2)
+    assert row["wilcoxon_p"] < 0.01

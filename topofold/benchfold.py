@@ -151,19 +151,22 @@ def bench_fold(seeds: list[int], modes: list[str], max_folds: int = 4, garment: 
                   f"{'success' if row['success'] else 'fail'}, area {row['area_ratio']:.3f}, "
                   f"{row['folds_used']} folds, {row['wall_s']:.0f} s wall "
                   f"({time.monotonic() - t0:.0f} s elapsed)", flush=True)
-    summary = report.table("per mode", ["mode", "trials", "success_rate", "area_ratio_mean",
-                                        "folds_mean", "max_diameter_cm_mean", "wall_s_mean",
-                                        "cloth_exploded"])
+    summary = report.table("per mode", ["mode", "trials", "success_rate", "success_ci95",
+                                        "area_ratio_mean", "folds_mean",
+                                        "max_diameter_cm_mean", "wall_s_mean", "cloth_exploded"])
     for m in modes:
         rs = [rows[(s, m)] for s in seeds]
+        lo, hi = wilson_interval(sum(bool(r["success"]) for r in rs), len(rs))
         summary.add(mode=m, trials=len(rs), success_rate=float(np.mean([r["success"]
                                                                          for r in rs])),
+                    success_ci95=f"{lo:.2f}-{hi:.2f}",
                     area_ratio_mean=float(np.mean([r["area_ratio"] for r in rs])),
                     folds_mean=float(np.mean([r["folds_used"] for r in rs])),
                     max_diameter_cm_mean=float(np.mean([r["max_diameter_m"] for r in rs])) * 100,
                     wall_s_mean=float(np.mean([r["wall_s"] for r in rs])),
                     cloth_exploded=sum(bool(r.get("exploded")) for r in rs))
         report.figure(f"{m}_success_rate", float(np.mean([r["success"] for r in rs])))
+    _paired(report, rows, seeds, modes)
     _fold_effects(report, [rows[(s, m)] for m in modes for s in seeds], modes)
     _truth_errors(report, [rows[(s, m)] for m in modes for s in seeds], modes)
     per = report.table("per trial", ["seed", "mode", "success", "area_ratio", "folds_used",
@@ -175,6 +178,49 @@ def bench_fold(seeds: list[int], modes: list[str], max_folds: int = 4, garment: 
                     folds_used=r["folds_used"], max_diameter_m=r["max_diameter_m"],
                     sim_s=r["sim_s"], wall_s=r["wall_s"], message=r["message"])
     return report
+
+
+def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval of a success rate (95 % at z = 1.96): on 20 trials, 20 of 20
+    reads 0.84-1.00 and 17 of 20 0.64-0.95."""
+    if trials <= 0:
+        return 0.0, 1.0
+    p = successes / trials
+    d = 1.0 + z * z / trials
+    centre = (p + z * z / (2 * trials)) / d
+    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / d
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def _paired(report: Report, rows: dict[tuple[int, str], dict[str, Any]], seeds: list[int],
+            modes: list[str]) -> None:
+    """Each pair of modes on the same seeds (the same jacket, fling and nudge): the seeds only
+    one of them folds, an exact sign test on those (two-sided), and the paired area: how often
+    the first mode leaves less, the mean difference and a Wilcoxon signed-rank test. A rate
+    of 20 trials moves by about two jackets with float-level changes (README), so this says
+    whether a difference between modes is more than that."""
+    from scipy.stats import binomtest, wilcoxon
+
+    if len(modes) < 2:
+        return
+    table = report.table("paired modes (same seeds): success only in one, and the area left",
+                         ["modes", "seeds", "both", "only_first", "only_second",
+                          "sign_test_p", "first_less_area", "area_diff_mean", "wilcoxon_p"])
+    for i, a in enumerate(modes):
+        for b in modes[i + 1:]:
+            sa = np.array([bool(rows[(s, a)]["success"]) for s in seeds])
+            sb = np.array([bool(rows[(s, b)]["success"]) for s in seeds])
+            area_a = np.array([rows[(s, a)]["area_ratio"] for s in seeds], dtype=float)
+            area_b = np.array([rows[(s, b)]["area_ratio"] for s in seeds], dtype=float)
+            only_a, only_b = int((sa & ~sb).sum()), int((sb & ~sa).sum())
+            diff = area_a - area_b
+            table.add(modes=f"{a} vs {b}", seeds=len(seeds), both=int((sa & sb).sum()),
+                      only_first=only_a, only_second=only_b,
+                      sign_test_p=float(binomtest(only_a, only_a + only_b).pvalue)
+                      if only_a + only_b else 1.0,
+                      first_less_area=int((diff < 0).sum()), area_diff_mean=float(diff.mean()),
+                      wilcoxon_p=float(wilcoxon(area_a, area_b).pvalue)
+                      if np.any(diff != 0) else 1.0)
 
 
 def _fold_effects(report: Report, rows: list[dict[str, Any]], modes: list[str]) -> None:
