@@ -53,13 +53,13 @@ def _mlp(x, wf, woff, wshape, bf, boff, m, n):
 
 
 @njit(cache=True)
-def _add_rows(out, out_rows, src, src_rows, scale=1.0):
-    """out[out_rows[m]] += scale * src[src_rows[m]] for every m (loops: no temporaries)."""
+def _add_rows(out, out_rows, src, src_rows):
+    """out[out_rows[m]] += src[src_rows[m]] for every m (loops: no temporaries)."""
     cols = out.shape[1]
     for m in range(out_rows.shape[0]):
         o, s = out_rows[m], src_rows[m]
         for j in range(cols):
-            out[o, j] += scale * src[s, j]
+            out[o, j] += src[s, j]
 
 
 @njit(cache=True)
