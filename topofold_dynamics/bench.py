@@ -136,16 +136,17 @@ def bench_dynamics(frames: int = 200, weights_dir: Path | None = None,
             compiled.append((t3 - t2) * 1e3)
         p50 = {k: percentiles(v[5:], k, "ms") for k, v in parts.items()}
         pj = p50["predict_jacobian"]["predict_jacobian_ms_p50"]
-        auto50, eager50 = float(np.median(auto)), float(np.median(eager))
+        auto50, eager50, comp50 = (float(np.median(x)) for x in (auto, eager, compiled))
         table.add(nodes=n, edges=len(graph.edges), frame_p50=p50["frame"]["frame_ms_p50"],
                   frame_p95=p50["frame"]["frame_ms_p95"],
                   correct_p50=p50["correct"]["correct_ms_p50"], predict_jacobian_p50=pj,
                   messages_p50=p50["messages"]["messages_ms_p50"],
                   torch_modules_p50=eager50, autograd_jacobian_p50=auto50,
-                  speedup_vs_torch=eager50 / max(float(np.median(compiled)), 1e-9),
-                  speedup_vs_autograd=auto50 / max(pj, 1e-9))
+                  speedup_vs_torch=eager50 / max(comp50, 1e-9),
+                  speedup_vs_autograd=auto50 / max(comp50, 1e-9))
     report.figure("note", "frame = inputs + correct + predict + Jacobian (compute); messages "
                   "= building the published TopoGraph/Jacobian payloads, listed apart; "
                   "torch_modules = predict + Jacobian through the torch modules instead of the "
-                  "compiled pass, interleaved with it on the same graph (speedup_vs_torch)")
+                  "compiled pass; both speedups against the compiled predict + Jacobian, "
+                  "timed interleaved with them on the same graph")
     return report

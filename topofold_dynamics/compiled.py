@@ -1,9 +1,9 @@
 """The GNN core's inference pass compiled with numba: the same arithmetic as
 :class:`topofold_dynamics.model.GraphNet` and ``run_mlp`` over a [T, N, ·] stack of primal and
-tangents, in one call instead of ~700 small torch ops.
+tangents, in one call instead of hundreds of small torch ops.
 
 Why: at the paper's sizes (MLPs 2×32, 64 nodes) a torch pass is bound by per-op dispatch, not
-arithmetic (profiled: the matrix products are a fifth of its time), and the frame budget the
+arithmetic (profiled: its 36 matrix products are a fifth of its time), and the frame budget the
 dynamics node needs at 30 Hz is ~3 ms for correct + predict + Jacobian (issue 4). Training
 stays in torch (autograd); this is inference only, rebuilt from the module whenever a weight
 changed (``CompiledCore.for_module`` checks the parameters' versions), and tested equal to the
@@ -150,7 +150,7 @@ class CompiledCore:
                    ) -> CompiledCore:
         """The module's cached snapshot, rebuilt when a parameter changed since (an optimiser
         step or ``load_state_dict`` bumps the tensors' versions). The parameter list is kept
-        from the first call: walking the module tree each frame cost 0.5 ms."""
+        from the first call: walking the module tree each frame cost 0.5 ms (under cProfile)."""
         params = getattr(module, "_compiled_params", None)
         if params is None:
             params = module._compiled_params = list(module.parameters())
@@ -168,7 +168,7 @@ class CompiledCore:
         src, dst = (x.numpy() for x in g.edge_index)
         mn, mr = g.member_node.numpy(), g.member_region.numpy()
         use_regions = self.regions and len(mn) > 0
-        count = np.bincount(mn, minlength=n) if len(mn) else np.zeros(n)
+        count = np.bincount(mn, minlength=n)
         inv_count = (1.0 / np.maximum(count, 1.0)).astype(self.dtype)
         return _core(self._rows(node), self._rows(edge),
                      stack, src, dst, mn, mr, int(g.num_regions), inv_count, self.steps,

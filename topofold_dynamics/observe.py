@@ -101,6 +101,28 @@ class Topology:
                 "graph_of_node": torch.zeros(n, dtype=torch.long),
                 "reverse_edge": torch.arange(len(src)) ^ 1}
 
+    def graph_tensors(self, x: np.ndarray, edge_attr: np.ndarray, action: RobotAction | None
+                      ) -> GraphTensors:
+        """GraphTensors over this topology: node features ``x`` [N, F], features per directed
+        edge ``edge_attr`` [2E, Fe] (``directed`` order) and the grasp of ``action`` (the
+        robot position on the grasped node while the gripper holds one of this graph's)."""
+        n = self.num_nodes
+        grasped = np.zeros(n, dtype=np.int64)
+        robot = np.zeros((n, 3))
+        if action is not None and action.gripper and action.grasped_node in self.node_ids:
+            k = self.node_ids.index(action.grasped_node)
+            grasped[k] = 1
+            robot[k] = action.p_robot
+        f32 = torch.float32
+        const = self.constant_tensors
+        return GraphTensors(
+            x=torch.as_tensor(x, dtype=f32), node_type=const["node_type"],
+            grasped=torch.as_tensor(grasped), robot=torch.as_tensor(robot, dtype=f32),
+            edge_index=const["edge_index"], edge_attr=torch.as_tensor(edge_attr, dtype=f32),
+            member_node=const["member_node"], member_region=const["member_region"],
+            num_regions=len(self.region_ids), node_ids=list(self.node_ids),
+            graph_of_node=const["graph_of_node"])
+
 
 class ObservationHistory:
     """The last ``history`` frames of estimates of one topology; see the module docstring."""
@@ -162,21 +184,9 @@ class ObservationHistory:
         both = (vis[src] & vis[dst]).astype(float)
         edge_attr = np.concatenate([lengths[:, None], max_len[:, None], est[dst] - est[src],
                                     both[:, None]], axis=1)
-        grasped = np.zeros(n, dtype=np.int64)
-        robot = np.zeros((n, 3))
-        if action is not None and action.gripper and action.grasped_node in topo.node_ids:
-            k = topo.node_ids.index(action.grasped_node)
-            grasped[k] = 1
-            robot[k] = action.p_robot
+        g = topo.graph_tensors(x, edge_attr, action)
         f32 = torch.float32
         const = topo.constant_tensors
-        g = GraphTensors(
-            x=torch.as_tensor(x, dtype=f32), node_type=const["node_type"],
-            grasped=torch.as_tensor(grasped), robot=torch.as_tensor(robot, dtype=f32),
-            edge_index=const["edge_index"], edge_attr=torch.as_tensor(edge_attr, dtype=f32),
-            member_node=const["member_node"], member_region=const["member_region"],
-            num_regions=len(topo.region_ids), node_ids=list(topo.node_ids),
-            graph_of_node=const["graph_of_node"])
         return ObservedTensors(
             graph=g, current_estimate=torch.as_tensor(est, dtype=f32),
             observed_max_length=torch.as_tensor(max_len, dtype=f32),

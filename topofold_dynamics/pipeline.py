@@ -72,22 +72,7 @@ def forward_tensors(topo: Topology, pos: np.ndarray, prev: np.ndarray, d_ij: np.
     r = np.where(norm > 1e-6, off / np.maximum(norm, 1e-12), 0.0)
     feat = np.concatenate([length[:, None], (length / d)[:, None], p_ij - (a + b) / 2, r],
                           axis=1)
-    grasped = np.zeros(n, dtype=np.int64)
-    robot = np.zeros((n, 3))
-    if action is not None and action.gripper and action.grasped_node in topo.node_ids:
-        k = topo.node_ids.index(action.grasped_node)
-        grasped[k] = 1
-        robot[k] = action.p_robot
-    f32 = torch.float32
-    const = topo.constant_tensors
-    return GraphTensors(
-        x=torch.as_tensor(x, dtype=f32), node_type=const["node_type"],
-        grasped=torch.as_tensor(grasped), robot=torch.as_tensor(robot, dtype=f32),
-        edge_index=const["edge_index"],
-        edge_attr=torch.as_tensor(np.repeat(feat, 2, axis=0), dtype=f32),
-        member_node=const["member_node"], member_region=const["member_region"],
-        num_regions=len(topo.region_ids), node_ids=list(topo.node_ids),
-        graph_of_node=const["graph_of_node"])
+    return topo.graph_tensors(x, np.repeat(feat, 2, axis=0), action)
 
 
 def jacobian_message(j: np.ndarray, stamp_ns: int, grasp_node: int, feature_nodes,
