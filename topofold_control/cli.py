@@ -2,6 +2,7 @@
 
     topofold control fold --seed 0                  # fold one jacket, per-fold errors
     topofold control fold --seeds 0..9 [--json]     # the table over seeds (2 workers)
+    topofold control hem-study --seeds 0..9         # a hem fold replayed: one pinch vs two
 
 Ground-truth graph from the sim, deformation Jacobian from the sim's own finite differences
 (``--jacobian sim_fd``, default) or none (``--jacobian none``: the grasp point's path).
@@ -47,9 +48,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--place-dwell-s", type=float, default=None,
                    help="hold still before release (default: the config's)")
     add_json_flag(p)
+    _add_hem_study(verbs)
+
+
+def _add_hem_study(verbs) -> None:
+    p = verbs.add_parser("hem-study", help="a body fold's hem replayed without the arm: one "
+                                           "pinch between the corners, one per corner, the "
+                                           "whole hem (topofold_control.hem_study)")
+    p.add_argument("--seeds", type=seed_range, default=seed_range("0..9"))
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--cases", default="one,two,hem,one@bend=0.2,two@bend=0",
+                   help="comma-separated: one|two|hem, optionally @bend=B (bending "
+                        "stiffness per sweep; the sim's is 0.02)")
+    p.add_argument("--fold", choices=["hem", "sleeve"], default="hem",
+                   help="replay each seed's first body fold of a hem, or first sleeve fold "
+                        "(cases one, all)")
+    p.add_argument("--png", default=None, help="the first seed's picture, PNG")
+    add_json_flag(p)
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.verb == "hem-study":
+        return _hem_study(args)
     if args.seeds:
         return _many(args)
     return _one(args)
@@ -93,6 +113,61 @@ def _one(args: argparse.Namespace) -> int:
     report.figure("wall_s", r.wall_s)
     report.figure("tick_ms_mean", float(np.mean(r.tick_ms)) if r.tick_ms else float("nan"))
     report.figure("message", r.message)
+    report.emit(args.json)
+    return 0
+
+
+def _hem_study_seed(seed: int, cases: tuple[str, ...], fold: str, png: str | None):
+    from topofold_control.hem_study import draw, study_seed
+
+    results, case = study_seed(seed, cases, fold)
+    if png and case is not None:
+        draw(case, results, png)
+    return [(r.case, r.held_vertices, r.node_errors_m, r.released_errors_m, r.past_target_m)
+            for r in results]
+
+
+def _hem_study(args: argparse.Namespace) -> int:
+    from concurrent.futures import ProcessPoolExecutor
+
+    from topofold_control.hem_study import parse_case
+
+    cases = tuple(args.cases.split(","))
+    for spec in cases:
+        parse_case(spec)  # a bad case fails here, before any seed runs
+    report = Report(command=f"topofold control hem-study --seeds {args.seeds[0]}.."
+                            f"{args.seeds[-1]} --fold {args.fold} --cases {args.cases}")
+    pngs = [args.png if k == 0 else None for k in range(len(args.seeds))]
+    with ProcessPoolExecutor(max_workers=max(1, args.workers)) as pool:
+        futures = [pool.submit(_hem_study_seed, s, cases, args.fold, p)
+                   for s, p in zip(args.seeds, pngs, strict=True)]
+        per_seed = []
+        for seed, fut in zip(args.seeds, futures, strict=True):
+            per_seed.append(fut.result())
+            print(f"[hem-study] seed {seed}: " + (", ".join(
+                f"{c} {max(e.values()) * 100:.1f} cm" for c, _, e, _, _ in per_seed[-1])
+                or f"no {args.fold} fold"), file=sys.stderr, flush=True)
+    table = report.table("per seed and case (errors of the fold's feature nodes, cm)",
+                         ["seed", "case", "held_vertices", "released_worst_cm",
+                          "settled_worst_cm", "settled_node_errors_cm", "past_target_cm"])
+    by_case: dict[str, list[float]] = {}
+    for seed, rows in zip(args.seeds, per_seed, strict=True):
+        for case, held, settled, released, past in rows:
+            table.add(seed=seed, case=case, held_vertices=held,
+                      released_worst_cm=round(max(released.values()) * 100, 1),
+                      settled_worst_cm=round(max(settled.values()) * 100, 1),
+                      settled_node_errors_cm=" ".join(f"{i}:{e * 100:.1f}"
+                                                      for i, e in settled.items()),
+                      past_target_cm=" ".join(f"{i}:{e * 100:+.1f}" for i, e in past.items()))
+            by_case.setdefault(case, []).append(max(settled.values()))
+    summary = report.table("per case (worst feature node once settled)",
+                           ["case", "folds", "within_2cm", "median_cm", "max_cm"])
+    for case, worst in by_case.items():
+        summary.add(case=case, folds=len(worst), within_2cm=int(np.sum(np.array(worst) <= 0.02)),
+                    median_cm=round(float(np.median(worst)) * 100, 1),
+                    max_cm=round(float(np.max(worst)) * 100, 1))
+    if args.png:
+        report.figure("picture", args.png)
     report.emit(args.json)
     return 0
 

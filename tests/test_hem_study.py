@@ -1,0 +1,50 @@
+"""The hem study's replay (topofold_control.hem_study) on a flat jacket: what is held is carried
+exactly, and a pinch between the hem corners lets them fall where two pinches do not."""
+
+import numpy as np
+import pytest
+
+from topofold_control.hem_study import HemCase, parse_case, replay
+from topofold_control.planner import Crease, FoldPlan, PlannerConfig
+from topofold_sim.cloth import ClothConfig, PBDCloth
+from topofold_sim.garment import JacketParams, build_jacket_mesh
+from topofold_sim.truth import TruthGraph
+
+HEM_RIGHT, HEM_LEFT = 0, 9
+
+
+@pytest.fixture(scope="module")
+def flat_case() -> HemCase:
+    mesh = build_jacket_mesh(JacketParams())
+    truth = TruthGraph(mesh)
+    vertex = truth.node_vertices()
+    x = mesh.rest.copy()
+    x[:, 2] += ClothConfig().radius_m
+    cloth = PBDCloth(mesh.triangles, mesh.rest, x)
+    hem = x[[vertex[HEM_RIGHT], vertex[HEM_LEFT]]]
+    top = x[vertex[4]]  # a neck point: the crease halfway up the body
+    crease = Crease(np.array([0.0, (hem[:, 1].mean() + top[1]) / 2, 0.0]),
+                    np.array([1.0, 0.0, 0.0]))
+    targets = crease.mirror(hem) * [1, 1, 0] + [0, 0, PlannerConfig().place_height_m]
+    plan = FoldPlan("body", HEM_RIGHT, crease, (HEM_RIGHT, HEM_LEFT), targets, True,
+                    grasp_between=(HEM_RIGHT, HEM_LEFT))
+    return HemCase(0, cloth, plan, vertex, 1.0 / 240.0)
+
+
+def test_held_corners_reach_their_targets_and_one_pinch_between_them_does_not(flat_case):
+    two = replay(flat_case, "two", settle_s=0.2)
+    one = replay(flat_case, "one", settle_s=0.2)
+    assert max(two.released_errors_m.values()) < 1e-3  # carried exactly, let go on target
+    # the hem hangs from the middle pinch: its corners arrive far from their targets
+    assert max(one.released_errors_m.values()) > max(two.released_errors_m.values()) + 0.05
+    assert two.held_vertices > 0 and one.held_vertices > 0
+    assert flat_case.cloth.x.shape == two.final_positions.shape  # the case's cloth untouched
+
+
+def test_case_specs_parse_and_bad_ones_name_the_choices():
+    assert parse_case("one") == ("one", None)
+    assert parse_case("two@bend=0") == ("two", 0.0)
+    with pytest.raises(ValueError, match="one of"):
+        parse_case("three")
+    with pytest.raises(ValueError, match="@bend"):
+        parse_case("one@stretch=1")

@@ -1,0 +1,235 @@
+"""What a body fold's placement owes to the single pinch (``topofold control hem-study``).
+
+The controller's first body fold of a seed (ground-truth graph, the sim's J_f) is stopped as
+its approach begins; from a copy of the cloth at that instant the same fold is replayed
+kinematically, without the arm: the held fabric patches move rigidly along the controller's
+own fold trajectory (``FoldTrajectory``: every held point on its circle about the crease, at
+the controller's fold speed), are let go, and the cloth settles. What differs between the
+cases is only what is held:
+
+- ``one``: one patch between the hem corners, 1.5 cm inside the edge (the controller's grasp
+  of a hem), dragged 3 cm on before the release as the controller does;
+- ``two``: a patch at each hem corner (two grippers);
+- ``hem``: five patches along the hem edge;
+- ``all``: a patch at every feature node (for a sleeve fold: the whole sleeve axis; ``one`` is
+  then the controller's pinch at the cuff);
+- ``one_bend_B``: ``one`` with the cloth's bending stiffness B per sweep (default 0.02).
+
+A patch is what the sim's gripper takes there (``scene.Grasp.select``: the top of the stack
+within 3 cm). Every feature node of the fold (its vertex nodes) is measured against the
+controller's target once settled: the same 2 cm criterion as ``topofold control fold``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from topofold_control.controller import ControllerConfig
+from topofold_control.planner import FoldPlan, PlannerConfig
+from topofold_control.trajectory import FoldTrajectory
+from topofold_sim.cloth import PBDCloth
+from topofold_sim.scene import Grasp, GraspConfig
+
+STRATEGIES = ("one", "two", "hem", "all")
+FOLDS = ("hem", "sleeve")
+HEM_PATCHES = 5
+
+
+@dataclass
+class HemCase:
+    """A body fold about to start: the cloth, the plan and the feature nodes' vertices."""
+
+    seed: int
+    cloth: PBDCloth
+    plan: FoldPlan
+    node_vertex: dict[int, int]
+    dt_s: float
+
+
+@dataclass
+class HemResult:
+    seed: int
+    case: str
+    held_vertices: int
+    node_errors_m: dict[int, float]
+    released_errors_m: dict[int, float]  # as the patches let go
+    past_target_m: dict[int, float]  # settled, along the crease's normal (< 0: short of it)
+    final_positions: np.ndarray
+
+    @property
+    def worst_m(self) -> float:
+        return max(self.node_errors_m.values())
+
+
+class _CapturedError(Exception):
+    pass
+
+
+def capture(seed: int, fold: str = "hem", max_sim_s: float = 150.0) -> HemCase | None:
+    """Run the controller on ``seed`` until its first ``fold`` starts: "hem", a body fold with
+    a hem grasp (between two corners), or "sleeve"; None if none does within ``max_sim_s``."""
+    if fold not in FOLDS:
+        raise ValueError(f"fold {fold!r}: use one of {FOLDS}")
+    from topofold.inprocess import run_fold
+
+    got: dict[str, HemCase] = {}
+
+    def on_tick(session, ctrl) -> None:
+        plan = ctrl.plan
+        if ctrl.stage == "approach" and plan is not None and (
+                (fold == "hem" and plan.kind == "body" and plan.grasp_between)
+                or (fold == "sleeve" and plan.kind.startswith("sleeve"))):
+            truth = session.truth
+            got["case"] = HemCase(
+                seed, session.bench.cloth.solver.fork(), plan,
+                truth.node_vertices(),
+                session.bench.cfg.physics_dt_s)
+            raise _CapturedError
+
+    try:
+        run_fold(seed, max_sim_s=max_sim_s, on_tick=on_tick,
+                 controller_cfg=ControllerConfig(planner=PlannerConfig()))
+    except _CapturedError:
+        pass
+    return got.get("case")
+
+
+def _patch_points(case: HemCase, strategy: str, inset_m: float) -> np.ndarray:
+    x = case.cloth.x
+    if strategy == "all":
+        return np.stack([x[case.node_vertex[i]] for i in case.plan.feature_nodes])
+    if not case.plan.grasp_between:
+        if strategy == "one":
+            return x[case.node_vertex[case.plan.grasp_node]][None]
+        raise ValueError(f"strategy {strategy!r} needs a hem (two corners): use one or all")
+    a, b = (x[case.node_vertex[i]] for i in case.plan.grasp_between)
+    crease = case.plan.crease
+    if strategy == "one":
+        g = (a + b) / 2
+        inward = -crease.normal() * np.sign(crease.signed_distance(g)[0])
+        g = g.copy()
+        g[:2] += inset_m * inward[:2]
+        return g[None]
+    if strategy == "two":
+        return np.stack([a, b])
+    if strategy == "hem":
+        return np.stack([a + (b - a) * k / (HEM_PATCHES - 1) for k in range(HEM_PATCHES)])
+    raise ValueError(f"strategy {strategy!r}: use one of {STRATEGIES}")
+
+
+def replay(case: HemCase, strategy: str, bend_stiffness: float | None = None,
+           cfg: ControllerConfig | None = None, settle_s: float = 2.0,
+           on_settle=None) -> HemResult:
+    """The fold replayed with ``strategy``'s patches held (module docstring)."""
+    cfg = cfg or ControllerConfig()
+    cloth = case.cloth.fork()
+    if bend_stiffness is not None:
+        cloth.cfg = dataclasses.replace(cloth.cfg, bend_stiffness=bend_stiffness)
+        cloth._k = cloth._k.copy()
+        cloth._k[len(cloth.edges):] = bend_stiffness
+        for _ in range(round(0.5 / case.dt_s)):  # settle into the stiffer cloth's rest
+            cloth.step(case.dt_s)
+    plan = case.plan
+    points = _patch_points(case, strategy, cfg.grasp_inset_m)
+    grasp = Grasp(GraspConfig())
+    patches = [grasp.select(cloth.x, p) for p in points]
+    patches = [p if len(p) else np.array([int(np.argmin(np.linalg.norm(cloth.x - q, axis=1)))])
+               for p, q in zip(patches, points, strict=True)]
+    # the feature nodes ride their circles as in the controller; the held points are rows too
+    feature = np.array([cloth.x[case.node_vertex[i]] for i in plan.feature_nodes])
+    targets = np.asarray(plan.targets, dtype=float)
+    held_targets = plan.crease.mirror(points) * [1, 1, 0] + [0, 0, cfg.planner.place_height_m]
+    traj = FoldTrajectory(plan.crease, np.vstack([feature, points]),
+                          np.vstack([targets, held_targets]),
+                          theta_top=math.radians(cfg.lift_top_deg), place_path=cfg.place_path)
+    rows = len(feature) + np.arange(len(points))
+    vertices = np.concatenate(patches)
+    offsets = np.concatenate([cloth.x[p] - q for p, q in zip(patches, points, strict=True)])
+    owner = np.concatenate([np.full(len(p), k) for k, p in enumerate(patches)])
+    lift_len, place_len = traj.path_length_m()
+    for stage, length in (("lift", lift_len), ("place", place_len)):
+        ticks = max(1.0, length / cfg.fold_speed_m_s) / case.dt_s
+        for k in range(1, int(math.ceil(ticks)) + 1):
+            at = getattr(traj, stage)(min(1.0, k / ticks))[rows]
+            cloth.pin(vertices, at[owner] + offsets)
+            cloth.step(case.dt_s)
+    if strategy == "one" and plan.grasp_between and cfg.body_place_drag_m > 0:
+        end = traj.place(1.0)[rows]
+        away = plan.crease.normal() * np.sign(plan.crease.signed_distance(end[0])[0])
+        ticks = int(math.ceil(cfg.body_place_drag_m / cfg.fold_speed_m_s / case.dt_s))
+        for k in range(1, ticks + 1):
+            cloth.pin(vertices, (end + away * cfg.body_place_drag_m * k / ticks)[owner]
+                      + offsets)
+            cloth.step(case.dt_s)
+    released = {i: float(np.linalg.norm(cloth.x[case.node_vertex[i]] - t))
+                for i, t in zip(plan.feature_nodes, targets, strict=True)}
+    cloth.unpin()
+    for k in range(round(settle_s / case.dt_s)):
+        cloth.step(case.dt_s)
+        if on_settle is not None:
+            on_settle(k, cloth)
+    errors = {i: float(np.linalg.norm(cloth.x[case.node_vertex[i]] - t))
+              for i, t in zip(plan.feature_nodes, targets, strict=True)}
+    name = strategy if bend_stiffness is None else f"{strategy}_bend_{bend_stiffness:g}"
+    away = plan.crease.normal() * np.sign(plan.crease.signed_distance(targets[0])[0])
+    past = {i: float((cloth.x[case.node_vertex[i]] - t)[:2] @ away[:2])
+            for i, t in zip(plan.feature_nodes, targets, strict=True)}
+    return HemResult(case.seed, name, len(vertices), errors, released, past, cloth.x.copy())
+
+
+def parse_case(spec: str) -> tuple[str, float | None]:
+    """``one``, ``two``, ``hem``, optionally ``@bend=B`` (the bending stiffness per sweep)."""
+    name, _, rest = spec.partition("@")
+    if name not in STRATEGIES:
+        raise ValueError(f"hem-study case {spec!r}: the held part must be one of {STRATEGIES}")
+    if not rest:
+        return name, None
+    key, _, value = rest.partition("=")
+    if key != "bend":
+        raise ValueError(f"hem-study case {spec!r}: only '@bend=B' modifies a case")
+    return name, float(value)
+
+
+def study_seed(seed: int, cases: tuple[str, ...], fold: str = "hem"
+               ) -> tuple[list[HemResult], HemCase | None]:
+    """Every case replayed on ``seed``'s first ``fold`` ([] if the seed has none)."""
+    case = capture(seed, fold)
+    if case is None:
+        return [], None
+    return [replay(case, *parse_case(spec)) for spec in cases], case
+
+
+def draw(case: HemCase, results: list[HemResult], path) -> None:
+    """Top views: the cloth before the fold, then as each case left it; feature nodes green,
+    their targets red, the crease dashed."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [("before the fold", case.cloth.x)] + [
+        (f"{r.case}: worst {r.worst_m * 100:.1f} cm", r.final_positions) for r in results]
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.8), squeeze=False)
+    targets = np.asarray(case.plan.targets)
+    c, d = case.plan.crease.point, case.plan.crease.direction
+    for ax, (title, x) in zip(axes[0], panels, strict=True):
+        ax.scatter(x[:, 0], x[:, 1], s=2, c=x[:, 2], cmap="viridis", vmin=0.0, vmax=0.04)
+        f = np.array([x[case.node_vertex[i]] for i in case.plan.feature_nodes])
+        ax.scatter(f[:, 0], f[:, 1], s=30, c="tab:green", label="feature node")
+        ax.scatter(targets[:, 0], targets[:, 1], s=40, c="tab:red", marker="x", label="target")
+        ax.plot([c[0] - 0.3 * d[0], c[0] + 0.3 * d[0]], [c[1] - 0.3 * d[1], c[1] + 0.3 * d[1]],
+                "k--", lw=0.8)
+        ax.set_title(title, fontsize=9)
+        ax.set_aspect("equal")
+        ax.set_xlim(x[:, 0].min() - 0.05, x[:, 0].max() + 0.05)
+        ax.set_ylim(x[:, 1].min() - 0.05, x[:, 1].max() + 0.05)
+    axes[0][0].legend(fontsize=7, loc="lower left")
+    what = "body fold of the hem" if case.plan.grasp_between else case.plan.kind + " fold"
+    fig.suptitle(f"seed {case.seed}: the first {what} replayed with what is held "
+                 f"(colour: height, 0-4 cm)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
