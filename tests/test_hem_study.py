@@ -48,3 +48,12 @@ def test_case_specs_parse_and_bad_ones_name_the_choices():
         parse_case("three")
     with pytest.raises(ValueError, match="@bend"):
         parse_case("one@stretch=1")
+
+
+def test_the_cantilever_droops_less_and_reads_longer_as_the_fabric_stiffens():
+    from topofold_sim.fabric import cantilever
+
+    limp, sim, stiff = (cantilever(b, 0.05) for b in (0.0, 0.02, 1.0))
+    assert limp.droop_deg > 85 and np.isnan(limp.bending_length_m)  # hangs straight down
+    assert sim.droop_deg > stiff.droop_deg
+    assert 0 < sim.bending_length_m < stiff.bending_length_m

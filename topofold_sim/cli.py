@@ -3,6 +3,7 @@
     topofold sim fling --seed 3 --out runs/fling3.png      # the seeded initial state
     topofold sim fold-demo --seed 3                         # scripted sleeves + body fold
     topofold sim fold-demo --seeds 0..19 --json             # a table over seeds
+    topofold sim cantilever --bend 0.02,0.2,1               # the fabric's bending length
 
 Every seed runs in a fresh process: Bullet's soft-body code keeps process-global random state
 that advances with every cloth loaded, so only a fresh process reproduces a seed exactly.
@@ -37,14 +38,40 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--only", nargs="+", choices=["sleeve_left", "sleeve_right", "body"],
                    help="run only these folds")
     add_json_flag(p)
+    p = verbs.add_parser("cantilever", help="Peirce's cantilever test of the sim's fabric: "
+                                            "droop and bending length per stiffness")
+    p.add_argument("--bend", default="0.02,0.05,0.2,1",
+                   help="bending stiffnesses per sweep, comma-separated (the sim's: 0.02)")
+    p.add_argument("--overhangs-cm", default="5,7.5,10")
+    add_json_flag(p)
 
 
 def run(args: argparse.Namespace) -> int:
     if args.verb == "fling":
         return _fling(args)
+    if args.verb == "cantilever":
+        return _cantilever(args)
     if args.seeds:
         return _many(args)
     return _one(args)
+
+
+def _cantilever(args: argparse.Namespace) -> int:
+    from topofold_sim.fabric import cantilever, jacket_areal_density
+
+    report = Report(command=f"topofold sim cantilever --bend {args.bend} --overhangs-cm "
+                            f"{args.overhangs_cm}")
+    table = report.table("Peirce's cantilever (chord angle below the horizontal; bending "
+                         "length c, read at 41.5 deg by the standard)",
+                         ["bend_stiffness", "overhang_cm", "droop_deg", "bending_length_cm"])
+    for bend in (float(b) for b in args.bend.split(",")):
+        for cm in (float(c) for c in args.overhangs_cm.split(",")):
+            r = cantilever(bend, cm / 100)
+            table.add(bend_stiffness=bend, overhang_cm=cm, droop_deg=round(r.droop_deg, 1),
+                      bending_length_cm=round(r.bending_length_m * 100, 2))
+    report.figure("areal_density_kg_m2", round(jacket_areal_density(), 4))
+    report.emit(args.json)
+    return 0
 
 
 def _fling(args: argparse.Namespace) -> int:

@@ -157,10 +157,6 @@ class TruthGraph:
             nodes = [node_of[f"sleeve_{side}_{k}"] for k in range(SLEEVE_AXIS_NODES)]
             self._regions[rid] = _Region(rid, "sleeve", nodes, self.mesh.uv[members], members)
 
-    def node_vertices(self) -> dict[int, int]:
-        """The mesh vertex each node id follows."""
-        return {nid: n.vertex for nid, n in self._nodes.items()}
-
     # --- topology ---------------------------------------------------------------------------
 
     def _edge_pairs(self) -> list[tuple[int, int]]:
