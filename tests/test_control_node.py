@@ -80,3 +80,19 @@ def test_controller_folds_from_truth_in_lockstep(ros_env) -> None:
         from topofold.ros.common import stop_process_group
 
         stop_process_group(launch, timeout_s=20)
+
+
+def test_the_servo_timer_ticks_at_30_hz_of_wall_time_with_the_latest_inputs(ros_env) -> None:
+    """tick_timer: the node ticks on its own clock (wall time here), fed at 30 Hz, without
+    waiting for the frame of the instant (record_servo_ticks, what bench control times)."""
+    import os
+    import time
+
+    from topofold.ros.bench_control import record_servo_ticks
+
+    samples = record_servo_ticks(2.0, 1, int(os.environ["ROS_DOMAIN_ID"]))
+    stamps = np.array([s[1] for s in samples], dtype=np.int64)
+    periods = np.diff(stamps) * 1e-9
+    assert len(periods) >= 30 and np.all(periods > 0)  # ticks in order, none twice
+    assert abs(float(np.median(periods)) - 1 / 30) < 0.1 / 30  # the timer's period
+    assert abs(stamps[-1] * 1e-9 - time.time()) < 60  # stamped in wall time

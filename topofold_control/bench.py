@@ -1,6 +1,8 @@
 """``topofold bench control``: the controller's tick compute time (in process, over a real
 fold in the sim) and, with ``--ros``, its period and jitter through the ROS graph on sim time
-and on wall time (the sim free-running at wall pace, as a real robot would)."""
+and on wall time (the sim in lockstep and free-running at wall pace), and of the controller
+node alone as a free-running servo on its own wall-clock timer (``tick_timer``), fed at 30 Hz
+the way a camera pipeline would feed it on a real robot."""
 
 from __future__ import annotations
 
@@ -41,4 +43,18 @@ def bench_control(seed: int = 0, sim_s: float = 20.0, ros_seconds: float = 0.0,
                           jitter_max_ms=float(jitter.max()))
                 if not lockstep and clock.startswith("wall"):
                     report.figure("wall_jitter_free_p99_ms", float(np.percentile(jitter, 99)))
+        from topofold.ros.bench_control import record_servo_ticks
+
+        samples = record_servo_ticks(ros_seconds, seed, domain_id + 1)
+        arrival = np.diff([s[0] for s in samples])
+        stamped = np.diff([s[1] for s in samples]) * 1e-9
+        for clock, periods in (("servo timer: tick stamps", stamped),
+                               ("servo timer: arrivals", arrival)):
+            jitter = np.abs(periods - PERIOD_S) * 1e3
+            table.add(clock=clock, ticks=len(periods), period_mean_s=float(periods.mean()),
+                      jitter_p50_ms=float(np.percentile(jitter, 50)),
+                      jitter_p99_ms=float(np.percentile(jitter, 99)),
+                      jitter_max_ms=float(jitter.max()))
+            if clock.endswith("stamps"):
+                report.figure("servo_wall_jitter_p99_ms", float(np.percentile(jitter, 99)))
     return report

@@ -69,6 +69,12 @@ class ControllerNodeConfig:
     # the first tick waits this long (wall) for a first graph: the nodes of the graph come up
     # in their own time, and in lockstep the sim waits for this node's first command
     start_wait_s: float = 0.0
+    # A free-running servo (a real robot; no lockstep): tick on a timer of the node's clock at
+    # rate_hz with the latest inputs, never waiting for the frame of the instant; the watchdog
+    # (max_input_age_s) brakes on stale ones. False: a tick is due at each 1/rate_hz of ROS
+    # time and waits (input_wait_s) for its own frame, which in the sim's lockstep makes every
+    # tick answer its frame.
+    tick_timer: bool = False
 
 
 class ControllerNode(Node):
@@ -109,8 +115,11 @@ class ControllerNode(Node):
         # A steady (wall) poll: a timer on ROS time would wait for a /clock that, in lockstep,
         # only advances after this node's command. The ticks themselves follow ROS time.
         # A tick is tried whenever an input arrives, and by this poll for the bounded waits.
-        self._poll = self.create_timer(0.01, self._maybe_tick,
-                                       clock=Clock(clock_type=ClockType.STEADY_TIME))
+        if cfg.tick_timer:
+            self._poll = self.create_timer(1.0 / float(cfg.rate_hz), self._timer_tick)
+        else:
+            self._poll = self.create_timer(0.01, self._maybe_tick,
+                                           clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.create_timer(1.0, self._publish_diagnostics)
 
     # --- inputs ---------------------------------------------------------------------------
@@ -163,8 +172,12 @@ class ControllerNode(Node):
         self.get_logger().warning(self._last_reason, throttle_duration_sec=1.0)
 
     # --- ticking --------------------------------------------------------------------------
+    def _timer_tick(self) -> None:
+        if self._q is not None:
+            self._tick(self.get_clock().now().nanoseconds)
+
     def _maybe_tick(self) -> None:
-        if self._q is None:
+        if self._q is None or self.cfg.tick_timer:
             return
         now_ns = self.get_clock().now().nanoseconds
         now = now_ns * 1e-9
@@ -191,6 +204,10 @@ class ControllerNode(Node):
         self._due_since = None
         period = 1.0 / float(self.cfg.rate_hz)
         self._next_tick_s = max(self._next_tick_s + period, now + 0.5 * period)
+        self._tick(now_ns)
+
+    def _tick(self, now_ns: int) -> None:
+        now = now_ns * 1e-9
         t0 = time.perf_counter()
         out = self.core.tick(ControllerInput(now_s=now, q=self._q, qd=self._qd,
                                              gripper_closed=self._gripper_closed,
