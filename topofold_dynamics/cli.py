@@ -50,6 +50,7 @@ def add_train_arguments(verbs: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=3, help="message-passing steps K")
     p.add_argument("--latent", type=int, default=32)
+    p.add_argument("--hidden", type=int, default=32, help="MLP hidden width")
     p.add_argument("--history", type=int, default=4, help="f_feedback's history length l")
     p.add_argument("--max-samples", type=int, default=0, help="per split, 0 = all")
     p.add_argument("--stride", type=int, default=1,
@@ -71,7 +72,7 @@ def run_train(args: argparse.Namespace) -> int:
     for name in args.only or list(MODELS):
         kind, regions = MODELS[name]
         out = args.out_dir / f"{name}.pt"
-        result = train(args.data, out, ModelConfig(steps=args.steps, latent=args.latent,
+        result = train(args.data, out, ModelConfig(steps=args.steps, latent=args.latent, hidden=args.hidden,
                                                    regions=regions, history=args.history),
                        TrainConfig(epochs=args.epochs, seed=args.seed, lr=args.lr,
                                    batch_size=args.batch_size, stride=args.stride,
