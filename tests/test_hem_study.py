@@ -42,11 +42,12 @@ def test_held_corners_reach_their_targets_and_one_pinch_between_them_does_not(fl
 
 
 def test_case_specs_parse_and_bad_ones_name_the_choices():
-    assert parse_case("one") == ("one", None)
-    assert parse_case("two@bend=0") == ("two", 0.0)
+    assert parse_case("one") == ("one", None, None)
+    assert parse_case("two@bend=0") == ("two", 0.0, None)
+    assert parse_case("two@plastic=5") == ("two", None, 5.0)
     with pytest.raises(ValueError, match="one of"):
         parse_case("three")
-    with pytest.raises(ValueError, match="@bend"):
+    with pytest.raises(ValueError, match="@plastic"):
         parse_case("one@stretch=1")
 
 

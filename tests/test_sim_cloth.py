@@ -183,3 +183,36 @@ def test_a_cloth_moved_rigidly_keeps_its_shape_and_stays_at_rest() -> None:
     cloth.pin(np.array([0]), cloth.x[:1])
     with pytest.raises(ValueError, match="pinned"):
         cloth.move_rigidly(np.eye(3), np.zeros(3))
+
+
+def test_a_plastic_crease_springs_back_less_than_an_elastic_one():
+    """bend_plasticity_per_s: a strip folded in two on the table and held there 1 s keeps
+    more of its fold once let go than the elastic cloth (the sim's default) does."""
+    import dataclasses
+
+    from topofold_sim.cloth import ClothConfig, PBDCloth
+    from topofold_sim.fabric import strip_mesh
+
+    rest, tris = strip_mesh(0.10)  # x from -0.10 to 0.10: fold the x > 0 half over
+    end = np.nonzero(np.isclose(rest[:, 0], rest[:, 0].max()))[0]
+    results = {}
+    for rate in (0.0, 5.0):
+        cfg = dataclasses.replace(ClothConfig(), bend_plasticity_per_s=rate)
+        x = rest + [0.0, 0.0, cfg.radius_m]
+        cloth = PBDCloth(tris, rest, x, cfg)
+        start = cloth.x[end].copy()
+        for k in range(1, 241):  # the free end over on a half circle about x = 0 in 1 s
+            a = np.pi * k / 240
+            target = start.copy()
+            target[:, 0] = start[:, 0] * np.cos(a)
+            target[:, 2] = cfg.radius_m + 0.004 + start[:, 0] * np.sin(a)
+            cloth.pin(end, target)
+            cloth.step(1 / 240)
+        for _ in range(240):  # held folded
+            cloth.step(1 / 240)
+        cloth.unpin()
+        for _ in range(480):
+            cloth.step(1 / 240)
+        # off its folded place (x = -0.10): the elastic crease pushes the flap on past it
+        results[rate] = float(np.abs(cloth.x[end, 0] + 0.10).mean())
+    assert results[5.0] < 0.7 * results[0.0], results

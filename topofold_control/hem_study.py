@@ -13,7 +13,9 @@ cases is only what is held:
 - ``hem``: five patches along the hem edge;
 - ``all``: a patch at every feature node (for a sleeve fold: the whole sleeve axis; ``one`` is
   then the controller's pinch at the cuff);
-- ``one_bend_B``: ``one`` with the cloth's bending stiffness B per sweep (default 0.02).
+- ``CASE@bend=B``: with the cloth's bending stiffness B per sweep (the sim's: 0.02);
+- ``CASE@plastic=R``: with bending plasticity at R per second (``ClothConfig``; the sim's:
+  0, elastic), from the moment the fold starts.
 
 A patch is what the sim's gripper takes there (``scene.Grasp.select``: the top of the stack
 within 3 cm). Every feature node of the fold (its vertex nodes) is measured against the
@@ -122,11 +124,13 @@ def _patch_points(case: HemCase, strategy: str, inset_m: float) -> np.ndarray:
 
 
 def replay(case: HemCase, strategy: str, bend_stiffness: float | None = None,
-           cfg: ControllerConfig | None = None, settle_s: float = 2.0,
-           on_settle=None) -> HemResult:
+           plasticity_per_s: float | None = None, cfg: ControllerConfig | None = None,
+           settle_s: float = 2.0, on_settle=None) -> HemResult:
     """The fold replayed with ``strategy``'s patches held (module docstring)."""
     cfg = cfg or ControllerConfig()
     cloth = case.cloth.fork()
+    if plasticity_per_s is not None:  # from the flat rest of the capture: creases form now
+        cloth.cfg = dataclasses.replace(cloth.cfg, bend_plasticity_per_s=plasticity_per_s)
     if bend_stiffness is not None:
         cloth.cfg = dataclasses.replace(cloth.cfg, bend_stiffness=bend_stiffness)
         cloth._k = cloth._k.copy()
@@ -175,23 +179,27 @@ def replay(case: HemCase, strategy: str, bend_stiffness: float | None = None,
     errors = {i: float(np.linalg.norm(cloth.x[case.node_vertex[i]] - t))
               for i, t in zip(plan.feature_nodes, targets, strict=True)}
     name = strategy if bend_stiffness is None else f"{strategy}_bend_{bend_stiffness:g}"
+    if plasticity_per_s is not None:
+        name += f"_plastic_{plasticity_per_s:g}"
     away = plan.crease.normal() * np.sign(plan.crease.signed_distance(targets[0])[0])
     past = {i: float((cloth.x[case.node_vertex[i]] - t)[:2] @ away[:2])
             for i, t in zip(plan.feature_nodes, targets, strict=True)}
     return HemResult(case.seed, name, len(vertices), errors, released, past, cloth.x.copy())
 
 
-def parse_case(spec: str) -> tuple[str, float | None]:
-    """``one``, ``two``, ``hem``, optionally ``@bend=B`` (the bending stiffness per sweep)."""
+def parse_case(spec: str) -> tuple[str, float | None, float | None]:
+    """``one``, ``two``, ``hem`` or ``all``, optionally ``@bend=B`` (the bending stiffness
+    per sweep) or ``@plastic=R`` (bending plasticity per second, ClothConfig) ->
+    (strategy, bend, plasticity)."""
     name, _, rest = spec.partition("@")
     if name not in STRATEGIES:
         raise ValueError(f"hem-study case {spec!r}: the held part must be one of {STRATEGIES}")
     if not rest:
-        return name, None
+        return name, None, None
     key, _, value = rest.partition("=")
-    if key != "bend":
-        raise ValueError(f"hem-study case {spec!r}: only '@bend=B' modifies a case")
-    return name, float(value)
+    if key not in ("bend", "plastic"):
+        raise ValueError(f"hem-study case {spec!r}: '@bend=B' or '@plastic=R' modifies a case")
+    return (name, float(value), None) if key == "bend" else (name, None, float(value))
 
 
 def study_seed(seed: int, cases: tuple[str, ...], fold: str = "hem"

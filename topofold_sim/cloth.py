@@ -65,6 +65,11 @@ class ClothConfig:
     # and 27 of the fold bench; tests/golden/heap_seed16.npz).
     averaged_contacts: bool = True
     contact_bounce: bool = False
+    # Bending plasticity (a crease that stays): a bending pair bent beyond ``bend_yield`` of
+    # its flat length moves its rest length towards its length at this rate (per second, 0 =
+    # elastic: a released fold springs back open by the whole of its bend).
+    bend_plasticity_per_s: float = 0.0
+    bend_yield: float = 0.1
 
     def __post_init__(self) -> None:
         if not (0 < self.mass_kg < 5):
@@ -128,6 +133,8 @@ class PBDCloth:
         pairs = np.concatenate([stretch, bend])
         self._i, self._j = (np.ascontiguousarray(pairs[:, k]) for k in range(2))
         self._rest = np.linalg.norm(rest[self._i] - rest[self._j], axis=1)
+        self._flat_rest = self._rest.copy()
+        self._bend_from = len(stretch)
         self._k = np.concatenate([np.full(len(stretch), self.cfg.stretch_stiffness),
                                   np.full(len(bend), self.cfg.bend_stiffness)])
         self.edges = stretch
@@ -191,6 +198,7 @@ class PBDCloth:
         other._normals = self._normals.copy()
         other._barys = self._barys.copy()
         other._touching = self._touching.copy()
+        other._rest = self._rest.copy()
         return other
 
     def step(self, dt: float, substeps: int = 1) -> None:
@@ -238,6 +246,21 @@ class PBDCloth:
         if len(self._pinned):
             v[self._pinned] = 0.0
         self.x, self.v = p, v
+        if cfg.bend_plasticity_per_s > 0:
+            self._yield_bends(h)
+
+    def _yield_bends(self, h: float) -> None:
+        """Bending plasticity (``ClothConfig.bend_plasticity_per_s``)."""
+        b = slice(self._bend_from, None)
+        length = np.linalg.norm(self.x[self._i[b]] - self.x[self._j[b]], axis=1)
+        rest, flat = self._rest[b], self._flat_rest[b]
+        band = self.cfg.bend_yield * flat
+        excess = length - rest
+        over = np.abs(excess) > band
+        rest[over] += min(1.0, self.cfg.bend_plasticity_per_s * h) * (
+            excess[over] - np.sign(excess[over]) * band[over])
+        np.clip(rest, 0.0, flat, out=rest)
+        self._rest[b] = rest
 
     def _refresh_candidates(self) -> None:
         """Vertex-triangle pairs that can touch before the positions move ``margin`` more."""
