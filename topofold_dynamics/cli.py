@@ -72,8 +72,9 @@ def run_train(args: argparse.Namespace) -> int:
     for name in args.only or list(MODELS):
         kind, regions = MODELS[name]
         out = args.out_dir / f"{name}.pt"
-        result = train(args.data, out, ModelConfig(steps=args.steps, latent=args.latent, hidden=args.hidden,
-                                                   regions=regions, history=args.history),
+        result = train(args.data, out, ModelConfig(steps=args.steps, latent=args.latent,
+                                                   hidden=args.hidden, regions=regions,
+                                                   history=args.history),
                        TrainConfig(epochs=args.epochs, seed=args.seed, lr=args.lr,
                                    batch_size=args.batch_size, stride=args.stride,
                                    noise_m=args.noise_mm * 1e-3,
