@@ -33,6 +33,10 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+# At import, not in the first plan: importing scipy.spatial takes ~0.3 s, which stalled the
+# controller node's 30 Hz servo for 0.17-0.22 s at its first plan (bench control --ros).
+from scipy.spatial import ConvexHull, QhullError
+
 from msgs_json import TopoGraph
 from msgs_json.types import FoldKind
 
@@ -491,8 +495,6 @@ def _reachable(targets: np.ndarray, base_xy: np.ndarray, cfg: PlannerConfig) -> 
 
 def _hull_area(pts: np.ndarray) -> float:
     """Area (m^2) of the convex hull of points [K, 3] in xy (0 when they are collinear)."""
-    from scipy.spatial import ConvexHull, QhullError
-
     try:
         return float(ConvexHull(np.asarray(pts)[:, :2]).volume)
     except (QhullError, ValueError):
@@ -502,8 +504,6 @@ def _hull_area(pts: np.ndarray) -> float:
 def _hull_equations(body_pts: np.ndarray) -> np.ndarray:
     """[F, 3] half-planes a x + b y + c <= 0 (inside, (a, b) unit) of the body nodes' convex
     hull in xy."""
-    from scipy.spatial import ConvexHull
-
     return ConvexHull(body_pts[:, :2]).equations
 
 
