@@ -161,13 +161,14 @@ def replay(case: HemCase, strategy: str, bend_stiffness: float | None = None,
             at = getattr(traj, stage)(min(1.0, k / ticks))[rows]
             cloth.pin(vertices, at[owner] + offsets)
             cloth.step(case.dt_s)
-    if strategy == "one" and plan.grasp_between and cfg.body_place_drag_m > 0:
+    # the controller's drag on after the place path (_drag_vector): its pinch only
+    drag = cfg.body_place_drag_m if plan.grasp_between else cfg.place_drag_m
+    if strategy == "one" and drag != 0:
         end = traj.place(1.0)[rows]
         away = plan.crease.normal() * np.sign(plan.crease.signed_distance(end[0])[0])
-        ticks = int(math.ceil(cfg.body_place_drag_m / cfg.fold_speed_m_s / case.dt_s))
+        ticks = int(math.ceil(abs(drag) / cfg.fold_speed_m_s / case.dt_s))
         for k in range(1, ticks + 1):
-            cloth.pin(vertices, (end + away * cfg.body_place_drag_m * k / ticks)[owner]
-                      + offsets)
+            cloth.pin(vertices, (end + away * drag * k / ticks)[owner] + offsets)
             cloth.step(case.dt_s)
     released = {i: float(np.linalg.norm(cloth.x[case.node_vertex[i]] - t))
                 for i, t in zip(plan.feature_nodes, targets, strict=True)}
