@@ -887,3 +887,40 @@ def test_a_node_unseen_as_the_fold_lets_go_is_unmeasured_not_placed() -> None:
     assert ctrl.stage == "leave" and ctrl.plan.feature_nodes == (5, 6)
     errors = ctrl.place_errors_m[-1]
     assert np.isnan(errors[0]) and np.isfinite(errors[1]) and errors[1] < 0.02
+
+
+def test_the_preview_is_the_rest_of_the_stage_path_and_follows_a_refinement() -> None:
+    """ControllerOutput.preview (the markers' path): the stage's path from the clock on, for
+    every feature node, ending at the stage's end; after a slip it is the refined path."""
+    from topofold_control.controller import PREVIEW_TAUS
+
+    cfg = ControllerConfig(settle_s=0.0)
+    ctrl = FoldController(cfg)
+    q, qd, t = np.array(panda.HOME_Q_RAD), np.zeros(7), 0.0
+    out = None
+
+    def tick(graph: TopoGraph):
+        nonlocal q, qd, t
+        o = ctrl.tick(ControllerInput(t, q, qd, ctrl._closed, graph))
+        q, qd, t = q + o.qd * DT, o.qd, t + DT
+        return o
+
+    for _ in range(3000):
+        out = tick(_sleeve_graph(int(t * 1e9)) if ctrl.stage != "lift" else
+                   _on_path(ctrl, int(t * 1e9)))
+        if ctrl.stage == "lift" and ctrl.tau > 0.3:
+            break
+    assert ctrl.stage == "lift"
+    k = len(ctrl.plan.feature_nodes)
+    ahead = [tau for tau in PREVIEW_TAUS if tau >= ctrl.tau]
+    expected = np.concatenate([ctrl.traj.lift(tau)[:k] for tau in ahead])
+    assert np.allclose(out.preview, expected)
+    assert np.allclose(out.preview[-k:], ctrl.traj.lift(1.0)[:k])
+    slips = ctrl.slips
+    for _ in range(cfg.slip_confirm_ticks + 1):  # seen 4 cm off: refined
+        out = tick(_on_path(ctrl, int(t * 1e9), np.array([0.0, 0.0, 0.04])))
+    assert ctrl.slips == slips + 1 and ctrl.stage == "lift"
+    out = tick(_on_path(ctrl, int(t * 1e9)))
+    ahead = [tau for tau in PREVIEW_TAUS if tau >= ctrl.tau] or [1.0]
+    assert np.allclose(out.preview[-k:], ctrl.traj.lift(1.0)[:k])
+    assert np.allclose(out.preview[:k], ctrl.traj.lift(ahead[0])[:k])

@@ -167,6 +167,9 @@ def _age(stamp_ns: int, now_s: float) -> float:
     return now_s - stamp_ns * 1e-9
 
 
+PREVIEW_TAUS = np.linspace(0.0, 1.0, 9)  # the stage clock's samples of the previewed path
+
+
 class FoldController:
     """See the module docstring."""
 
@@ -194,6 +197,9 @@ class FoldController:
         self._jacobian_seen = False
         self._first_area: float | None = None
         self.slips = 0
+        self._traj_serial = 0  # which trajectory the preview was sampled from
+        self._preview_key: tuple | None = None
+        self._preview_points = np.zeros((len(PREVIEW_TAUS), 0, 3))
         self._slip_run = 0  # ticks in a row with a measured node off its path
         self.body_folded = False
         # Grasp points the approach timed out on or closed on nothing at: later body folds
@@ -323,6 +329,7 @@ class FoldController:
         # where the graph the plan came from put the feature nodes (the belief, in open loop)
         self.start_positions = np.array(feature[:len(plan.feature_nodes)])
         held = np.array([i in plan.held_nodes for i in rows])
+        self._traj_serial += 1
         self.traj = FoldTrajectory(plan.crease, np.array(feature), np.array(targets),
                                    theta_top=math.radians(self.cfg.lift_top_deg),
                                    place_path=self.cfg.place_path, held=held)
@@ -636,10 +643,22 @@ class FoldController:
             control_mode=self.mode, done=self.done, success=success,
             max_diameter_m=None if diameter is None or not math.isfinite(diameter) else diameter,
             area_ratio=area_ratio, message=self.message)
-        preview = np.zeros((0, 3))
-        if self.traj is not None and plan is not None and self.stage in ("lift", "place"):
-            taus = np.linspace(self.tau, 1.0, 8)
-            fn = self.traj.lift if self.stage == "lift" else self.traj.place
-            preview = np.concatenate([fn(t)[:len(plan.feature_nodes)] for t in taus])
         return ControllerOutput(qd=qd, close_gripper=self._closed, action=action,
-                                status=status, plan=plan, preview=preview)
+                                status=status, plan=plan, preview=self._preview())
+
+    def _preview(self) -> np.ndarray:
+        """[M, 3] the feature nodes' remaining path in this stage (for markers): the stage's
+        path sampled once at PREVIEW_TAUS (again after a slip refinement), the samples past
+        the clock shown. Sampling it every tick cost a quarter of a fold tick's time."""
+        plan = self.plan
+        if self.traj is None or plan is None or self.stage not in ("lift", "place"):
+            return np.zeros((0, 3))
+        key = (self._traj_serial, self.stage, self.slips)
+        if self._preview_key != key:
+            fn = self.traj.lift if self.stage == "lift" else self.traj.place
+            self._preview_points = np.stack([fn(t)[:len(plan.feature_nodes)]
+                                             for t in PREVIEW_TAUS])
+            self._preview_key = key
+        ahead = PREVIEW_TAUS >= self.tau
+        ahead[-1] = True
+        return self._preview_points[ahead].reshape(-1, 3)
