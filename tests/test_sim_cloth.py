@@ -216,3 +216,17 @@ def test_a_plastic_crease_springs_back_less_than_an_elastic_one():
         # off its folded place (x = -0.10): the elastic crease pushes the flap on past it
         results[rate] = float(np.abs(cloth.x[end, 0] + 0.10).mean())
     assert results[5.0] < 0.7 * results[0.0], results
+
+
+def test_set_fabric_changes_a_fork_and_not_the_cloth_it_came_from():
+    from topofold_sim.cloth import PBDCloth
+    from topofold_sim.fabric import strip_mesh
+
+    rest, tris = strip_mesh(0.05)
+    cloth = PBDCloth(tris, rest, rest + [0.0, 0.0, 0.01])
+    other = cloth.fork()
+    other.set_fabric(bend_stiffness=0.5)
+    assert other.cfg.bend_stiffness == 0.5 and cloth.cfg.bend_stiffness == 0.02
+    assert np.all(other._k[other._bend_from:] == 0.5)
+    assert np.all(cloth._k[cloth._bend_from:] == 0.02)
+    assert np.all(other._k[:other._bend_from] == cloth._k[:cloth._bend_from])

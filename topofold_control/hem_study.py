@@ -24,7 +24,6 @@ controller's target once settled: the same 2 cm criterion as ``topofold control 
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -130,11 +129,9 @@ def replay(case: HemCase, strategy: str, bend_stiffness: float | None = None,
     cfg = cfg or ControllerConfig()
     cloth = case.cloth.fork()
     if plasticity_per_s is not None:  # from the flat rest of the capture: creases form now
-        cloth.cfg = dataclasses.replace(cloth.cfg, bend_plasticity_per_s=plasticity_per_s)
+        cloth.set_fabric(bend_plasticity_per_s=plasticity_per_s)
     if bend_stiffness is not None:
-        cloth.cfg = dataclasses.replace(cloth.cfg, bend_stiffness=bend_stiffness)
-        cloth._k = cloth._k.copy()
-        cloth._k[len(cloth.edges):] = bend_stiffness
+        cloth.set_fabric(bend_stiffness=bend_stiffness)
         for _ in range(round(0.5 / case.dt_s)):  # settle into the stiffer cloth's rest
             cloth.step(case.dt_s)
     plan = case.plan

@@ -34,6 +34,7 @@ scipy's k-d tree and are re-found only after the cloth moved half a margin.
 from __future__ import annotations
 
 import copy
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -200,6 +201,14 @@ class PBDCloth:
         other._touching = self._touching.copy()
         other._rest = self._rest.copy()
         return other
+
+    def set_fabric(self, **changes) -> None:
+        """Change ``ClothConfig`` fields of this cloth from now on (a fork's own: the
+        stiffness table is copied, not shared), e.g. ``set_fabric(bend_stiffness=0.2)``."""
+        self.cfg = dataclasses.replace(self.cfg, **changes)
+        self._k = np.concatenate([np.full(self._bend_from, self.cfg.stretch_stiffness),
+                                  np.full(len(self._k) - self._bend_from,
+                                          self.cfg.bend_stiffness)])
 
     def step(self, dt: float, substeps: int = 1) -> None:
         h = dt / substeps
