@@ -1,8 +1,8 @@
 """What a body fold's placement owes to the single pinch (``topofold control hem-study``).
 
 The controller's first body fold of a hem on a seed (or, ``--fold sleeve``, its first sleeve
-fold; ground-truth graph, the sim's J_f) is stopped as its approach begins; from a copy of the cloth at that instant the same fold is replayed
-kinematically, without the arm: the held fabric patches move rigidly along the controller's
+fold; ground-truth graph, the sim's J_f) is stopped as its approach begins; from a copy of
+the cloth at that instant the same fold is replayed kinematically, without the arm: the held fabric patches move rigidly along the controller's
 own fold trajectory (``FoldTrajectory``: every held point on its circle about the crease, at
 the controller's fold speed), are let go, and the cloth settles. What differs between the
 cases is only what is held:
