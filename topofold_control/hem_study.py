@@ -2,10 +2,10 @@
 
 The controller's first body fold of a hem on a seed (or, ``--fold sleeve``, its first sleeve
 fold; ground-truth graph, the sim's J_f) is stopped as its approach begins; from a copy of
-the cloth at that instant the same fold is replayed kinematically, without the arm: the held fabric patches move rigidly along the controller's
-own fold trajectory (``FoldTrajectory``: every held point on its circle about the crease, at
-the controller's fold speed), are let go, and the cloth settles. What differs between the
-cases is only what is held:
+the cloth at that instant the same fold is replayed kinematically, without the arm: the held
+fabric patches move rigidly along the controller's own fold trajectory (``FoldTrajectory``:
+every held point on its circle about the crease, at the controller's fold speed), are let
+go, and the cloth settles. What differs between the cases is only what is held:
 
 - ``one``: one patch between the hem corners, 1.5 cm inside the edge (the controller's grasp
   of a hem), dragged 3 cm on before the release as the controller does;
