@@ -45,6 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "pick-and-place per corner")
     p.add_argument("--place-drag-m", type=float, default=None,
                    help="drag on past the targets before release (default: the config's)")
+    p.add_argument("--fold-speed-m-s", type=float, default=None,
+                   help="m/s of the farthest feature node along its path (default: the "
+                        "config's, 0.12)")
     p.add_argument("--place-dwell-s", type=float, default=None,
                    help="hold still before release (default: the config's)")
     add_json_flag(p)
@@ -187,7 +190,7 @@ def _node_errors_cm(nodes: tuple[int, ...], errors_m: tuple[float, ...]) -> str:
 
 def _finish_overrides(args: argparse.Namespace) -> dict[str, float]:
     """The place-finish options given on the command line (others keep the config's)."""
-    names = ("place_drag_m", "place_dwell_s")
+    names = ("place_drag_m", "place_dwell_s", "fold_speed_m_s")
     return {n: getattr(args, n) for n in names if getattr(args, n) is not None}
 
 
