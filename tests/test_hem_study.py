@@ -32,13 +32,15 @@ def flat_case() -> HemCase:
 
 
 def test_held_corners_reach_their_targets_and_one_pinch_between_them_does_not(flat_case):
+    before = flat_case.cloth.x.copy()
     two = replay(flat_case, "two", settle_s=0.2)
     one = replay(flat_case, "one", settle_s=0.2)
     assert max(two.released_errors_m.values()) < 1e-3  # carried exactly, let go on target
     # the hem hangs from the middle pinch: its corners arrive far from their targets
     assert max(one.released_errors_m.values()) > max(two.released_errors_m.values()) + 0.05
     assert two.held_vertices > 0 and one.held_vertices > 0
-    assert flat_case.cloth.x.shape == two.final_positions.shape  # the case's cloth untouched
+    assert np.array_equal(flat_case.cloth.x, before)  # replayed on copies: the case untouched
+    assert not np.allclose(two.final_positions, before)
 
 
 def test_case_specs_parse_and_bad_ones_name_the_choices():

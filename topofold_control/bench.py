@@ -27,34 +27,25 @@ def bench_control(seed: int = 0, sim_s: float = 20.0, ros_seconds: float = 0.0,
                          ["clock", "ticks", "period_mean_s", "jitter_p50_ms", "jitter_p99_ms",
                           "jitter_max_ms"])
     if ros_seconds > 0:
-        from topofold.ros.bench_control import record_status_times
+        from topofold.ros.bench_control import record_servo_ticks, record_status_times
 
-        for lockstep in (True, False):
-            samples = record_status_times(ros_seconds, seed, lockstep, domain_id)
-            wall = np.diff([s[0] for s in samples])
-            sim = np.diff([s[1] for s in samples]) * 1e-9
-            for clock, periods in ((f"sim time ({'lockstep' if lockstep else 'free'})", sim),
-                                   (f"wall ({'lockstep' if lockstep else 'free-running'})",
-                                    wall)):
+        runs = [(("sim time (lockstep)", "wall (lockstep)"),
+                 record_status_times(ros_seconds, seed, True, domain_id)),
+                (("sim time (free)", "wall (free-running)"),
+                 record_status_times(ros_seconds, seed, False, domain_id)),
+                (("servo timer: tick stamps", "servo timer: arrivals"),
+                 record_servo_ticks(ros_seconds, seed, domain_id + 1))]
+        for (stamped_clock, arrival_clock), samples in runs:
+            stamped = np.diff([s[1] for s in samples]) * 1e-9
+            arrival = np.diff([s[0] for s in samples])
+            for clock, periods in ((stamped_clock, stamped), (arrival_clock, arrival)):
                 jitter = np.abs(periods - PERIOD_S) * 1e3
                 table.add(clock=clock, ticks=len(periods), period_mean_s=float(periods.mean()),
                           jitter_p50_ms=float(np.percentile(jitter, 50)),
                           jitter_p99_ms=float(np.percentile(jitter, 99)),
                           jitter_max_ms=float(jitter.max()))
-                if not lockstep and clock.startswith("wall"):
-                    report.figure("wall_jitter_free_p99_ms", float(np.percentile(jitter, 99)))
-        from topofold.ros.bench_control import record_servo_ticks
-
-        samples = record_servo_ticks(ros_seconds, seed, domain_id + 1)
-        arrival = np.diff([s[0] for s in samples])
-        stamped = np.diff([s[1] for s in samples]) * 1e-9
-        for clock, periods in (("servo timer: tick stamps", stamped),
-                               ("servo timer: arrivals", arrival)):
-            jitter = np.abs(periods - PERIOD_S) * 1e3
-            table.add(clock=clock, ticks=len(periods), period_mean_s=float(periods.mean()),
-                      jitter_p50_ms=float(np.percentile(jitter, 50)),
-                      jitter_p99_ms=float(np.percentile(jitter, 99)),
-                      jitter_max_ms=float(jitter.max()))
-            if clock.endswith("stamps"):
-                report.figure("servo_wall_jitter_p99_ms", float(np.percentile(jitter, 99)))
+                figure = {"wall (free-running)": "wall_jitter_free_p99_ms",
+                          "servo timer: tick stamps": "servo_wall_jitter_p99_ms"}.get(clock)
+                if figure:
+                    report.figure(figure, float(np.percentile(jitter, 99)))
     return report

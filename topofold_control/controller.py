@@ -170,6 +170,12 @@ def _age(stamp_ns: int, now_s: float) -> float:
 PREVIEW_TAUS = np.linspace(0.0, 1.0, 9)  # the stage clock's samples of the previewed path
 
 
+def place_drag_m(cfg: ControllerConfig, plan: FoldPlan) -> float:
+    """How far the grasp drags on, low, past the place path: a grasp between two nodes (a
+    hem) by ``body_place_drag_m``, a grasp on a node by ``place_drag_m``."""
+    return cfg.body_place_drag_m if plan.grasp_between else cfg.place_drag_m
+
+
 class FoldController:
     """See the module docstring."""
 
@@ -336,8 +342,7 @@ class FoldController:
         g = pos[grasp_id].copy()
         height = self.cfg.approach_height_m
         if plan.kind == "body" and plan.grasp_between:  # a little inside the edge
-            inward = -plan.crease.normal() * np.sign(plan.crease.signed_distance(g)[0])
-            g[:2] += self.cfg.grasp_inset_m * inward[:2]
+            g[:2] -= self.cfg.grasp_inset_m * plan.crease.towards(g)[:2]
         elif plan.kind == "body":
             height = self.cfg.body_approach_height_m
         grasp_z = max(g[2] - self.cfg.grasp_depth_m, TABLE_FABRIC_Z_M)
@@ -498,12 +503,8 @@ class FoldController:
     def _drag_vector(self) -> np.ndarray:
         """The place drag: horizontal, away from the crease on the side the flap lands."""
         assert self.plan is not None and self.traj is not None
-        grasp_target = self.traj.targets[self._grasp_row]
-        away = self.plan.crease.normal() * np.sign(
-            self.plan.crease.signed_distance(grasp_target)[0])
-        drag = self.cfg.body_place_drag_m if self.plan.grasp_between else \
-            self.cfg.place_drag_m
-        return drag * away
+        return place_drag_m(self.cfg, self.plan) * self.plan.crease.towards(
+            self.traj.targets[self._grasp_row])
 
     def _finish_place(self, grasp_now: np.ndarray, observed: np.ndarray, k: int,
                       measured: np.ndarray) -> np.ndarray:
@@ -649,7 +650,8 @@ class FoldController:
     def _preview(self) -> np.ndarray:
         """[M, 3] the feature nodes' remaining path in this stage (for markers): the stage's
         path sampled once at PREVIEW_TAUS (again after a slip refinement), the samples past
-        the clock shown. Sampling it every tick cost a quarter of a fold tick's time."""
+        the clock shown (tau <= 1, so the stage's end always). Sampling it every tick cost
+        0.26 ms of a fold tick (profiled over seed 0's first 20 s)."""
         plan = self.plan
         if self.traj is None or plan is None or self.stage not in ("lift", "place"):
             return np.zeros((0, 3))
@@ -659,6 +661,4 @@ class FoldController:
             self._preview_points = np.stack([fn(t)[:len(plan.feature_nodes)]
                                              for t in PREVIEW_TAUS])
             self._preview_key = key
-        ahead = PREVIEW_TAUS >= self.tau
-        ahead[-1] = True
-        return self._preview_points[ahead].reshape(-1, 3)
+        return self._preview_points[PREVIEW_TAUS >= self.tau].reshape(-1, 3)

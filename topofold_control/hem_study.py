@@ -29,8 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from topofold_control.controller import ControllerConfig
-from topofold_control.planner import FoldPlan, PlannerConfig
+from topofold_control.controller import ControllerConfig, place_drag_m
+from topofold_control.planner import FoldPlan
 from topofold_control.trajectory import FoldTrajectory
 from topofold_sim.cloth import PBDCloth
 from topofold_sim.scene import Grasp, GraspConfig
@@ -92,8 +92,7 @@ def capture(seed: int, fold: str = "hem", max_sim_s: float = 150.0) -> HemCase |
             raise _CapturedError
 
     try:
-        run_fold(seed, max_sim_s=max_sim_s, on_tick=on_tick,
-                 controller_cfg=ControllerConfig(planner=PlannerConfig()))
+        run_fold(seed, max_sim_s=max_sim_s, on_tick=on_tick)
     except _CapturedError:
         pass
     return got.get("case")
@@ -108,12 +107,9 @@ def _patch_points(case: HemCase, strategy: str, inset_m: float) -> np.ndarray:
             return x[case.node_vertex[case.plan.grasp_node]][None]
         raise ValueError(f"strategy {strategy!r} needs a hem (two corners): use one or all")
     a, b = (x[case.node_vertex[i]] for i in case.plan.grasp_between)
-    crease = case.plan.crease
-    if strategy == "one":
+    if strategy == "one":  # as the controller's _start: inside the edge
         g = (a + b) / 2
-        inward = -crease.normal() * np.sign(crease.signed_distance(g)[0])
-        g = g.copy()
-        g[:2] += inset_m * inward[:2]
+        g[:2] -= inset_m * case.plan.crease.towards(g)[:2]
         return g[None]
     if strategy == "two":
         return np.stack([a, b])
@@ -124,7 +120,7 @@ def _patch_points(case: HemCase, strategy: str, inset_m: float) -> np.ndarray:
 
 def replay(case: HemCase, strategy: str, bend_stiffness: float | None = None,
            plasticity_per_s: float | None = None, cfg: ControllerConfig | None = None,
-           settle_s: float = 2.0, on_settle=None) -> HemResult:
+           settle_s: float = 2.0) -> HemResult:
     """The fold replayed with ``strategy``'s patches held (module docstring)."""
     cfg = cfg or ControllerConfig()
     cloth = case.cloth.fork()
@@ -159,10 +155,10 @@ def replay(case: HemCase, strategy: str, bend_stiffness: float | None = None,
             cloth.pin(vertices, at[owner] + offsets)
             cloth.step(case.dt_s)
     # the controller's drag on after the place path (_drag_vector): its pinch only
-    drag = cfg.body_place_drag_m if plan.grasp_between else cfg.place_drag_m
+    drag = place_drag_m(cfg, plan)
     if strategy == "one" and drag != 0:
         end = traj.place(1.0)[rows]
-        away = plan.crease.normal() * np.sign(plan.crease.signed_distance(end[0])[0])
+        away = plan.crease.towards(end[0])
         ticks = int(math.ceil(abs(drag) / cfg.fold_speed_m_s / case.dt_s))
         for k in range(1, ticks + 1):
             cloth.pin(vertices, (end + away * drag * k / ticks)[owner] + offsets)
@@ -170,16 +166,14 @@ def replay(case: HemCase, strategy: str, bend_stiffness: float | None = None,
     released = {i: float(np.linalg.norm(cloth.x[case.node_vertex[i]] - t))
                 for i, t in zip(plan.feature_nodes, targets, strict=True)}
     cloth.unpin()
-    for k in range(round(settle_s / case.dt_s)):
+    for _ in range(round(settle_s / case.dt_s)):
         cloth.step(case.dt_s)
-        if on_settle is not None:
-            on_settle(k, cloth)
     errors = {i: float(np.linalg.norm(cloth.x[case.node_vertex[i]] - t))
               for i, t in zip(plan.feature_nodes, targets, strict=True)}
     name = strategy if bend_stiffness is None else f"{strategy}_bend_{bend_stiffness:g}"
     if plasticity_per_s is not None:
         name += f"_plastic_{plasticity_per_s:g}"
-    away = plan.crease.normal() * np.sign(plan.crease.signed_distance(targets[0])[0])
+    away = plan.crease.towards(targets[0])
     past = {i: float((cloth.x[case.node_vertex[i]] - t)[:2] @ away[:2])
             for i, t in zip(plan.feature_nodes, targets, strict=True)}
     return HemResult(case.seed, name, len(vertices), errors, released, past, cloth.x.copy())

@@ -113,6 +113,10 @@ class Crease:
     def signed_distance(self, p: np.ndarray) -> np.ndarray:
         return (np.atleast_2d(p) - self.point)[:, :2] @ self.normal()[:2]
 
+    def towards(self, p: np.ndarray) -> np.ndarray:
+        """[3] the unit horizontal normal from the crease towards point ``p``'s side."""
+        return self.normal() * np.sign(self.signed_distance(p)[0])
+
     def mirror(self, p: np.ndarray) -> np.ndarray:
         """Mirror images (xy) of points [K, 3]; z is kept."""
         p = np.atleast_2d(np.asarray(p, dtype=float))

@@ -102,10 +102,15 @@ def bending_pairs(triangles: np.ndarray) -> np.ndarray:
     return np.unique(pairs, axis=0)
 
 
+def triangle_areas(triangles: np.ndarray, rest: np.ndarray) -> np.ndarray:
+    """[M] the area (m^2) of each triangle of vertices ``rest``."""
+    a, b, c = (rest[triangles[:, k]] for k in range(3))
+    return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+
+
 def vertex_masses(triangles: np.ndarray, rest: np.ndarray, total_kg: float) -> np.ndarray:
     """Lumped masses: a third of each rest triangle's area to each of its vertices."""
-    a, b, c = (rest[triangles[:, k]] for k in range(3))
-    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    area = triangle_areas(triangles, rest)
     m = np.zeros(len(rest))
     for k in range(3):
         np.add.at(m, triangles[:, k], area / 3)
@@ -268,8 +273,7 @@ class PBDCloth:
         over = np.abs(excess) > band
         rest[over] += min(1.0, self.cfg.bend_plasticity_per_s * h) * (
             excess[over] - np.sign(excess[over]) * band[over])
-        np.clip(rest, 0.0, flat, out=rest)
-        self._rest[b] = rest
+        np.clip(rest, 0.0, flat, out=rest)  # a view: self._rest changes in place
 
     def _refresh_candidates(self) -> None:
         """Vertex-triangle pairs that can touch before the positions move ``margin`` more."""

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from topofold_sim.cloth import ClothConfig, PBDCloth
+from topofold_sim.cloth import ClothConfig, PBDCloth, triangle_areas
 from topofold_sim.garment import JacketParams, build_jacket_mesh
 
 STRIP_WIDTH_M = 0.05
@@ -40,12 +40,7 @@ def jacket_areal_density(cfg: ClothConfig | None = None, spacing_m: float = 0.02
     """kg/m^2 of the sim's fabric: the jacket's mass over its triangles' area."""
     cfg = cfg or ClothConfig()
     mesh = build_jacket_mesh(JacketParams(), spacing_m)
-    return cfg.mass_kg / _area(mesh.rest, mesh.triangles)
-
-
-def _area(rest: np.ndarray, tris: np.ndarray) -> float:
-    a, b, c = (rest[tris[:, k]] for k in range(3))
-    return float(0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum())
+    return cfg.mass_kg / float(triangle_areas(mesh.triangles, mesh.rest).sum())
 
 
 def strip_mesh(overhang_m: float, spacing_m: float = 0.025) -> tuple[np.ndarray, np.ndarray]:
@@ -71,7 +66,7 @@ def cantilever(bend_stiffness: float, overhang_m: float, cfg: ClothConfig | None
     rest, tris = strip_mesh(overhang_m)
     density = jacket_areal_density(cfg)
     strip_cfg = dataclasses.replace(cfg, bend_stiffness=bend_stiffness,
-                                    mass_kg=density * _area(rest, tris))
+                                    mass_kg=density * float(triangle_areas(tris, rest).sum()))
     x = rest + [0.0, 0.0, CLAMP_HEIGHT_M]
     cloth = PBDCloth(tris, rest, x, strip_cfg)
     clamped = np.nonzero(rest[:, 0] <= 1e-9)[0]
