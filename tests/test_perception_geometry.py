@@ -102,6 +102,37 @@ def test_assembly_on_sim_frames_has_the_truth_structure(sim_run, sim_run_seed1,
         assert m.edge_recall > 0.3
 
 
+def test_decoder_tuned_for_extraction_drops_a_spurious_peak(sim_run) -> None:
+    """Heatmaps drawn from the fling's truth plus a weak vertex blob mid-body: the F1 start
+    (threshold 0.2) keeps the blob and the graph has a vertex too many; tuned for extraction,
+    the vertex decoder no longer finds it and the frame assembles into the truth's
+    structure."""
+    from topofold_perception.peaks import PeakConfig, decode_peaks
+    from topofold_perception.train import heatmap_targets, tune_peaks_for_extraction
+    from topofold_perception.types import KEYPOINT_TYPES
+
+    frame = sim_run[0]["fling"]
+    h, w = frame.layers.shape
+    side = 64
+    stride = w / side
+    assert h / stride == side, "a square frame keeps one stride (the sim camera's is square)"
+    pts = np.array([(k.u, k.v, KEYPOINT_TYPES.index(k.type)) for k in frame.truth_keypoints()])
+    heats = heatmap_targets([pts], side, stride, sigma=1.0)
+    ys, xs = np.nonzero(frame.layers == BODY_0)
+    cx, cy = xs.mean() / stride - 0.5, ys.mean() / stride - 0.5
+    grid = np.arange(side)
+    heats[0, 0] = np.maximum(heats[0, 0], 0.25 * np.exp(-((grid[None, :] - cx) ** 2 + (
+        grid[:, None] - cy) ** 2) / 2.0))
+    start = dict.fromkeys(KEYPOINT_TYPES, PeakConfig(threshold=0.2, k_h=0.3))
+    chosen, found = tune_peaks_for_extraction(heats, [frame.layers], [frame], start,
+                                              rounds=1, progress=False)
+    assert found == {"successes_start": 0, "successes": 1, "frames": 1}
+    truth_vertices = int((pts[:, 2] == 0).sum())
+    assert len(decode_peaks(heats[0, 0], start["vertex"])) == truth_vertices + 1
+    assert len(decode_peaks(heats[0, 0], chosen["vertex"])) == truth_vertices
+    assert chosen["crease"] == start["crease"] and chosen["sleeve"] == start["sleeve"]
+
+
 def test_assembly_geometry_is_on_the_table(sim_run) -> None:
     frame = sim_run[0]["fling"]
     ex = assemble_output(truth_output(frame), frame.camera)

@@ -88,6 +88,10 @@ def add_train_arguments(verbs: argparse._SubParsersAction) -> None:
     p.add_argument("--tune-decoder-only", action="store_true",
                    help="no training: choose the peak decoder of --init again on the val "
                         "split(s) (--val-frames of them, 0 = all) and write it to --out")
+    p.add_argument("--decoder-objective", choices=("f1", "extraction"), default="f1",
+                   help="with --tune-decoder-only: f1 (each type's best F1@8px) or "
+                        "extraction (from there, the most val frames, arm out of view, that "
+                        "assemble into the truth's graph structure)")
     p.add_argument("--val-frames", type=int, default=0,
                    help="with --tune-decoder-only: val frames to tune on (0 = all)")
     p.add_argument("--resume", action="store_true",
@@ -109,11 +113,14 @@ def run_train(args: argparse.Namespace) -> int:
             raise SystemExit("topofold train perception: --tune-decoder-only needs --init")
         try:
             decoder = retune_decoder(args.init, args.data, args.out, args.val_frames,
-                                     args.threads)
+                                     args.threads, args.decoder_objective)
         except (PerceptionDataError, ValueError, FileNotFoundError) as err:
             raise SystemExit(f"topofold train perception: {err}") from err
+        found = (f", extraction successes {decoder['extraction_successes_start']} -> "
+                 f"{decoder['extraction_successes']} of {decoder['extraction_frames']} "
+                 f"(arm out of view)" if "extraction_successes" in decoder else "")
         print(f"decoder tuned on {decoder['val_frames']} val frames: mean F1@8px "
-              f"{decoder['val_mean_f1_8px']:.3f}, {decoder['peaks_by_type']} -> "
+              f"{decoder['val_mean_f1_8px']:.3f}{found}, {decoder['peaks_by_type']} -> "
               f"{args.out / 'perception.pt'}")
         return 0
     try:

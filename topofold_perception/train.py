@@ -300,6 +300,101 @@ def tune_peaks_by_type(heats: np.ndarray, data: ArraySplit, image_px: int
     return out
 
 
+DECODER_OBJECTIVES = ("f1", "extraction")
+
+
+def tune_peaks_for_extraction(heats: np.ndarray, segs: list[np.ndarray], frames: list,
+                              start: dict[str, PeakConfig], rounds: int = 2,
+                              progress: bool = True) -> tuple[dict[str, PeakConfig], dict]:
+    """Per node type, the (threshold, k_h) of the grid under which the most of ``frames``
+    (PerceptionFrames; their network outputs: heatmaps ``heats`` [F, 3, h, w] and layer
+    images ``segs`` [H, W] uint8 at the frames' resolution) assemble into a
+    graph with the truth's structure (node counts per type and connected: the extraction
+    success of :mod:`topofold_perception.evaluate_graph`); ties go to the higher F1@8px of
+    that type. Coordinate ascent from ``start`` (one type at a time, the others held),
+    ``rounds`` passes. What the fold uses of perception is the graph's structure, which the
+    F1-tuned decoder (:func:`tune_peaks_by_type`) does not aim at. Returns the decoders and
+    {"successes_start", "successes", "frames"}."""
+    from tqdm import tqdm
+
+    from topofold_perception.assembly import assemble
+    from topofold_perception.evaluate_graph import compare
+    from topofold_perception.types import Keypoint
+
+    grid = [PeakConfig(threshold=t, k_h=k) for t in PEAK_THRESHOLDS for k in PEAK_K_H]
+    decoded: dict[tuple[int, PeakConfig], list[list[Keypoint]]] = {}
+
+    def peaks_of(t: int, cfg: PeakConfig) -> list[list[Keypoint]]:
+        key = (t, cfg)
+        if key not in decoded:
+            kind = KEYPOINT_TYPES[t]
+            decoded[key] = [[Keypoint(type=kind, u=to_image_pixels(p.x, p.y, su)[0],
+                                      v=to_image_pixels(p.x, p.y, sv)[1], score=p.value,
+                                      visible=True)
+                             for p in decode_peaks(heats[i, t], cfg)]
+                            for i, (su, sv) in enumerate(scales)]
+        return decoded[key]
+
+    scales = [(f.rgb.shape[1] / heats.shape[3], f.rgb.shape[0] / heats.shape[2])
+              for f in frames]  # image pixels per heatmap pixel, as Perceiver.run maps them
+    truths = [truth_by_type(np.array([(k.u, k.v, KEYPOINT_TYPES.index(k.type))
+                                      for k in f.truth_keypoints()]).reshape(-1, 3))
+              for f in frames]
+
+    def f1_of(t: int, cfg: PeakConfig) -> float:
+        ks = KeypointScore()
+        kind = KEYPOINT_TYPES[t]
+        for i, kps in enumerate(peaks_of(t, cfg)):
+            ks.add({kind: np.array([(k.u, k.v) for k in kps]).reshape(-1, 2)}, truths[i])
+        return ks.prf(kind, 8.0)[2]
+
+    truth_total = [sum(len(tr[k]) for tr in truths) for k in KEYPOINT_TYPES]
+
+    def surplus(t: int, cfg: PeakConfig) -> bool:
+        """Far more peaks than nodes (half as many again): no frame's counts can come out
+        right, and the sleeve runs' path cover grows with the peaks (skipped unscored)."""
+        return sum(map(len, peaks_of(t, cfg))) > 1.5 * truth_total[t] + len(frames)
+
+    assembled: dict[tuple, bool] = {}
+
+    def success(i: int, kps: list[Keypoint]) -> bool:
+        # the assembly only drops keypoints: fewer of a type than the truth shows cannot
+        # come out right (no need to assemble); the same keypoints give the same graph
+        if any(sum(k.type == kind for k in kps) < len(truths[i][kind])
+               for kind in KEYPOINT_TYPES):
+            return False
+        key = (i, tuple((k.type, k.u, k.v) for k in kps))
+        if key not in assembled:
+            ex = assemble(kps, segs[i], frames[i].camera)
+            assembled[key] = compare(ex, frames[i].truth).success
+        return assembled[key]
+
+    def successes(chosen: dict[str, PeakConfig]) -> int:
+        lists = [peaks_of(t, chosen[k]) for t, k in enumerate(KEYPOINT_TYPES)]
+        return sum(success(i, [k for lst in lists for k in lst[i]])
+                   for i in range(len(frames)))
+
+    chosen = dict(start)
+    first = best = successes(chosen)
+    bar = tqdm(total=rounds * len(KEYPOINT_TYPES) * len(grid), desc="decoder for extraction",
+               unit="setting", disable=not progress)
+    for _ in range(rounds):
+        for t, kind in enumerate(KEYPOINT_TYPES):
+            best_key = (best, f1_of(t, chosen[kind]))
+            for cfg in grid:
+                bar.update()
+                if cfg == chosen[kind] or surplus(t, cfg):
+                    continue
+                trial = {**chosen, kind: cfg}
+                key = (successes(trial), f1_of(t, cfg))
+                if key > best_key:
+                    best_key, chosen = key, trial
+            best = best_key[0]
+            bar.set_postfix(successes=best)
+    bar.close()
+    return chosen, {"successes_start": first, "successes": best, "frames": len(frames)}
+
+
 def _lr(step: int, cfg: TrainConfig) -> float:
     if step < cfg.warmup_steps:
         return cfg.lr * (step + 1) / cfg.warmup_steps
@@ -438,11 +533,16 @@ def train(data_dirs: Path | list[Path], out_dir: Path, model_cfg: ModelConfig | 
 
 
 def retune_decoder(weights: Path, data_dirs: Path | list[Path], out_dir: Path,
-                   frames: int = 0, threads: int = 1) -> dict:
+                   frames: int = 0, threads: int = 1, objective: str = "f1") -> dict:
     """Choose the peak decoder of the checkpoint ``weights`` (a perception.pt) again, per
     node type, on the val splits of ``data_dirs`` (at most ``frames`` frames; 0 = all: the
-    training run tunes on its ``val_frames`` only); the network is unchanged. Writes
-    ``out_dir/perception.pt`` (and updates ``out_dir/train.json`` if there is one)."""
+    training run tunes on its ``val_frames`` only); the network is unchanged. ``objective``
+    "f1": each type's best F1@8px; "extraction": from there, the most val frames with the
+    arm out of view (where the system extracts) that assemble into the truth's structure
+    (:func:`tune_peaks_for_extraction`). Writes ``out_dir/perception.pt`` (and updates
+    ``out_dir/train.json`` if there is one)."""
+    if objective not in DECODER_OBJECTIVES:
+        raise ValueError(f"decoder objective {objective!r}: use one of {DECODER_OBJECTIVES}")
     torch.set_num_threads(threads)
     ckpt = torch.load(weights, map_location="cpu", weights_only=True)
     model = from_checkpoint(ckpt)
@@ -451,13 +551,31 @@ def retune_decoder(weights: Path, data_dirs: Path | list[Path], out_dir: Path,
     heats, segs = predict(model, val_set.rgb)
     peaks, _ = tune_peaks(heats, segs, val_set, model.cfg.image_px)
     peaks_by_type = tune_peaks_by_type(heats, val_set, model.cfg.image_px)
-    ks, ss = score(heats, segs, val_set, peaks_by_type, model.cfg.image_px)
     decoder = {"command": f"topofold train perception --data "
                           f"{' '.join(map(str, data_dirs))} --init {weights} --out {out_dir} "
-                          f"--tune-decoder-only --val-frames {frames}",
-               "val_frames": len(val_set.rgb), "val_mean_f1_8px": mean_f1(ks),
-               "val_mean_iou": ss.mean_iou(),
-               "peaks_by_type": {k: asdict(v) for k, v in peaks_by_type.items()}}
+                          f"--tune-decoder-only --val-frames {frames}"
+                          + (f" --decoder-objective {objective}" if objective != "f1" else ""),
+               "val_frames": len(val_set.rgb), "objective": objective}
+    if objective == "extraction":
+        from topofold_perception.data import read_frames
+        from topofold_perception.infer import Perceiver
+
+        perceiver = Perceiver(model)
+        picked, outs = [], []
+        for d in data_dirs:
+            for f in read_frames(d, "val"):
+                if f.kind != "arm_in_view":
+                    picked.append(f)
+                    outs.append(perceiver.run(f.rgb))
+                if frames and len(picked) >= frames:
+                    break
+        peaks_by_type, found = tune_peaks_for_extraction(
+            np.stack([o.heatmaps for o in outs]), [o.segmentation for o in outs], picked,
+            peaks_by_type)
+        decoder.update({f"extraction_{k}": v for k, v in found.items()})
+    ks, ss = score(heats, segs, val_set, peaks_by_type, model.cfg.image_px)
+    decoder.update({"val_mean_f1_8px": mean_f1(ks), "val_mean_iou": ss.mean_iou(),
+                    "peaks_by_type": {k: asdict(v) for k, v in peaks_by_type.items()}})
     extra = dict(ckpt.get("extra", {}))
     extra.update(peaks=asdict(peaks), peaks_by_type=decoder["peaks_by_type"])
     extra["summary"] = _plain({**extra.get("summary", {}), "decoder": decoder})
