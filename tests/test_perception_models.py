@@ -164,6 +164,44 @@ def test_finer_heatmaps_warm_start_from_a_stride_4_checkpoint(tmp_path: Path) ->
         ModelConfig(heatmap_stride=3)
 
 
+def test_test_time_flips_make_the_prediction_mirror_equivariant(tmp_path: Path) -> None:
+    """"none" is the network's own output; averaged over the image and its mirror ("flip")
+    the prediction of a mirrored image is the mirrored prediction, exactly (over both flips
+    for "flip4"); the choice is stored with the weights and used by the Perceiver."""
+    from topofold_perception.infer import Perceiver
+    from topofold_perception.models import (
+        ModelConfig,
+        PerceptionNet,
+        checkpoint,
+        predict_averaged,
+    )
+
+    torch.manual_seed(0)
+    net = PerceptionNet(ModelConfig(image_px=64, width=32, depth=1, heads=2)).eval()
+    x = torch.rand(1, 3, 64, 64)
+    with torch.no_grad():
+        heat, logits = net(x)
+        h0, l0 = predict_averaged(net, x, "none")
+        assert torch.allclose(h0, torch.sigmoid(heat), atol=1e-6)
+        assert torch.equal(l0.argmax(1), logits.argmax(1))
+        plain = predict_averaged(net, x.flip(3), "none")[0].flip(3)
+        assert not torch.allclose(plain, h0, atol=1e-3)  # the network alone is not symmetric
+        for tta, dims in (("flip", [(3,)]), ("flip4", [(3,), (2,), (2, 3)])):
+            h, lp = predict_averaged(net, x, tta)
+            for d in dims:
+                hm, lm = predict_averaged(net, x.flip(d), tta)
+                assert torch.allclose(hm.flip(d), h, atol=1e-6)
+                assert torch.allclose(lm.flip(d), lp, atol=1e-5)
+    with pytest.raises(ValueError, match="test-time augmentation"):
+        predict_averaged(net, x, "rot90")
+    (tmp_path / "w").mkdir()
+    torch.save(checkpoint(net, {"tta": "flip"}), tmp_path / "w" / "perception.pt")
+    assert Perceiver.load(tmp_path / "w").tta == "flip"
+    assert Perceiver.load(tmp_path / "w", tta="none").tta == "none"
+    out = Perceiver.load(tmp_path / "w").run(np.zeros((64, 64, 3), np.uint8))
+    assert out.heatmaps.shape == (3, 16, 16) and out.segmentation.shape == (64, 64)
+
+
 def test_rotation_moves_keypoints_with_the_image() -> None:
     """A turn by 90 degrees and a zoom: the labelled pixel lands under its moved keypoint,
     and a keypoint turned out of the image is dropped."""

@@ -92,6 +92,10 @@ def add_train_arguments(verbs: argparse._SubParsersAction) -> None:
                    help="with --tune-decoder-only: f1 (each type's best F1@8px) or "
                         "extraction (from there, the most val frames, arm out of view, that "
                         "assemble into the truth's graph structure)")
+    p.add_argument("--tta", choices=("none", "flip", "flip4"), default=None,
+                   help="with --tune-decoder-only: test-time augmentation to tune the decoder "
+                        "for and store with the weights (outputs averaged over the image and "
+                        "its mirror: flip; also upside down: flip4; default: --init's own)")
     p.add_argument("--val-frames", type=int, default=0,
                    help="with --tune-decoder-only: val frames to tune on (0 = all)")
     p.add_argument("--resume", action="store_true",
@@ -113,7 +117,7 @@ def run_train(args: argparse.Namespace) -> int:
             raise SystemExit("topofold train perception: --tune-decoder-only needs --init")
         try:
             decoder = retune_decoder(args.init, args.data, args.out, args.val_frames,
-                                     args.threads, args.decoder_objective)
+                                     args.threads, args.decoder_objective, args.tta)
         except (PerceptionDataError, ValueError, FileNotFoundError) as err:
             raise SystemExit(f"topofold train perception: {err}") from err
         found = (f", extraction successes {decoder['extraction_successes_start']} -> "

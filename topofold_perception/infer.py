@@ -18,7 +18,7 @@ import torch
 from torch.nn import functional
 
 from msgs_json import Keypoint
-from topofold_perception.models import PerceptionNet, from_checkpoint
+from topofold_perception.models import TTA_FLIPS, PerceptionNet, from_checkpoint, predict_averaged
 from topofold_perception.peaks import PeakConfig, decode_peaks, to_image_pixels
 from topofold_perception.types import KEYPOINT_TYPES, PerceptionOutput
 
@@ -45,11 +45,15 @@ def check_image(rgb: np.ndarray) -> np.ndarray:
 
 class Perceiver:
     """The keypoint + segmentation network with its peak decoder (one for every node type,
-    or one per type: ``peaks`` {type: PeakConfig}, every type of ``KEYPOINT_TYPES``)."""
+    or one per type: ``peaks`` {type: PeakConfig}, every type of ``KEYPOINT_TYPES``) and its
+    test-time augmentation ``tta`` (a key of ``TTA_FLIPS``: outputs averaged over flips)."""
 
     def __init__(self, model: PerceptionNet,
                  peaks: PeakConfig | dict[str, PeakConfig] | None = None,
-                 threads: int | None = None) -> None:
+                 threads: int | None = None, tta: str = "none") -> None:
+        if tta not in TTA_FLIPS:
+            raise ValueError(f"test-time augmentation {tta!r}: use one of {sorted(TTA_FLIPS)}")
+        self.tta = tta
         self.model = model.eval()
         if isinstance(peaks, dict):
             missing = set(KEYPOINT_TYPES) - set(peaks)
@@ -64,9 +68,10 @@ class Perceiver:
     @staticmethod
     def load(weights_dir: Path | None = None,
              peaks: PeakConfig | dict[str, PeakConfig] | None = None,
-             threads: int | None = None) -> Perceiver:
+             threads: int | None = None, tta: str | None = None) -> Perceiver:
         """The network from ``weights_dir/perception.pt`` (default: the committed weights);
-        the decoder settings stored with it (per type where it has them) unless ``peaks`` is
+        the decoder settings and test-time augmentation stored with it (per type where it
+        has them; a checkpoint without ``tta`` runs one pass) unless ``peaks`` / ``tta`` are
         given."""
         path = Path(weights_dir or WEIGHTS_DIR) / WEIGHTS_FILE
         if not path.is_file():
@@ -78,7 +83,8 @@ class Perceiver:
             peaks = {k: PeakConfig(**v) for k, v in extra["peaks_by_type"].items()}
         elif peaks is None and extra.get("peaks"):
             peaks = PeakConfig(**extra["peaks"])
-        return Perceiver(from_checkpoint(ckpt), peaks, threads)
+        return Perceiver(from_checkpoint(ckpt), peaks, threads,
+                         tta if tta is not None else extra.get("tta", "none"))
 
     @property
     def image_px(self) -> int:
@@ -94,9 +100,9 @@ class Perceiver:
         if (h, w) != (self.image_px, self.image_px):
             x = functional.interpolate(x, size=(self.image_px, self.image_px), mode="bilinear",
                               antialias=True, align_corners=False)
-        heat, layers = self.model(x)
+        heat, layers = predict_averaged(self.model, x, self.tta)
         layers = functional.interpolate(layers, size=(h, w), mode="bilinear", align_corners=False)
-        return torch.sigmoid(heat)[0].numpy(), layers[0].numpy()
+        return heat[0].numpy(), layers[0].numpy()
 
     def run(self, rgb: np.ndarray) -> PerceptionOutput:
         """Keypoints (full-resolution pixels), segmentation [H, W] uint8, heatmaps, timings."""

@@ -211,6 +211,31 @@ class PerceptionNet(nn.Module):
         return self.kp_head(kp), seg
 
 
+# Test-time augmentation: the flips (tensor dims of [B, C, H, W]) whose outputs are averaged.
+TTA_FLIPS: dict[str, tuple[tuple[int, ...], ...]] = {
+    "none": ((),), "flip": ((), (3,)), "flip4": ((), (3,), (2,), (2, 3))}
+
+
+def predict_averaged(model: PerceptionNet, x: torch.Tensor, tta: str = "none"
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(heatmap probabilities [B, 3, h, w], layer log-probabilities [B, 5, h', w']) of ``x``
+    [B, 3, S, S] in [0, 1], averaged over the flips of ``TTA_FLIPS[tta]``, each output flipped
+    back (node types and layer classes have no left or right, and training flips images both
+    ways). "none" is one pass; "flip" doubles the network's time, "flip4" quadruples it."""
+    if tta not in TTA_FLIPS:
+        raise ValueError(f"test-time augmentation {tta!r}: use one of {sorted(TTA_FLIPS)}")
+    flips = TTA_FLIPS[tta]
+    heat = layers = None
+    for dims in flips:
+        h, logits = model(x.flip(dims) if dims else x)
+        h, p = torch.sigmoid(h), torch.softmax(logits, 1)
+        if dims:
+            h, p = h.flip(dims), p.flip(dims)
+        heat = h if heat is None else heat + h
+        layers = p if layers is None else layers + p
+    return heat / len(flips), torch.log(layers / len(flips)).clamp(min=-80.0)
+
+
 def parameter_count(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 

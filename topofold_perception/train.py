@@ -40,6 +40,7 @@ from topofold_perception.models import (
     checkpoint,
     from_checkpoint,
     parameter_count,
+    predict_averaged,
 )
 from topofold_perception.peaks import PeakConfig, decode_peaks, to_image_pixels
 from topofold_perception.types import KEYPOINT_TYPES, LAYER_CLASSES
@@ -221,17 +222,18 @@ def losses(model: PerceptionNet, x: torch.Tensor, layers: torch.Tensor,
 
 
 @torch.no_grad()
-def predict(model: PerceptionNet, rgb: np.ndarray, batch: int = 16
+def predict(model: PerceptionNet, rgb: np.ndarray, batch: int = 16, tta: str = "none"
             ) -> tuple[np.ndarray, np.ndarray]:
-    """Heatmaps [F, 3, h, w] in [0, 1] and layer ids [F, H, W] for uint8 images [F, H, W, 3]."""
+    """Heatmaps [F, 3, h, w] in [0, 1] and layer ids [F, H, W] for uint8 images [F, H, W, 3]
+    (``tta``: the test-time flips averaged, :func:`models.predict_averaged`)."""
     model.eval()
     heats, segs = [], []
     for k in range(0, len(rgb), batch):
         x = torch.from_numpy(rgb[k:k + batch]).permute(0, 3, 1, 2).float() / 255.0
-        heat, logits = model(x)
+        heat, logits = predict_averaged(model, x, tta)
         up = functional.interpolate(logits, size=x.shape[-2:], mode="bilinear",
                                     align_corners=False)
-        heats.append(torch.sigmoid(heat).numpy())
+        heats.append(heat.numpy())
         segs.append(up.argmax(1).numpy().astype(np.uint8))
     return np.concatenate(heats), np.concatenate(segs)
 
@@ -533,34 +535,37 @@ def train(data_dirs: Path | list[Path], out_dir: Path, model_cfg: ModelConfig | 
 
 
 def retune_decoder(weights: Path, data_dirs: Path | list[Path], out_dir: Path,
-                   frames: int = 0, threads: int = 1, objective: str = "f1") -> dict:
+                   frames: int = 0, threads: int = 1, objective: str = "f1",
+                   tta: str | None = None) -> dict:
     """Choose the peak decoder of the checkpoint ``weights`` (a perception.pt) again, per
     node type, on the val splits of ``data_dirs`` (at most ``frames`` frames; 0 = all: the
     training run tunes on its ``val_frames`` only); the network is unchanged. ``objective``
     "f1": each type's best F1@8px; "extraction": from there, the most val frames with the
     arm out of view (where the system extracts) that assemble into the truth's structure
-    (:func:`tune_peaks_for_extraction`). Writes ``out_dir/perception.pt`` (and updates
-    ``out_dir/train.json`` if there is one)."""
+    (:func:`tune_peaks_for_extraction`). ``tta``: the test-time augmentation to tune for and
+    store with the weights (None: the checkpoint's own, "none" if it has none). Writes
+    ``out_dir/perception.pt`` (and updates ``out_dir/train.json`` if there is one)."""
     if objective not in DECODER_OBJECTIVES:
         raise ValueError(f"decoder objective {objective!r}: use one of {DECODER_OBJECTIVES}")
     torch.set_num_threads(threads)
     ckpt = torch.load(weights, map_location="cpu", weights_only=True)
     model = from_checkpoint(ckpt)
     data_dirs = [Path(data_dirs)] if isinstance(data_dirs, str | Path) else list(data_dirs)
+    tta = tta if tta is not None else ckpt.get("extra", {}).get("tta", "none")
     val_set = load_splits(data_dirs, "val", model.cfg.image_px, frames)
-    heats, segs = predict(model, val_set.rgb)
+    heats, segs = predict(model, val_set.rgb, tta=tta)
     peaks, _ = tune_peaks(heats, segs, val_set, model.cfg.image_px)
     peaks_by_type = tune_peaks_by_type(heats, val_set, model.cfg.image_px)
     decoder = {"command": f"topofold train perception --data "
                           f"{' '.join(map(str, data_dirs))} --init {weights} --out {out_dir} "
-                          f"--tune-decoder-only --val-frames {frames}"
+                          f"--tune-decoder-only --val-frames {frames} --tta {tta}"
                           + (f" --decoder-objective {objective}" if objective != "f1" else ""),
-               "val_frames": len(val_set.rgb), "objective": objective}
+               "val_frames": len(val_set.rgb), "objective": objective, "tta": tta}
     if objective == "extraction":
         from topofold_perception.data import read_frames
         from topofold_perception.infer import Perceiver
 
-        perceiver = Perceiver(model)
+        perceiver = Perceiver(model, tta=tta)
         picked, outs = [], []
         for d in data_dirs:
             for f in read_frames(d, "val"):
@@ -577,7 +582,7 @@ def retune_decoder(weights: Path, data_dirs: Path | list[Path], out_dir: Path,
     decoder.update({"val_mean_f1_8px": mean_f1(ks), "val_mean_iou": ss.mean_iou(),
                     "peaks_by_type": {k: asdict(v) for k, v in peaks_by_type.items()}})
     extra = dict(ckpt.get("extra", {}))
-    extra.update(peaks=asdict(peaks), peaks_by_type=decoder["peaks_by_type"])
+    extra.update(peaks=asdict(peaks), peaks_by_type=decoder["peaks_by_type"], tta=tta)
     extra["summary"] = _plain({**extra.get("summary", {}), "decoder": decoder})
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.save(checkpoint(model, extra), out_dir / "perception.pt")
