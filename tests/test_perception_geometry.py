@@ -274,6 +274,27 @@ def test_surplus_sleeve_detections_are_thinned_into_one_run() -> None:
     assert ex2.graph.node(run.nodes[-1]).pixel[0] == 267.0
 
 
+def test_sleeve_runs_hold_at_most_max_run_creases_crease_nodes() -> None:
+    """Crease peaks along a sleeve (a decoder that fires on every wrinkle): every keypoint is
+    covered by exactly one run and no run takes more than max_run_creases of them, which
+    bounds the paths enumerated (unbounded, runs through freely turning crease nodes grew
+    combinatorially: 73 s for one test frame with 7 crease peaks, 0.9 s with the bound)."""
+    from topofold_perception.assembly import sleeve_path_cover
+
+    fabric = np.zeros((140, 300), bool)
+    fabric[60:80, 20:280] = True
+    uv = np.array([[25.0, 70.0], [275.0, 70.0]] + [[40.0 + 30 * k, 66.0 + 8 * (k % 2)]
+                                                  for k in range(8)])
+    types = ["sleeve", "sleeve"] + ["crease"] * 8
+    ids = list(range(len(uv)))
+    for bound in (1, 2, 3):
+        runs = sleeve_path_cover(ids, uv, types, fabric, AssemblyConfig(max_run_creases=bound))
+        assert sorted(i for r in runs for i in r) == ids
+        assert max(sum(types[i] == "crease" for i in r) for r in runs) <= bound
+    with pytest.raises(ValueError, match="max_run_creases"):
+        AssemblyConfig(max_run_creases=0)
+
+
 def test_failures_say_why() -> None:
     ex = assemble([kp("vertex", 10, 10)], _canvas(), CAMERA)
     assert ex.failure.reason == "no_garment" and "no garment" in ex.failure.message

@@ -74,6 +74,10 @@ class AssemblyConfig:
     turn_cost_px: float = 30.0  # cost of turning a run by one radian, as path length
     run_cost_px: float = 60.0  # cost of one more run, as path length (above any one step)
     max_run_nodes: int = 4  # sleeve nodes per run: the sleeve's samples, armhole to cuff
+    # crease nodes per run: the sim's sleeves hold at most 3 (30 of 4000 sleeves in the
+    # perception dataset; 46 hold 2). Unbounded, the runs through crease peaks (which may turn
+    # freely) grew combinatorially: 73 s for one frame with 7 crease peaks.
+    max_run_creases: int = 3
     max_cover_nodes: int = 12  # exact run cover up to this many sleeve keypoints
     join_runs: bool = True  # join sleeve runs that do not start at an armhole to their sleeve
     max_thinning_passes: int = 2  # assemblies again without surplus sleeve detections
@@ -86,8 +90,10 @@ class AssemblyConfig:
     on_outline_px: float = 6.0  # a node this close to a region's outline is on it
 
     def __post_init__(self) -> None:
-        if self.max_run_nodes < 2 or not 2 <= self.max_cover_nodes <= 16:
-            raise ValueError("max_run_nodes >= 2 and max_cover_nodes in 2..16 needed")
+        if self.max_run_nodes < 2 or not 2 <= self.max_cover_nodes <= 16 or \
+                self.max_run_creases < 1:
+            raise ValueError("max_run_nodes >= 2, max_cover_nodes in 2..16 and "
+                             "max_run_creases >= 1 needed")
         if self.min_piece_px < 1 or self.adjacency_px < 1 or self.min_region_nodes < 2:
             raise ValueError("min_piece_px, adjacency_px >= 1 and min_region_nodes >= 2 needed")
         for name in ("band_px", "lower_reach_px", "attach_px", "max_turn_deg", "turn_cost_px",
@@ -512,12 +518,12 @@ def _sleeve_runs(ctx: _Ctx, ids: list[int], uv: np.ndarray, types: list[str],
 
     Two sleeve keypoints may be consecutive when they are at most ``sleeve_gap_px`` apart over
     sleeve fabric; the runs are the cheapest cover of the keypoints by such paths of at most
-    ``max_run_nodes`` sleeve nodes that turn by at most ``max_turn_deg`` at a sleeve node (a
-    crease node may fold a run back): cost = path length + ``turn_cost_px`` per radian turned
-    + ``run_cost_px`` per run (:func:`sleeve_path_cover`). The root is the run's end nearest
-    both the body's outline and the garment's silhouette: an armhole is on the body's outline
-    when the sleeve lies flat, and on the silhouette when the sleeve is folded over the body
-    (its cuff then lies inside)."""
+    ``max_run_nodes`` sleeve nodes (and ``max_run_creases`` crease nodes) that turn by at most
+    ``max_turn_deg`` at a sleeve node (a crease node may fold a run back): cost = path length
+    + ``turn_cost_px`` per radian turned + ``run_cost_px`` per run (:func:`sleeve_path_cover`).
+    The root is the run's end nearest both the body's outline and the garment's silhouette: an
+    armhole is on the body's outline when the sleeve lies flat, and on the silhouette when the
+    sleeve is folded over the body (its cuff then lies inside)."""
     cfg = ctx.cfg
     runs = sleeve_path_cover(ids, uv, types, ctx.seg == SLEEVE, cfg)
     groups: list[int | None] = []
@@ -634,7 +640,7 @@ def sleeve_path_cover(ids: list[int], uv: np.ndarray, types: list[str], fabric: 
     cos_max = np.cos(np.radians(cfg.max_turn_deg))
     paths: list[tuple[int, float, list[int]]] = []  # (bit mask, cost, local indices)
 
-    def extend(path: list[int], cost: float, sleeves: int) -> None:
+    def extend(path: list[int], cost: float, sleeves: int, creases: int) -> None:
         mask = sum(1 << k for k in path)
         paths.append((mask, cost + cfg.run_cost_px, list(path)))
         tip = path[-1]
@@ -643,7 +649,8 @@ def sleeve_path_cover(ids: list[int], uv: np.ndarray, types: list[str], fabric: 
             if nxt in path:
                 continue
             more = sleeves + (types[ids[nxt]] == "sleeve")
-            if more > cfg.max_run_nodes:
+            folds = creases + (types[ids[nxt]] == "crease")
+            if more > cfg.max_run_nodes or folds > cfg.max_run_creases:
                 continue
             turn = 0.0
             if len(path) >= 2:
@@ -653,10 +660,12 @@ def sleeve_path_cover(ids: list[int], uv: np.ndarray, types: list[str], fabric: 
                 if c < cos_max and types[ids[tip]] != "crease":
                     continue
                 turn = float(np.arccos(np.clip(c, -1.0, 1.0)))
-            extend([*path, nxt], cost + float(w[tip, nxt]) + cfg.turn_cost_px * turn, more)
+            extend([*path, nxt], cost + float(w[tip, nxt]) + cfg.turn_cost_px * turn, more,
+                   folds)
 
     for start in range(n):
-        extend([start], 0.0, int(types[ids[start]] == "sleeve"))
+        kind = types[ids[start]]
+        extend([start], 0.0, int(kind == "sleeve"), int(kind == "crease"))
     by_low: dict[int, list[tuple[int, float, list[int]]]] = {}
     for p in paths:
         low = (p[0] & -p[0]).bit_length() - 1
