@@ -639,27 +639,35 @@ def sleeve_path_cover(ids: list[int], uv: np.ndarray, types: list[str], fabric: 
     w = _step_weights(ids, uv, fabric, cfg)
     cos_max = np.cos(np.radians(cfg.max_turn_deg))
     paths: list[tuple[int, float, list[int]]] = []  # (bit mask, cost, local indices)
+    # the tables the path search reads: neighbours, and per (previous, tip, next) step the
+    # turn's cosine and angle (the search visits the same triples many times over)
+    p = uv[ids]
+    steps = p[None, :, :] - p[:, None, :]  # [a, b] = p[b] - p[a]
+    lengths = np.linalg.norm(steps, axis=2)
+    cos = np.einsum("abk,bck->abc", steps, steps) / (
+        lengths[:, :, None] * lengths[None, :, :] + 1e-9)
+    turns = np.arccos(np.clip(cos, -1.0, 1.0))
+    neighbours = [np.nonzero(w[a])[0].tolist() for a in range(n)]
+    is_sleeve = [types[i] == "sleeve" for i in ids]
+    is_crease = [types[i] == "crease" for i in ids]
 
     def extend(path: list[int], cost: float, sleeves: int, creases: int) -> None:
         mask = sum(1 << k for k in path)
         paths.append((mask, cost + cfg.run_cost_px, list(path)))
         tip = path[-1]
-        for nxt in np.nonzero(w[tip])[0]:
-            nxt = int(nxt)
+        for nxt in neighbours[tip]:
             if nxt in path:
                 continue
-            more = sleeves + (types[ids[nxt]] == "sleeve")
-            folds = creases + (types[ids[nxt]] == "crease")
+            more = sleeves + is_sleeve[nxt]
+            folds = creases + is_crease[nxt]
             if more > cfg.max_run_nodes or folds > cfg.max_run_creases:
                 continue
             turn = 0.0
             if len(path) >= 2:
-                a = uv[ids[tip]] - uv[ids[path[-2]]]
-                b = uv[ids[nxt]] - uv[ids[tip]]
-                c = float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b) + 1e-9))
-                if c < cos_max and types[ids[tip]] != "crease":
+                prev = path[-2]
+                if cos[prev, tip, nxt] < cos_max and not is_crease[tip]:
                     continue
-                turn = float(np.arccos(np.clip(c, -1.0, 1.0)))
+                turn = float(turns[prev, tip, nxt])
             extend([*path, nxt], cost + float(w[tip, nxt]) + cfg.turn_cost_px * turn, more,
                    folds)
 
