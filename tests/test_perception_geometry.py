@@ -413,6 +413,17 @@ def test_tracker_config_and_inputs_are_checked() -> None:
         tracker.seed(_graph([(1.0, 1.0)]), np.zeros((256, 256, 3), np.float32))
 
 
+def test_pixels_back_project_onto_one_plane_each() -> None:
+    """pixel_to_table with one height per pixel equals one call per pixel, each point on its
+    own plane and projecting back onto its pixel (the tracker's tracks use it at once)."""
+    uv = np.array([[30.0, 200.0], [128.0, 128.0], [250.0, 10.0]])
+    z = np.array([0.0, 0.004, 0.012])
+    p = CAMERA.pixel_to_table(uv, z)
+    for k in range(len(uv)):
+        assert np.allclose(p[k], CAMERA.pixel_to_table(uv[k:k + 1], float(z[k]))[0], atol=1e-15)
+    assert np.allclose(p[:, 2], z) and np.allclose(CAMERA.project(p), uv, atol=1e-9)
+
+
 # --- bridge core -------------------------------------------------------------------------
 
 

@@ -130,23 +130,32 @@ class NodeTracker:
             if 0 < y < score.shape[0] - 1 else 0.0
         return (centre + np.array([x + dx - r, y + dy - r])).astype(np.float32)
 
-    def _looks_like_last(self, k: int, patch: np.ndarray) -> bool:
-        """Whether ``patch`` shows node k's fabric as it was when last seen, and not too
-        unlike it was when seeded (a slow change may be the fabric's, a large one is not)."""
-        return (self._similar(self._reference[k], patch, self.cfg.min_ncc,
-                              self.cfg.max_colour_diff)
-                and self._similar(self._seed_patch[k], patch, self.cfg.min_seed_ncc,
-                                  self.cfg.max_seed_colour_diff))
+    def _looks_like_last(self, ks: np.ndarray, patches: np.ndarray) -> np.ndarray:
+        """Per node of ``ks``, whether its patch of ``patches`` [K, w, w, 3] shows the node's
+        fabric as it was when last seen, and not too unlike it was when seeded (a slow change
+        may be the fabric's, a large one is not). [K] bool."""
+        c = self.cfg
+        last = np.stack([self._reference[k] for k in ks])
+        seeded = np.stack([self._seed_patch[k] for k in ks])
+        return (self._similar(last, patches, c.min_ncc, c.max_colour_diff)
+                & self._similar(seeded, patches, c.min_seed_ncc, c.max_seed_colour_diff))
 
     def _similar(self, ref: np.ndarray, patch: np.ndarray, min_ncc: float,
-                 max_colour_diff: float) -> bool:
-        ref_grey, now_grey = ref.mean(axis=2), patch.mean(axis=2)
-        if ref_grey.std() < self.cfg.flat_patch_std:
-            return float(np.abs(patch.mean(axis=(0, 1)) - ref.mean(axis=(0, 1))).mean()) \
-                <= max_colour_diff
-        a, b = ref_grey - ref_grey.mean(), now_grey - now_grey.mean()
-        ncc = float((a * b).sum() / (np.sqrt((a * a).sum() * (b * b).sum()) + 1e-6))
-        return ncc >= min_ncc
+                 max_colour_diff: float) -> np.ndarray:
+        """[K] bool for patches [K, w, w, 3] against references of the same shape: their
+        grey levels' normalised cross-correlation reaches ``min_ncc``, or, where a reference
+        is flat (no texture to correlate), their mean colours differ by at most
+        ``max_colour_diff``. All K at once (per patch, the small array operations' overhead
+        was most of the tracker's time)."""
+        ref_grey, now_grey = ref.mean(axis=3), patch.mean(axis=3)
+        flat = ref_grey.std(axis=(1, 2)) < self.cfg.flat_patch_std
+        colour = np.abs(patch.mean(axis=(1, 2)) - ref.mean(axis=(1, 2))).mean(axis=1) \
+            <= max_colour_diff
+        a = ref_grey - ref_grey.mean(axis=(1, 2), keepdims=True)
+        b = now_grey - now_grey.mean(axis=(1, 2), keepdims=True)
+        ncc = (a * b).sum(axis=(1, 2)) / (np.sqrt((a * a).sum(axis=(1, 2))
+                                                  * (b * b).sum(axis=(1, 2))) + 1e-6)
+        return np.where(flat, colour, ncc >= min_ncc)
 
     @property
     def graph(self) -> TopoGraph | None:
@@ -209,14 +218,16 @@ class NodeTracker:
             good = ok & inside & (fb <= self.cfg.fb_max_px)
             rgb = _as_rgb(image)
             patches: dict[int, np.ndarray] = {}
-            for k in np.nonzero(good)[0]:
+            ks = np.nonzero(good)[0]
+            for k in ks:
                 patches[k] = self._patch(rgb, fwd[k])
-                good[k] = self._looks_like_last(k, patches[k])
+            if len(ks):
+                good[ks] = self._looks_like_last(ks, np.stack([patches[k] for k in ks]))
             for k in np.nonzero(~good & ~self._visible)[0]:  # lost: look for it nearby
                 found = self._reacquire(k, rgb)
                 if found is not None:
                     fwd[k], patches[k], fb[k] = found, self._patch(rgb, found), 0.0
-                    good[k] = self._looks_like_last(k, patches[k])
+                    good[k] = self._looks_like_last(np.array([k]), patches[k][None])[0]
             self._uv = np.where(good[:, None], fwd, self._uv).astype(np.float32)
             self._visible = good
             self._confidence = np.where(good, np.exp(-fb / self.cfg.fb_max_px), 0.0)
@@ -231,10 +242,11 @@ class NodeTracker:
         observed height)."""
         assert self._graph is not None
         heights = {n.id: n.h for n in self._graph.nodes}
+        points = self.camera.pixel_to_table(self._uv.astype(float),
+                                            np.array([heights[i] for i in self._ids]))
         out = []
         for k, nid in enumerate(self._ids):
-            uv = self._uv[k].astype(float)
-            p = self.camera.pixel_to_table(uv[None], heights[nid])[0]
+            uv, p = self._uv[k].astype(float), points[k]
             out.append(NodeTrack(node_id=nid, pixel=(float(uv[0]), float(uv[1])),
                                  p=(float(p[0]), float(p[1]), float(p[2])),
                                  visible=bool(self._visible[k]),

@@ -36,9 +36,12 @@ class CameraModel:
     R_cam_table: np.ndarray
     t_cam_table: np.ndarray
 
-    def pixel_to_table(self, uv: np.ndarray, plane_z_m: float = 0.0) -> np.ndarray:
-        """[N, 2] pixels -> [N, 3] table points on the plane z = plane_z_m."""
+    def pixel_to_table(self, uv: np.ndarray, plane_z_m: float | np.ndarray = 0.0
+                       ) -> np.ndarray:
+        """[N, 2] pixels -> [N, 3] table points on the plane z = plane_z_m (one height for
+        all, or [N]: one per pixel)."""
         uv = np.atleast_2d(np.asarray(uv, dtype=float))
+        plane_z_m = np.asarray(plane_z_m, dtype=float)
         rays_cam = np.linalg.solve(self.K, np.c_[uv, np.ones(len(uv))].T)  # [3, N]
         R, t = self.R_cam_table, self.t_cam_table
         origin = -R.T @ t  # camera centre in the table frame
