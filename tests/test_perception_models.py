@@ -261,6 +261,17 @@ def test_per_type_decoders_are_stored_and_used(tmp_path: Path) -> None:
         Perceiver(net, {"vertex": PeakConfig(), "sleeve": PeakConfig()})
 
 
+def test_decoder_options_without_tune_decoder_only_are_refused(tmp_path: Path) -> None:
+    """--tta and --decoder-objective choose the decoder of existing weights; given to a
+    training run they would be ignored, so the command says what to add instead."""
+    from topofold.cli import main
+
+    for extra in (["--tta", "flip"], ["--decoder-objective", "extraction"]):
+        with pytest.raises(SystemExit, match="--tune-decoder-only"):
+            main(["train", "perception", "--data", str(tmp_path), "--out", str(tmp_path / "w"),
+                  *extra])
+
+
 def test_bad_images_are_rejected_with_a_reason() -> None:
     from topofold_perception.infer import PerceptionInputError, check_image
 

@@ -112,6 +112,10 @@ def run_train(args: argparse.Namespace) -> int:
     from topofold_perception.models import ModelConfig
     from topofold_perception.train import TrainConfig, retune_decoder, train
 
+    if not args.tune_decoder_only and (args.tta is not None
+                                       or args.decoder_objective != "f1"):
+        raise SystemExit("topofold train perception: --tta and --decoder-objective choose the "
+                         "decoder of existing weights: add --tune-decoder-only (and --init)")
     if args.tune_decoder_only:
         if args.init is None:
             raise SystemExit("topofold train perception: --tune-decoder-only needs --init")

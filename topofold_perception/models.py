@@ -218,13 +218,18 @@ TTA_FLIPS: dict[str, tuple[tuple[int, ...], ...]] = {
 
 def predict_averaged(model: PerceptionNet, x: torch.Tensor, tta: str = "none"
                      ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(heatmap probabilities [B, 3, h, w], layer log-probabilities [B, 5, h', w']) of ``x``
-    [B, 3, S, S] in [0, 1], averaged over the flips of ``TTA_FLIPS[tta]``, each output flipped
-    back (node types and layer classes have no left or right, and training flips images both
-    ways). "none" is one pass; "flip" doubles the network's time, "flip4" quadruples it."""
+    """(heatmap probabilities [B, 3, h, w], layer scores [B, 5, h', w']) of ``x`` [B, 3, S, S]
+    in [0, 1], averaged over the flips of ``TTA_FLIPS[tta]``, each output flipped back (node
+    types and layer classes have no left or right, and training flips images both ways). The
+    layer scores are the network's logits for "none" (one pass) and the log of the averaged
+    probabilities otherwise ("flip" doubles the network's time, "flip4" quadruples it); their
+    argmax is the layer image either way."""
     if tta not in TTA_FLIPS:
         raise ValueError(f"test-time augmentation {tta!r}: use one of {sorted(TTA_FLIPS)}")
     flips = TTA_FLIPS[tta]
+    if len(flips) == 1:
+        h, logits = model(x)
+        return torch.sigmoid(h), logits
     heat = layers = None
     for dims in flips:
         h, logits = model(x.flip(dims) if dims else x)

@@ -265,16 +265,28 @@ PEAK_THRESHOLDS = (0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6)
 PEAK_K_H = (0.1, 0.15, 0.2, 0.3, 0.5, 0.8)
 
 
+def peak_grid() -> list[PeakConfig]:
+    """The decoder settings every tuner searches, in grid order (threshold, then k_h)."""
+    return [PeakConfig(threshold=t, k_h=k) for t in PEAK_THRESHOLDS for k in PEAK_K_H]
+
+
+def _type_f1(kind: str, points: list, truths: list[dict[str, np.ndarray]]) -> float:
+    """F1@8px of node type ``kind``: per frame the predicted pixels ([N, 2]-like) against the
+    frame's truth (type -> [M, 2])."""
+    ks = KeypointScore()
+    for pts, truth in zip(points, truths, strict=True):
+        ks.add({kind: np.asarray(pts, dtype=float).reshape(-1, 2)}, truth)
+    return ks.prf(kind, 8.0)[2]
+
+
 def tune_peaks(heats: np.ndarray, segs: np.ndarray, data: ArraySplit, image_px: int
                ) -> tuple[PeakConfig, float]:
     """The (threshold, k_h) of a small grid with the best mean F1 at 8 px on ``data``."""
     best = (PeakConfig(), -1.0)
-    for threshold in PEAK_THRESHOLDS:
-        for k_h in PEAK_K_H:
-            cfg = PeakConfig(threshold=threshold, k_h=k_h)
-            f1 = mean_f1(score(heats, segs, data, cfg, image_px)[0])
-            if f1 > best[1]:
-                best = (cfg, f1)
+    for cfg in peak_grid():
+        f1 = mean_f1(score(heats, segs, data, cfg, image_px)[0])
+        if f1 > best[1]:
+            best = (cfg, f1)
     return best
 
 
@@ -287,17 +299,12 @@ def tune_peaks_by_type(heats: np.ndarray, data: ArraySplit, image_px: int
     out = {}
     for t, kind in enumerate(KEYPOINT_TYPES):
         best = (PeakConfig(), -1.0)
-        for threshold in PEAK_THRESHOLDS:
-            for k_h in PEAK_K_H:
-                cfg = PeakConfig(threshold=threshold, k_h=k_h)
-                ks = KeypointScore()
-                for i in range(len(heats)):
-                    pts = [to_image_pixels(p.x, p.y, stride)
-                           for p in decode_peaks(heats[i, t], cfg)]
-                    ks.add({kind: np.asarray(pts).reshape(-1, 2)}, truths[i])
-                f1 = ks.prf(kind, 8.0)[2]
-                if f1 > best[1]:
-                    best = (cfg, f1)
+        for cfg in peak_grid():
+            f1 = _type_f1(kind, [[to_image_pixels(p.x, p.y, stride)
+                                  for p in decode_peaks(heats[i, t], cfg)]
+                                 for i in range(len(heats))], truths)
+            if f1 > best[1]:
+                best = (cfg, f1)
         out[kind] = best[0]
     return out
 
@@ -323,7 +330,7 @@ def tune_peaks_for_extraction(heats: np.ndarray, segs: list[np.ndarray], frames:
     from topofold_perception.evaluate_graph import compare
     from topofold_perception.types import Keypoint
 
-    grid = [PeakConfig(threshold=t, k_h=k) for t in PEAK_THRESHOLDS for k in PEAK_K_H]
+    grid = peak_grid()
     decoded: dict[tuple[int, PeakConfig], list[list[Keypoint]]] = {}
 
     def peaks_of(t: int, cfg: PeakConfig) -> list[list[Keypoint]]:
@@ -344,11 +351,8 @@ def tune_peaks_for_extraction(heats: np.ndarray, segs: list[np.ndarray], frames:
               for f in frames]
 
     def f1_of(t: int, cfg: PeakConfig) -> float:
-        ks = KeypointScore()
-        kind = KEYPOINT_TYPES[t]
-        for i, kps in enumerate(peaks_of(t, cfg)):
-            ks.add({kind: np.array([(k.u, k.v) for k in kps]).reshape(-1, 2)}, truths[i])
-        return ks.prf(kind, 8.0)[2]
+        return _type_f1(KEYPOINT_TYPES[t], [[(k.u, k.v) for k in kps]
+                                            for kps in peaks_of(t, cfg)], truths)
 
     truth_total = [sum(len(tr[k]) for tr in truths) for k in KEYPOINT_TYPES]
 
