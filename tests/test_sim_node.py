@@ -54,12 +54,16 @@ def test_sim_node_lockstep(ros_env) -> None:
         n_diag = len(diags)
         assert spin_until(node, lambda: len(diags) > n_diag, 10), "no diagnostics"
         start_image, start_ticks, n_images = images[-1], int(diags[-1]["ticks"]), len(images)
-        # A burst of malformed commands: none may advance the sim.
+        # A burst of malformed commands: none may advance the sim. Bursts of five, each once
+        # the sim has counted the last, so the sim's queue (depth 10) never overflows while
+        # its node is busy (unpaced, 26 of 30 arrived on some runs: lost in the queue, not
+        # accepted; the frame check below would catch an accepted one).
         for k in range(30):
             bad = [float("nan")] * 7 if k % 2 else [0.1] * (k % 7)
             cmd.publish(Float64MultiArray(data=bad))
-            if k % 5 == 4:  # bursts of five, within the subscription's queue depth
-                rclpy.spin_once(node, timeout_sec=0.02)
+            if k % 5 == 4:
+                spin_until(node, lambda sent=k + 1: bool(diags) and int(
+                    diags[-1]["rejected_commands"]) >= sent, 5)
         assert spin_until(node, lambda: diags and int(diags[-1]["rejected_commands"]) >= 30,
                            10), diags[-1:] if diags else "no diagnostics"
         # the waiting frame may go out again (republish_s), never a new one
