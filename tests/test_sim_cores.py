@@ -168,3 +168,56 @@ def test_a_pinch_takes_the_grasped_vertex_with_its_ring_and_nothing_from_above()
     near = np.linalg.norm(pos[:, :2] - pos[corner, :2], axis=1) <= cfg.pin_radius_m
     above = np.array([*pos[corner, :2], pos[near, 2].max() + 0.016])
     assert len(Grasp(cfg).select(pos, above)) == 0
+
+
+def _painted(pos: np.ndarray, look) -> tuple[np.ndarray, np.ndarray]:
+    """(grey image [H, W] float, layer labels [H, W]) of the cloth at ``pos`` under ``look``."""
+    from topofold_sim.labels import rasterize_cloth
+    from topofold_sim.render import ClothPainter
+
+    rgb = ClothPainter(MESH, look).paint(rasterize_cloth(MESH, pos, CAMERA), pos).rgb
+    return rgb.astype(float).mean(axis=2), layer_labels(MESH, pos, CAMERA).layers
+
+
+def test_a_layer_over_another_of_the_same_colour_shows_its_edge() -> None:
+    """The Lambert term alone gives parallel flat layers one shade: the occlusion shading
+    must darken the lower layer along the upper one's edge, and leave a flat layer alone."""
+    from dataclasses import replace
+
+    from topofold_sim.appearance import DEFAULT_APPEARANCE
+
+    plain = replace(DEFAULT_APPEARANCE, band_shade=1.0, seam_shade=1.0,
+                    light_direction=(0.0, 0.0, 1.0))
+    grey, layers = _painted(MESH.rest, plain)
+    body = layers == BODY_0
+    assert np.ptp(grey[body]) <= 2.0  # flat: one shade, no occlusion
+    pos = MESH.rest.copy()
+    right = MESH.part == 4
+    pos[right, 0] = 2 * 0.15 - pos[right, 0]  # the right sleeve laid over the body
+    pos[right, 2] = 0.02 - pos[right, 2]
+    grey, layers = _painted(pos, plain)
+    body, sleeve = layers == BODY_0, layers == SLEEVE
+    import cv2
+
+    near = cv2.dilate(sleeve.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    far = cv2.dilate(sleeve.astype(np.uint8), np.ones((15, 15), np.uint8)) == 0
+    assert (body & near).sum() > 50 and (body & far).sum() > 500
+    assert grey[body & near].mean() < 0.85 * np.median(grey[body & far])
+
+
+def test_the_trim_darkens_the_hem_and_the_cuffs() -> None:
+    from dataclasses import replace
+
+    from topofold_sim.appearance import DEFAULT_APPEARANCE, trim_factor
+
+    look = replace(DEFAULT_APPEARANCE, light_direction=(0.0, 0.0, 1.0))
+    f = trim_factor(MESH.params, look)
+    assert f.min() == pytest.approx(min(look.band_shade, look.seam_shade), abs=0.02)
+    grey, layers = _painted(MESH.rest, look)
+    body = np.argwhere(layers == BODY_0)
+    hem_row = body[:, 0].max()  # image y down: the hem is the body's lowest row
+    centre = grey[int(np.median(body[:, 0])), int(np.median(body[:, 1]))]
+    hem = grey[hem_row - 1, int(np.median(body[:, 1]))]
+    assert hem == pytest.approx(look.band_shade * centre, rel=0.08)
+    off = replace(look, band_shade=1.0, seam_shade=1.0)
+    assert np.all(trim_factor(MESH.params, off) == 1.0)

@@ -1,6 +1,12 @@
 """Randomised looks of the bench for perception data: garment colours and texture, table colour,
 light direction. Colours come from a seeded generator; the texture is drawn in the canonical
-(u, v) square (``garment.texture_coordinates``), so body and sleeves can differ."""
+(u, v) square (``garment.texture_coordinates``), so body and sleeves can differ.
+
+The texture carries a jacket's **trim**: a darker band along the hem, the cuffs and the
+collar (ribbing) and a seam line along the other outline edges and round the armholes. A
+real jacket has them, and they are what shows where one flat layer ends on another of the
+same colour (a sleeve laid over the body); without them such a layer's edge had no colour
+step at all in the image (see ``topofold_sim.render``)."""
 
 from __future__ import annotations
 
@@ -11,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from topofold_sim.garment import JacketParams
+from topofold_sim.garment import JacketParams, right_half_outline
 
 TEXTURE_PX = 256
 
@@ -26,6 +32,18 @@ class Appearance:
     stripe_period_m: float = 0.0
     table_rgb: tuple[float, float, float] = (0.55, 0.45, 0.35)
     light_direction: tuple[float, float, float] = (0.3, 0.4, 1.0)
+    # Trim: the band's width (m) along the hem, cuffs and collar and its brightness factor;
+    # the seams' brightness factor (lines SEAM_WIDTH_M wide). 1.0 = no trim.
+    band_width_m: float = 0.02
+    band_shade: float = 0.78
+    seam_shade: float = 0.7
+
+
+SEAM_WIDTH_M = 0.01
+# Outline segments (garment.right_half_outline) drawn as a band and as a seam; the centre
+# line (the front opening) is not drawn: front and back share the texture.
+BAND_SEGMENTS = ("hem", "cuff", "neckline")
+SEAM_SEGMENTS = ("side", "sleeve_under", "sleeve_top", "shoulder")
 
 
 DEFAULT_APPEARANCE = Appearance()
@@ -45,8 +63,14 @@ def sample_appearance(rng: np.random.Generator) -> Appearance:
                  rng.uniform(0.25, 0.6))
     period = 0.0 if rng.random() < 0.6 else float(rng.uniform(0.02, 0.06))
     light = (float(rng.uniform(-0.6, 0.6)), float(rng.uniform(-0.6, 0.6)), 1.0)
+    # The trim from a generator seeded by the draws above, so that ``rng`` is consumed as
+    # before (every seeded scenario and dataset episode keeps its garment and states).
+    trim = np.random.default_rng([int(hue * 2**32), int(abs(light[0]) * 2**32)])
     return Appearance(body_rgb=body, sleeve_rgb=sleeve, stripe_rgb=_hsv(hue, 0.1, 0.95),
-                      stripe_period_m=period, table_rgb=table, light_direction=light)
+                      stripe_period_m=period, table_rgb=table, light_direction=light,
+                      band_width_m=float(trim.uniform(0.012, 0.03)),
+                      band_shade=float(trim.uniform(0.65, 0.88)),
+                      seam_shade=float(trim.uniform(0.55, 0.8)))
 
 
 def texture_image(params: JacketParams, look: Appearance) -> np.ndarray:
@@ -60,7 +84,37 @@ def texture_image(params: JacketParams, look: Appearance) -> np.ndarray:
     if look.stripe_period_m > 0:
         stripes = (np.floor(vv / look.stripe_period_m) % 2) == 0
         img = np.where(stripes[..., None], 0.7 * img + 0.3 * np.array(look.stripe_rgb), img)
-    return np.clip(img, 0.0, 1.0)
+    return np.clip(img * trim_factor(params, look)[..., None], 0.0, 1.0)
+
+
+def trim_factor(params: JacketParams, look: Appearance) -> np.ndarray:
+    """[TEXTURE_PX, TEXTURE_PX] brightness factor of the trim (1 elsewhere): bands along the
+    hem, cuffs and collar, seam lines along the sides, sleeves and shoulders and round each
+    armhole (armpit to shoulder), both halves."""
+    n = TEXTURE_PX
+    scale = 16  # cv2's sub-pixel bits: 4, so 16 per texel
+    canvas = np.full((n, n), 255, dtype=np.uint8)
+    outline = right_half_outline(params)
+
+    def px(point: tuple[float, float], mirror: bool) -> tuple[int, int]:
+        u, v = (-point[0] if mirror else point[0]), point[1]
+        return (int(round(((u + 0.5) * n - 0.5) * scale)),
+                int(round(((0.5 - v) * n - 0.5) * scale)))
+
+    def draw(a: str, b: str, shade: float, width_m: float) -> None:
+        value = int(round(255 * np.clip(shade, 0.0, 1.0)))
+        thick = max(1, int(round(2 * width_m * n)))  # centred on the edge: half inside
+        for mirror in (False, True):
+            cv2.line(canvas, px(outline.points[a], mirror), px(outline.points[b], mirror),
+                     value, thick, cv2.LINE_AA, shift=4)
+
+    for kind, a, b in outline.segments:
+        if kind in BAND_SEGMENTS:
+            draw(a, b, look.band_shade, look.band_width_m)
+        elif kind in SEAM_SEGMENTS:
+            draw(a, b, look.seam_shade, SEAM_WIDTH_M / 2)
+    draw("armpit", "shoulder", look.seam_shade, SEAM_WIDTH_M / 2)
+    return canvas.astype(np.float64) / 255.0
 
 
 def garment_texture(params: JacketParams, look: Appearance, path: Path) -> Path:

@@ -4,8 +4,13 @@ of the table and the arm.
 One exact rasterisation of the cloth per frame (:func:`topofold_sim.labels.rasterize_cloth`)
 gives the occlusion labels *and* the cloth's pixels: each pixel's texture coordinate is the
 barycentric blend of its top triangle's, shaded by a Lambert term on the triangle's normal
-(two-sided fabric). PyBullet then only draws the table and the arm, and that background is
-reused while the arm does not move. Copying the cloth into a PyBullet soft body and letting
+(two-sided fabric), darkened where nearer fabric rises over the pixel within a few pixels
+(:func:`occlusion`: screen-space ambient occlusion on the cloth's depth, so the lower side of
+an upper layer's edge and the bottom of a deep wrinkle are darker, as under a room's diffuse
+light). Flat layers of one colour lie parallel: under the Lambert term alone a sleeve laid
+on the body had the body's shade to the pixel, and its edge was not in the image at all.
+PyBullet then only draws the table and the arm, and that background is reused while the arm
+does not move. Copying the cloth into a PyBullet soft body and letting
 TinyRenderer draw it cost ~22 + 40 ms per frame here; this costs a few.
 """
 
@@ -13,6 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from topofold_sim.appearance import TEXTURE_PX, Appearance, texture_image
@@ -23,6 +29,28 @@ from topofold_sim.raster import Raster
 CLOTH_SEGMENTATION_ID = 1_000_000
 AMBIENT = 0.45
 DIFFUSE = 0.55
+# Ambient occlusion: the rise of nearer fabric within OCCLUSION_RADIUS_PX, less
+# OCCLUSION_DEADBAND_M (a gentle slope's own rise over the radius), over OCCLUSION_FULL_M
+# gives the occlusion in [0, 1]; it takes up to OCCLUSION_STRENGTH of the light.
+OCCLUSION_RADIUS_PX = 3
+OCCLUSION_DEADBAND_M = 0.003
+OCCLUSION_FULL_M = 0.006
+OCCLUSION_STRENGTH = 0.45
+
+
+def occlusion(depth_m: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """[H, W] in [0, 1]: how far nearer cloth within ``OCCLUSION_RADIUS_PX`` rises over each
+    cloth pixel (0 off the cloth), softened over a pixel."""
+    if not mask.any():
+        return np.zeros(mask.shape, dtype=np.float32)
+    far = float(depth_m[mask].max())
+    d = np.where(mask, depth_m, far).astype(np.float32)
+    r = OCCLUSION_RADIUS_PX
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    rise = d - cv2.erode(d, disc)  # erode = the nearest depth around the pixel
+    occ = np.clip((rise - OCCLUSION_DEADBAND_M) / OCCLUSION_FULL_M, 0.0, 1.0)
+    occ = cv2.GaussianBlur(occ, (3, 3), 0)
+    return np.where(mask, occ, 0.0).astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -61,7 +89,8 @@ class ClothPainter:
         normals = np.cross(b - a, c - a)
         normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
         lambert = np.abs(normals @ self._light)[tri]
-        shade = AMBIENT + DIFFUSE * lambert
+        shade = (AMBIENT + DIFFUSE * lambert) * (
+            1.0 - OCCLUSION_STRENGTH * occlusion(raster.depth, mask)[mask])
         rgb[mask] = np.clip(colour * shade[:, None] * 255.0, 0, 255).astype(np.uint8)
         return ClothImage(rgb=rgb, mask=mask, depth_m=raster.depth)
 
