@@ -239,9 +239,16 @@ def test_rule2_crease_in_the_band_keeps_two_regions_joined() -> None:
     ex1 = assemble(corners, seg, CAMERA)
     assert ex1.ok and len([r for r in ex1.graph.regions if r.kind == "body"]) == 1
     # a crease far from the upper fabric is not a fold of this pair
+    # (by default dropped, with the reason, and the frame assembled without it)
+    far = assemble(corners + [kp("crease", 120, 80)], seg, CAMERA,
+                   AssemblyConfig(lower_reach_px=40.0, drop_unplaced_creases=False))
+    assert not far.ok and far.failure.reason == "unassigned_keypoint"
     far = assemble(corners + [kp("crease", 120, 80)], seg, CAMERA,
                    AssemblyConfig(lower_reach_px=40.0))
-    assert not far.ok and far.failure.reason == "unassigned_keypoint"
+    assert far.ok, far.failure
+    assert [n.type for n in far.graph.nodes] == [n.type for n in ex1.graph.nodes]
+    assert any("crease keypoint at (120.0, 80.0)" in d and "no two layers" in d
+               for d in far.dropped)
 
 
 def test_surplus_sleeve_detections_are_thinned_into_one_run() -> None:

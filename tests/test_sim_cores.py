@@ -186,7 +186,7 @@ def test_a_layer_over_another_of_the_same_colour_shows_its_edge() -> None:
 
     from topofold_sim.appearance import DEFAULT_APPEARANCE
 
-    plain = replace(DEFAULT_APPEARANCE, band_shade=1.0, seam_shade=1.0,
+    plain = replace(DEFAULT_APPEARANCE, band_shade=1.0, seam_shade=1.0, occlusion=0.45,
                     light_direction=(0.0, 0.0, 1.0))
     grey, layers = _painted(MESH.rest, plain)
     body = layers == BODY_0
@@ -195,6 +195,7 @@ def test_a_layer_over_another_of_the_same_colour_shows_its_edge() -> None:
     right = MESH.part == 4
     pos[right, 0] = 2 * 0.15 - pos[right, 0]  # the right sleeve laid over the body
     pos[right, 2] = 0.02 - pos[right, 2]
+    grey_off, _ = _painted(pos, replace(plain, occlusion=0.0))
     grey, layers = _painted(pos, plain)
     body, sleeve = layers == BODY_0, layers == SLEEVE
     import cv2
@@ -203,6 +204,9 @@ def test_a_layer_over_another_of_the_same_colour_shows_its_edge() -> None:
     far = cv2.dilate(sleeve.astype(np.uint8), np.ones((15, 15), np.uint8)) == 0
     assert (body & near).sum() > 50 and (body & far).sum() > 500
     assert grey[body & near].mean() < 0.85 * np.median(grey[body & far])
+    # without it (the default look) the layer under the edge keeps its shade
+    assert grey_off[body & near].mean() == pytest.approx(np.median(grey_off[body & far]),
+                                                         rel=0.02)
 
 
 def test_the_trim_darkens_the_hem_and_the_cuffs() -> None:
@@ -210,7 +214,8 @@ def test_the_trim_darkens_the_hem_and_the_cuffs() -> None:
 
     from topofold_sim.appearance import DEFAULT_APPEARANCE, trim_factor
 
-    look = replace(DEFAULT_APPEARANCE, light_direction=(0.0, 0.0, 1.0))
+    look = replace(DEFAULT_APPEARANCE, light_direction=(0.0, 0.0, 1.0), band_shade=0.78,
+                   seam_shade=0.7)
     f = trim_factor(MESH.params, look)
     assert f.min() == pytest.approx(min(look.band_shade, look.seam_shade), abs=0.02)
     grey, layers = _painted(MESH.rest, look)

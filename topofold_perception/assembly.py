@@ -81,6 +81,10 @@ class AssemblyConfig:
     max_cover_nodes: int = 12  # exact run cover up to this many sleeve keypoints
     join_runs: bool = True  # join sleeve runs that do not start at an armhole to their sleeve
     max_thinning_passes: int = 2  # assemblies again without surplus sleeve detections
+    # A crease keypoint that no occlusion rule places (no two layers of fabric beside it, no
+    # sleeve under it) is, by the rules, no crease: drop it and assemble again (False: the
+    # frame fails as ``unassigned_keypoint``, as before)
+    drop_unplaced_creases: bool = True
     sleeve_gap_px: float = 60.0  # the longest step between two nodes of one sleeve run
     fabric_fraction: float = 0.6  # of a sleeve step's segment that must lie on sleeve fabric
     off_garment_px: float = 8.0  # keypoints farther than this from the garment are dropped
@@ -295,29 +299,50 @@ def assemble(keypoints: Sequence[Keypoint], segmentation: np.ndarray, camera: Ca
                      kept, dropped)
     for p in body:
         ctx.body_dist[p.index] = _distance_to(p.mask)
-    for _ in range(cfg.max_thinning_passes + 1):
+    thinning = crease_drops = 0
+    while True:
         uv = np.array([[k.u, k.v] for k in kept], dtype=float).reshape(-1, 2)
         types = [k.type for k in kept]
         groups, links = _body_regions(ctx, body, uv, types)
         result = _build(ctx, groups, links, uv, types, kept, dropped, camera, stamp_ns, seq)
         if not isinstance(result, _Surplus):
             return result
+        if result.kind == "surplus_sleeve":
+            thinning += 1
+            if thinning > cfg.max_thinning_passes:
+                return _fail("disconnected", f"the sleeve runs still held surplus detections "
+                                             f"after {cfg.max_thinning_passes} thinning passes: "
+                                             "retry on the next frame", kept, dropped)
+        else:
+            crease_drops += 1
+            if crease_drops > MAX_CREASE_DROP_PASSES:
+                return _fail("unassigned_keypoint", "crease keypoints still belong to no region "
+                                                    f"after {MAX_CREASE_DROP_PASSES} passes: "
+                                                    "retry on the next frame", kept, dropped)
         # a detached piece of a sleeve was joined to its run and the run held more nodes than
-        # a sleeve has: assemble again without the surplus detections
+        # a sleeve has, or crease peaks lie where no rule places a crease: assemble again
+        # without them
         for i in sorted(result.indices, reverse=True):
             k = kept.pop(i)
-            dropped.append(f"sleeve keypoint at ({k.u:.1f}, {k.v:.1f}): a surplus detection "
-                           f"on a sleeve run of more than {cfg.max_run_nodes} nodes")
-    return _fail("disconnected", f"the sleeve runs still held surplus detections after "
-                                 f"{cfg.max_thinning_passes} thinning passes: retry on the "
-                                 f"next frame", kept, dropped)
+            dropped.append(f"{k.type} keypoint at ({k.u:.1f}, {k.v:.1f}): "
+                           + (f"a surplus detection on a sleeve run of more than "
+                              f"{cfg.max_run_nodes} nodes" if result.kind == "surplus_sleeve"
+                              else "a crease peak with no two layers of fabric beside it "
+                                   "and no sleeve under it"))
+
+
+# Assemblies again without unplaced crease peaks (dropping some can unplace others: a crease
+# in a banding area joins two regions)
+MAX_CREASE_DROP_PASSES = 2
 
 
 @dataclass(frozen=True)
 class _Surplus:
-    """Keypoint indices to leave out before assembling again (see :func:`_join_detached`)."""
+    """Keypoint indices to leave out before assembling again: surplus sleeve detections (see
+    :func:`_join_detached`) or crease peaks no occlusion rule places."""
 
     indices: tuple[int, ...]
+    kind: Literal["surplus_sleeve", "unplaced_crease"] = "surplus_sleeve"
 
 
 def _fail(reason: FailureReason, message: str, kept: Sequence[Keypoint] = (),
@@ -437,12 +462,16 @@ def _build(ctx: _Ctx, groups: list[list[Piece]], links: dict[int, tuple[int, int
         if g is not None:
             members[g].append(run[0])
     used = {i for r in runs for i in r} | {i for m in members.values() for i in m}
-    for i in range(len(types)):
-        if i not in used:
-            return _fail("unassigned_keypoint",
-                         f"{types[i]} keypoint {i} at ({uv[i, 0]:.1f}, {uv[i, 1]:.1f}) belongs "
-                         f"to no region (a crease needs two layers of fabric beside it)",
-                         kept, dropped)
+    unplaced = [i for i in range(len(types)) if i not in used]
+    creases = [i for i in unplaced if types[i] == "crease"]
+    if creases and cfg.drop_unplaced_creases:
+        return _Surplus(tuple(creases), "unplaced_crease")
+    if unplaced:
+        i = unplaced[0]
+        return _fail("unassigned_keypoint",
+                     f"{types[i]} keypoint {i} at ({uv[i, 0]:.1f}, {uv[i, 1]:.1f}) belongs "
+                     f"to no region (a crease needs two layers of fabric beside it)",
+                     kept, dropped)
     # ring order along the outline of the region with the regions folded over it
     parts: list[RegionPart] = []
     for gi, group in enumerate(groups):

@@ -23,6 +23,10 @@ def add_data_arguments(verbs: argparse._SubParsersAction) -> None:
                    help="only this split's episodes, the same ones (and frames) the full "
                         "dataset of this seed holds, until --frames (e.g. --frames 183 "
                         "--split test: the committed card's test split in ~3 min)")
+    p.add_argument("--render-cues", action="store_true",
+                   help="draw the jacket's trim (hem, cuff, collar bands, seams) and the "
+                        "occlusion shading at layer edges (off: the sim's default look, which "
+                        "the committed weights were trained on)")
     p.set_defaults(func=run_data)
 
 
@@ -30,7 +34,8 @@ def run_data(args: argparse.Namespace) -> int:
     from topofold_perception.data import PerceptionDataError, generate
 
     try:
-        card = generate(args.out, args.frames, args.seed, args.workers, split=args.split)
+        card = generate(args.out, args.frames, args.seed, args.workers, split=args.split,
+                        cues=args.render_cues)
     except PerceptionDataError as err:
         raise SystemExit(f"topofold data perception: {err}") from err
     print(f"{card['frames']} frames from {card['episodes']} episodes in "

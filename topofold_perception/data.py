@@ -94,14 +94,15 @@ def _in_held_out_hue(look) -> bool:
     return any(lo <= _hue(c) < hi for c in (look.body_rgb, look.sleeve_rgb))
 
 
-def sample_look(rng: np.random.Generator, split: str):
-    """A random look (``sample_appearance``) whose garment hue is held out iff ``split`` is
-    test: rejection sampling, so the other fields keep their sim distribution."""
+def sample_look(rng: np.random.Generator, split: str, cues: bool = False):
+    """A random look (``sample_appearance``, with the render cues: trim and occlusion shading,
+    when ``cues``) whose garment hue is held out iff ``split`` is test: rejection sampling, so
+    the other fields keep their sim distribution."""
     from topofold_sim.appearance import sample_appearance
 
     lo, hi = HELD_OUT_HUE
     for _ in range(1000):
-        look = sample_appearance(rng)
+        look = sample_appearance(rng, cues=cues)
         if split != "test" and not _in_held_out_hue(look):
             return look
         if split == "test" and lo <= _hue(look.body_rgb) < hi:
@@ -157,7 +158,8 @@ def _jitter_fold(step, rng: np.random.Generator):
     return FoldStep(step.name, step.grasp_vertex, point, direction)
 
 
-def record_episode(seed: int, k: int, out_dir: Path, max_frames: int = 0) -> EpisodeSummary:
+def record_episode(seed: int, k: int, out_dir: Path, max_frames: int = 0,
+                   cues: bool = False) -> EpisodeSummary:
     """Episode ``k`` (episode seed ``seed``): fling, folds, frames; writes ep_SEED.npz/json.
     ``max_frames`` > 0 stops the episode early once it has that many frames."""
     from topofold_sim.errors import SimError
@@ -201,10 +203,10 @@ def record_episode(seed: int, k: int, out_dir: Path, max_frames: int = 0) -> Epi
 
     try:
         scenario = session.reset(seed, params)
-        current_look = [sample_look(rng, split)]
+        current_look = [sample_look(rng, split, cues)]
         static = "sleeve_across" if scenario.sleeves_across else "fling"
         for _ in range(LOOKS_PER_STATE):
-            current_look[0] = sample_look(rng, split)
+            current_look[0] = sample_look(rng, split, cues)
             capture(static, current_look[0])
         cfg = ScriptedFoldConfig(speed_m_s=float(rng.uniform(0.10, 0.20)))
         arm_ticks: set[int] = set()
@@ -224,14 +226,14 @@ def record_episode(seed: int, k: int, out_dir: Path, max_frames: int = 0) -> Epi
             step = _jitter_fold(step, rng)
             tick[0] = 0
             arm_ticks = {int(t) for t in rng.integers(40, 260, size=ARM_FRAMES_PER_FOLD)}
-            current_look[0] = sample_look(rng, split)
+            current_look[0] = sample_look(rng, split, cues)
             session.bench.set_appearance(current_look[0])
             run_fold(session, follower, step, cfg)
             folds.append(step.name)
             follower.home()
             kind = "body_folded" if step.name == "body" else "sleeve_folded"
             for _ in range(LOOKS_PER_STATE):
-                current_look[0] = sample_look(rng, split)
+                current_look[0] = sample_look(rng, split, cues)
                 capture(kind, current_look[0])
     except _FramesFullError:
         pass
@@ -254,16 +256,16 @@ def record_episode(seed: int, k: int, out_dir: Path, max_frames: int = 0) -> Epi
                           wall_s=time.monotonic() - t0, error=error)
 
 
-def _worker(args: tuple[int, int, str]) -> EpisodeSummary:
+def _worker(args: tuple[int, int, str, bool]) -> EpisodeSummary:
     import torch
 
     torch.set_num_threads(1)
-    seed, k, out = args
-    return record_episode(seed, k, Path(out))
+    seed, k, out, cues = args
+    return record_episode(seed, k, Path(out), cues=cues)
 
 
 def generate(out_dir: Path, frames: int, seed: int = 0, workers: int = 1,
-             progress: bool = True, split: str | None = None) -> dict:
+             progress: bool = True, split: str | None = None, cues: bool = False) -> dict:
     """Episodes k = 0, 1, ... (seeds seed * SEED_STRIDE + k), in order, until ``frames``
     frames; the last episode is cut to make the count exact. Writes the card. ``split``: only
     the episodes k of that split (:func:`split_of_episode`), each the same as in the full
@@ -282,7 +284,7 @@ def generate(out_dir: Path, frames: int, seed: int = 0, workers: int = 1,
     summaries: list[EpisodeSummary] = []
     total = 0
     ctx = mp.get_context("spawn")  # a fresh interpreter per worker: no shared sim state
-    jobs = ((seed * SEED_STRIDE + k, k, str(out_dir)) for k in range(frames * 10)
+    jobs = ((seed * SEED_STRIDE + k, k, str(out_dir), cues) for k in range(frames * 10)
             if split is None or split_of_episode(k) == split)
     bar = tqdm(total=frames, desc="perception frames", unit="frame", disable=not progress)
     with ctx.Pool(processes=max(1, workers)) as pool:
@@ -303,7 +305,7 @@ def generate(out_dir: Path, frames: int, seed: int = 0, workers: int = 1,
         if extra.stem not in kept:  # finished by a worker after the count was reached
             extra.unlink()
     wall = time.monotonic() - t0
-    card = _card(out_dir, frames, seed, workers, summaries, wall, split)
+    card = _card(out_dir, frames, seed, workers, summaries, wall, split, cues)
     (out_dir / "card.json").write_text(json.dumps(card, indent=1))
     (out_dir / "CARD.md").write_text(card_markdown(card))
     return card
@@ -320,7 +322,8 @@ def _truncate(out_dir: Path, seed: int, keep: int) -> None:
 
 
 def _card(out_dir: Path, frames: int, seed: int, workers: int,
-          summaries: list[EpisodeSummary], wall: float, split: str | None = None) -> dict:
+          summaries: list[EpisodeSummary], wall: float, split: str | None = None,
+          cues: bool = False) -> dict:
     from topofold_sim.garment import JACKET_RANGES
 
     kinds: dict[str, dict[str, int]] = {sp: {} for sp in SPLITS}
@@ -331,7 +334,9 @@ def _card(out_dir: Path, frames: int, seed: int, workers: int,
     per_split = {sp: sum(s.frames for s in summaries if s.split == sp) for sp in SPLITS}
     return {
         "command": f"topofold data perception --frames {frames} --seed {seed} --out {out_dir}"
-                   f" --workers {workers}" + (f" --split {split}" if split else ""),
+                   f" --workers {workers}" + (f" --split {split}" if split else "")
+                   + (" --render-cues" if cues else ""),
+        "render_cues": cues,
         "frames": sum(s.frames for s in summaries),
         "episodes": len(summaries),
         "frames_per_split": per_split,
@@ -383,7 +388,9 @@ def card_markdown(card: dict) -> str:
         f"image ({', '.join(card['layer_classes'])}) and the GarmentTruth graph (nodes with "
         "pixel + visibility), camera intrinsics/extrinsics per frame",
         f"- looks: {card['looks_per_static_state']} random looks per static state (garment "
-        "colours, stripes, table colour, light direction); camera jitter per episode: up to "
+        "colours, stripes, table colour, light direction"
+        + ("; with the render cues: trim bands and seams, occlusion shading"
+           if card.get("render_cues") else "") + "); camera jitter per episode: up to "
         f"{card['camera_jitter']['height_relative']:.0%} lower, field of view up to "
         f"{card['camera_jitter']['vertical_fov_deg']}° narrower",
         f"- held out for test: {card['held_out']['body_width_m']}; "

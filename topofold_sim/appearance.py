@@ -11,7 +11,7 @@ step at all in the image (see ``topofold_sim.render``)."""
 from __future__ import annotations
 
 import colorsys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -35,8 +35,10 @@ class Appearance:
     # Trim: the band's width (m) along the hem, cuffs and collar and its brightness factor;
     # the seams' brightness factor (lines SEAM_WIDTH_M wide). 1.0 = no trim.
     band_width_m: float = 0.02
-    band_shade: float = 0.78
-    seam_shade: float = 0.7
+    band_shade: float = 1.0
+    seam_shade: float = 1.0
+    # Ambient occlusion's strength (``render.occlusion``): the most light it takes; 0 = off.
+    occlusion: float = 0.0
 
 
 SEAM_WIDTH_M = 0.01
@@ -53,8 +55,16 @@ def _hsv(h: float, s: float, v: float) -> tuple[float, float, float]:
     return tuple(float(c) for c in colorsys.hsv_to_rgb(h % 1.0, s, v))
 
 
-def sample_appearance(rng: np.random.Generator) -> Appearance:
-    """A random but always legible look: the garment contrasts with the table."""
+# The render cues' settings of ``sample_appearance(rng, cues=True)`` other than the trim's
+# seeded band width and shades.
+CUE_OCCLUSION = 0.45
+
+
+def sample_appearance(rng: np.random.Generator, cues: bool = False) -> Appearance:
+    """A random but always legible look: the garment contrasts with the table. ``cues``:
+    with the trim and the occlusion shading (off by default: the committed perception weights
+    were trained on frames without them, and the tracker drifts along the trim's straight
+    seams on some folds, docs/results/perception.md)."""
     hue = float(rng.uniform())
     body = _hsv(hue, rng.uniform(0.4, 0.9), rng.uniform(0.45, 0.9))
     sleeve = body if rng.random() < 0.7 else _hsv(hue + rng.uniform(0.2, 0.8),
@@ -65,12 +75,14 @@ def sample_appearance(rng: np.random.Generator) -> Appearance:
     light = (float(rng.uniform(-0.6, 0.6)), float(rng.uniform(-0.6, 0.6)), 1.0)
     # The trim from a generator seeded by the draws above, so that ``rng`` is consumed as
     # before (every seeded scenario and dataset episode keeps its garment and states).
+    look = Appearance(body_rgb=body, sleeve_rgb=sleeve, stripe_rgb=_hsv(hue, 0.1, 0.95),
+                      stripe_period_m=period, table_rgb=table, light_direction=light)
+    if not cues:
+        return look
     trim = np.random.default_rng([int(hue * 2**32), int(abs(light[0]) * 2**32)])
-    return Appearance(body_rgb=body, sleeve_rgb=sleeve, stripe_rgb=_hsv(hue, 0.1, 0.95),
-                      stripe_period_m=period, table_rgb=table, light_direction=light,
-                      band_width_m=float(trim.uniform(0.012, 0.03)),
-                      band_shade=float(trim.uniform(0.65, 0.88)),
-                      seam_shade=float(trim.uniform(0.55, 0.8)))
+    return replace(look, band_width_m=float(trim.uniform(0.012, 0.03)),
+                   band_shade=float(trim.uniform(0.65, 0.88)),
+                   seam_shade=float(trim.uniform(0.55, 0.8)), occlusion=CUE_OCCLUSION)
 
 
 def texture_image(params: JacketParams, look: Appearance) -> np.ndarray:
@@ -84,7 +96,9 @@ def texture_image(params: JacketParams, look: Appearance) -> np.ndarray:
     if look.stripe_period_m > 0:
         stripes = (np.floor(vv / look.stripe_period_m) % 2) == 0
         img = np.where(stripes[..., None], 0.7 * img + 0.3 * np.array(look.stripe_rgb), img)
-    return np.clip(img * trim_factor(params, look)[..., None], 0.0, 1.0)
+    if look.band_shade < 1.0 or look.seam_shade < 1.0:
+        img = img * trim_factor(params, look)[..., None]
+    return np.clip(img, 0.0, 1.0)
 
 
 def trim_factor(params: JacketParams, look: Appearance) -> np.ndarray:

@@ -4,7 +4,8 @@ of the table and the arm.
 One exact rasterisation of the cloth per frame (:func:`topofold_sim.labels.rasterize_cloth`)
 gives the occlusion labels *and* the cloth's pixels: each pixel's texture coordinate is the
 barycentric blend of its top triangle's, shaded by a Lambert term on the triangle's normal
-(two-sided fabric), darkened where nearer fabric rises over the pixel within a few pixels
+(two-sided fabric); with a look's ``occlusion`` > 0, darkened where nearer fabric rises
+over the pixel within a few pixels
 (:func:`occlusion`: screen-space ambient occlusion on the cloth's depth, so the lower side of
 an upper layer's edge and the bottom of a deep wrinkle are darker, as under a room's diffuse
 light). Flat layers of one colour lie parallel: under the Lambert term alone a sleeve laid
@@ -31,11 +32,10 @@ AMBIENT = 0.45
 DIFFUSE = 0.55
 # Ambient occlusion: the rise of nearer fabric within OCCLUSION_RADIUS_PX, less
 # OCCLUSION_DEADBAND_M (a gentle slope's own rise over the radius), over OCCLUSION_FULL_M
-# gives the occlusion in [0, 1]; it takes up to OCCLUSION_STRENGTH of the light.
+# gives the occlusion in [0, 1]; it takes up to the look's ``occlusion`` of the light.
 OCCLUSION_RADIUS_PX = 3
 OCCLUSION_DEADBAND_M = 0.003
 OCCLUSION_FULL_M = 0.006
-OCCLUSION_STRENGTH = 0.45
 
 
 def occlusion(depth_m: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -71,6 +71,7 @@ class ClothPainter:
         self._texture = texture_image(mesh.params, look)
         light = np.asarray(look.light_direction, dtype=float)
         self._light = light / np.linalg.norm(light)
+        self._occlusion = float(look.occlusion)
 
     def paint(self, raster: Raster, positions: np.ndarray) -> ClothImage:
         mask = raster.top >= 0
@@ -89,8 +90,9 @@ class ClothPainter:
         normals = np.cross(b - a, c - a)
         normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
         lambert = np.abs(normals @ self._light)[tri]
-        shade = (AMBIENT + DIFFUSE * lambert) * (
-            1.0 - OCCLUSION_STRENGTH * occlusion(raster.depth, mask)[mask])
+        shade = AMBIENT + DIFFUSE * lambert
+        if self._occlusion > 0:
+            shade = shade * (1.0 - self._occlusion * occlusion(raster.depth, mask)[mask])
         rgb[mask] = np.clip(colour * shade[:, None] * 255.0, 0, 255).astype(np.uint8)
         return ClothImage(rgb=rgb, mask=mask, depth_m=raster.depth)
 
