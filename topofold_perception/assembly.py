@@ -468,10 +468,11 @@ def _build(ctx: _Ctx, groups: list[list[Piece]], links: dict[int, tuple[int, int
         return _Surplus(tuple(creases), "unplaced_crease")
     if unplaced:
         i = unplaced[0]
+        why = ("a crease needs two layers of fabric beside it" if types[i] == "crease"
+               else "no sleeve run or body outline takes it")
         return _fail("unassigned_keypoint",
                      f"{types[i]} keypoint {i} at ({uv[i, 0]:.1f}, {uv[i, 1]:.1f}) belongs "
-                     f"to no region (a crease needs two layers of fabric beside it)",
-                     kept, dropped)
+                     f"to no region ({why}): retry on the next frame", kept, dropped)
     # ring order along the outline of the region with the regions folded over it
     parts: list[RegionPart] = []
     for gi, group in enumerate(groups):
