@@ -209,15 +209,29 @@ def test_a_layer_over_another_of_the_same_colour_shows_its_edge() -> None:
                                                          rel=0.02)
 
 
-def test_the_trim_darkens_the_hem_and_the_cuffs() -> None:
+def test_the_trim_darkens_the_hem_the_cuffs_and_the_armhole_seams() -> None:
     from dataclasses import replace
 
-    from topofold_sim.appearance import DEFAULT_APPEARANCE, trim_factor
+    from topofold_sim.appearance import DEFAULT_APPEARANCE, TEXTURE_PX, trim_factor
+    from topofold_sim.garment import right_half_outline
 
     look = replace(DEFAULT_APPEARANCE, light_direction=(0.0, 0.0, 1.0), band_shade=0.78,
                    seam_shade=0.7)
     f = trim_factor(MESH.params, look)
-    assert f.min() == pytest.approx(min(look.band_shade, look.seam_shade), abs=0.02)
+    pts = right_half_outline(MESH.params).points
+
+    def texel(u: float, v: float) -> float:  # (u, v) in m -> the factor at that texel
+        return f[int((0.5 - v) * TEXTURE_PX), int((u + 0.5) * TEXTURE_PX)]
+
+    def midpoint(a: str, b: str, mirror: bool = False) -> tuple[float, float]:
+        u, v = (pts[a][0] + pts[b][0]) / 2, (pts[a][1] + pts[b][1]) / 2
+        return (-u if mirror else u), v
+
+    for mirror in (False, True):  # both halves
+        assert texel(*midpoint("cuff_under", "cuff_top", mirror)) == pytest.approx(0.78, abs=0.02)
+        assert texel(*midpoint("armpit", "shoulder", mirror)) == pytest.approx(0.7, abs=0.02)
+    assert texel(*midpoint("hem_centre", "hem")) == pytest.approx(0.78, abs=0.02)
+    assert texel(0.0, 0.0) == 1.0  # the body's middle: no trim
     grey, layers = _painted(MESH.rest, look)
     body = np.argwhere(layers == BODY_0)
     hem_row = body[:, 0].max()  # image y down: the hem is the body's lowest row

@@ -324,11 +324,7 @@ def assemble(keypoints: Sequence[Keypoint], segmentation: np.ndarray, camera: Ca
         # without them
         for i in sorted(result.indices, reverse=True):
             k = kept.pop(i)
-            dropped.append(f"{k.type} keypoint at ({k.u:.1f}, {k.v:.1f}): "
-                           + (f"a surplus detection on a sleeve run of more than "
-                              f"{cfg.max_run_nodes} nodes" if result.kind == "surplus_sleeve"
-                              else "a crease peak with no two layers of fabric beside it "
-                                   "and no sleeve under it"))
+            dropped.append(f"{k.type} keypoint at ({k.u:.1f}, {k.v:.1f}): {result.why}")
 
 
 # Assemblies again without unplaced crease peaks (dropping some can unplace others: a crease
@@ -342,7 +338,8 @@ class _Surplus:
     :func:`_join_detached`) or crease peaks no occlusion rule places."""
 
     indices: tuple[int, ...]
-    kind: Literal["surplus_sleeve", "unplaced_crease"] = "surplus_sleeve"
+    kind: Literal["surplus_sleeve", "unplaced_crease"]
+    why: str  # the reason each one is dropped, for ``Extraction.dropped``
 
 
 def _fail(reason: FailureReason, message: str, kept: Sequence[Keypoint] = (),
@@ -457,7 +454,9 @@ def _build(ctx: _Ctx, groups: list[list[Piece]], links: dict[int, tuple[int, int
         runs, run_root_group, root_dist, uv, types, np.array([k.score for k in kept]),
         ctx.seg == SLEEVE, ctx.cfg)
     if surplus:
-        return _Surplus(tuple(surplus))
+        return _Surplus(tuple(surplus), "surplus_sleeve",
+                        f"a surplus detection on a sleeve run of more than "
+                        f"{cfg.max_run_nodes} nodes")
     for run, g in zip(runs, run_root_group, strict=True):
         if g is not None:
             members[g].append(run[0])
@@ -465,7 +464,9 @@ def _build(ctx: _Ctx, groups: list[list[Piece]], links: dict[int, tuple[int, int
     unplaced = [i for i in range(len(types)) if i not in used]
     creases = [i for i in unplaced if types[i] == "crease"]
     if creases and cfg.drop_unplaced_creases:
-        return _Surplus(tuple(creases), "unplaced_crease")
+        return _Surplus(tuple(creases), "unplaced_crease",
+                        "a crease peak with no two layers of fabric beside it and no sleeve "
+                        "under it")
     if unplaced:
         i = unplaced[0]
         why = ("a crease needs two layers of fabric beside it" if types[i] == "crease"

@@ -5,8 +5,9 @@ light direction. Colours come from a seeded generator; the texture is drawn in t
 The texture carries a jacket's **trim**: a darker band along the hem, the cuffs and the
 collar (ribbing) and a seam line along the other outline edges and round the armholes. A
 real jacket has them, and they are what shows where one flat layer ends on another of the
-same colour (a sleeve laid over the body); without them such a layer's edge had no colour
-step at all in the image (see ``topofold_sim.render``)."""
+same colour (a sleeve laid over the body); without them such a layer's edge has no colour
+step at all in the image (see ``topofold_sim.render``). The trim and the occlusion shading
+are the **render cues**, off in the default look (``sample_appearance(rng, cues=True)``)."""
 
 from __future__ import annotations
 
@@ -63,8 +64,8 @@ CUE_OCCLUSION = 0.45
 def sample_appearance(rng: np.random.Generator, cues: bool = False) -> Appearance:
     """A random but always legible look: the garment contrasts with the table. ``cues``:
     with the trim and the occlusion shading (off by default: the committed perception weights
-    were trained on frames without them, and the tracker drifts along the trim's straight
-    seams on some folds, docs/results/perception.md)."""
+    were trained on frames without them, and the tracker drifts when a lifted hem's band
+    sweeps past the nodes, docs/results/perception.md)."""
     hue = float(rng.uniform())
     body = _hsv(hue, rng.uniform(0.4, 0.9), rng.uniform(0.45, 0.9))
     sleeve = body if rng.random() < 0.7 else _hsv(hue + rng.uniform(0.2, 0.8),
@@ -73,12 +74,12 @@ def sample_appearance(rng: np.random.Generator, cues: bool = False) -> Appearanc
                  rng.uniform(0.25, 0.6))
     period = 0.0 if rng.random() < 0.6 else float(rng.uniform(0.02, 0.06))
     light = (float(rng.uniform(-0.6, 0.6)), float(rng.uniform(-0.6, 0.6)), 1.0)
-    # The trim from a generator seeded by the draws above, so that ``rng`` is consumed as
-    # before (every seeded scenario and dataset episode keeps its garment and states).
     look = Appearance(body_rgb=body, sleeve_rgb=sleeve, stripe_rgb=_hsv(hue, 0.1, 0.95),
                       stripe_period_m=period, table_rgb=table, light_direction=light)
     if not cues:
         return look
+    # The trim from a generator seeded by the draws above, so that ``rng`` is consumed as
+    # without cues (every seeded scenario and dataset episode keeps its garment and states).
     trim = np.random.default_rng([int(hue * 2**32), int(abs(light[0]) * 2**32)])
     return replace(look, band_width_m=float(trim.uniform(0.012, 0.03)),
                    band_shade=float(trim.uniform(0.65, 0.88)),
