@@ -29,6 +29,9 @@ def test_launch_command_picks_the_profile_and_the_mode() -> None:
     assert {"sim.seed:=3", "controller.max_folds:=2", "controller.open_loop:=true"} <= set(cmd)
     assert any(c.startswith("sim.garment:=") for c in cmd)
     assert "/camera/depth/.*" in cmd[cmd.index("--record-exclude") + 1]
+    assert not any(c.startswith("sim.render_cues") for c in cmd)
+    cued = launch_command(argparse.Namespace(**vars(args), render_cues=True), Path("b"), 5)
+    assert "sim.render_cues:=true" in cued
 
 
 def test_main_job_folds_through_the_node_graph_as_in_process(tmp_path: Path, ros_env) -> None:

@@ -75,6 +75,31 @@ def test_quick_fling_gives_a_valid_labelled_state() -> None:
         session.close()
 
 
+def test_the_render_cues_change_the_look_not_the_jacket() -> None:
+    """FlingConfig.render_cues (the closed loop for cue-trained weights) draws the seed's look
+    with the cues; the seed's garment, its fling and its ground truth stay as without them."""
+    from dataclasses import replace
+
+    runs = {}
+    for cues in (False, True):
+        session = SimSession(replace(QUICK, fling=replace(QUICK.fling, render_cues=cues)))
+        try:
+            session.reset(3)
+            obs = session.observe()
+            runs[cues] = (session.scenario.appearance, session.bench.cloth_positions(),
+                          obs.frame.rgb, obs.truth)
+        finally:
+            session.close()
+    (plain, pos, rgb, truth), (cued, pos_c, rgb_c, truth_c) = runs[False], runs[True]
+    assert plain.occlusion == 0.0 and plain.band_shade == 1.0 and plain.seam_shade == 1.0
+    assert cued.occlusion > 0.0 and cued.band_shade < 1.0 and cued.seam_shade < 1.0
+    assert cued.body_rgb == plain.body_rgb and cued.light_direction == plain.light_direction
+    assert np.array_equal(pos, pos_c)
+    assert [(n.id, n.type, n.pixel) for n in truth.nodes] == \
+        [(n.id, n.type, n.pixel) for n in truth_c.nodes]
+    assert np.abs(rgb.astype(int) - rgb_c).sum(axis=2).astype(bool).mean() > 0.01
+
+
 def test_malformed_command_never_reaches_the_physics() -> None:
     session = SimSession(QUICK)
     try:

@@ -25,7 +25,7 @@ from topofold.measure import Report
 
 def run_trial(seed: int, mode: str, max_folds: int, garment: str, ros: bool,
               domain_id: int, perception_weights: str = "", disturb: str = "none",
-              hem_fold: str = "between") -> dict[str, Any]:
+              hem_fold: str = "between", render_cues: bool = False) -> dict[str, Any]:
     """One trial as a JSON-able row."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
@@ -33,14 +33,14 @@ def run_trial(seed: int, mode: str, max_folds: int, garment: str, ros: bool,
     torch.set_num_threads(1)
     t0 = time.monotonic()
     if ros:
-        return _ros_trial(seed, mode, max_folds, garment, domain_id)
+        return _ros_trial(seed, mode, max_folds, garment, domain_id, render_cues)
     from topofold.foldrun import trial_success
     from topofold.system import run_system
     from topofold_sim.garment import garment_params
 
     r, src = run_system(seed, mode, max_folds=max_folds, garment=garment_params(garment),
                         perception_weights=perception_weights, disturb=disturb,
-                        split_hem_fold=hem_fold == "corners")
+                        split_hem_fold=hem_fold == "corners", render_cues=render_cues)
     return {"seed": seed, "mode": mode,
             "success": trial_success(r.done, r.area_ratio, r.folds_used, r.on_table),
             "area_ratio": r.area_ratio, "folds_used": r.folds_used,
@@ -72,8 +72,8 @@ def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
-def _ros_trial(seed: int, mode: str, max_folds: int, garment: str, domain_id: int
-               ) -> dict[str, Any]:
+def _ros_trial(seed: int, mode: str, max_folds: int, garment: str, domain_id: int,
+               render_cues: bool = False) -> dict[str, Any]:
     import argparse
     import subprocess
     import tempfile
@@ -82,7 +82,8 @@ def _ros_trial(seed: int, mode: str, max_folds: int, garment: str, domain_id: in
 
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory(prefix=f"topofold-bench-{seed}-") as tmp:
-        args = argparse.Namespace(mode=mode, seed=seed, max_folds=max_folds, garment=garment)
+        args = argparse.Namespace(mode=mode, seed=seed, max_folds=max_folds, garment=garment,
+                                  render_cues=render_cues)
         cmd = launch_command(args, Path(tmp) / "bag", domain_id)
         proc = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         if proc.returncode != 0:
@@ -100,7 +101,8 @@ def _ros_trial(seed: int, mode: str, max_folds: int, garment: str, domain_id: in
 def bench_fold(seeds: list[int], modes: list[str], max_folds: int = 4, garment: str = "",
                ros: bool = False, workers: int = 1, out: Path | None = None,
                domain_id: int = 120, perception_weights: str = "",
-               disturb: str = "none", hem_fold: str = "between") -> Report:
+               disturb: str = "none", hem_fold: str = "between",
+               render_cues: bool = False) -> Report:
     from topofold.inprocess import DISTURBANCES
     from topofold.system import MODES
 
@@ -115,13 +117,15 @@ def bench_fold(seeds: list[int], modes: list[str], max_folds: int = 4, garment: 
     flags = f"--seeds {seeds[0]}..{seeds[-1]} --mode {','.join(modes)}" + \
         (f" --garment '{garment}'" if garment else "") + (" --ros" if ros else "") + \
         (f" --disturb {disturb}" if disturb != "none" else "") + \
-        (f" --hem-fold {hem_fold}" if hem_fold != "between" else "")
+        (f" --hem-fold {hem_fold}" if hem_fold != "between" else "") + \
+        (" --render-cues" if render_cues else "")
     if hem_fold not in ("between", "corners"):
         raise SystemExit(f"topofold bench fold: --hem-fold {hem_fold!r}: use between or corners")
     if hem_fold != "between" and ros:
         raise SystemExit("topofold bench fold: --hem-fold runs in process only; drop --ros")
     variant = "+".join([*([disturb] if disturb != "none" else []),
-                        *([hem_fold] if hem_fold != "between" else [])])
+                        *([hem_fold] if hem_fold != "between" else []),
+                        *(["cues"] if render_cues else [])])
     report = Report(command=f"topofold bench fold {flags}")
     jobs = [(s, m) for m in modes for s in seeds]
     rows: dict[tuple[int, str], dict[str, Any]] = {}
@@ -137,7 +141,7 @@ def bench_fold(seeds: list[int], modes: list[str], max_folds: int = 4, garment: 
     with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
         futures = {pool.submit(run_trial, s, m, max_folds, garment, ros,
                                domain_id + k % max(1, workers), perception_weights,
-                               disturb, hem_fold): (s, m)
+                               disturb, hem_fold, render_cues): (s, m)
                    for k, (s, m) in enumerate(todo)}
         for k, fut in enumerate(as_completed(futures), 1):
             s, m = futures[fut]

@@ -49,6 +49,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the jacket's shape as JSON of JacketParams fields, e.g. "
                              "'{\"sleeve_length_m\": 0.32}' (default: sampled from the seed)")
     parser.add_argument("--max-folds", type=int, default=4)
+    parser.add_argument("--render-cues", action="store_true",
+                        help="draw the jacket with the sim's render cues (trim, occlusion "
+                             "shading), as the cue-trained perception weights expect")
     parser.add_argument("--runs-dir", type=Path, default=Path("runs"),
                         help="where run folders are written (default %(default)s)")
     parser.add_argument("--no-gif", action="store_true", help="skip the animation")
@@ -85,6 +88,8 @@ def launch_command(args: argparse.Namespace, bag: Path, domain: int) -> list[str
         cmd += ["-p", "controller.open_loop:=true"]
     if args.garment:
         cmd += ["-p", f"sim.garment:={json.dumps(args.garment)}"]
+    if getattr(args, "render_cues", False):
+        cmd += ["-p", "sim.render_cues:=true"]
     return cmd
 
 
@@ -115,6 +120,7 @@ def run(args: argparse.Namespace) -> int:
         raise MainJobError(f"the launch exited {rc}; see the node output above (the bag so "
                            f"far is in {bag})")
     report = {"seed": args.seed, "mode": args.mode, "garment": args.garment or None,
+              "render_cues": bool(args.render_cues),
               "max_folds": args.max_folds, "ros_domain_id": domain,
               **write_run_folder(run_dir, gif=not args.no_gif), "launch_wall_s": wall_s}
     (run_dir / "report.json").write_text(json.dumps(report, indent=2) + "\n")

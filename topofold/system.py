@@ -30,7 +30,8 @@ from msgs_json import DeformationJacobian, TopoGraph, decode, encode
 from topofold.inprocess import DISTURBANCES, FeedbackSource, Nudge, RunResult, run_fold
 from topofold_control.controller import ControllerConfig, ControllerOutput, FoldController
 from topofold_control.planner import PlannerConfig
-from topofold_sim.session import SimSession
+from topofold_sim.scenarios import FlingConfig
+from topofold_sim.session import SessionConfig, SimSession
 
 # mode -> (perception, open loop)
 MODES: dict[str, tuple[str, bool]] = {
@@ -156,11 +157,12 @@ class SystemSource(FeedbackSource):
 
 def run_system(seed: int, mode: str = "full", max_folds: int = 4, max_sim_s: float = 150.0,
                log=lambda _m: None, garment=None, perception_weights: str = "",
-               on_tick=None, disturb: str = "none", split_hem_fold: bool = False
-               ) -> tuple[RunResult, SystemSource]:
+               on_tick=None, disturb: str = "none", split_hem_fold: bool = False,
+               render_cues: bool = False) -> tuple[RunResult, SystemSource]:
     """One seeded jacket folded by the node graph's cores in ``mode`` (see :data:`MODES`),
     under the disturbance ``disturb`` (:data:`topofold.inprocess.DISTURBANCES`), the hem's
-    body fold in one grasp between its corners or (``split_hem_fold``) one per corner."""
+    body fold in one grasp between its corners or (``split_hem_fold``) one per corner; with
+    ``render_cues`` the jacket's look has the render cues (``FlingConfig.render_cues``)."""
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}: use one of {sorted(MODES)}")
     if disturb not in DISTURBANCES:
@@ -176,8 +178,10 @@ def run_system(seed: int, mode: str = "full", max_folds: int = 4, max_sim_s: flo
                                        perception_weights=perception_weights))
     ctrl_cfg = ControllerConfig(open_loop=open_loop, planner=PlannerConfig(
         max_folds=max_folds, split_hem_fold=split_hem_fold))
-    result = run_fold(seed, max_sim_s=max_sim_s, controller_cfg=ctrl_cfg, log=log,
-                      source=source, garment=garment, on_tick=each_tick if hooks else None)
+    session_cfg = SessionConfig(fling=FlingConfig(render_cues=render_cues))
+    result = run_fold(seed, max_sim_s=max_sim_s, session_cfg=session_cfg,
+                      controller_cfg=ctrl_cfg, log=log, source=source, garment=garment,
+                      on_tick=each_tick if hooks else None)
     if nudge is not None:
         result.disturbance = nudge.describe()
     return result, source

@@ -45,10 +45,14 @@ class TrackerConfig:
     patch_px: int = 21  # side of the compared patch (odd)
     search_px: int = 0  # a lost node is looked for this far around where it was held (0: there;
     # wider finds the arm or a neighbouring fold as often as the node: measured on sim folds)
-    min_ncc: float = 0.8  # normalised cross-correlation of a textured patch
+    min_ncc: float = 0.85  # normalised cross-correlation of a textured patch
     max_colour_diff: float = 15.0  # mean absolute rgb difference (0..255) of a flat patch
     flat_patch_std: float = 3.0  # a reference patch below this grey std counts as flat
-    min_seed_ncc: float = 0.7  # ... and against the patch when the node was seeded
+    # ... and against the patch when the node was seeded. A flap swept over a node that
+    # stays drags its window with it a little on every frame (each frame's patch like the
+    # last), away from how the node looked: 0.7 let that through (10 px off on seed 0 with
+    # the render cues); 0.9 holds the node instead (docs/results/perception.md, session 19).
+    min_seed_ncc: float = 0.9
     max_seed_colour_diff: float = 20.0
 
     def __post_init__(self) -> None:

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -61,6 +61,9 @@ class SimNodeConfig:
     # the jacket's shape for the first reset, as JSON of JacketParams fields (e.g.
     # '{"body_width_m": 0.3}'); empty: sampled from the seed
     garment: str = ""
+    # the render cues in the jacket's look (FlingConfig.render_cues): for perception weights
+    # trained on them (topofold_perception/weights_cues)
+    render_cues: bool = False
 
     def __post_init__(self) -> None:
         if self.lockstep_timeout_s <= 0:
@@ -73,8 +76,9 @@ class SimNode(Node):
     def __init__(self) -> None:
         super().__init__("sim")
         self.config = declare_config(self, SimNodeConfig)
-        fling = FlingConfig() if self.config.arrange else FlingConfig(
-            max_drags=0, sleeve_across_probability=0.0)
+        fling = FlingConfig(render_cues=self.config.render_cues)
+        if not self.config.arrange:
+            fling = replace(fling, max_drags=0, sleeve_across_probability=0.0)
         self.session = SimSession(SessionConfig(fling=fling))
         self._qd = np.zeros(panda.NUM_JOINTS)
         self._close = False

@@ -43,6 +43,9 @@ class FlingConfig:
     settle_time_s: float = 0.6
     max_attempts: int = 4
     random_appearance: bool = True
+    # the render cues (trim, occlusion shading; ``sample_appearance(rng, cues=True)``) in the
+    # random look: the look the cue-trained perception weights were trained on
+    render_cues: bool = False
 
     def __post_init__(self) -> None:
         if not 0 <= self.flip_probability <= 1 or not 0 <= self.sleeve_across_probability <= 1:
@@ -146,7 +149,8 @@ def fling(make_bench: Callable[[], Bench], seed: int, params: JacketParams | Non
     cfg = cfg or FlingConfig()
     rng = np.random.default_rng(seed)
     params = params or sample_jacket_params(rng)
-    look = sample_appearance(rng) if cfg.random_appearance else DEFAULT_APPEARANCE
+    look = sample_appearance(rng, cues=cfg.render_cues) if cfg.random_appearance \
+        else DEFAULT_APPEARANCE
     for attempt in range(cfg.max_attempts):
         bench = make_bench()
         plain = attempt == cfg.max_attempts - 1
