@@ -174,3 +174,12 @@ def test_eval_perception_end_to_end_on_a_tiny_dataset(tmp_path, random_weights) 
     goals = {r["goal"]: r["met"] for r in report.tables[-1].rows}
     assert goals["extraction success (arm_out_of_view)"] is False
     assert "--track-seeds none" in report.command
+    assert figures["render_cues"] is False  # no card: the default render's folds
+
+
+def test_eval_perception_tracks_over_folds_in_the_datasets_render(tmp_path) -> None:
+    from topofold_perception.evaluate import _render_cues
+
+    assert _render_cues(tmp_path) is False
+    (tmp_path / "card.json").write_text('{"render_cues": true}')
+    assert _render_cues(tmp_path) is True

@@ -213,8 +213,10 @@ def evaluate(data_dir: Path, weights_dir: Path | None = None, split: str = "test
     rates = extraction.add_table(report, f"graph extraction on {split}, from the network's "
                                          "keypoints and segmentation", order=DATASET_KINDS,
                                  aggregates=DATASET_AGGREGATES)
+    cues = _render_cues(data_dir)
+    report.figure("render_cues", cues)
     if track_seeds:
-        _tracking(report, perceiver, track_seeds, progress)
+        _tracking(report, perceiver, track_seeds, progress, cues)
     _goals(report, kp_score, seg_score, rates)
     report.figure("frames", frames)
     report.figures.update(percentiles(times[1:] or times, "inference", "ms"))
@@ -230,8 +232,19 @@ def evaluate(data_dir: Path, weights_dir: Path | None = None, split: str = "test
     return report
 
 
-def _tracking(report, perceiver, seeds: tuple[int, ...], progress: bool) -> None:
-    """The tracking table over the scripted folds of ``seeds`` (rendered every tick), the
+def _render_cues(data_dir: Path) -> bool:
+    """Whether the dataset was drawn with the render cues (its card says; a card written
+    before they existed: no)."""
+    import json
+
+    card = Path(data_dir) / "card.json"
+    return bool(card.exists() and json.loads(card.read_text()).get("render_cues", False))
+
+
+def _tracking(report, perceiver, seeds: tuple[int, ...], progress: bool,
+              render_cues: bool = False) -> None:
+    """The tracking table over the scripted folds of ``seeds`` (rendered every tick, in the
+    look of the dataset's render: with the render cues when ``render_cues``), the
     tracker seeded from the truth, from our assembly and from the template (see
     :func:`topofold_perception.evaluate_graph.tracking_table`)."""
     import sys
@@ -240,9 +253,10 @@ def _tracking(report, perceiver, seeds: tuple[int, ...], progress: bool) -> None
     from topofold_perception.evaluate_graph import TRUTH_SEEDS, sim_frames, tracking_table
     from topofold_perception.template import fit_template
     from topofold_perception.types import CameraModel
-    from topofold_sim.session import SimSession
+    from topofold_sim.scenarios import FlingConfig
+    from topofold_sim.session import SessionConfig, SimSession
 
-    session = SimSession()
+    session = SimSession(SessionConfig(fling=FlingConfig(render_cues=render_cues)))
     camera = CameraModel.from_sim(session.cfg.sim.camera)
     outputs: dict[int, object] = {}  # one network run per seeding frame, shared by the methods
 
