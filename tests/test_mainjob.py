@@ -13,7 +13,7 @@ import pytest
 from rosbags.highlevel import AnyReader
 
 from topofold.foldrun import read_fold
-from topofold.mainjob import MODES, launch_command
+from topofold.mainjob import MODES, MainJobError, launch_command
 
 pytestmark = pytest.mark.ros
 
@@ -32,6 +32,12 @@ def test_launch_command_picks_the_profile_and_the_mode() -> None:
     assert not any(c.startswith("sim.render_cues") for c in cmd)
     cued = launch_command(argparse.Namespace(**vars(args), render_cues=True), Path("b"), 5)
     assert "sim.render_cues:=true" in cued
+    weighted = launch_command(argparse.Namespace(**vars(args), perception_weights="w"),
+                              Path("b"), 5)
+    assert f"extractor.weights:={Path('w').resolve()}" in weighted
+    with pytest.raises(MainJobError, match="needs a mode with perception"):
+        launch_command(argparse.Namespace(**{**vars(args), "mode": "truth"},
+                                          perception_weights="w"), Path("b"), 5)
 
 
 def test_main_job_folds_through_the_node_graph_as_in_process(tmp_path: Path, ros_env) -> None:

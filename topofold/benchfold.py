@@ -33,7 +33,8 @@ def run_trial(seed: int, mode: str, max_folds: int, garment: str, ros: bool,
     torch.set_num_threads(1)
     t0 = time.monotonic()
     if ros:
-        return _ros_trial(seed, mode, max_folds, garment, domain_id, render_cues)
+        return _ros_trial(seed, mode, max_folds, garment, domain_id, render_cues,
+                          perception_weights)
     from topofold.foldrun import trial_success
     from topofold.system import run_system
     from topofold_sim.garment import garment_params
@@ -73,7 +74,7 @@ def _finite(x: float) -> float | None:
 
 
 def _ros_trial(seed: int, mode: str, max_folds: int, garment: str, domain_id: int,
-               render_cues: bool = False) -> dict[str, Any]:
+               render_cues: bool = False, perception_weights: str = "") -> dict[str, Any]:
     import argparse
     import subprocess
     import tempfile
@@ -83,7 +84,8 @@ def _ros_trial(seed: int, mode: str, max_folds: int, garment: str, domain_id: in
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory(prefix=f"topofold-bench-{seed}-") as tmp:
         args = argparse.Namespace(mode=mode, seed=seed, max_folds=max_folds, garment=garment,
-                                  render_cues=render_cues)
+                                  render_cues=render_cues,
+                                  perception_weights=perception_weights)
         cmd = launch_command(args, Path(tmp) / "bag", domain_id)
         proc = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         if proc.returncode != 0:

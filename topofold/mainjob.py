@@ -52,6 +52,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--render-cues", action="store_true",
                         help="draw the jacket with the sim's render cues (trim, occlusion "
                              "shading), as the cue-trained perception weights expect")
+    parser.add_argument("--perception-weights", default="", metavar="DIR",
+                        help="a folder with perception.pt for the extractor (default: the "
+                             "committed weights; topofold_perception/weights_cues with "
+                             "--render-cues)")
     parser.add_argument("--runs-dir", type=Path, default=Path("runs"),
                         help="where run folders are written (default %(default)s)")
     parser.add_argument("--no-gif", action="store_true", help="skip the animation")
@@ -90,6 +94,12 @@ def launch_command(args: argparse.Namespace, bag: Path, domain: int) -> list[str
         cmd += ["-p", f"sim.garment:={json.dumps(args.garment)}"]
     if getattr(args, "render_cues", False):
         cmd += ["-p", "sim.render_cues:=true"]
+    weights = getattr(args, "perception_weights", "")
+    if weights:
+        if profile != "sim_fold":
+            raise MainJobError(f"--perception-weights needs a mode with perception (full or "
+                               f"open_loop); mode {args.mode} uses the sim's graph")
+        cmd += ["-p", f"extractor.weights:={Path(weights).resolve()}"]
     return cmd
 
 
@@ -121,6 +131,7 @@ def run(args: argparse.Namespace) -> int:
                            f"far is in {bag})")
     report = {"seed": args.seed, "mode": args.mode, "garment": args.garment or None,
               "render_cues": bool(args.render_cues),
+              "perception_weights": args.perception_weights or None,
               "max_folds": args.max_folds, "ros_domain_id": domain,
               **write_run_folder(run_dir, gif=not args.no_gif), "launch_wall_s": wall_s}
     (run_dir / "report.json").write_text(json.dumps(report, indent=2) + "\n")
