@@ -23,21 +23,23 @@ SEED = 7  # a right sleeve first: one fold of ~8 s of sim time
 def test_launch_command_picks_the_profile_and_the_mode() -> None:
     import argparse
 
-    args = argparse.Namespace(mode="open_loop", seed=3, max_folds=2, garment='{"a": 1}')
+    args = argparse.Namespace(mode="open_loop", seed=3, max_folds=2, garment='{"a": 1}',
+                              render_cues=False, perception_weights="")
     cmd = launch_command(args, Path("b"), 5)
     assert cmd[cmd.index("launch") + 1] == "sim_fold" == MODES["open_loop"][0]
     assert {"sim.seed:=3", "controller.max_folds:=2", "controller.open_loop:=true"} <= set(cmd)
     assert any(c.startswith("sim.garment:=") for c in cmd)
     assert "/camera/depth/.*" in cmd[cmd.index("--record-exclude") + 1]
     assert not any(c.startswith("sim.render_cues") for c in cmd)
-    cued = launch_command(argparse.Namespace(**vars(args), render_cues=True), Path("b"), 5)
+    cued = launch_command(argparse.Namespace(**{**vars(args), "render_cues": True}),
+                           Path("b"), 5)
     assert "sim.render_cues:=true" in cued
-    weighted = launch_command(argparse.Namespace(**vars(args), perception_weights="w"),
+    weighted = launch_command(argparse.Namespace(**{**vars(args), "perception_weights": "w"}),
                               Path("b"), 5)
     assert f"extractor.weights:={Path('w').resolve()}" in weighted
     with pytest.raises(MainJobError, match="needs a mode with perception"):
-        launch_command(argparse.Namespace(**{**vars(args), "mode": "truth"},
-                                          perception_weights="w"), Path("b"), 5)
+        launch_command(argparse.Namespace(**{**vars(args), "mode": "truth",
+                                             "perception_weights": "w"}), Path("b"), 5)
 
 
 def test_main_job_folds_through_the_node_graph_as_in_process(tmp_path: Path, ros_env) -> None:

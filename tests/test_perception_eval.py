@@ -177,9 +177,36 @@ def test_eval_perception_end_to_end_on_a_tiny_dataset(tmp_path, random_weights) 
     assert figures["render_cues"] is False  # no card: the default render's folds
 
 
-def test_eval_perception_tracks_over_folds_in_the_datasets_render(tmp_path) -> None:
-    from topofold_perception.evaluate import _render_cues
+@pytest.mark.parametrize("cues", [False, True])
+def test_eval_perception_tracks_over_folds_in_the_datasets_render(tmp_path, monkeypatch,
+                                                                   cues) -> None:
+    """The tracking table's sim draws its folds in the look the dataset's card names (a
+    stand-in session records its config and stops the folds before any physics)."""
+    import json
 
-    assert _render_cues(tmp_path) is False
-    (tmp_path / "card.json").write_text('{"render_cues": true}')
-    assert _render_cues(tmp_path) is True
+    import topofold_sim.session as session_module
+    from topofold.measure import Report
+    from topofold_perception.evaluate import _render_cues, _tracking
+
+    class StopError(Exception):
+        pass
+
+    made = []
+
+    class StandIn:
+        def __init__(self, cfg=None) -> None:
+            self.cfg, self.closed = cfg or session_module.SessionConfig(), False
+            made.append(self)
+
+        def reset(self, *args, **kwargs):
+            raise StopError
+
+        def close(self) -> None:
+            self.closed = True
+
+    assert _render_cues(tmp_path) is False  # no card: the default render
+    (tmp_path / "card.json").write_text(json.dumps({"render_cues": cues}))
+    monkeypatch.setattr(session_module, "SimSession", StandIn)
+    with pytest.raises(StopError):
+        _tracking(Report(command="test"), None, (1,), False, _render_cues(tmp_path))
+    assert len(made) == 1 and made[0].cfg.fling.render_cues is cues and made[0].closed

@@ -70,7 +70,8 @@ def bench_system(seed: int = 7, mode: str = "full", max_folds: int = 1,
     report = Report(command=f"topofold bench system --seed {seed} --mode {mode} "
                             f"--max-folds {max_folds}")
     with tempfile.TemporaryDirectory(prefix="topofold-bench-system-") as tmp:
-        args = argparse.Namespace(mode=mode, seed=seed, max_folds=max_folds, garment="")
+        args = argparse.Namespace(mode=mode, seed=seed, max_folds=max_folds, garment="",
+                                  render_cues=False, perception_weights="")
         cmd = launch_command(args, Path(tmp) / "bag", domain_id)
         print(f"[bench system] seed {seed}, mode {mode}, {max_folds} fold(s) through the "
               f"node graph (a few minutes)", flush=True)

@@ -92,9 +92,9 @@ def launch_command(args: argparse.Namespace, bag: Path, domain: int) -> list[str
         cmd += ["-p", "controller.open_loop:=true"]
     if args.garment:
         cmd += ["-p", f"sim.garment:={json.dumps(args.garment)}"]
-    if getattr(args, "render_cues", False):
+    if args.render_cues:
         cmd += ["-p", "sim.render_cues:=true"]
-    weights = getattr(args, "perception_weights", "")
+    weights = args.perception_weights
     if weights:
         if profile != "sim_fold":
             raise MainJobError(f"--perception-weights needs a mode with perception (full or "

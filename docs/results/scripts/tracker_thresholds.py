@@ -14,12 +14,11 @@ import sys
 
 import numpy as np
 
-import topofold_sim.appearance as appearance
-import topofold_sim.scenarios as scenarios
 from topofold_perception.evaluate_graph import TrackingStats, sim_frames, track_episode
 from topofold_perception.tracker import TrackerConfig
 from topofold_perception.types import CameraModel
-from topofold_sim.session import SimSession
+from topofold_sim.scenarios import FlingConfig
+from topofold_sim.session import SessionConfig, SimSession
 
 seeds = [int(s) for s in sys.argv[1].split(",")]
 configs = {spec or "defaults": TrackerConfig(**eval(f"dict({spec})"))
@@ -29,11 +28,7 @@ folds = {(r, c): TrackingStats(errors_px=[]) for r in RENDERS for c in configs}
 seed0 = {}
 
 for render in RENDERS:
-    def look(rng, cues=False, render=render):
-        return appearance.sample_appearance(rng, cues=render == "cues")
-
-    scenarios.sample_appearance = look  # the fling draws its look through this name
-    session = SimSession()
+    session = SimSession(SessionConfig(fling=FlingConfig(render_cues=render == "cues")))
     camera = CameraModel.from_sim(session.cfg.sim.camera)
     try:
         for seed in [0, *seeds]:
