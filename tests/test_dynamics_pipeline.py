@@ -52,10 +52,11 @@ def test_renumbering_nodes_permutes_the_prediction() -> None:
         assert np.allclose(p[nid], q[nid], atol=1e-5)
 
 
-def test_batched_tangent_jacobian_equals_autograd_and_finite_differences() -> None:
+@pytest.mark.parametrize("relative", [False, True])
+def test_batched_tangent_jacobian_equals_autograd_and_finite_differences(relative) -> None:
     g = flat_jacket_graph()
     t = to_tensors(g, _action(g.nodes[-1].id))
-    model = _model(1, steps=4).double()
+    model = _model(1, steps=4, relative=relative).double()
     t.x, t.robot, t.edge_attr = t.x.double(), t.robot.double(), t.edge_attr.double()
     rows = [0, 2, 5, 7, len(g.nodes) - 1]  # the grasped node's own row too
     pred, jac = model.predict_with_jacobian(t, rows)
@@ -75,6 +76,35 @@ def test_batched_tangent_jacobian_equals_autograd_and_finite_differences() -> No
     assert float(jac.abs().max()) > 1e-4  # the grasp moves something
     with pytest.raises(ValueError, match="exactly one grasped node"):
         model.predict_with_jacobian(to_tensors(g, None), rows)
+
+
+def test_the_relative_frame_predicts_the_same_motion_anywhere_on_the_table() -> None:
+    """ModelConfig.relative: the graph and the gripper slid across the table move the same
+    way (the displacement is unchanged), while the default frame's prediction changes; the
+    height is still seen."""
+    g = flat_jacket_graph()
+    t = to_tensors(g, _action(g.nodes[-1].id), _action(g.nodes[-1].id, p=(0.09, 0.05, 0.04)))
+
+    def moved(shift):
+        s = dataclasses.replace(t, x=t.x.clone(), robot=t.robot.clone(),
+                                robot_prev=t.robot_prev.clone())
+        for x in (s.x[:, 0:3], s.x[:, 10:13]):
+            x += torch.tensor(shift)
+        on = s.grasped == 1
+        s.robot[on] += torch.tensor(shift)
+        s.robot_prev[on] += torch.tensor(shift)
+        return s
+
+    for relative in (True, False):
+        model = _model(7, relative=relative)
+        with torch.no_grad():
+            here = model(t) - t.positions()
+            slid = moved([0.13, -0.21, 0.0])
+            there = model(slid) - slid.positions()
+            lifted = moved([0.0, 0.0, 0.05])
+            up = model(lifted) - lifted.positions()
+        assert torch.allclose(here, there, atol=1e-6) == relative
+        assert not torch.allclose(here, up, atol=1e-6)
 
 
 def test_feedback_outputs_one_answer_per_edge_and_use_the_history() -> None:
@@ -127,8 +157,8 @@ def test_compiled_pass_equals_the_torch_modules() -> None:
     g = synthetic_graph(24, seed=3)
     t = to_tensors(g, _action(g.nodes[-1].id))
     rows = [0, 4, 9, 23]
-    for regions in (True, False):
-        model = _model(4, regions=regions)
+    for regions, relative in ((True, False), (False, False), (True, True)):
+        model = _model(4, regions=regions, relative=relative)
         with torch.no_grad():
             assert torch.allclose(model.predict(t), model(t), atol=1e-6)
             two = batch([t, t])

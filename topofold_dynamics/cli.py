@@ -62,6 +62,9 @@ def add_train_arguments(verbs: argparse._SubParsersAction) -> None:
     p.add_argument("--rollout-steps", type=int, default=0,
                    help="f_forward: also train on open-loop rollouts of this many ticks (0 = off)")
     p.add_argument("--rollout-weight", type=float, default=0.1)
+    p.add_argument("--relative", action="store_true",
+                   help="f_forward (and its ablation) in no fixed frame on the table: no "
+                   "absolute x, y; region centres as offsets; p_j - p_i on every edge")
     p.set_defaults(func=run_train)
 
 
@@ -74,7 +77,8 @@ def run_train(args: argparse.Namespace) -> int:
         out = args.out_dir / f"{name}.pt"
         result = train(args.data, out, ModelConfig(steps=args.steps, latent=args.latent,
                                                    hidden=args.hidden, regions=regions,
-                                                   history=args.history),
+                                                   history=args.history,
+                                                   relative=args.relative and kind == "forward"),
                        TrainConfig(epochs=args.epochs, seed=args.seed, lr=args.lr,
                                    batch_size=args.batch_size, stride=args.stride,
                                    noise_m=args.noise_mm * 1e-3,

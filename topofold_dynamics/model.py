@@ -62,6 +62,10 @@ class ModelConfig:
     steps: int = 3  # K
     regions: bool = True
     history: int = 4  # l, f_feedback only
+    # f_forward only: see the table's plane in no fixed frame (translation invariant in x, y):
+    # no absolute x, y of the nodes or the robot, region centres as offsets from the node, and
+    # each edge's p_j - p_i among its features (as graph network simulators see positions).
+    relative: bool = False
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -172,30 +176,57 @@ class ForwardModel(nn.Module):
         self.cfg = cfg = cfg or ModelConfig()
         self.type_embedding = nn.Embedding(3, cfg.embedding)
         self.gripper_embedding = nn.Embedding(2, cfg.embedding)
-        self.core = GraphNet(cfg, NODE_FEATURES + 2 * cfg.embedding + 9, EDGE_FEATURES)
+        edge_in = EDGE_FEATURES + (3 if cfg.relative else 0)
+        self.core = GraphNet(cfg, NODE_FEATURES + 2 * cfg.embedding + 9, edge_in)
         self.decoder = mlp(cfg.latent, cfg.hidden, 3)
-        _buffers(self, {"x": NODE_FEATURES, "e": EDGE_FEATURES, "robot": 3, "robot_rel": 3,
+        _buffers(self, {"x": NODE_FEATURES, "e": edge_in, "robot": 3, "robot_rel": 3,
                         "robot_step": 3, "dp": 3})
 
     def set_normalisation(self, stats: dict[str, tuple[torch.Tensor, torch.Tensor]]) -> None:
         _set_normalisation(self, stats)
 
+    def node_features(self, g: GraphTensors) -> torch.Tensor:
+        """[N, 13] the node features as this model sees them (before normalisation)."""
+        if not self.cfg.relative:
+            return g.x
+        x = g.x.clone()
+        x[:, 0:2] = 0.0
+        x[:, 10:13] = g.x[:, 10:13] - g.x[:, 0:3]
+        return x
+
+    def edge_features(self, g: GraphTensors) -> torch.Tensor:
+        """[E, 8 (+3)] the edge features as this model sees them (before normalisation)."""
+        if not self.cfg.relative:
+            return g.edge_attr
+        p = g.positions()
+        src, dst = g.edge_index
+        return torch.cat([g.edge_attr, p[dst] - p[src]], dim=1)
+
+    def robot_features(self, robot: torch.Tensor) -> torch.Tensor:
+        """[N, 3] the robot position as this model sees it (relative: its height only)."""
+        if not self.cfg.relative:
+            return robot
+        return torch.cat([torch.zeros_like(robot[:, :2]), robot[:, 2:]], dim=1)
+
     def _stack(self, g: GraphTensors, robot: torch.Tensor, tangents: bool
                ) -> tuple[torch.Tensor, torch.Tensor]:
         grasped = g.grasped.unsqueeze(1).to(robot.dtype)
-        x = normalise(g.x, self.x_mean, self.x_scale)
-        r = grasped * (robot - self.robot_mean) / self.robot_scale
+        x = normalise(self.node_features(g), self.x_mean, self.x_scale)
+        r = grasped * normalise(self.robot_features(robot), self.robot_mean, self.robot_scale)
         rel = grasped * (robot - g.positions() - self.robot_rel_mean) / self.robot_rel_scale
         step = grasped * (g.gripper_step(robot) - self.robot_step_mean) / self.robot_step_scale
         node = torch.cat([x, self.type_embedding(g.node_type),
                           self.gripper_embedding(g.grasped), r, rel, step], dim=1).unsqueeze(0)
-        edge = normalise(g.edge_attr, self.e_mean, self.e_scale).unsqueeze(0)
+        edge = normalise(self.edge_features(g), self.e_mean, self.e_scale).unsqueeze(0)
         if tangents:  # d(node input)/d(grasp position): only the grasped rows' robot parts
             tan = node.new_zeros(3, *node.shape[1:])
-            for part, scale in ((slice(-9, -6), self.robot_scale),
-                                (slice(-6, -3), self.robot_rel_scale),
-                                (slice(-3, None), self.robot_step_scale)):
-                eye = torch.diag(1.0 / scale).to(node.dtype)  # [3 tangents, 3]
+            seen = self.robot_features(torch.ones(1, 3, dtype=node.dtype))[0]  # d r / d robot
+            for part, scale, slope in ((slice(-9, -6), self.robot_scale, seen),
+                                       (slice(-6, -3), self.robot_rel_scale, 1.0),
+                                       (slice(-3, None), self.robot_step_scale, 1.0)):
+                # a feature constant over the training set enters as 0 (normalise): no slope
+                inv = torch.where(scale > 2 * MIN_SCALE, slope / scale, torch.zeros_like(scale))
+                eye = torch.diag(inv).to(node.dtype)  # [3 tangents, 3]
                 tan[:, :, part] = grasped.unsqueeze(0) * eye.unsqueeze(1)
             node = torch.cat([node, tan])
             edge = torch.cat([edge, edge.new_zeros(3, *edge.shape[1:])])

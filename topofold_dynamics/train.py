@@ -241,7 +241,11 @@ def _stats(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return t.mean(0), t.std(0)
 
 
-def normalisation(kind: str, samples: list) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+def normalisation(kind: str, samples: list, model: ForwardModel | FeedbackModel | None = None
+                  ) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+    """Means and scales of the inputs and targets over ``samples``; f_forward's node, edge and
+    robot inputs as ``model`` sees them (its frame; default: the plain features)."""
+    model = model if isinstance(model, ForwardModel) else None
     if kind == "forward":
         gs = [g for g, _ in samples]
         rel = torch.cat([(g.robot - g.positions())[g.grasped == 1] for g in gs])
@@ -257,8 +261,12 @@ def normalisation(kind: str, samples: list) -> dict[str, tuple[torch.Tensor, tor
                                          pij - o.edge_midpoint], dim=1)
                               for o, _, d, pij in samples])
     robot = torch.cat([g.robot[g.grasped == 1] for g in gs] or [torch.zeros(1, 3)])
-    stats = {"x": _stats(torch.cat([g.x for g in gs])),
-             "e": _stats(torch.cat([g.edge_attr for g in gs])),
+    if model is not None:
+        robot = model.robot_features(robot)
+    stats = {"x": _stats(torch.cat([g.x if model is None else model.node_features(g)
+                                    for g in gs])),
+             "e": _stats(torch.cat([g.edge_attr if model is None else model.edge_features(g)
+                                    for g in gs])),
              "robot": _stats(robot) if len(robot) > 1 else (torch.zeros(3), torch.ones(3)),
              "robot_rel": _stats(rel) if len(rel) > 1 else (torch.zeros(3), torch.ones(3)),
              "dp": _stats(dp)}
@@ -323,7 +331,7 @@ def train(data_dirs: Path | list[Path], out: Path, model_cfg: ModelConfig | None
         train_w = load_windows(data_dirs, "train", **win)
         val_w = load_windows(data_dirs, "val", **win) or train_w[-64:]
     model = make_model(kind, model_cfg)
-    model.set_normalisation(normalisation(kind, train_s))
+    model.set_normalisation(normalisation(kind, train_s, model))
     loss_of = forward_loss if kind == "forward" else feedback_loss
     gen = torch.Generator().manual_seed(cfg.seed)
     noisy = (lambda m, s: forward_loss(m, s, (cfg.noise_m, cfg.noise_step_m), gen)) \
