@@ -52,11 +52,12 @@ def test_renumbering_nodes_permutes_the_prediction() -> None:
         assert np.allclose(p[nid], q[nid], atol=1e-5)
 
 
-@pytest.mark.parametrize("relative", [False, True])
-def test_batched_tangent_jacobian_equals_autograd_and_finite_differences(relative) -> None:
+@pytest.mark.parametrize("relative,offsets", [(False, False), (True, False), (True, True)])
+def test_batched_tangent_jacobian_equals_autograd_and_finite_differences(relative, offsets
+                                                                         ) -> None:
     g = flat_jacket_graph()
     t = to_tensors(g, _action(g.nodes[-1].id))
-    model = _model(1, steps=4, relative=relative).double()
+    model = _model(1, steps=4, relative=relative, gripper_offsets=offsets).double()
     t.x, t.robot, t.edge_attr = t.x.double(), t.robot.double(), t.edge_attr.double()
     rows = [0, 2, 5, 7, len(g.nodes) - 1]  # the grasped node's own row too
     pred, jac = model.predict_with_jacobian(t, rows)
@@ -157,8 +158,9 @@ def test_compiled_pass_equals_the_torch_modules() -> None:
     g = synthetic_graph(24, seed=3)
     t = to_tensors(g, _action(g.nodes[-1].id))
     rows = [0, 4, 9, 23]
-    for regions, relative in ((True, False), (False, False), (True, True)):
-        model = _model(4, regions=regions, relative=relative)
+    for regions, relative, offsets in ((True, False, False), (False, False, False),
+                                       (True, True, True)):
+        model = _model(4, regions=regions, relative=relative, gripper_offsets=offsets)
         with torch.no_grad():
             assert torch.allclose(model.predict(t), model(t), atol=1e-6)
             two = batch([t, t])

@@ -65,6 +65,9 @@ def add_train_arguments(verbs: argparse._SubParsersAction) -> None:
     p.add_argument("--relative", action="store_true",
                    help="f_forward (and its ablation) in no fixed frame on the table: no "
                    "absolute x, y; region centres as offsets; p_j - p_i on every edge")
+    p.add_argument("--gripper-offsets", action="store_true",
+                   help="f_forward (and its ablation): every node of a held graph gets its "
+                   "offset to the gripper, not just the grasped node")
     p.set_defaults(func=run_train)
 
 
@@ -78,7 +81,9 @@ def run_train(args: argparse.Namespace) -> int:
         result = train(args.data, out, ModelConfig(steps=args.steps, latent=args.latent,
                                                    hidden=args.hidden, regions=regions,
                                                    history=args.history,
-                                                   relative=args.relative and kind == "forward"),
+                                                   relative=args.relative and kind == "forward",
+                                                   gripper_offsets=args.gripper_offsets
+                                                   and kind == "forward"),
                        TrainConfig(epochs=args.epochs, seed=args.seed, lr=args.lr,
                                    batch_size=args.batch_size, stride=args.stride,
                                    noise_m=args.noise_mm * 1e-3,

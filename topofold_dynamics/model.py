@@ -66,6 +66,9 @@ class ModelConfig:
     # no absolute x, y of the nodes or the robot, region centres as offsets from the node, and
     # each edge's p_j - p_i among its features (as graph network simulators see positions).
     relative: bool = False
+    # f_forward only: every node of a graph whose gripper holds the fabric also gets its offset
+    # to the gripper (robot - p_i) and a held flag, not just the grasped node.
+    gripper_offsets: bool = False
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -177,10 +180,11 @@ class ForwardModel(nn.Module):
         self.type_embedding = nn.Embedding(3, cfg.embedding)
         self.gripper_embedding = nn.Embedding(2, cfg.embedding)
         edge_in = EDGE_FEATURES + (3 if cfg.relative else 0)
-        self.core = GraphNet(cfg, NODE_FEATURES + 2 * cfg.embedding + 9, edge_in)
+        extra = 4 if cfg.gripper_offsets else 0
+        self.core = GraphNet(cfg, NODE_FEATURES + 2 * cfg.embedding + extra + 9, edge_in)
         self.decoder = mlp(cfg.latent, cfg.hidden, 3)
         _buffers(self, {"x": NODE_FEATURES, "e": edge_in, "robot": 3, "robot_rel": 3,
-                        "robot_step": 3, "dp": 3})
+                        "robot_step": 3, "dp": 3, **({"robot_all": 3} if extra else {})})
 
     def set_normalisation(self, stats: dict[str, tuple[torch.Tensor, torch.Tensor]]) -> None:
         _set_normalisation(self, stats)
@@ -202,6 +206,17 @@ class ForwardModel(nn.Module):
         src, dst = g.edge_index
         return torch.cat([g.edge_attr, p[dst] - p[src]], dim=1)
 
+    def gripper_offsets(self, g: GraphTensors, robot: torch.Tensor
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
+        """([N, 3] robot - p_i for every node of a graph whose gripper holds a node, zeros
+        elsewhere; [N, 1] that graph-holds flag)."""
+        on = g.grasped == 1
+        graphs = int(g.graph_of_node.max()) + 1 if g.num_nodes else 0
+        at = robot.new_zeros(graphs, 3).index_copy(0, g.graph_of_node[on], robot[on])
+        held = robot.new_zeros(graphs).index_fill(0, g.graph_of_node[on], 1.0)
+        flag = held[g.graph_of_node].unsqueeze(1)
+        return flag * (at[g.graph_of_node] - g.positions()), flag
+
     def robot_features(self, robot: torch.Tensor) -> torch.Tensor:
         """[N, 3] the robot position as this model sees it (relative: its height only)."""
         if not self.cfg.relative:
@@ -215,11 +230,17 @@ class ForwardModel(nn.Module):
         r = grasped * normalise(self.robot_features(robot), self.robot_mean, self.robot_scale)
         rel = grasped * (robot - g.positions() - self.robot_rel_mean) / self.robot_rel_scale
         step = grasped * (g.gripper_step(robot) - self.robot_step_mean) / self.robot_step_scale
-        node = torch.cat([x, self.type_embedding(g.node_type),
-                          self.gripper_embedding(g.grasped), r, rel, step], dim=1).unsqueeze(0)
+        parts = [x, self.type_embedding(g.node_type), self.gripper_embedding(g.grasped)]
+        if self.cfg.gripper_offsets:
+            off, flag = self.gripper_offsets(g, robot)
+            parts += [flag * (off - self.robot_all_mean) / self.robot_all_scale, flag]
+        node = torch.cat([*parts, r, rel, step], dim=1).unsqueeze(0)
         edge = normalise(self.edge_features(g), self.e_mean, self.e_scale).unsqueeze(0)
         if tangents:  # d(node input)/d(grasp position): only the grasped rows' robot parts
             tan = node.new_zeros(3, *node.shape[1:])
+            if self.cfg.gripper_offsets:  # and every held graph's offsets
+                eye = torch.diag(1.0 / self.robot_all_scale).to(node.dtype)
+                tan[:, :, -13:-10] = flag.unsqueeze(0) * eye.unsqueeze(1)
             seen = self.robot_features(torch.ones(1, 3, dtype=node.dtype))[0]  # d r / d robot
             for part, scale, slope in ((slice(-9, -6), self.robot_scale, seen),
                                        (slice(-6, -3), self.robot_rel_scale, 1.0),

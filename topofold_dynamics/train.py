@@ -270,6 +270,10 @@ def normalisation(kind: str, samples: list, model: ForwardModel | FeedbackModel 
              "robot": _stats(robot) if len(robot) > 1 else (torch.zeros(3), torch.ones(3)),
              "robot_rel": _stats(rel) if len(rel) > 1 else (torch.zeros(3), torch.ones(3)),
              "dp": _stats(dp)}
+    if model is not None and model.cfg.gripper_offsets:
+        offs = [model.gripper_offsets(g, g.robot) for g in gs]
+        offs = torch.cat([o[f[:, 0] > 0] for o, f in offs] or [torch.zeros(0, 3)])
+        stats["robot_all"] = _stats(offs) if len(offs) > 1 else (torch.zeros(3), torch.ones(3))
     if edge_out is not None:
         stats["edge_out"] = _stats(edge_out)
     else:
