@@ -108,6 +108,35 @@ def test_the_relative_frame_predicts_the_same_motion_anywhere_on_the_table() -> 
         assert not torch.allclose(here, up, atol=1e-6)
 
 
+def test_a_pinned_node_moves_with_the_gripper_and_its_jacobian_is_the_identity() -> None:
+    """ModelConfig.pin_m: the grasped node within pin_m of the gripper at t takes the gripper's
+    step exactly (its J_f rows the identity, equal to autograd and finite differences); one
+    farther off, and every node of a model without the pin, comes from the decoder."""
+    g = flat_jacket_graph()
+    node = g.nodes[-1]
+    at = np.asarray(node.p) + [0.004, 0.0, 0.006]  # the gripper 7 mm off the node at t
+    t = to_tensors(g, _action(node.id, p=tuple(at + [0.01, -0.02, 0.015])),
+                   _action(node.id, p=tuple(at)))
+    t.x, t.robot, t.edge_attr = t.x.double(), t.robot.double(), t.edge_attr.double()
+    t.robot_prev = t.robot_prev.double()
+    k = len(g.nodes) - 1
+    pinned = _model(3, pin_m=0.01).double()
+    free = _model(3).double()
+    with torch.no_grad():
+        step = (pinned(t) - t.positions())[k]
+        assert torch.allclose(step, torch.tensor([0.01, -0.02, 0.015], dtype=torch.float64))
+        assert not torch.allclose((free(t) - t.positions())[k], step, atol=1e-4)
+        assert torch.allclose(pinned(t)[:k], free(t)[:k])  # the rest: the same decoder
+        assert torch.allclose(pinned.predict(t), pinned(t), atol=1e-9)
+    rows = [0, 3, k]
+    pred, jac = pinned.predict_with_jacobian(t, rows)
+    assert torch.allclose(jac[6:9], torch.eye(3, dtype=torch.float64))
+    assert torch.allclose(jac, deformation_jacobian(pinned, t, rows), atol=1e-12)
+    far = _model(3, pin_m=0.005).double()  # 7 mm off: not held by a 5 mm pin
+    with torch.no_grad():
+        assert torch.allclose(far(t), free(t))
+
+
 def test_feedback_outputs_one_answer_per_edge_and_use_the_history() -> None:
     g = synthetic_graph(16)
     topo = Topology.of(g)

@@ -69,6 +69,11 @@ class ModelConfig:
     # f_forward only: every node of a graph whose gripper holds the fabric also gets its offset
     # to the gripper (robot - p_i) and a held flag, not just the grasped node.
     gripper_offsets: bool = False
+    # f_forward only: a grasped node within this distance of the gripper at t is held by the
+    # pinch, so it moves with the gripper (p_t+1 = p_t + robot - robot_prev, its Jacobian the
+    # identity) instead of by the decoder; a node farther off (a pinch between nodes) is
+    # predicted as any other. 0 = off.
+    pin_m: float = 0.0
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -262,13 +267,36 @@ class ForwardModel(nn.Module):
         robot = g.robot if robot is None else robot
         node, edge = self._stack(g, robot, tangents=False)
         h, _ = self.core(node, edge, g)
-        return g.positions() + self._decode(h)[0]
+        return g.positions() + self._pin(g, robot, self._decode(h))[0]
 
     def predict(self, g: GraphTensors) -> torch.Tensor:
         """``forward(g)`` for inference, through the compiled pass (no autograd)."""
         with torch.no_grad():
             node, edge = self._stack(g, g.robot, tangents=False)
-            return g.positions() + self._compiled_decode(node, edge, g)[0]
+            return g.positions() + self._pin(g, g.robot,
+                                             self._compiled_decode(node, edge, g))[0]
+
+    def pinned(self, g: GraphTensors) -> torch.Tensor:
+        """[N] bool: the grasped nodes the pinch holds (``ModelConfig.pin_m``)."""
+        if self.cfg.pin_m <= 0:
+            return torch.zeros(g.num_nodes, dtype=torch.bool)
+        prev = g.robot if g.robot_prev is None else g.robot_prev
+        near = (prev.to(g.x.dtype) - g.positions()).norm(dim=1) < self.cfg.pin_m
+        return (g.grasped == 1) & near
+
+    def _pin(self, g: GraphTensors, robot: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+        """``out`` [T, N, 3] (displacement, then its tangents) with the pinned nodes' rows
+        replaced: the gripper's step, and the identity's columns as tangents."""
+        rows = self.pinned(g)
+        if not bool(rows.any()):
+            return out
+        out = out.clone()
+        out[0, rows] = g.gripper_step(robot)[rows].to(out.dtype)
+        for axis in range(out.shape[0] - 1):
+            unit = out.new_zeros(3)
+            unit[axis] = 1.0
+            out[1 + axis, rows] = unit
+        return out
 
     def _compiled_decode(self, node: torch.Tensor, edge: torch.Tensor, g: GraphTensors
                          ) -> torch.Tensor:
@@ -296,6 +324,7 @@ class ForwardModel(nn.Module):
             else:
                 h, _ = self.core(node, edge, g)
                 out = self._decode(h)
+            out = self._pin(g, g.robot, out)
         jac = out[1:, feature_rows].permute(1, 2, 0).reshape(-1, 3)
         return g.positions() + out[0], jac
 
