@@ -2,13 +2,15 @@
 (the rollouts of `eval dynamics`: from each fold segment's first tick, fed its own predictions
 and the recorded actions):
 
-    PYTHONPATH=. .venv/bin/python docs/results/scripts/rollout_phases.py DATA CHECKPOINT...
+    PYTHONPATH=. .venv/bin/python docs/results/scripts/rollout_phases.py DATA CKPT... [--png P]
 
 Per checkpoint: the mean node position error (mm) over the ticks before the first grasp, while
 the gripper holds the fabric, and after the last release; the error at the last held tick and
 at the segment's end; the same held error split into the grasped node's own error and the
 others' error relative to the grasped node (the hanging shape); and, from the truth, how far
 the grasped node is from the gripper while held (mean over folds, and its range within a fold).
+``--png P``: the first checkpoint's rollouts of the first four test folds, the four nodes
+furthest off at the release, truth solid and model dashed, from the side (x-z) and from above.
 About a minute per checkpoint on the 67-episode test split."""
 import sys
 from pathlib import Path
@@ -20,10 +22,46 @@ from topofold_dynamics.evaluate import _fold_segments, rollout
 from topofold_dynamics.train import load_episodes, load_model
 
 torch.set_num_threads(1)
-episodes = list(load_episodes(Path(sys.argv[1]), "test"))
+args = sys.argv[1:]
+png = Path(args.pop(args.index("--png") + 1)) if "--png" in args else None
+args = [a for a in args if a != "--png"]
+episodes = list(load_episodes(Path(args[0]), "test"))
 segments = [(ep, seg) for ep in episodes for seg in _fold_segments(ep)]
 
-for path in sys.argv[2:]:
+
+def picture(model, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 4, figsize=(18, 8.5))
+    for c, (ep, seg) in enumerate(segments[:4]):
+        pred, true = rollout(ep, seg, model.predict)
+        ticks = list(seg)
+        closed = np.array([ep.actions[t].gripper for t in ticks])
+        last = len(closed) - 1 - int(np.argmax(closed[::-1]))
+        worst = np.argsort(-np.linalg.norm(pred[last] - true[last], axis=1))[:4]
+        robot = np.array([ep.actions[t].p_robot for t in ticks])[closed == 1]
+        for row, (a, b) in enumerate(((0, 2), (0, 1))):
+            ax = axes[row, c]
+            for k, n in enumerate(worst):
+                ax.plot(true[:, n, a], true[:, n, b], f"C{k}", label=f"node {n}")
+                ax.plot(pred[:, n, a], pred[:, n, b], f"C{k}--")
+            ax.plot(robot[:, a], robot[:, b], "k:", label="gripper")
+            ax.set_aspect("equal")
+            ax.set_xlabel("x (m)")
+            ax.set_ylabel("z (m)" if b == 2 else "y (m)")
+            ax.set_title(f"episode {ep.seed}, ticks {seg.start}-{seg.stop - 1}: "
+                         + ("side" if b == 2 else "above"), fontsize=9)
+        axes[0, c].legend(fontsize=7)
+    fig.suptitle("open-loop rollout of f_forward (dashed) against the sim (solid)")
+    fig.tight_layout()
+    fig.savefig(out, dpi=70)
+    plt.close(fig)
+
+
+for index, path in enumerate(args[1:]):
     model = load_model(Path(path))
     phase = {"before": [], "held": [], "after": []}
     at_release, final, grasped, shape, gap, gap_range = [], [], [], [], [], []
@@ -62,3 +100,6 @@ for path in sys.argv[2:]:
           f"{np.mean(shape):.1f} mm")
     print(f"  truth: grasped node to gripper {np.mean(gap):.1f} mm (range within a fold "
           f"{np.mean(gap_range):.1f} mm)", flush=True)
+    if png is not None and index == 0:
+        picture(model, png)
+        print(f"  picture -> {png}")
