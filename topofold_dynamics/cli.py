@@ -68,6 +68,9 @@ def add_train_arguments(verbs: argparse._SubParsersAction) -> None:
     p.add_argument("--gripper-offsets", action="store_true",
                    help="f_forward (and its ablation): every node of a held graph gets its "
                    "offset to the gripper, not just the grasped node")
+    p.add_argument("--pin-mm", type=float, default=0.0,
+                   help="f_forward (and its ablation): a grasped node this close to the gripper "
+                   "moves with it (0 = off; for trained weights set model_config's pin_m)")
     p.set_defaults(func=run_train)
 
 
@@ -83,7 +86,9 @@ def run_train(args: argparse.Namespace) -> int:
                                                    history=args.history,
                                                    relative=args.relative and kind == "forward",
                                                    gripper_offsets=args.gripper_offsets
-                                                   and kind == "forward"),
+                                                   and kind == "forward",
+                                                   pin_m=args.pin_mm * 1e-3
+                                                   if kind == "forward" else 0.0),
                        TrainConfig(epochs=args.epochs, seed=args.seed, lr=args.lr,
                                    batch_size=args.batch_size, stride=args.stride,
                                    noise_m=args.noise_mm * 1e-3,

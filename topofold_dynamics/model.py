@@ -33,6 +33,14 @@ graphs.observed_tensors) and the action; decodes a residual on each node's curre
 (occluded nodes, h) and, per edge, a residual on the longest observed length (d_ij) and the
 farthest outline point's offset from the edge midpoint (p_ij).
 
+Options of f_forward (ModelConfig; session 20 measured them, docs/results/dynamics.md; the
+committed weights use none): ``relative`` sees the graph in no fixed frame on the table (the
+physics does not depend on where the jacket lies): no absolute x, y of the nodes or the robot,
+the region centre as its offset from the node, p_j - p_i on every edge, the height z kept;
+``gripper_offsets`` gives every node of a held graph its offset to the gripper; ``pin_m`` moves
+a grasped node the pinch holds (within pin_m of the gripper) with the gripper instead of by
+the decoder.
+
 Normalisation statistics (means and scales of inputs and targets) live in buffers, so
 ``state_dict`` carries them and ``torch.load(weights_only=True)`` restores them.
 """
@@ -238,14 +246,15 @@ class ForwardModel(nn.Module):
         parts = [x, self.type_embedding(g.node_type), self.gripper_embedding(g.grasped)]
         if self.cfg.gripper_offsets:
             off, flag = self.gripper_offsets(g, robot)
-            parts += [flag * (off - self.robot_all_mean) / self.robot_all_scale, flag]
+            parts += [flag * normalise(off, self.robot_all_mean, self.robot_all_scale), flag]
         node = torch.cat([*parts, r, rel, step], dim=1).unsqueeze(0)
         edge = normalise(self.edge_features(g), self.e_mean, self.e_scale).unsqueeze(0)
         if tangents:  # d(node input)/d(grasp position): only the grasped rows' robot parts
             tan = node.new_zeros(3, *node.shape[1:])
             if self.cfg.gripper_offsets:  # and every held graph's offsets
-                eye = torch.diag(1.0 / self.robot_all_scale).to(node.dtype)
-                tan[:, :, -13:-10] = flag.unsqueeze(0) * eye.unsqueeze(1)
+                scale = self.robot_all_scale
+                inv = torch.where(scale > 2 * MIN_SCALE, 1.0 / scale, torch.zeros_like(scale))
+                tan[:, :, -13:-10] = flag.unsqueeze(0) * torch.diag(inv).to(node.dtype)[:, None]
             seen = self.robot_features(torch.ones(1, 3, dtype=node.dtype))[0]  # d r / d robot
             for part, scale, slope in ((slice(-9, -6), self.robot_scale, seen),
                                        (slice(-6, -3), self.robot_rel_scale, 1.0),
