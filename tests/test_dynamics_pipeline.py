@@ -108,6 +108,32 @@ def test_the_relative_frame_predicts_the_same_motion_anywhere_on_the_table() -> 
         assert not torch.allclose(here, up, atol=1e-6)
 
 
+def test_the_relative_frames_statistics_are_of_the_inputs_it_sees() -> None:
+    """train.normalisation with a relative model: the dropped x, y (of the nodes and the robot)
+    are constant, so they enter as 0; the edges' statistics cover p_j - p_i too; the gripper
+    offsets get their own."""
+    from topofold_dynamics.train import normalisation
+
+    g = flat_jacket_graph()
+    samples = []
+    for k, shift in enumerate((0.0, 0.1, -0.2)):
+        t = to_tensors(g, _action(g.nodes[-1].id, p=(0.1 + shift, 0.05 * k, 0.04 + 0.01 * k)))
+        t.x[:, 0:2] += shift
+        t.x[:, 10:12] += shift
+        samples.append((t, t.positions() + 0.001 * k))
+    plain = normalisation("forward", samples)
+    model = _model(0, relative=True, gripper_offsets=True)
+    stats = normalisation("forward", samples, model)
+    assert float(plain["x"][1][0]) > 0.05 and torch.allclose(stats["x"][1][0:2],
+                                                             torch.zeros(2))
+    assert stats["e"][0].shape == (11,) and plain["e"][0].shape == (8,)
+    assert "robot_all" in stats and "robot_all" not in plain
+    model.set_normalisation(stats)
+    with torch.no_grad():
+        node, _ = model._stack(samples[1][0], samples[1][0].robot, tangents=False)
+    assert torch.isfinite(node).all() and float(node[0, :, 0:2].abs().max()) == 0.0
+
+
 def test_a_pinned_node_moves_with_the_gripper_and_its_jacobian_is_the_identity() -> None:
     """ModelConfig.pin_m: the grasped node within pin_m of the gripper at t takes the gripper's
     step exactly (its J_f rows the identity, equal to autograd and finite differences); one

@@ -182,6 +182,15 @@ def normalise(v: torch.Tensor, mean: torch.Tensor, scale: torch.Tensor) -> torch
     return torch.where(scale > 2 * MIN_SCALE, (v - mean) / scale, torch.zeros_like(v))
 
 
+def _slopes(scale: torch.Tensor, dtype: torch.dtype, seen: torch.Tensor | float = 1.0
+            ) -> torch.Tensor:
+    """[3 tangents, 1, 3]: d(normalised input) / d(grasp position) for an input seen with slope
+    ``seen`` and normalised by ``scale``; one the training set held constant enters as 0
+    (``normalise``), so it has no slope."""
+    inv = torch.where(scale > 2 * MIN_SCALE, seen / scale, torch.zeros_like(scale))
+    return torch.diag(inv).to(dtype).unsqueeze(1)
+
+
 class ForwardModel(nn.Module):
     """f_forward; see the module docstring."""
 
@@ -251,18 +260,14 @@ class ForwardModel(nn.Module):
         edge = normalise(self.edge_features(g), self.e_mean, self.e_scale).unsqueeze(0)
         if tangents:  # d(node input)/d(grasp position): only the grasped rows' robot parts
             tan = node.new_zeros(3, *node.shape[1:])
-            if self.cfg.gripper_offsets:  # and every held graph's offsets
-                scale = self.robot_all_scale
-                inv = torch.where(scale > 2 * MIN_SCALE, 1.0 / scale, torch.zeros_like(scale))
-                tan[:, :, -13:-10] = flag.unsqueeze(0) * torch.diag(inv).to(node.dtype)[:, None]
+            if self.cfg.gripper_offsets:  # every held graph's offsets
+                tan[:, :, -13:-10] = flag.unsqueeze(0) * _slopes(self.robot_all_scale,
+                                                                 node.dtype)
             seen = self.robot_features(torch.ones(1, 3, dtype=node.dtype))[0]  # d r / d robot
             for part, scale, slope in ((slice(-9, -6), self.robot_scale, seen),
                                        (slice(-6, -3), self.robot_rel_scale, 1.0),
                                        (slice(-3, None), self.robot_step_scale, 1.0)):
-                # a feature constant over the training set enters as 0 (normalise): no slope
-                inv = torch.where(scale > 2 * MIN_SCALE, slope / scale, torch.zeros_like(scale))
-                eye = torch.diag(inv).to(node.dtype)  # [3 tangents, 3]
-                tan[:, :, part] = grasped.unsqueeze(0) * eye.unsqueeze(1)
+                tan[:, :, part] = grasped.unsqueeze(0) * _slopes(scale, node.dtype, slope)
             node = torch.cat([node, tan])
             edge = torch.cat([edge, edge.new_zeros(3, *edge.shape[1:])])
         return node, edge
@@ -296,15 +301,14 @@ class ForwardModel(nn.Module):
     def _pin(self, g: GraphTensors, robot: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
         """``out`` [T, N, 3] (displacement, then its tangents) with the pinned nodes' rows
         replaced: the gripper's step, and the identity's columns as tangents."""
+        if self.cfg.pin_m <= 0:  # off (the committed weights): nothing on the frame's path
+            return out
         rows = self.pinned(g)
         if not bool(rows.any()):
             return out
         out = out.clone()
         out[0, rows] = g.gripper_step(robot)[rows].to(out.dtype)
-        for axis in range(out.shape[0] - 1):
-            unit = out.new_zeros(3)
-            unit[axis] = 1.0
-            out[1 + axis, rows] = unit
+        out[1:, rows] = torch.eye(3, dtype=out.dtype)[:out.shape[0] - 1, None, :]
         return out
 
     def _compiled_decode(self, node: torch.Tensor, edge: torch.Tensor, g: GraphTensors

@@ -12,7 +12,7 @@ the grasped node is from the gripper while held (mean over folds, and its range 
 ``--png P``: the first checkpoint's rollouts of the first four test folds, the four nodes
 furthest off at the release, truth solid and model dashed, from the side (x-z) and from above.
 About a minute per checkpoint on the 67-episode test split."""
-import sys
+import argparse
 from pathlib import Path
 
 import numpy as np
@@ -22,10 +22,12 @@ from topofold_dynamics.evaluate import _fold_segments, rollout
 from topofold_dynamics.train import load_episodes, load_model
 
 torch.set_num_threads(1)
-args = sys.argv[1:]
-png = Path(args.pop(args.index("--png") + 1)) if "--png" in args else None
-args = [a for a in args if a != "--png"]
-episodes = list(load_episodes(Path(args[0]), "test"))
+parser = argparse.ArgumentParser()
+parser.add_argument("data", type=Path)
+parser.add_argument("checkpoints", type=Path, nargs="+")
+parser.add_argument("--png", type=Path, default=None)
+args = parser.parse_args()
+episodes = list(load_episodes(args.data, "test"))
 segments = [(ep, seg) for ep in episodes for seg in _fold_segments(ep)]
 
 
@@ -61,8 +63,8 @@ def picture(model, out: Path) -> None:
     plt.close(fig)
 
 
-for index, path in enumerate(args[1:]):
-    model = load_model(Path(path))
+for index, path in enumerate(args.checkpoints):
+    model = load_model(path)
     phase = {"before": [], "held": [], "after": []}
     at_release, final, grasped, shape, gap, gap_range = [], [], [], [], [], []
     for ep, seg in segments:
@@ -100,6 +102,6 @@ for index, path in enumerate(args[1:]):
           f"{np.mean(shape):.1f} mm")
     print(f"  truth: grasped node to gripper {np.mean(gap):.1f} mm (range within a fold "
           f"{np.mean(gap_range):.1f} mm)", flush=True)
-    if png is not None and index == 0:
-        picture(model, png)
-        print(f"  picture -> {png}")
+    if args.png is not None and index == 0:
+        picture(model, args.png)
+        print(f"  picture -> {args.png}")
