@@ -102,3 +102,56 @@ def test_committed_weights_meet_a_floor_on_a_fresh_episode(dataset) -> None:
     # Finite differences of 1e-6 m can straddle a ReLU's kink on one of 20 graphs (seen:
     # 8e-4); the exact comparison is test_autograd_jacobian_equals_finite_differences_of_the_model.
     assert jac["max_abs_vs_autograd"] < 1e-6 and jac["max_abs_vs_finite_diff"] < 1e-2, jac
+
+
+def test_selecting_on_the_validation_rollout_keeps_its_best_epoch(dataset, tmp_path) -> None:
+    """``select="rollout"``: every epoch's open-loop rollout error over the validation folds
+    is recorded, the kept weights are those of the lowest, and they give that error again."""
+    import torch
+
+    from topofold_dynamics.model import ModelConfig
+    from topofold_dynamics.train import (
+        TrainConfig,
+        load_episodes,
+        load_model,
+        rollout_error_mm,
+        train,
+    )
+
+    data, card = dataset
+    split = next(k for k, v in card["splits"].items() if v)
+    c = json.loads((data / "card.json").read_text())
+    c["splits"] = {"train": c["splits"][split], "val": c["splits"][split], "test": []}
+    (data / "card.json").write_text(json.dumps(c))
+    result = train(data, tmp_path / "m.pt", ModelConfig(steps=1),
+                   TrainConfig(epochs=3, patience=3, max_samples_per_split=200,
+                               select="rollout"), progress=False)
+    ckpt = torch.load(tmp_path / "m.pt", weights_only=True)
+    assert len(ckpt["val_rollout_mm"]) == 3 and result["select"] == "rollout"
+    assert result["best_val"] == pytest.approx(min(ckpt["val_rollout_mm"]))
+    again = rollout_error_mm(load_model(tmp_path / "m.pt"), list(load_episodes(data, "val")))
+    assert again == pytest.approx(result["best_val"], rel=1e-5)
+    with pytest.raises(ValueError, match="'rollout' for f_forward"):
+        train(data, tmp_path / "f.pt", ModelConfig(), TrainConfig(select="rollout"),
+              progress=False, kind="feedback")
+
+
+def test_a_weights_folder_of_f_forward_alone_takes_the_committed_f_feedback(tmp_path) -> None:
+    import shutil
+
+    import torch
+
+    from topofold_dynamics.cli import WEIGHTS_DIR
+    from topofold_dynamics.model import FeedbackModel, ForwardModel
+    from topofold_dynamics.train import load_models
+
+    with pytest.raises(FileNotFoundError, match="needs forward.pt"):
+        load_models(tmp_path)
+    shutil.copy(WEIGHTS_DIR / "forward.pt", tmp_path / "forward.pt")
+    forward, feedback = load_models(tmp_path)
+    assert isinstance(forward, ForwardModel) and isinstance(feedback, FeedbackModel)
+    committed = load_models("")[1]
+    for k, v in committed.state_dict().items():
+        assert torch.equal(v, feedback.state_dict()[k])
+    assert load_models(tmp_path, feedback=False)[1] is None
+

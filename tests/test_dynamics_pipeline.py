@@ -52,12 +52,13 @@ def test_renumbering_nodes_permutes_the_prediction() -> None:
         assert np.allclose(p[nid], q[nid], atol=1e-5)
 
 
-@pytest.mark.parametrize("relative,offsets", [(False, False), (True, False), (True, True)])
-def test_batched_tangent_jacobian_equals_autograd_and_finite_differences(relative, offsets
-                                                                         ) -> None:
+@pytest.mark.parametrize("options", [{}, {"relative": True},
+                                     {"relative": True, "gripper_offsets": True},
+                                     {"global_region": True}])
+def test_batched_tangent_jacobian_equals_autograd_and_finite_differences(options) -> None:
     g = flat_jacket_graph()
     t = to_tensors(g, _action(g.nodes[-1].id))
-    model = _model(1, steps=4, relative=relative, gripper_offsets=offsets).double()
+    model = _model(1, steps=4, **options).double()
     t.x, t.robot, t.edge_attr = t.x.double(), t.robot.double(), t.edge_attr.double()
     rows = [0, 2, 5, 7, len(g.nodes) - 1]  # the grasped node's own row too
     pred, jac = model.predict_with_jacobian(t, rows)
@@ -77,6 +78,28 @@ def test_batched_tangent_jacobian_equals_autograd_and_finite_differences(relativ
     assert float(jac.abs().max()) > 1e-4  # the grasp moves something
     with pytest.raises(ValueError, match="exactly one grasped node"):
         model.predict_with_jacobian(to_tensors(g, None), rows)
+
+
+def test_the_global_region_carries_the_grasp_across_the_whole_garment() -> None:
+    """With one processor step the grasp on the left cuff (node 11) reaches only its sleeve
+    (its region and its neighbour): the body's and the other sleeve's J_f rows are zero. The
+    whole-garment region carries it to every node in that one step; it is one more region per
+    graph of a batch, after the graphs' own."""
+    from topofold_dynamics.graphs import batch, with_global_region
+
+    g = flat_jacket_graph()
+    t = to_tensors(g, _action(11))
+    rows = list(range(12))
+    far = slice(0, 3 * 9)  # nodes 0..8
+    _, local = _model(2, steps=1).predict_with_jacobian(t, rows)
+    assert float(local[far].abs().max()) == 0.0 and float(local[27:].abs().max()) > 1e-4
+    _, whole = _model(2, steps=1, global_region=True).predict_with_jacobian(t, rows)
+    per_node = whole.reshape(12, 3, 3).abs().amax(dim=(1, 2))
+    assert bool((per_node > 1e-6).all())
+    two = with_global_region(batch([t, t]))
+    assert two.num_regions == 2 * 3 + 2
+    assert sorted(two.member_node[two.member_region == 6].tolist()) == list(range(12))
+    assert sorted(two.member_node[two.member_region == 7].tolist()) == list(range(12, 24))
 
 
 def test_the_relative_frame_predicts_the_same_motion_anywhere_on_the_table() -> None:
@@ -213,9 +236,9 @@ def test_compiled_pass_equals_the_torch_modules() -> None:
     g = synthetic_graph(24, seed=3)
     t = to_tensors(g, _action(g.nodes[-1].id))
     rows = [0, 4, 9, 23]
-    for regions, relative, offsets in ((True, False, False), (False, False, False),
-                                       (True, True, True)):
-        model = _model(4, regions=regions, relative=relative, gripper_offsets=offsets)
+    for options in ({}, {"regions": False}, {"relative": True, "gripper_offsets": True},
+                    {"global_region": True}):
+        model = _model(4, **options)
         with torch.no_grad():
             assert torch.allclose(model.predict(t), model(t), atol=1e-6)
             two = batch([t, t])

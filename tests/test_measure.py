@@ -123,3 +123,19 @@ def test_bench_fold_compares_modes_seed_by_seed() -> None:
     assert row["sign_test_p"] == pytest.approx(2 * 0.5 ** 8)
     assert row["first_less_area"] == 12 and row["area_diff_mean"] == pytest.approx(-0.2)
     assert row["wilcoxon_p"] < 0.01
+
+
+def test_bench_fold_refuses_rows_of_other_weights(tmp_path) -> None:
+    """A rerun into an ``--out`` whose rows ran other weights stops before running anything
+    (rows from before the weights were recorded count as the committed ones)."""
+    import json
+
+    from topofold.benchfold import _row_file, bench_fold
+
+    f = _row_file(tmp_path, 0, "full", False, "")
+    f.parent.mkdir(parents=True)
+    f.write_text(json.dumps({"seed": 0, "mode": "full", "success": True}))
+    with pytest.raises(SystemExit, match="give another --out"):
+        bench_fold([0], ["full"], out=tmp_path, dynamics_weights="topofold_dynamics/weights")
+    with pytest.raises(SystemExit, match="no forward.pt"):
+        bench_fold([0], ["full"], out=tmp_path, dynamics_weights=str(tmp_path))

@@ -43,6 +43,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--domain-id", type=int, default=120, help="first ROS_DOMAIN_ID (--ros)")
     p.add_argument("--perception-weights", default="", metavar="DIR",
                    help="a folder with perception.pt (default: the committed weights)")
+    p.add_argument("--dynamics-weights", default="", metavar="DIR",
+                   help="a folder with forward.pt (and feedback.pt, else the committed one), "
+                        "e.g. topofold_dynamics/weights_pin (default: the committed weights)")
     p.add_argument("--render-cues", action="store_true",
                    help="draw the jackets with the sim's render cues (trim, occlusion shading), "
                         "as the weights in topofold_perception/weights_cues were trained")
@@ -89,7 +92,8 @@ def run(args: argparse.Namespace) -> int:
         bench_fold(args.seeds, [m for m in args.mode.split(",") if m], args.max_folds,
                    args.garment, args.ros, args.workers, args.out,
                    args.domain_id, args.perception_weights, args.disturb,
-                   args.hem_fold, args.render_cues).emit(args.json)
+                   args.hem_fold, args.render_cues,
+                   args.dynamics_weights).emit(args.json)
     elif args.verb == "system":
         from topofold.benchsystem import bench_system
 

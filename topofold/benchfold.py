@@ -25,7 +25,8 @@ from topofold.measure import Report
 
 def run_trial(seed: int, mode: str, max_folds: int, garment: str, ros: bool,
               domain_id: int, perception_weights: str = "", disturb: str = "none",
-              hem_fold: str = "between", render_cues: bool = False) -> dict[str, Any]:
+              hem_fold: str = "between", render_cues: bool = False,
+              dynamics_weights: str = "") -> dict[str, Any]:
     """One trial as a JSON-able row."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
@@ -33,16 +34,18 @@ def run_trial(seed: int, mode: str, max_folds: int, garment: str, ros: bool,
     torch.set_num_threads(1)
     t0 = time.monotonic()
     if ros:
-        return _ros_trial(seed, mode, max_folds, garment, domain_id, render_cues,
-                          perception_weights)
+        return {**_ros_trial(seed, mode, max_folds, garment, domain_id, render_cues,
+                             perception_weights, dynamics_weights),
+                **_weights(perception_weights, dynamics_weights)}
     from topofold.foldrun import trial_success
     from topofold.system import run_system
     from topofold_sim.garment import garment_params
 
     r, src = run_system(seed, mode, max_folds=max_folds, garment=garment_params(garment),
                         perception_weights=perception_weights, disturb=disturb,
-                        split_hem_fold=hem_fold == "corners", render_cues=render_cues)
-    return {"seed": seed, "mode": mode,
+                        split_hem_fold=hem_fold == "corners", render_cues=render_cues,
+                        dynamics_weights=dynamics_weights)
+    return {"seed": seed, "mode": mode, **_weights(perception_weights, dynamics_weights),
             "success": trial_success(r.done, r.area_ratio, r.folds_used, r.on_table),
             "area_ratio": r.area_ratio, "folds_used": r.folds_used,
             "max_diameter_m": r.max_diameter_m, "done": r.done, "on_table": r.on_table,
@@ -62,6 +65,12 @@ def run_trial(seed: int, mode: str, max_folds: int, garment: str, ros: bool,
                        "slips": f.slips} for f in r.folds]}
 
 
+def _weights(perception: str, dynamics: str) -> dict[str, str]:
+    """The weights a row was run with ("": the committed ones), so a rerun into the same
+    ``--out`` with other weights is refused instead of mixing rows."""
+    return {"perception_weights": perception, "dynamics_weights": dynamics}
+
+
 def _released(fold: dict[str, Any]) -> bool:
     """Whether a fold row let go as planned (rows written before "released" was recorded:
     a placement error was measured)."""
@@ -74,7 +83,8 @@ def _finite(x: float) -> float | None:
 
 
 def _ros_trial(seed: int, mode: str, max_folds: int, garment: str, domain_id: int,
-               render_cues: bool = False, perception_weights: str = "") -> dict[str, Any]:
+               render_cues: bool = False, perception_weights: str = "",
+               dynamics_weights: str = "") -> dict[str, Any]:
     import argparse
     import subprocess
     import tempfile
@@ -85,7 +95,8 @@ def _ros_trial(seed: int, mode: str, max_folds: int, garment: str, domain_id: in
     with tempfile.TemporaryDirectory(prefix=f"topofold-bench-{seed}-") as tmp:
         args = argparse.Namespace(mode=mode, seed=seed, max_folds=max_folds, garment=garment,
                                   render_cues=render_cues,
-                                  perception_weights=perception_weights)
+                                  perception_weights=perception_weights,
+                                  dynamics_weights=dynamics_weights)
         cmd = launch_command(args, Path(tmp) / "bag", domain_id)
         proc = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         if proc.returncode != 0:
@@ -104,7 +115,7 @@ def bench_fold(seeds: list[int], modes: list[str], max_folds: int = 4, garment: 
                ros: bool = False, workers: int = 1, out: Path | None = None,
                domain_id: int = 120, perception_weights: str = "",
                disturb: str = "none", hem_fold: str = "between",
-               render_cues: bool = False) -> Report:
+               render_cues: bool = False, dynamics_weights: str = "") -> Report:
     from topofold.inprocess import DISTURBANCES
     from topofold.system import MODES
 
@@ -120,7 +131,12 @@ def bench_fold(seeds: list[int], modes: list[str], max_folds: int = 4, garment: 
         (f" --garment '{garment}'" if garment else "") + (" --ros" if ros else "") + \
         (f" --disturb {disturb}" if disturb != "none" else "") + \
         (f" --hem-fold {hem_fold}" if hem_fold != "between" else "") + \
-        (" --render-cues" if render_cues else "")
+        (" --render-cues" if render_cues else "") + \
+        (f" --perception-weights {perception_weights}" if perception_weights else "") + \
+        (f" --dynamics-weights {dynamics_weights}" if dynamics_weights else "")
+    if dynamics_weights and not (Path(dynamics_weights) / "forward.pt").exists():
+        raise SystemExit(f"topofold bench fold: --dynamics-weights {dynamics_weights}: no "
+                         "forward.pt there (a dynamics weights folder needs forward.pt)")
     if hem_fold not in ("between", "corners"):
         raise SystemExit(f"topofold bench fold: --hem-fold {hem_fold!r}: use between or corners")
     if hem_fold != "between" and ros:
@@ -135,7 +151,12 @@ def bench_fold(seeds: list[int], modes: list[str], max_folds: int = 4, garment: 
         for s, m in jobs:
             f = _row_file(out, s, m, ros, variant)
             if f.exists():
-                rows[(s, m)] = json.loads(f.read_text())
+                rows[(s, m)] = row = json.loads(f.read_text())
+                # rows from before the weights were recorded ran the committed ones
+                had = {k: row.get(k, "") for k in ("perception_weights", "dynamics_weights")}
+                if had != _weights(perception_weights, dynamics_weights):
+                    raise SystemExit(f"topofold bench fold: {f} was run with {had}, not the "
+                                     "weights asked for: give another --out")
     todo = [j for j in jobs if j not in rows]
     print(f"[bench fold] {len(jobs)} trials ({len(jobs) - len(todo)} already in {out}), "
           f"{workers} worker(s), {'through ROS' if ros else 'in process'}", flush=True)
@@ -143,7 +164,7 @@ def bench_fold(seeds: list[int], modes: list[str], max_folds: int = 4, garment: 
     with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
         futures = {pool.submit(run_trial, s, m, max_folds, garment, ros,
                                domain_id + k % max(1, workers), perception_weights,
-                               disturb, hem_fold, render_cues): (s, m)
+                               disturb, hem_fold, render_cues, dynamics_weights): (s, m)
                    for k, (s, m) in enumerate(todo)}
         for k, fut in enumerate(as_completed(futures), 1):
             s, m = futures[fut]

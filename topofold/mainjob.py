@@ -56,6 +56,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a folder with perception.pt for the extractor (default: the "
                              "committed weights; topofold_perception/weights_cues with "
                              "--render-cues)")
+    parser.add_argument("--dynamics-weights", default="", metavar="DIR",
+                        help="a folder with forward.pt (and feedback.pt, else the committed "
+                             "one) for the dynamics node, e.g. topofold_dynamics/weights_pin "
+                             "(default: the committed weights)")
     parser.add_argument("--runs-dir", type=Path, default=Path("runs"),
                         help="where run folders are written (default %(default)s)")
     parser.add_argument("--no-gif", action="store_true", help="skip the animation")
@@ -100,6 +104,12 @@ def launch_command(args: argparse.Namespace, bag: Path, domain: int) -> list[str
             raise MainJobError(f"--perception-weights needs a mode with perception (full or "
                                f"open_loop); mode {args.mode} uses the sim's graph")
         cmd += ["-p", f"extractor.weights:={Path(weights).resolve()}"]
+    dynamics = getattr(args, "dynamics_weights", "")
+    if dynamics:
+        if not (Path(dynamics) / "forward.pt").exists():
+            raise MainJobError(f"--dynamics-weights {dynamics}: no forward.pt there (a "
+                               "dynamics weights folder needs forward.pt)")
+        cmd += ["-p", f"dynamics.weights_dir:={Path(dynamics).resolve()}"]
     return cmd
 
 
@@ -132,6 +142,7 @@ def run(args: argparse.Namespace) -> int:
     report = {"seed": args.seed, "mode": args.mode, "garment": args.garment or None,
               "render_cues": bool(args.render_cues),
               "perception_weights": args.perception_weights or None,
+              "dynamics_weights": args.dynamics_weights or None,
               "max_folds": args.max_folds, "ros_domain_id": domain,
               **write_run_folder(run_dir, gif=not args.no_gif), "launch_wall_s": wall_s}
     (run_dir / "report.json").write_text(json.dumps(report, indent=2) + "\n")

@@ -53,6 +53,9 @@ class SystemConfig:
     extract_period_s: float = 1.0
     use_feedback: bool = True  # f_feedback corrects the observed graph
     perception_weights: str = ""  # a folder with perception.pt ("" = the committed weights)
+    # a folder with forward.pt (and feedback.pt, else the committed one): "" = the committed
+    # weights (topofold_dynamics.train.load_models)
+    dynamics_weights: str = ""
 
 
 class SystemSource(FeedbackSource):
@@ -61,17 +64,15 @@ class SystemSource(FeedbackSource):
     truth_ids = False
 
     def __init__(self, cfg: SystemConfig | None = None) -> None:
-        from topofold_dynamics.cli import WEIGHTS_DIR
         from topofold_dynamics.pipeline import DynamicsPipeline
-        from topofold_dynamics.train import load_model
+        from topofold_dynamics.train import load_models
 
         self.cfg = cfg = cfg or SystemConfig()
         if cfg.perception not in ("model", "truth"):
             raise ValueError(f"perception={cfg.perception!r}: use 'model' or 'truth'")
         self.render = True  # the truth's visibility comes from the rendered frame, as the node's
         self.truth_ids = cfg.perception == "truth"
-        feedback = load_model(WEIGHTS_DIR / "feedback.pt") if cfg.use_feedback else None
-        self.pipeline = DynamicsPipeline(load_model(WEIGHTS_DIR / "forward.pt"), feedback)
+        self.pipeline = DynamicsPipeline(*load_models(cfg.dynamics_weights, cfg.use_feedback))
         self.perceiver = None
         self.camera = None
         self.tracker = None
@@ -158,11 +159,14 @@ class SystemSource(FeedbackSource):
 def run_system(seed: int, mode: str = "full", max_folds: int = 4, max_sim_s: float = 150.0,
                log=lambda _m: None, garment=None, perception_weights: str = "",
                on_tick=None, disturb: str = "none", split_hem_fold: bool = False,
-               render_cues: bool = False) -> tuple[RunResult, SystemSource]:
+               render_cues: bool = False, dynamics_weights: str = ""
+               ) -> tuple[RunResult, SystemSource]:
     """One seeded jacket folded by the node graph's cores in ``mode`` (see :data:`MODES`),
     under the disturbance ``disturb`` (:data:`topofold.inprocess.DISTURBANCES`), the hem's
     body fold in one grasp between its corners or (``split_hem_fold``) one per corner; with
-    ``render_cues`` the jacket's look has the render cues (``FlingConfig.render_cues``)."""
+    ``render_cues`` the jacket's look has the render cues (``FlingConfig.render_cues``);
+    ``perception_weights`` / ``dynamics_weights``: folders of other weights (see
+    :class:`SystemConfig`)."""
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}: use one of {sorted(MODES)}")
     if disturb not in DISTURBANCES:
@@ -175,7 +179,8 @@ def run_system(seed: int, mode: str = "full", max_folds: int = 4, max_sim_s: flo
             hook(session, ctrl)
     perception, open_loop = MODES[mode]
     source = SystemSource(SystemConfig(perception=perception,
-                                       perception_weights=perception_weights))
+                                       perception_weights=perception_weights,
+                                       dynamics_weights=dynamics_weights))
     ctrl_cfg = ControllerConfig(open_loop=open_loop, planner=PlannerConfig(
         max_folds=max_folds, split_hem_fold=split_hem_fold))
     session_cfg = SessionConfig(fling=FlingConfig(render_cues=render_cues))

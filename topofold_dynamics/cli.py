@@ -68,6 +68,11 @@ def add_train_arguments(verbs: argparse._SubParsersAction) -> None:
     p.add_argument("--gripper-offsets", action="store_true",
                    help="f_forward (and its ablation): every node of a held graph gets its "
                    "offset to the gripper, not just the grasped node")
+    p.add_argument("--global-region", action="store_true",
+                   help="f_forward: the region step also sums the whole garment as one region")
+    p.add_argument("--select", choices=["one_step", "rollout"], default="one_step",
+                   help="f_forward: keep the epoch with the best one-step validation loss, "
+                   "or with the lowest open-loop rollout error over the validation folds")
     p.add_argument("--pin-mm", type=float, default=0.0,
                    help="f_forward (and its ablation): a grasped node this close to the gripper "
                    "moves with it (0 = off; for trained weights set model_config's pin_m)")
@@ -88,15 +93,21 @@ def run_train(args: argparse.Namespace) -> int:
                                                    gripper_offsets=args.gripper_offsets
                                                    and kind == "forward",
                                                    pin_m=args.pin_mm * 1e-3
-                                                   if kind == "forward" else 0.0),
+                                                   if kind == "forward" else 0.0,
+                                                   global_region=args.global_region
+                                                   and kind == "forward" and regions),
                        TrainConfig(epochs=args.epochs, seed=args.seed, lr=args.lr,
                                    batch_size=args.batch_size, stride=args.stride,
                                    noise_m=args.noise_mm * 1e-3,
                                    noise_step_m=0.6 * args.noise_mm * 1e-3,
                                    rollout_steps=args.rollout_steps,
                                    rollout_weight=args.rollout_weight,
-                                   max_samples_per_split=args.max_samples), kind=kind)
-        print(f"{name}: best val loss {result['best_val_mse']:.4f} (normalised) after "
+                                   max_samples_per_split=args.max_samples,
+                                   select=args.select if kind == "forward" else "one_step"),
+                       kind=kind)
+        what = ("val rollout error (mm)" if result["select"] == "rollout"
+                else "val loss (normalised)")
+        print(f"{name}: best {what} {result['best_val']:.4f} after "
               f"{result['epochs']} epochs on {result['train_samples']} samples, "
               f"{result['wall_s']:.0f} s -> {out} and {out.with_suffix('.curve.png')}",
               flush=True)

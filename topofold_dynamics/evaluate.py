@@ -37,16 +37,16 @@ from topofold_dynamics.graphs import (
     batch,
     batch_observed,
     to_tensors,
-    with_positions,
 )
 from topofold_dynamics.model import FeedbackModel, ForwardModel, deformation_jacobian
 from topofold_dynamics.train import (
     Episode,
     feedback_samples,
+    fold_segments,
     forward_samples,
     load_episodes,
     load_model,
-    reached_action,
+    rollout,
 )
 
 MOVED_MM = 1.0
@@ -67,24 +67,6 @@ def kinematic_step(g: GraphTensors, shift: torch.Tensor | None) -> torch.Tensor:
     return pred
 
 
-def rollout(episode: Episode, seg: range, step) -> tuple[np.ndarray, np.ndarray]:
-    """(predicted [T, N, 3], true [T, N, 3]) over the segment, open loop; ``step(g) ->
-    next positions`` with g carrying a_t."""
-    ticks = list(seg)
-    true = np.array([[n.p for n in episode.graphs[t].nodes] for t in ticks])
-    g = to_tensors(episode.graphs[ticks[0]], None)
-    preds = [g.positions().numpy().copy()]
-    for t in ticks[:-1]:
-        a_g = to_tensors(episode.graphs[t], reached_action(episode.actions, t),
-                         episode.actions[t])
-        g.grasped, g.robot, g.robot_prev = a_g.grasped, a_g.robot, a_g.robot_prev
-        with torch.no_grad():
-            nxt = step(g)
-        g = with_positions(g, nxt, g.positions())  # d_ij: the running max of the lengths
-        preds.append(nxt.numpy().copy())
-    return np.array(preds), true
-
-
 def _shift(episode: Episode, t: int) -> torch.Tensor | None:
     """The gripper's displacement from t to t+1 while it holds the fabric at both."""
     a0, a1 = episode.actions[t], episode.actions[t + 1]
@@ -96,11 +78,6 @@ def _shift(episode: Episode, t: int) -> torch.Tensor | None:
 def _gripper_shifts(episode: Episode) -> list[torch.Tensor | None]:
     """``_shift`` for every transition ``forward_samples`` makes, in its order."""
     return [_shift(episode, t) for seg in episode.segments() for t in list(seg)[:-1]]
-
-
-def _fold_segments(episode: Episode) -> list[range]:
-    return [s for s in episode.segments()
-            if len(s) > 10 and any(episode.actions[t].gripper for t in s)]
 
 
 def evaluate(data_dirs: Path | list[Path], models: dict[str, Path], split: str = "test",
@@ -170,7 +147,7 @@ def _rollouts(report: Report, episodes: list[Episode], models: dict[str, Forward
     steps_fn = {name: (lambda g, m=m: m.predict(g)) for name, m in steps.items()}
     steps_fn["zero motion"] = lambda g: g.positions().clone()
     steps_fn["constant velocity"] = lambda g: g.positions() + g.x[:, 3:6] / 30.0
-    segs = [(ep, s) for ep in episodes for s in _fold_segments(ep)]
+    segs = [(ep, s) for ep in episodes for s in fold_segments(ep)]
     table = report.table(f"open-loop rollout over whole folds ({len(segs)} folds, "
                          f"{sum(len(s) for _, s in segs)} ticks)",
                          ["model", "mean_error_mm", "final_error_mm", "worst_fold_mean_mm",

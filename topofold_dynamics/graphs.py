@@ -13,7 +13,7 @@ node only (zeros elsewhere), as the paper does.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -124,6 +124,18 @@ def to_tensors(graph: TopoGraph, action: RobotAction | None,
         member_region=torch.tensor(mr, dtype=torch.long), num_regions=len(regions),
         node_ids=ids, graph_of_node=torch.zeros(len(ids), dtype=torch.long),
         robot_prev=torch.from_numpy(robot_prev))
+
+
+def with_global_region(g: GraphTensors) -> GraphTensors:
+    """``g`` with one more region per graph holding all its nodes (the whole garment), after
+    its own regions: the region step then carries a message across the whole garment in every
+    processor step (``ModelConfig.global_region``). The node features (region centres) are
+    unchanged."""
+    graphs = int(g.graph_of_node.max()) + 1 if g.num_nodes else 0
+    nodes = torch.arange(g.num_nodes, dtype=torch.long)
+    return replace(g, member_node=torch.cat([g.member_node, nodes]),
+                   member_region=torch.cat([g.member_region, g.num_regions + g.graph_of_node]),
+                   num_regions=g.num_regions + graphs)
 
 
 def batch(graphs: list[GraphTensors]) -> GraphTensors:

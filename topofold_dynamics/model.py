@@ -59,6 +59,7 @@ from topofold_dynamics.graphs import (
     GraphTensors,
     ObservedTensors,
     observed_feature_sizes,
+    with_global_region,
 )
 
 
@@ -82,6 +83,10 @@ class ModelConfig:
     # identity) instead of by the decoder; a node farther off (a pinch between nodes) is
     # predicted as any other. 0 = off.
     pin_m: float = 0.0
+    # f_forward only: the region step also sums the whole garment as one more region
+    # (graphs.with_global_region), so each processor step carries a message across it (a
+    # hem carried drags the far side of the jacket, session 20). Needs ``regions``.
+    global_region: bool = False
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -280,7 +285,7 @@ class ForwardModel(nn.Module):
         differentiate with respect to the grasp position)."""
         robot = g.robot if robot is None else robot
         node, edge = self._stack(g, robot, tangents=False)
-        h, _ = self.core(node, edge, g)
+        h, _ = self.core(node, edge, self._core_graph(g))
         return g.positions() + self._pin(g, robot, self._decode(h))[0]
 
     def predict(self, g: GraphTensors) -> torch.Tensor:
@@ -289,6 +294,11 @@ class ForwardModel(nn.Module):
             node, edge = self._stack(g, g.robot, tangents=False)
             return g.positions() + self._pin(g, g.robot,
                                              self._compiled_decode(node, edge, g))[0]
+
+    def _core_graph(self, g: GraphTensors) -> GraphTensors:
+        """The graph the core's region step sees: ``g``, with the whole garment as one more
+        region under ``ModelConfig.global_region``."""
+        return with_global_region(g) if self.cfg.global_region else g
 
     def pinned(self, g: GraphTensors) -> torch.Tensor:
         """[N] bool: the grasped nodes the pinch holds (``ModelConfig.pin_m``)."""
@@ -316,7 +326,7 @@ class ForwardModel(nn.Module):
         """``_decode(core(node, edge))`` [T, N, 3] through :mod:`topofold_dynamics.compiled`."""
         cc = CompiledCore.for_module(self, self.core, (self.decoder,))
         stack, n = node.shape[:2]
-        h, _ = cc.run(node, edge, g)
+        h, _ = cc.run(node, edge, self._core_graph(g))
         return self._decode_scaled(torch.from_numpy(cc.decode(h, 0, n).reshape(stack, n, 3)))
 
     def _decode_scaled(self, out: torch.Tensor) -> torch.Tensor:
@@ -335,7 +345,7 @@ class ForwardModel(nn.Module):
             if compiled:
                 out = self._compiled_decode(node, edge, g)
             else:
-                h, _ = self.core(node, edge, g)
+                h, _ = self.core(node, edge, self._core_graph(g))
                 out = self._decode(h)
             out = self._pin(g, g.robot, out)
         jac = out[1:, feature_rows].permute(1, 2, 0).reshape(-1, 3)

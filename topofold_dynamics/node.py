@@ -15,7 +15,6 @@ is skipped, unless it brings a new topology.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -30,7 +29,8 @@ from topofold_dynamics.pipeline import DynamicsPipeline, InputError, ModelError
 
 @dataclass(frozen=True)
 class DynamicsNodeConfig:
-    weights_dir: str = ""  # empty: the committed weights
+    # forward.pt (and feedback.pt, else the committed one); empty: the committed weights
+    weights_dir: str = ""
     use_feedback: bool = True
     observed_topic: str = "/topofold/graph/observed"
 
@@ -41,12 +41,9 @@ class DynamicsNode(Node):
     def __init__(self) -> None:
         super().__init__("dynamics")
         self.cfg = cfg = declare_config(self, DynamicsNodeConfig)
-        from topofold_dynamics.cli import WEIGHTS_DIR
-        from topofold_dynamics.train import load_model
+        from topofold_dynamics.train import load_models
 
-        weights = Path(cfg.weights_dir) if cfg.weights_dir else WEIGHTS_DIR
-        feedback = load_model(weights / "feedback.pt") if cfg.use_feedback else None
-        self.core = DynamicsPipeline(load_model(weights / "forward.pt"), feedback)
+        self.core = DynamicsPipeline(*load_models(cfg.weights_dir, cfg.use_feedback))
         self._counts = {"frames": 0, "dropped_inputs": 0, "dropped_outputs": 0}
         self._last_reason = ""
         self._last_frame_ns: int | None = None

@@ -70,6 +70,11 @@ class TrainConfig:
     rollout_every: int = 8
     rollout_weight: float = 0.1
     rollout_batch: int = 16
+    # which validation figure keeps the best epoch and stops early: "one_step" (the loss
+    # above) or "rollout" (f_forward only: the mean error of open-loop rollouts over every
+    # fold of the validation episodes, in mm, the figure the goal is set on; a better one-step
+    # fit did not make a better rollout, docs/results/dynamics.md).
+    select: str = "one_step"
 
 
 @dataclass
@@ -198,6 +203,46 @@ def rollout_loss(model: ForwardModel, windows: list[Window]) -> torch.Tensor:
             g.grasped, g.robot, g.robot_prev = truth[s + 1].grasped, truth[s + 1].robot, \
                 truth[s + 1].robot_prev
     return loss / steps
+
+
+def rollout(episode: Episode, seg: range, step) -> tuple[np.ndarray, np.ndarray]:
+    """(predicted [T, N, 3], true [T, N, 3]) over the segment, open loop; ``step(g) ->
+    next positions`` with g carrying a_t."""
+    ticks = list(seg)
+    true = np.array([[n.p for n in episode.graphs[t].nodes] for t in ticks])
+    g = to_tensors(episode.graphs[ticks[0]], None)
+    preds = [g.positions().numpy().copy()]
+    for t in ticks[:-1]:
+        a_g = to_tensors(episode.graphs[t], reached_action(episode.actions, t),
+                         episode.actions[t])
+        g.grasped, g.robot, g.robot_prev = a_g.grasped, a_g.robot, a_g.robot_prev
+        with torch.no_grad():
+            nxt = step(g)
+        g = with_positions(g, nxt, g.positions())  # d_ij: the running max of the lengths
+        preds.append(nxt.numpy().copy())
+    return np.array(preds), true
+
+
+def fold_segments(episode: Episode) -> list[range]:
+    """The segments of constant nodes in which the gripper holds the fabric (a whole fold:
+    approach, grasp, lift, place, release, settle)."""
+    return [s for s in episode.segments()
+            if len(s) > 10 and any(episode.actions[t].gripper for t in s)]
+
+
+def rollout_error_mm(model: ForwardModel, episodes: list[Episode]) -> float:
+    """Mean node position error (mm) of ``model``'s open-loop rollouts over every fold of
+    ``episodes`` (the mean over folds of each fold's mean, as ``eval dynamics`` reports it);
+    a rollout that runs away counts as 1 m (one fold would otherwise outweigh all others)."""
+    means = []
+    for ep in episodes:
+        for seg in fold_segments(ep):
+            pred, true = rollout(ep, seg, model.predict)
+            err = float((np.linalg.norm(pred - true, axis=2) * 1e3).mean())
+            means.append(min(err, 1e3) if np.isfinite(err) else 1e3)
+    if not means:
+        raise ValueError("no folds to roll out in the validation episodes")
+    return float(np.mean(means))
 
 
 def default_pixel_to_table():
@@ -329,6 +374,13 @@ def train(data_dirs: Path | list[Path], out: Path, model_cfg: ModelConfig | None
     val_s = load_samples(data_dirs, "val", **load) or train_s[-200:]
     if not train_s:
         raise ValueError(f"no training transitions in {data_dirs}: run topofold data folds")
+    if cfg.select not in ("one_step", "rollout") or (cfg.select == "rollout"
+                                                      and kind != "forward"):
+        raise ValueError(f"select={cfg.select!r}: use 'one_step', or 'rollout' for f_forward")
+    val_eps = list(load_episodes(data_dirs, "val")) if cfg.select == "rollout" else []
+    if cfg.select == "rollout" and not any(fold_segments(ep) for ep in val_eps):
+        raise ValueError(f"select='rollout' needs validation episodes with folds in "
+                         f"{data_dirs}: its card's val split has none")
     rolls = kind == "forward" and cfg.rollout_steps > 0
     if rolls:
         win = dict(steps=cfg.rollout_steps, every=cfg.rollout_every)
@@ -343,6 +395,7 @@ def train(data_dirs: Path | list[Path], out: Path, model_cfg: ModelConfig | None
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=cfg.lr_decay)
     history: list[tuple[float, float]] = []
+    val_rollout: list[float] = []  # mm, per epoch, with select="rollout"
     best = (float("inf"), None)
     bad = 0
     bar = tqdm(range(cfg.epochs), desc=f"train f_{kind}", unit="epoch", disable=not progress)
@@ -371,9 +424,14 @@ def train(data_dirs: Path | list[Path], out: Path, model_cfg: ModelConfig | None
                     [float(rollout_loss(model, val_w[k:k + 64]))
                      for k in range(0, len(val_w), 64)]))
         history.append((float(np.mean(losses)), val))
-        bar.set_postfix(train=f"{history[-1][0]:.4f}", val=f"{val:.4f}")
-        if val < best[0] - 1e-6:
-            best = (val, {k: v.clone() for k, v in model.state_dict().items()})
+        score = val
+        if cfg.select == "rollout":
+            score = rollout_error_mm(model, val_eps)
+            val_rollout.append(score)
+        bar.set_postfix(train=f"{history[-1][0]:.4f}", val=f"{val:.4f}",
+                        **({"val_rollout_mm": f"{score:.2f}"} if val_rollout else {}))
+        if score < best[0] - 1e-6:
+            best = (score, {k: v.clone() for k, v in model.state_dict().items()})
             bad = 0
         else:
             bad += 1
@@ -381,12 +439,14 @@ def train(data_dirs: Path | list[Path], out: Path, model_cfg: ModelConfig | None
                 break
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.save({"kind": kind, "state_dict": best[1], "model_config": model_cfg.as_dict(),
-                "history": history, "train_samples": len(train_s), "val_samples": len(val_s),
+                "history": history, "val_rollout_mm": val_rollout,
+                "train_samples": len(train_s), "val_samples": len(val_s),
                 "data": [str(d) for d in ([data_dirs] if isinstance(data_dirs, Path)
                                           else data_dirs)],
                 "train_config": dict(cfg.__dict__)}, out)
-    _curve(history, out.with_suffix(".curve.png"), kind)
-    return {"best_val_mse": best[0], "epochs": len(history), "train_samples": len(train_s),
+    _curve(history, out.with_suffix(".curve.png"), kind, val_rollout)
+    return {"best_val": best[0], "select": cfg.select, "epochs": len(history),
+            "train_samples": len(train_s),
             "rollout_windows": len(train_w) if rolls else 0,
             "val_samples": len(val_s), "wall_s": time.monotonic() - t0}
 
@@ -403,20 +463,50 @@ def load_model(path: Path) -> ForwardModel | FeedbackModel:
     return model
 
 
-def _curve(history: list[tuple[float, float]], path: Path, kind: str) -> None:
+def load_models(weights_dir: Path | str | None = None, feedback: bool = True
+                ) -> tuple[ForwardModel, FeedbackModel | None]:
+    """(f_forward, f_feedback) from a weights folder (None or "": the committed weights):
+    its ``forward.pt``, and its ``feedback.pt`` where it has one, else the committed f_feedback
+    (a folder of f_forward variants, such as ``weights_pin``, needs no copy of it);
+    ``feedback=False``: no f_feedback."""
+    from topofold_dynamics.cli import WEIGHTS_DIR
+
+    folder = Path(weights_dir) if weights_dir else WEIGHTS_DIR
+    if not (folder / "forward.pt").exists():
+        raise FileNotFoundError(f"{folder / 'forward.pt'} is missing: a dynamics weights "
+                                "folder needs forward.pt (and may have feedback.pt)")
+    forward = load_model(folder / "forward.pt")
+    if not isinstance(forward, ForwardModel):
+        raise ValueError(f"{folder / 'forward.pt'} holds a {type(forward).__name__}, "
+                         "not f_forward")
+    if not feedback:
+        return forward, None
+    fb = folder / "feedback.pt"
+    return forward, load_model(fb if fb.exists() else WEIGHTS_DIR / "feedback.pt")
+
+
+def _curve(history: list[tuple[float, float]], path: Path, kind: str,
+           val_rollout: list[float] | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(5, 3.2))
+    fig, ax = plt.subplots(figsize=(5.6 if val_rollout else 5, 3.2))
     ax.plot([h[0] for h in history], label="train")
     ax.plot([h[1] for h in history], label="val")
     ax.set_xlabel("epoch")
     ax.set_ylabel("loss (normalised MSE)")
     ax.set_title(f"f_{kind}")
     ax.set_yscale("log")
-    ax.legend()
+    handles, labels = ax.get_legend_handles_labels()
+    if val_rollout:  # the selection figure, on its own axis
+        ax2 = ax.twinx()
+        (line,) = ax2.plot(val_rollout, color="tab:red", label="val rollout (mm)")
+        ax2.set_ylabel("val rollout error (mm)")
+        handles.append(line)
+        labels.append(line.get_label())
+    ax.legend(handles, labels, fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
