@@ -104,9 +104,12 @@ def test_committed_weights_meet_a_floor_on_a_fresh_episode(dataset) -> None:
     assert jac["max_abs_vs_autograd"] < 1e-6 and jac["max_abs_vs_finite_diff"] < 1e-2, jac
 
 
-def test_selecting_on_the_validation_rollout_keeps_its_best_epoch(dataset, tmp_path) -> None:
+@pytest.mark.parametrize("ema", [0.0, 0.9])
+def test_selecting_on_the_validation_rollout_keeps_its_best_epoch(dataset, tmp_path, ema
+                                                                  ) -> None:
     """``select="rollout"``: every epoch's open-loop rollout error over the validation folds
-    is recorded, the kept weights are those of the lowest, and they give that error again."""
+    is recorded, the kept weights are those of the lowest, and they give that error again
+    (with ``ema``: the averaged weights are the ones judged and kept)."""
     import torch
 
     from topofold_dynamics.model import ModelConfig
@@ -125,7 +128,7 @@ def test_selecting_on_the_validation_rollout_keeps_its_best_epoch(dataset, tmp_p
     (data / "card.json").write_text(json.dumps(c))
     result = train(data, tmp_path / "m.pt", ModelConfig(steps=1),
                    TrainConfig(epochs=3, patience=3, max_samples_per_split=200,
-                               select="rollout"), progress=False)
+                               select="rollout", ema=ema), progress=False)
     ckpt = torch.load(tmp_path / "m.pt", weights_only=True)
     assert len(ckpt["val_rollout_mm"]) == 3 and result["select"] == "rollout"
     assert result["best_val"] == pytest.approx(min(ckpt["val_rollout_mm"]))

@@ -54,7 +54,7 @@ def test_renumbering_nodes_permutes_the_prediction() -> None:
 
 @pytest.mark.parametrize("options", [{}, {"relative": True},
                                      {"relative": True, "gripper_offsets": True},
-                                     {"global_region": True}])
+                                     {"global_region": True}, {"garment_shift": True}])
 def test_batched_tangent_jacobian_equals_autograd_and_finite_differences(options) -> None:
     g = flat_jacket_graph()
     t = to_tensors(g, _action(g.nodes[-1].id))
@@ -237,7 +237,7 @@ def test_compiled_pass_equals_the_torch_modules() -> None:
     t = to_tensors(g, _action(g.nodes[-1].id))
     rows = [0, 4, 9, 23]
     for options in ({}, {"regions": False}, {"relative": True, "gripper_offsets": True},
-                    {"global_region": True}):
+                    {"global_region": True}, {"garment_shift": True, "pin_m": 0.05}):
         model = _model(4, **options)
         with torch.no_grad():
             assert torch.allclose(model.predict(t), model(t), atol=1e-6)

@@ -68,8 +68,16 @@ def add_train_arguments(verbs: argparse._SubParsersAction) -> None:
     p.add_argument("--gripper-offsets", action="store_true",
                    help="f_forward (and its ablation): every node of a held graph gets its "
                    "offset to the gripper, not just the grasped node")
+    p.add_argument("--ema", type=float, default=0.0,
+                   help="validate and keep an exponential moving average of the weights with "
+                   "this decay per step (e.g. 0.999; 0 = off)")
+    p.add_argument("--garment-shift", action="store_true",
+                   help="f_forward: a second decoder gives each garment one shift, from its mean "
+                   "latent, added to every node's displacement")
     p.add_argument("--global-region", action="store_true",
                    help="f_forward: the region step also sums the whole garment as one region")
+    p.add_argument("--patience", type=int, default=6,
+                   help="stop after this many epochs without a better validation figure")
     p.add_argument("--select", choices=["one_step", "rollout"], default="one_step",
                    help="f_forward: keep the epoch with the best one-step validation loss, "
                    "or with the lowest open-loop rollout error over the validation folds")
@@ -95,7 +103,9 @@ def run_train(args: argparse.Namespace) -> int:
                                                    pin_m=args.pin_mm * 1e-3
                                                    if kind == "forward" else 0.0,
                                                    global_region=args.global_region
-                                                   and kind == "forward" and regions),
+                                                   and kind == "forward" and regions,
+                                                   garment_shift=args.garment_shift
+                                                   and kind == "forward"),
                        TrainConfig(epochs=args.epochs, seed=args.seed, lr=args.lr,
                                    batch_size=args.batch_size, stride=args.stride,
                                    noise_m=args.noise_mm * 1e-3,
@@ -103,7 +113,8 @@ def run_train(args: argparse.Namespace) -> int:
                                    rollout_steps=args.rollout_steps,
                                    rollout_weight=args.rollout_weight,
                                    max_samples_per_split=args.max_samples,
-                                   select=args.select if kind == "forward" else "one_step"),
+                                   select=args.select if kind == "forward" else "one_step",
+                                   ema=args.ema, patience=args.patience),
                        kind=kind)
         what = ("val rollout error (mm)" if result["select"] == "rollout"
                 else "val loss (normalised)")

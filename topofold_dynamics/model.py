@@ -49,6 +49,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -87,6 +88,10 @@ class ModelConfig:
     # (graphs.with_global_region), so each processor step carries a message across it (a
     # hem carried drags the far side of the jacket, session 20). Needs ``regions``.
     global_region: bool = False
+    # f_forward only: a second decoder reads the garment's mean latent and its output, one
+    # shift per garment, is added to every node's decoded displacement (a carried sleeve drags
+    # the whole body along the table: 42 of the other nodes' 54 mm while held, session 21).
+    garment_shift: bool = False
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -196,6 +201,17 @@ def _slopes(scale: torch.Tensor, dtype: torch.dtype, seen: torch.Tensor | float 
     return torch.diag(inv).to(dtype).unsqueeze(1)
 
 
+def _garment_means(h: torch.Tensor, g: GraphTensors) -> tuple[torch.Tensor, torch.Tensor]:
+    """([T, G, L] each garment's mean node latent, [N] the garment of each node) for the
+    [T, N, L] latents of ``g`` (a batch: one garment per graph)."""
+    node_graph = g.graph_of_node
+    graphs = int(node_graph.max()) + 1 if g.num_nodes else 0
+    count = torch.zeros(graphs, dtype=h.dtype).index_add(
+        0, node_graph, torch.ones(len(node_graph), dtype=h.dtype)).clamp(min=1)
+    sums = h.new_zeros(h.shape[0], graphs, h.shape[2]).index_add(1, node_graph, h)
+    return sums / count[None, :, None], node_graph
+
+
 class ForwardModel(nn.Module):
     """f_forward; see the module docstring."""
 
@@ -210,6 +226,8 @@ class ForwardModel(nn.Module):
         extra = 4 if cfg.gripper_offsets else 0
         self.core = GraphNet(cfg, NODE_FEATURES + 2 * cfg.embedding + extra + 9, edge_in)
         self.decoder = mlp(cfg.latent, cfg.hidden, 3)
+        if cfg.garment_shift:
+            self.shift_decoder = mlp(cfg.latent, cfg.hidden, 3)
         _buffers(self, {"x": NODE_FEATURES, "e": edge_in, "robot": 3, "robot_rel": 3,
                         "robot_step": 3, "dp": 3, **({"robot_all": 3} if extra else {})})
 
@@ -277,8 +295,12 @@ class ForwardModel(nn.Module):
             edge = torch.cat([edge, edge.new_zeros(3, *edge.shape[1:])])
         return node, edge
 
-    def _decode(self, h: torch.Tensor) -> torch.Tensor:
-        return self._decode_scaled(run_mlp(self.decoder, h))  # [T, N, 3]
+    def _decode(self, h: torch.Tensor, g: GraphTensors) -> torch.Tensor:
+        out = run_mlp(self.decoder, h)  # [T, N, 3]
+        if self.cfg.garment_shift:
+            pooled, node_graph = _garment_means(h, g)
+            out = out + run_mlp(self.shift_decoder, pooled)[:, node_graph]
+        return self._decode_scaled(out)
 
     def forward(self, g: GraphTensors, robot: torch.Tensor | None = None) -> torch.Tensor:
         """Predicted next node positions [N, 3]. ``robot`` [N, 3] overrides ``g.robot`` (to
@@ -286,7 +308,7 @@ class ForwardModel(nn.Module):
         robot = g.robot if robot is None else robot
         node, edge = self._stack(g, robot, tangents=False)
         h, _ = self.core(node, edge, self._core_graph(g))
-        return g.positions() + self._pin(g, robot, self._decode(h))[0]
+        return g.positions() + self._pin(g, robot, self._decode(h, g))[0]
 
     def predict(self, g: GraphTensors) -> torch.Tensor:
         """``forward(g)`` for inference, through the compiled pass (no autograd)."""
@@ -324,10 +346,19 @@ class ForwardModel(nn.Module):
     def _compiled_decode(self, node: torch.Tensor, edge: torch.Tensor, g: GraphTensors
                          ) -> torch.Tensor:
         """``_decode(core(node, edge))`` [T, N, 3] through :mod:`topofold_dynamics.compiled`."""
-        cc = CompiledCore.for_module(self, self.core, (self.decoder,))
+        decoders = (self.decoder, self.shift_decoder) if self.cfg.garment_shift else \
+            (self.decoder,)
+        cc = CompiledCore.for_module(self, self.core, decoders)
         stack, n = node.shape[:2]
         h, _ = cc.run(node, edge, self._core_graph(g))
-        return self._decode_scaled(torch.from_numpy(cc.decode(h, 0, n).reshape(stack, n, 3)))
+        out = torch.from_numpy(cc.decode(h, 0, n).reshape(stack, n, 3))
+        if self.cfg.garment_shift:
+            pooled, node_graph = _garment_means(torch.from_numpy(h).reshape(stack, n, -1), g)
+            graphs = pooled.shape[1]
+            shift = cc.decode(np.ascontiguousarray(pooled.reshape(stack * graphs, -1).numpy()),
+                              1, graphs)
+            out = out + torch.from_numpy(shift.reshape(stack, graphs, 3))[:, node_graph]
+        return self._decode_scaled(out)
 
     def _decode_scaled(self, out: torch.Tensor) -> torch.Tensor:
         out = out * self.dp_scale
@@ -346,7 +377,7 @@ class ForwardModel(nn.Module):
                 out = self._compiled_decode(node, edge, g)
             else:
                 h, _ = self.core(node, edge, self._core_graph(g))
-                out = self._decode(h)
+                out = self._decode(h, g)
             out = self._pin(g, g.robot, out)
         jac = out[1:, feature_rows].permute(1, 2, 0).reshape(-1, 3)
         return g.positions() + out[0], jac

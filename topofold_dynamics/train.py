@@ -17,6 +17,7 @@ outputs (d_ij residual over the longest observed length, p_ij offset from the ed
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import pickle
@@ -75,6 +76,11 @@ class TrainConfig:
     # fold of the validation episodes, in mm, the figure the goal is set on; a better one-step
     # fit did not make a better rollout, docs/results/dynamics.md).
     select: str = "one_step"
+    # an exponential moving average of the weights, updated after every optimiser step with
+    # this decay (0 = off); validation, selection and the checkpoint then use the average,
+    # which damps the epoch-to-epoch swings of the rollout error (a fold's rollout diverging
+    # in one epoch and not the next was seen).
+    ema: float = 0.0
 
 
 @dataclass
@@ -393,6 +399,9 @@ def train(data_dirs: Path | list[Path], out: Path, model_cfg: ModelConfig | None
     noisy = (lambda m, s: forward_loss(m, s, (cfg.noise_m, cfg.noise_step_m), gen)) \
         if kind == "forward" else feedback_loss
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    if not 0.0 <= cfg.ema < 1.0:
+        raise ValueError(f"ema={cfg.ema}: use a decay in [0, 1) (0 = off)")
+    judged = copy.deepcopy(model) if cfg.ema > 0 else model  # what is validated and kept
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=cfg.lr_decay)
     history: list[tuple[float, float]] = []
     val_rollout: list[float] = []  # mm, per epoch, with select="rollout"
@@ -413,25 +422,30 @@ def train(data_dirs: Path | list[Path], out: Path, model_cfg: ModelConfig | None
             opt.zero_grad()
             loss.backward()
             opt.step()
+            if judged is not model:
+                with torch.no_grad():
+                    for avg, p in zip(judged.parameters(), model.parameters(), strict=True):
+                        avg.lerp_(p, 1.0 - cfg.ema)
             losses.append(float(loss.detach()))
         sched.step()
         model.eval()
+        judged.eval()
         with torch.no_grad():
-            val = float(np.mean([float(loss_of(model, val_s[k:k + 256]))
+            val = float(np.mean([float(loss_of(judged, val_s[k:k + 256]))
                                  for k in range(0, len(val_s), 256)]))
             if rolls:
                 val += cfg.rollout_weight * float(np.mean(
-                    [float(rollout_loss(model, val_w[k:k + 64]))
+                    [float(rollout_loss(judged, val_w[k:k + 64]))
                      for k in range(0, len(val_w), 64)]))
         history.append((float(np.mean(losses)), val))
         score = val
         if cfg.select == "rollout":
-            score = rollout_error_mm(model, val_eps)
+            score = rollout_error_mm(judged, val_eps)
             val_rollout.append(score)
         bar.set_postfix(train=f"{history[-1][0]:.4f}", val=f"{val:.4f}",
                         **({"val_rollout_mm": f"{score:.2f}"} if val_rollout else {}))
         if score < best[0] - 1e-6:
-            best = (score, {k: v.clone() for k, v in model.state_dict().items()})
+            best = (score, {k: v.clone() for k, v in judged.state_dict().items()})
             bad = 0
         else:
             bad += 1

@@ -18,8 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from topofold_dynamics.evaluate import _fold_segments, rollout
-from topofold_dynamics.train import load_episodes, load_model
+from topofold_dynamics.train import fold_segments, load_episodes, load_model, rollout
 
 torch.set_num_threads(1)
 parser = argparse.ArgumentParser()
@@ -28,7 +27,7 @@ parser.add_argument("checkpoints", type=Path, nargs="+")
 parser.add_argument("--png", type=Path, default=None)
 args = parser.parse_args()
 episodes = list(load_episodes(args.data, "test"))
-segments = [(ep, seg) for ep in episodes for seg in _fold_segments(ep)]
+segments = [(ep, seg) for ep in episodes for seg in fold_segments(ep)]
 
 
 def picture(model, out: Path) -> None:
