@@ -102,6 +102,34 @@ def test_the_global_region_carries_the_grasp_across_the_whole_garment() -> None:
     assert sorted(two.member_node[two.member_region == 7].tolist()) == list(range(12, 24))
 
 
+def test_the_garment_shift_moves_every_node_of_a_garment_alike() -> None:
+    """With the per-node decoder silenced, what is left of the displacement is the garment
+    shift: one vector for all nodes of a garment, another for the other garment of a batch
+    (decoded from each one's mean latent); and a model without velocities ignores them."""
+    from topofold_dynamics.graphs import batch
+
+    g = flat_jacket_graph()
+    a, b = to_tensors(g, _action(11)), to_tensors(g, _action(3, p=(0.0, -0.1, 0.08)))
+    model = _model(3, garment_shift=True)
+    last = model.decoder[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.zero_()
+        two = batch([a, b])
+        step = model(two) - two.positions()
+        assert torch.allclose(model.predict(two), model(two), atol=1e-6)
+    first, second = step[:12], step[12:]
+    assert torch.allclose(first, first[:1].expand(12, 3), atol=1e-7)
+    assert torch.allclose(second, second[:1].expand(12, 3), atol=1e-7)
+    assert float((first[0] - second[0]).norm()) > 1e-5
+    still = _model(3, velocity=False)
+    moving = to_tensors(g, _action(11))
+    moving.x[:, 3:6] += 0.2
+    with torch.no_grad():
+        assert torch.equal(still(moving), still(a))
+        assert not torch.allclose(_model(3)(moving), _model(3)(a))
+
+
 def test_the_relative_frame_predicts_the_same_motion_anywhere_on_the_table() -> None:
     """ModelConfig.relative: the graph and the gripper slid across the table move the same
     way (the displacement is unchanged), while the default frame's prediction changes; the

@@ -57,6 +57,7 @@ def add_train_arguments(verbs: argparse._SubParsersAction) -> None:
                    help="train on every N-th transition (validation uses all)")
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--lr-decay", type=float, default=0.93, help="per epoch")
     p.add_argument("--noise-mm", type=float, default=1.0,
                    help="f_forward's training noise on input positions (0 = off)")
     p.add_argument("--rollout-steps", type=int, default=0,
@@ -74,6 +75,8 @@ def add_train_arguments(verbs: argparse._SubParsersAction) -> None:
     p.add_argument("--garment-shift", action="store_true",
                    help="f_forward: a second decoder gives each garment one shift, from its mean "
                    "latent, added to every node's displacement")
+    p.add_argument("--no-velocity", action="store_true",
+                   help="f_forward: do not see the nodes' velocities")
     p.add_argument("--global-region", action="store_true",
                    help="f_forward: the region step also sums the whole garment as one region")
     p.add_argument("--patience", type=int, default=6,
@@ -105,8 +108,11 @@ def run_train(args: argparse.Namespace) -> int:
                                                    global_region=args.global_region
                                                    and kind == "forward" and regions,
                                                    garment_shift=args.garment_shift
-                                                   and kind == "forward"),
+                                                   and kind == "forward",
+                                                   velocity=not (args.no_velocity
+                                                                 and kind == "forward")),
                        TrainConfig(epochs=args.epochs, seed=args.seed, lr=args.lr,
+                                   lr_decay=args.lr_decay,
                                    batch_size=args.batch_size, stride=args.stride,
                                    noise_m=args.noise_mm * 1e-3,
                                    noise_step_m=0.6 * args.noise_mm * 1e-3,

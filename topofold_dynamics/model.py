@@ -92,6 +92,9 @@ class ModelConfig:
     # shift per garment, is added to every node's decoded displacement (a carried sleeve drags
     # the whole body along the table: 42 of the other nodes' 54 mm while held, session 21).
     garment_shift: bool = False
+    # f_forward only: see the nodes' velocities (off: the motion must come from the state and
+    # the action alone, not from carrying on at the last tick's velocity).
+    velocity: bool = True
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -236,11 +239,14 @@ class ForwardModel(nn.Module):
 
     def node_features(self, g: GraphTensors) -> torch.Tensor:
         """[N, 13] the node features as this model sees them (before normalisation)."""
-        if not self.cfg.relative:
+        if not self.cfg.relative and self.cfg.velocity:
             return g.x
         x = g.x.clone()
-        x[:, 0:2] = 0.0
-        x[:, 10:13] = g.x[:, 10:13] - g.x[:, 0:3]
+        if self.cfg.relative:
+            x[:, 0:2] = 0.0
+            x[:, 10:13] = g.x[:, 10:13] - g.x[:, 0:3]
+        if not self.cfg.velocity:
+            x[:, 3:6] = 0.0
         return x
 
     def edge_features(self, g: GraphTensors) -> torch.Tensor:
