@@ -158,3 +158,32 @@ def test_a_weights_folder_of_f_forward_alone_takes_the_committed_f_feedback(tmp_
         assert torch.equal(v, feedback.state_dict()[k])
     assert load_models(tmp_path, feedback=False)[1] is None
 
+
+
+@pytest.mark.parametrize("folder,options", [
+    ("weights_pin", {"pin_m": 0.01}),
+    ("weights_shift", {"pin_m": 0.01, "garment_shift": True}),
+])
+def test_the_committed_f_forward_variants_load_as_documented(folder, options) -> None:
+    """The variant folders next to the committed weights (their READMEs) load through
+    ``load_models`` with the options they were trained with, and their compiled pass is the
+    torch modules' on a jacket."""
+    import torch
+
+    from msgs_json import RobotAction
+    from msgs_json.examples import flat_jacket_graph
+    from topofold_dynamics.cli import WEIGHTS_DIR
+    from topofold_dynamics.graphs import to_tensors
+    from topofold_dynamics.train import load_models
+
+    forward, feedback = load_models(WEIGHTS_DIR.parent / folder)
+    assert feedback is not None
+    for key, value in options.items():
+        assert getattr(forward.cfg, key) == value
+    g = flat_jacket_graph()
+    t = to_tensors(g, RobotAction(stamp_ns=0, frame_id="table", seq=0, p_robot=(0.1, 0.05, 0.04),
+                                  gripper=1, grasped_node=g.nodes[-1].id))
+    with torch.no_grad():
+        assert torch.allclose(forward.predict(t), forward(t), atol=1e-5)
+    _, jac = forward.predict_with_jacobian(t, [0, 5, len(g.nodes) - 1])
+    assert bool(torch.isfinite(jac).all())

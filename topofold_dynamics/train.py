@@ -517,6 +517,8 @@ def _curve(history: list[tuple[float, float]], path: Path, kind: str,
     if val_rollout:  # the selection figure, on its own axis
         ax2 = ax.twinx()
         (line,) = ax2.plot(val_rollout, color="tab:red", label="val rollout (mm)")
+        kept = int(np.argmin(val_rollout))
+        ax2.plot([kept], [val_rollout[kept]], "o", color="tab:red", mfc="none", ms=9)
         ax2.set_ylabel("val rollout error (mm)")
         handles.append(line)
         labels.append(line.get_label())
