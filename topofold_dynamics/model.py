@@ -39,7 +39,10 @@ physics does not depend on where the jacket lies): no absolute x, y of the nodes
 the region centre as its offset from the node, p_j - p_i on every edge, the height z kept;
 ``gripper_offsets`` gives every node of a held graph its offset to the gripper; ``pin_m`` moves
 a grasped node the pinch holds (within pin_m of the gripper) with the gripper instead of by
-the decoder.
+the decoder. Session 21 (``topofold_dynamics/weights_shift``): ``garment_shift`` adds one shift
+per garment, decoded from its mean latent, to every node's displacement; ``global_region``
+makes the whole garment one more region of the region step; ``velocity=False`` hides the
+nodes' velocities.
 
 Normalisation statistics (means and scales of inputs and targets) live in buffers, so
 ``state_dict`` carries them and ``torch.load(weights_only=True)`` restores them.
