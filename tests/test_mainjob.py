@@ -40,6 +40,14 @@ def test_launch_command_picks_the_profile_and_the_mode() -> None:
     with pytest.raises(MainJobError, match="needs a mode with perception"):
         launch_command(argparse.Namespace(**{**vars(args), "mode": "truth",
                                              "perception_weights": "w"}), Path("b"), 5)
+    pin = Path(__file__).parents[1] / "topofold_dynamics" / "weights_pin"
+    dyn = launch_command(argparse.Namespace(**{**vars(args), "dynamics_weights": str(pin)}),
+                         Path("b"), 5)
+    assert f"dynamics.weights_dir:={pin.resolve()}" in dyn
+    assert not any(c.startswith("dynamics.") for c in cmd)
+    with pytest.raises(MainJobError, match="no forward.pt there"):
+        launch_command(argparse.Namespace(**{**vars(args), "dynamics_weights": "nowhere"}),
+                       Path("b"), 5)
 
 
 def test_main_job_folds_through_the_node_graph_as_in_process(tmp_path: Path, ros_env) -> None:

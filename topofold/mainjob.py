@@ -106,11 +106,15 @@ def launch_command(args: argparse.Namespace, bag: Path, domain: int) -> list[str
         cmd += ["-p", f"extractor.weights:={Path(weights).resolve()}"]
     dynamics = getattr(args, "dynamics_weights", "")
     if dynamics:
-        if not (Path(dynamics) / "forward.pt").exists():
-            raise MainJobError(f"--dynamics-weights {dynamics}: no forward.pt there (a "
-                               "dynamics weights folder needs forward.pt)")
+        _check_dynamics_weights(dynamics)
         cmd += ["-p", f"dynamics.weights_dir:={Path(dynamics).resolve()}"]
     return cmd
+
+
+def _check_dynamics_weights(folder: str) -> None:
+    if folder and not (Path(folder) / "forward.pt").exists():
+        raise MainJobError(f"--dynamics-weights {folder}: no forward.pt there (a dynamics "
+                           "weights folder needs forward.pt)")
 
 
 def write_run_folder(run_dir: Path, gif: bool = True) -> dict:
@@ -126,6 +130,7 @@ def write_run_folder(run_dir: Path, gif: bool = True) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     _check_garment(args.garment)
+    _check_dynamics_weights(args.dynamics_weights)
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
     run_dir = args.runs_dir / f"{stamp}-fold-seed{args.seed}-{args.mode}"
     run_dir.mkdir(parents=True, exist_ok=False)
