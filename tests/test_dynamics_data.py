@@ -139,6 +139,37 @@ def test_selecting_on_the_validation_rollout_keeps_its_best_epoch(dataset, tmp_p
               progress=False, kind="feedback")
 
 
+def test_the_moving_average_is_what_is_kept(dataset, tmp_path) -> None:
+    """With a decay so slow that the average hardly leaves the initial weights, the kept
+    weights are the seeded initial ones (to float precision), while plain training moves
+    them: the checkpoint holds the average, not the trained weights."""
+    import torch
+
+    from topofold_dynamics.model import ForwardModel, ModelConfig
+    from topofold_dynamics.train import TrainConfig, train
+
+    data, card = dataset
+    split = next(k for k, v in card["splits"].items() if v)
+    c = json.loads((data / "card.json").read_text())
+    c["splits"] = {"train": c["splits"][split], "val": c["splits"][split], "test": []}
+    (data / "card.json").write_text(json.dumps(c))
+    cfg = ModelConfig(steps=1)
+    torch.manual_seed(0)  # train's seed, then the model is built first
+    initial = dict(ForwardModel(cfg).named_parameters())
+
+    def kept(ema: float) -> dict:
+        train(data, tmp_path / f"m{ema}.pt", cfg,
+              TrainConfig(epochs=1, max_samples_per_split=200, ema=ema), progress=False)
+        state = torch.load(tmp_path / f"m{ema}.pt", weights_only=True)["state_dict"]
+        return {k: state[k] for k in initial}
+
+    def moved(state: dict) -> float:
+        return max(float((state[k] - p).abs().max()) for k, p in initial.items())
+
+    assert moved(kept(0.0)) > 1e-3
+    assert moved(kept(0.999999)) < 1e-5
+
+
 def test_a_weights_folder_of_f_forward_alone_takes_the_committed_f_feedback(tmp_path) -> None:
     import shutil
 

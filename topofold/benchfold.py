@@ -134,9 +134,13 @@ def bench_fold(seeds: list[int], modes: list[str], max_folds: int = 4, garment: 
         (" --render-cues" if render_cues else "") + \
         (f" --perception-weights {perception_weights}" if perception_weights else "") + \
         (f" --dynamics-weights {dynamics_weights}" if dynamics_weights else "")
-    if dynamics_weights and not (Path(dynamics_weights) / "forward.pt").exists():
-        raise SystemExit(f"topofold bench fold: --dynamics-weights {dynamics_weights}: no "
-                         "forward.pt there (a dynamics weights folder needs forward.pt)")
+    if dynamics_weights:
+        from topofold_dynamics.cli import weights_folder
+
+        try:
+            weights_folder(dynamics_weights)
+        except FileNotFoundError as err:
+            raise SystemExit(f"topofold bench fold: --dynamics-weights: {err}") from err
     if hem_fold not in ("between", "corners"):
         raise SystemExit(f"topofold bench fold: --hem-fold {hem_fold!r}: use between or corners")
     if hem_fold != "between" and ros:

@@ -112,9 +112,13 @@ def launch_command(args: argparse.Namespace, bag: Path, domain: int) -> list[str
 
 
 def _check_dynamics_weights(folder: str) -> None:
-    if folder and not (Path(folder) / "forward.pt").exists():
-        raise MainJobError(f"--dynamics-weights {folder}: no forward.pt there (a dynamics "
-                           "weights folder needs forward.pt)")
+    from topofold_dynamics.cli import weights_folder
+
+    if folder:
+        try:
+            weights_folder(folder)
+        except FileNotFoundError as err:
+            raise MainJobError(f"--dynamics-weights: {err}") from err
 
 
 def write_run_folder(run_dir: Path, gif: bool = True) -> dict:

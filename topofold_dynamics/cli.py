@@ -33,6 +33,17 @@ def run_data(args: argparse.Namespace) -> int:
 
 
 WEIGHTS_DIR = Path(__file__).parent / "weights"
+
+
+def weights_folder(weights_dir: Path | str | None) -> Path:
+    """A dynamics weights folder (None or "": the committed one), checked to hold forward.pt
+    (it may hold feedback.pt; ``train.load_models``); FileNotFoundError names what is missing.
+    Light (no torch), so ``fold`` and ``bench fold`` check their argument before a run."""
+    folder = Path(weights_dir) if weights_dir else WEIGHTS_DIR
+    if not (folder / "forward.pt").exists():
+        raise FileNotFoundError(f"{folder}: no forward.pt there (a dynamics weights folder "
+                                "needs forward.pt, and may have feedback.pt)")
+    return folder
 # name -> (model kind, region step on): the models one training run writes
 MODELS = {"forward": ("forward", True), "forward_no_regions": ("forward", False),
           "feedback": ("feedback", True)}

@@ -56,6 +56,11 @@ class GraphTensors:
     def num_nodes(self) -> int:
         return int(self.x.shape[0])
 
+    @property
+    def num_graphs(self) -> int:
+        """Graphs in the batch (``graph_of_node`` numbers them from 0)."""
+        return int(self.graph_of_node.max()) + 1 if self.num_nodes else 0
+
     def positions(self) -> torch.Tensor:
         return self.x[:, 0:3]
 
@@ -131,11 +136,10 @@ def with_global_region(g: GraphTensors) -> GraphTensors:
     its own regions: the region step then carries a message across the whole garment in every
     processor step (``ModelConfig.global_region``). The node features (region centres) are
     unchanged."""
-    graphs = int(g.graph_of_node.max()) + 1 if g.num_nodes else 0
     nodes = torch.arange(g.num_nodes, dtype=torch.long)
     return replace(g, member_node=torch.cat([g.member_node, nodes]),
                    member_region=torch.cat([g.member_region, g.num_regions + g.graph_of_node]),
-                   num_regions=g.num_regions + graphs)
+                   num_regions=g.num_regions + g.num_graphs)
 
 
 def batch(graphs: list[GraphTensors]) -> GraphTensors:

@@ -210,8 +210,7 @@ def _slopes(scale: torch.Tensor, dtype: torch.dtype, seen: torch.Tensor | float 
 def _garment_means(h: torch.Tensor, g: GraphTensors) -> tuple[torch.Tensor, torch.Tensor]:
     """([T, G, L] each garment's mean node latent, [N] the garment of each node) for the
     [T, N, L] latents of ``g`` (a batch: one garment per graph)."""
-    node_graph = g.graph_of_node
-    graphs = int(node_graph.max()) + 1 if g.num_nodes else 0
+    node_graph, graphs = g.graph_of_node, g.num_graphs
     count = torch.zeros(graphs, dtype=h.dtype).index_add(
         0, node_graph, torch.ones(len(node_graph), dtype=h.dtype)).clamp(min=1)
     sums = h.new_zeros(h.shape[0], graphs, h.shape[2]).index_add(1, node_graph, h)
@@ -265,7 +264,7 @@ class ForwardModel(nn.Module):
         """([N, 3] robot - p_i for every node of a graph whose gripper holds a node, zeros
         elsewhere; [N, 1] that graph-holds flag)."""
         on = g.grasped == 1
-        graphs = int(g.graph_of_node.max()) + 1 if g.num_nodes else 0
+        graphs = g.num_graphs
         at = robot.new_zeros(graphs, 3).index_copy(0, g.graph_of_node[on], robot[on])
         held = robot.new_zeros(graphs).index_fill(0, g.graph_of_node[on], 1.0)
         flag = held[g.graph_of_node].unsqueeze(1)

@@ -483,12 +483,9 @@ def load_models(weights_dir: Path | str | None = None, feedback: bool = True
     its ``forward.pt``, and its ``feedback.pt`` where it has one, else the committed f_feedback
     (a folder of f_forward variants, such as ``weights_pin``, needs no copy of it);
     ``feedback=False``: no f_feedback."""
-    from topofold_dynamics.cli import WEIGHTS_DIR
+    from topofold_dynamics.cli import WEIGHTS_DIR, weights_folder
 
-    folder = Path(weights_dir) if weights_dir else WEIGHTS_DIR
-    if not (folder / "forward.pt").exists():
-        raise FileNotFoundError(f"{folder / 'forward.pt'} is missing: a dynamics weights "
-                                "folder needs forward.pt (and may have feedback.pt)")
+    folder = weights_folder(weights_dir)
     forward = load_model(folder / "forward.pt")
     if not isinstance(forward, ForwardModel):
         raise ValueError(f"{folder / 'forward.pt'} holds a {type(forward).__name__}, "
