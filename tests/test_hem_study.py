@@ -47,9 +47,14 @@ def test_case_specs_parse_and_bad_ones_name_the_choices():
     assert parse_case("one") == ("one", None, None)
     assert parse_case("two@bend=0") == ("two", 0.0, None)
     assert parse_case("two@plastic=5") == ("two", None, 5.0)
+    assert parse_case("one@bend=1@plastic=5") == ("one", 1.0, 5.0)
+    with pytest.raises(ValueError, match="at most once"):
+        parse_case("one@bend=1@bend=2")
+    with pytest.raises(ValueError, match="not a number"):
+        parse_case("one@bend=stiff")
     with pytest.raises(ValueError, match="one of"):
         parse_case("three")
-    with pytest.raises(ValueError, match="@plastic"):
+    with pytest.raises(ValueError, match="@plastic=R"):
         parse_case("one@stretch=1")
 
 

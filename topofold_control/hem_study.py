@@ -15,7 +15,7 @@ go, and the cloth settles. What differs between the cases is only what is held:
   then the controller's pinch at the cuff);
 - ``CASE@bend=B``: with the cloth's bending stiffness B per sweep (the sim's: 0.02);
 - ``CASE@plastic=R``: with bending plasticity at R per second (``ClothConfig``; the sim's:
-  0, elastic), from the moment the fold starts.
+  0, elastic), from the moment the fold starts; both may be given (``one@bend=1@plastic=5``).
 
 A patch is what the sim's gripper takes there (``scene.Grasp.select``: the top of the stack
 within 3 cm). Every feature node of the fold (its vertex nodes) is measured against the
@@ -180,18 +180,24 @@ def replay(case: HemCase, strategy: str, bend_stiffness: float | None = None,
 
 
 def parse_case(spec: str) -> tuple[str, float | None, float | None]:
-    """``one``, ``two``, ``hem`` or ``all``, optionally ``@bend=B`` (the bending stiffness
-    per sweep) or ``@plastic=R`` (bending plasticity per second, ClothConfig) ->
-    (strategy, bend, plasticity)."""
-    name, _, rest = spec.partition("@")
+    """``one``, ``two``, ``hem`` or ``all``, optionally with ``@bend=B`` (the bending stiffness
+    per sweep) and/or ``@plastic=R`` (bending plasticity per second, ClothConfig), e.g.
+    ``one@bend=1@plastic=5`` -> (strategy, bend, plasticity)."""
+    name, *mods = spec.split("@")
     if name not in STRATEGIES:
         raise ValueError(f"hem-study case {spec!r}: the held part must be one of {STRATEGIES}")
-    if not rest:
-        return name, None, None
-    key, _, value = rest.partition("=")
-    if key not in ("bend", "plastic"):
-        raise ValueError(f"hem-study case {spec!r}: '@bend=B' or '@plastic=R' modifies a case")
-    return (name, float(value), None) if key == "bend" else (name, None, float(value))
+    found: dict[str, float] = {}
+    for mod in mods:
+        key, _, value = mod.partition("=")
+        if key not in ("bend", "plastic") or key in found:
+            raise ValueError(f"hem-study case {spec!r}: '@bend=B' and '@plastic=R' (each at "
+                             "most once) modify a case")
+        try:
+            found[key] = float(value)
+        except ValueError:
+            raise ValueError(f"hem-study case {spec!r}: {key}={value!r} is not a number") \
+                from None
+    return name, found.get("bend"), found.get("plastic")
 
 
 def study_seed(seed: int, cases: tuple[str, ...], fold: str = "hem"
