@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,6 +16,17 @@ from topofold_dynamics.data import generate, read_episode, split_of
 def dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("folds")
     return out, generate(out, episodes=1, seed=3, workers=1, max_folds=1, progress=False)
+
+
+def _its_episode_in_train_and_val(dataset) -> Path:
+    """The one-episode dataset's folder, its card rewritten so that the episode is both the
+    train and the val split (whichever split it was drawn into)."""
+    data, card = dataset
+    split = next(k for k, v in card["splits"].items() if v)
+    c = json.loads((data / "card.json").read_text())
+    c["splits"] = {"train": c["splits"][split], "val": c["splits"][split], "test": []}
+    (data / "card.json").write_text(json.dumps(c))
+    return data
 
 
 def test_one_episode_records_graphs_and_actions_at_the_control_rate(dataset) -> None:
@@ -121,11 +133,7 @@ def test_selecting_on_the_validation_rollout_keeps_its_best_epoch(dataset, tmp_p
         train,
     )
 
-    data, card = dataset
-    split = next(k for k, v in card["splits"].items() if v)
-    c = json.loads((data / "card.json").read_text())
-    c["splits"] = {"train": c["splits"][split], "val": c["splits"][split], "test": []}
-    (data / "card.json").write_text(json.dumps(c))
+    data = _its_episode_in_train_and_val(dataset)
     result = train(data, tmp_path / "m.pt", ModelConfig(steps=1),
                    TrainConfig(epochs=3, patience=3, max_samples_per_split=200,
                                select="rollout", ema=ema), progress=False)
@@ -148,11 +156,7 @@ def test_the_moving_average_is_what_is_kept(dataset, tmp_path) -> None:
     from topofold_dynamics.model import ForwardModel, ModelConfig
     from topofold_dynamics.train import TrainConfig, train
 
-    data, card = dataset
-    split = next(k for k, v in card["splits"].items() if v)
-    c = json.loads((data / "card.json").read_text())
-    c["splits"] = {"train": c["splits"][split], "val": c["splits"][split], "test": []}
-    (data / "card.json").write_text(json.dumps(c))
+    data = _its_episode_in_train_and_val(dataset)
     cfg = ModelConfig(steps=1)
     torch.manual_seed(0)  # train's seed, then the model is built first
     initial = dict(ForwardModel(cfg).named_parameters())
@@ -168,6 +172,26 @@ def test_the_moving_average_is_what_is_kept(dataset, tmp_path) -> None:
 
     assert moved(kept(0.0)) > 1e-3
     assert moved(kept(0.999999)) < 1e-5
+
+
+def test_a_time_limit_stops_after_the_epoch_that_passes_it_and_keeps_the_best(
+        dataset, tmp_path) -> None:
+    """A limit every epoch passes: one epoch runs, its weights are written and the result says
+    why training stopped; without the limit all epochs run."""
+    import torch
+
+    from topofold_dynamics.model import ModelConfig
+    from topofold_dynamics.train import TrainConfig, train
+
+    data = _its_episode_in_train_and_val(dataset)
+    cfg = TrainConfig(epochs=3, patience=3, max_samples_per_split=200, time_limit_s=1e-9)
+    limited = train(data, tmp_path / "t.pt", ModelConfig(steps=1), cfg, progress=False)
+    assert (limited["epochs"], limited["stopped"]) == (1, "time limit")
+    ckpt = torch.load(tmp_path / "t.pt", weights_only=True)
+    assert len(ckpt["history"]) == 1 and ckpt["state_dict"]
+    free = train(data, tmp_path / "f.pt", ModelConfig(steps=1),
+                 TrainConfig(epochs=3, patience=3, max_samples_per_split=200), progress=False)
+    assert free["epochs"] == 3 and free["stopped"] in ("all epochs", "early stop")
 
 
 def test_a_weights_folder_of_f_forward_alone_takes_the_committed_f_feedback(tmp_path) -> None:

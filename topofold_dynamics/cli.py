@@ -95,6 +95,9 @@ def add_train_arguments(verbs: argparse._SubParsersAction) -> None:
     p.add_argument("--select", choices=["one_step", "rollout"], default="one_step",
                    help="f_forward: keep the epoch with the best one-step validation loss, "
                    "or with the lowest open-loop rollout error over the validation folds")
+    p.add_argument("--time-limit-min", type=float, default=0.0,
+                   help="per model: stop after the epoch that passes this many minutes, "
+                   "keeping the best epoch so far (0 = no limit)")
     p.add_argument("--pin-mm", type=float, default=0.0,
                    help="f_forward (and its ablation): a grasped node this close to the gripper "
                    "moves with it (0 = off; for trained weights set model_config's pin_m)")
@@ -131,12 +134,14 @@ def run_train(args: argparse.Namespace) -> int:
                                    rollout_weight=args.rollout_weight,
                                    max_samples_per_split=args.max_samples,
                                    select=args.select if kind == "forward" else "one_step",
-                                   ema=args.ema, patience=args.patience),
+                                   ema=args.ema, patience=args.patience,
+                                   time_limit_s=args.time_limit_min * 60.0),
                        kind=kind)
         what = ("val rollout error (mm)" if result["select"] == "rollout"
                 else "val loss (normalised)")
         print(f"{name}: best {what} {result['best_val']:.4f} after "
-              f"{result['epochs']} epochs on {result['train_samples']} samples, "
+              f"{result['epochs']} epochs ({result['stopped']}) on "
+              f"{result['train_samples']} samples, "
               f"{result['wall_s']:.0f} s -> {out} and {out.with_suffix('.curve.png')}",
               flush=True)
     return 0

@@ -81,6 +81,9 @@ class TrainConfig:
     # which damps the epoch-to-epoch swings of the rollout error (a fold's rollout diverging
     # in one epoch and not the next was seen).
     ema: float = 0.0
+    # stop after the epoch that passes this much wall time since training started (0 = no
+    # limit), keeping the best epoch as ever: a run sized to what is left of a session.
+    time_limit_s: float = 0.0
 
 
 @dataclass
@@ -407,6 +410,7 @@ def train(data_dirs: Path | list[Path], out: Path, model_cfg: ModelConfig | None
     val_rollout: list[float] = []  # mm, per epoch, with select="rollout"
     best = (float("inf"), None)
     bad = 0
+    stopped = "all epochs"
     bar = tqdm(range(cfg.epochs), desc=f"train f_{kind}", unit="epoch", disable=not progress)
     for _epoch in bar:
         model.train()
@@ -450,7 +454,11 @@ def train(data_dirs: Path | list[Path], out: Path, model_cfg: ModelConfig | None
         else:
             bad += 1
             if bad >= cfg.patience:
+                stopped = "early stop"
                 break
+        if cfg.time_limit_s and time.monotonic() - t0 >= cfg.time_limit_s:
+            stopped = "time limit"
+            break
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.save({"kind": kind, "state_dict": best[1], "model_config": model_cfg.as_dict(),
                 "history": history, "val_rollout_mm": val_rollout,
@@ -460,6 +468,7 @@ def train(data_dirs: Path | list[Path], out: Path, model_cfg: ModelConfig | None
                 "train_config": dict(cfg.__dict__)}, out)
     _curve(history, out.with_suffix(".curve.png"), kind, val_rollout)
     return {"best_val": best[0], "select": cfg.select, "epochs": len(history),
+            "stopped": stopped,
             "train_samples": len(train_s),
             "rollout_windows": len(train_w) if rolls else 0,
             "val_samples": len(val_s), "wall_s": time.monotonic() - t0}
