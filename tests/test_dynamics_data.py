@@ -218,6 +218,7 @@ def test_a_weights_folder_of_f_forward_alone_takes_the_committed_f_feedback(tmp_
 @pytest.mark.parametrize("folder,options", [
     ("weights_pin", {"pin_m": 0.01}),
     ("weights_shift", {"pin_m": 0.01, "garment_shift": True}),
+    ("weights_more_data", {"pin_m": 0.0, "garment_shift": False, "regions": True}),
 ])
 def test_the_committed_f_forward_variants_load_as_documented(folder, options) -> None:
     """The variant folders next to the committed weights (their READMEs) load through

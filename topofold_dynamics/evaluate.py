@@ -21,7 +21,8 @@ Tables:
 4. **Deformation Jacobian**: the batched-tangent J_f against autograd and against central
    finite differences of the model (max abs difference), and against the simulator's own
    finite-difference response to a small gripper displacement on fresh sim folds (cosine
-   similarity of the columns and relative error, on feature nodes that move with the grasp).
+   similarity of the columns, relative error, and gain: the model's norm over the sim's, on
+   feature nodes that move with the grasp).
 """
 
 from __future__ import annotations
@@ -258,7 +259,9 @@ def jacobian_agreement(model: ForwardModel, seed: int, every: int = 10, progress
     """On a fresh scripted fold of ``seed`` in the sim: at every ``every``-th tick with a grasp,
     the model's J_f on the truth graph vs the simulator's central-difference response. Rows per
     probe: the nodes that move with the grasp (sim column norm > 0.05), cosine similarity of
-    each column (x, y, z of the grasp) over those nodes, and the relative Frobenius error."""
+    each column (x, y, z of the grasp) over those nodes, the relative Frobenius error, and the
+    gain (the model's Frobenius norm over the sim's: above 1, it expects the nodes to move more
+    with the grasp than they do)."""
     from msgs_json import RobotAction
     from topofold_sim.probe import finite_difference_jacobian
     from topofold_sim.scripted import ArmFollower, ScriptedFoldConfig, plan_jacket_folds, run_fold
@@ -303,7 +306,8 @@ def jacobian_agreement(model: ForwardModel, seed: int, every: int = 10, progress
             out.append({"seed": seed, "tick": tick["n"], "nodes": int(moving.sum()),
                         "cos_x": cos[0], "cos_y": cos[1], "cos_z": cos[2],
                         "rel_error": float(np.linalg.norm(a - b) / max(np.linalg.norm(b),
-                                                                       1e-12))})
+                                                                       1e-12)),
+                        "gain": float(np.linalg.norm(a) / max(np.linalg.norm(b), 1e-12))})
 
         cfg = ScriptedFoldConfig()
         follower = ArmFollower(session, cfg, on_tick=probe)
@@ -324,10 +328,11 @@ def _jacobian_sim(report: Report, name: str, model: ForwardModel, seeds: tuple[i
         rows += jacobian_agreement(model, seed)
     table = report.table(f"Jacobian of {name} vs the simulator's finite differences "
                          f"(seeds {list(seeds)}, {len(rows)} probes during folds)",
-                         ["statistic", "cos_x", "cos_y", "cos_z", "rel_error"])
+                         ["statistic", "cos_x", "cos_y", "cos_z", "rel_error", "gain"])
     if not rows:
         return
     for stat, fn in (("median", np.median), ("p10", lambda v: np.percentile(v, 10)),
                      ("p90", lambda v: np.percentile(v, 90)), ("mean", np.mean)):
         table.add(statistic=stat, **{k: float(fn([r[k] for r in rows]))
-                                     for k in ("cos_x", "cos_y", "cos_z", "rel_error")})
+                                     for k in ("cos_x", "cos_y", "cos_z", "rel_error",
+                                               "gain")})
