@@ -106,7 +106,7 @@ def evaluate(data_dirs: Path | list[Path], models: dict[str, Path], split: str =
         name, model = next(iter(forwards.items()))
         _jacobian_model(report, episodes, name, model)
         if sim_seeds:
-            _jacobian_sim(report, name, model, sim_seeds, tqdm if progress else None)
+            _jacobian_sim(report, forwards, sim_seeds, tqdm if progress else None)
     return report
 
 
@@ -254,11 +254,12 @@ def _double(g: GraphTensors) -> GraphTensors:
                         robot_prev=None if g.robot_prev is None else g.robot_prev.double())
 
 
-def jacobian_agreement(model: ForwardModel, seed: int, every: int = 10, progress=None
-                       ) -> list[dict]:
+def jacobian_agreement(models: dict[str, ForwardModel], seed: int, every: int = 10,
+                       progress=None) -> list[dict]:
     """On a fresh scripted fold of ``seed`` in the sim: at every ``every``-th tick with a grasp,
-    the model's J_f on the truth graph vs the simulator's central-difference response. Rows per
-    probe: the nodes that move with the grasp (sim column norm > 0.05), cosine similarity of
+    each model's J_f on the truth graph vs the simulator's central-difference response (one
+    sim probe for all the models). Rows per probe and model (``model``: its name): the nodes
+    that move with the grasp (sim column norm > 0.05), cosine similarity of
     each column (x, y, z of the grasp) over those nodes, the relative Frobenius error, and the
     gain (the model's Frobenius norm over the sim's: above 1, it expects the nodes to move more
     with the grasp than they do)."""
@@ -292,22 +293,24 @@ def jacobian_agreement(model: ForwardModel, seed: int, every: int = 10, progress
             action = RobotAction(stamp_ns=0, frame_id="table", seq=0,
                                  p_robot=tuple(float(v) for v in obs.grasp_point_m),
                                  gripper=1, grasped_node=grasped)
-            _, model_j = model.predict_with_jacobian(to_tensors(truth, action),
-                                                     list(range(len(ids))))
-            mj = model_j.numpy().reshape(len(ids), 3, 3)
             sj = sim_j.reshape(len(ids), 3, 3)
             moving = np.linalg.norm(sj, axis=(1, 2)) > 0.05
             if not moving.any():
                 return
-            a, b = mj[moving].reshape(-1, 3), sj[moving].reshape(-1, 3)
-            cos = [float(a[:, c] @ b[:, c] / max(np.linalg.norm(a[:, c]) *
-                                                  np.linalg.norm(b[:, c]), 1e-12))
-                   for c in range(3)]
-            out.append({"seed": seed, "tick": tick["n"], "nodes": int(moving.sum()),
-                        "cos_x": cos[0], "cos_y": cos[1], "cos_z": cos[2],
-                        "rel_error": float(np.linalg.norm(a - b) / max(np.linalg.norm(b),
-                                                                       1e-12)),
-                        "gain": float(np.linalg.norm(a) / max(np.linalg.norm(b), 1e-12))})
+            b = sj[moving].reshape(-1, 3)
+            graph = to_tensors(truth, action)
+            for name, model in models.items():
+                _, model_j = model.predict_with_jacobian(graph, list(range(len(ids))))
+                a = model_j.numpy().reshape(len(ids), 3, 3)[moving].reshape(-1, 3)
+                cos = [float(a[:, c] @ b[:, c] / max(np.linalg.norm(a[:, c]) *
+                                                      np.linalg.norm(b[:, c]), 1e-12))
+                       for c in range(3)]
+                out.append({"model": name, "seed": seed, "tick": tick["n"],
+                            "nodes": int(moving.sum()),
+                            "cos_x": cos[0], "cos_y": cos[1], "cos_z": cos[2],
+                            "rel_error": float(np.linalg.norm(a - b)
+                                               / max(np.linalg.norm(b), 1e-12)),
+                            "gain": float(np.linalg.norm(a) / max(np.linalg.norm(b), 1e-12))})
 
         cfg = ScriptedFoldConfig()
         follower = ArmFollower(session, cfg, on_tick=probe)
@@ -320,19 +323,23 @@ def jacobian_agreement(model: ForwardModel, seed: int, every: int = 10, progress
     return out
 
 
-def _jacobian_sim(report: Report, name: str, model: ForwardModel, seeds: tuple[int, ...],
+def _jacobian_sim(report: Report, models: dict[str, ForwardModel], seeds: tuple[int, ...],
                   progress) -> None:
     rows: list[dict] = []
     it = progress(seeds, desc="sim Jacobian probes", unit="seed") if progress else seeds
     for seed in it:
-        rows += jacobian_agreement(model, seed)
-    table = report.table(f"Jacobian of {name} vs the simulator's finite differences "
-                         f"(seeds {list(seeds)}, {len(rows)} probes during folds)",
-                         ["statistic", "cos_x", "cos_y", "cos_z", "rel_error", "gain"])
-    if not rows:
-        return
-    for stat, fn in (("median", np.median), ("p10", lambda v: np.percentile(v, 10)),
-                     ("p90", lambda v: np.percentile(v, 90)), ("mean", np.mean)):
-        table.add(statistic=stat, **{k: float(fn([r[k] for r in rows]))
-                                     for k in ("cos_x", "cos_y", "cos_z", "rel_error",
-                                               "gain")})
+        rows += jacobian_agreement(models, seed)
+    probes = len(rows) // max(1, len(models))
+    table = report.table(f"J_f vs the simulator's finite differences (seeds {list(seeds)}, "
+                         f"{probes} probes during folds, the same probes for every model)",
+                         ["model", "statistic", "cos_x", "cos_y", "cos_z", "rel_error",
+                          "gain"])
+    for name in models:
+        mine = [r for r in rows if r["model"] == name]
+        if not mine:
+            continue
+        for stat, fn in (("median", np.median), ("p10", lambda v: np.percentile(v, 10)),
+                         ("p90", lambda v: np.percentile(v, 90)), ("mean", np.mean)):
+            table.add(model=name, statistic=stat,
+                      **{k: float(fn([r[k] for r in mine]))
+                         for k in ("cos_x", "cos_y", "cos_z", "rel_error", "gain")})
