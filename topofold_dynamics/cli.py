@@ -96,7 +96,8 @@ def add_train_arguments(verbs: argparse._SubParsersAction) -> None:
                    help="f_forward: keep the epoch with the best one-step validation loss, "
                    "or with the lowest open-loop rollout error over the validation folds")
     p.add_argument("--time-limit-min", type=float, default=0.0,
-                   help="per model: stop after the epoch that passes this many minutes, "
+                   help="per model: stop after the epoch that passes this many minutes "
+                   "(loading its samples included), "
                    "keeping the best epoch so far (0 = no limit)")
     p.add_argument("--pin-mm", type=float, default=0.0,
                    help="f_forward (and its ablation): a grasped node this close to the gripper "

@@ -81,8 +81,9 @@ class TrainConfig:
     # which damps the epoch-to-epoch swings of the rollout error (a fold's rollout diverging
     # in one epoch and not the next was seen).
     ema: float = 0.0
-    # stop after the epoch that passes this much wall time since training started (0 = no
-    # limit), keeping the best epoch as ever: a run sized to what is left of a session.
+    # stop after the epoch that passes this much wall time since train() began, loading the
+    # samples included (0 = no limit), keeping the best epoch as ever: a run sized to what is
+    # left of a session.
     time_limit_s: float = 0.0
 
 
