@@ -61,8 +61,10 @@ def _add_hem_study(verbs) -> None:
     p.add_argument("--seeds", type=seed_range, default=seed_range("0..9"))
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--cases", default="one,two,hem,one@bend=0.2,two@bend=0",
-                   help="comma-separated: one|two|hem, optionally @bend=B (bending "
-                        "stiffness per sweep; the sim's is 0.02)")
+                   help="comma-separated: one|two|hem|all, each optionally with @bend=B "
+                        "(bending stiffness per sweep; the sim's is 0.02) and/or @plastic=R "
+                        "(bending plasticity per second; the sim's is 0), e.g. "
+                        "one@bend=1@plastic=5")
     p.add_argument("--fold", choices=["hem", "sleeve"], default="hem",
                    help="replay each seed's first body fold of a hem, or first sleeve fold "
                         "(cases one, all)")
