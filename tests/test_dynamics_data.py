@@ -191,7 +191,7 @@ def test_a_time_limit_stops_after_the_epoch_that_passes_it_and_keeps_the_best(
     assert len(ckpt["history"]) == 1 and ckpt["state_dict"]
     free = train(data, tmp_path / "f.pt", ModelConfig(steps=1),
                  TrainConfig(epochs=3, patience=3, max_samples_per_split=200), progress=False)
-    assert free["epochs"] == 3 and free["stopped"] in ("all epochs", "early stop")
+    assert (free["epochs"], free["stopped"]) == (3, "all epochs")
 
 
 def test_a_weights_folder_of_f_forward_alone_takes_the_committed_f_feedback(tmp_path) -> None:

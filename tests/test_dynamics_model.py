@@ -4,6 +4,7 @@ finite differences of the model, and a checkpoint that loads with weights_only=T
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from msgs_json import RobotAction
@@ -117,3 +118,22 @@ def test_moving_a_node_to_another_region_changes_the_prediction() -> None:
     m.x[:, 10:13] = t.x[:, 10:13]  # the same region-centre features: only membership differs
     assert not torch.allclose(with_r(t), with_r(m), atol=1e-6)
     assert torch.allclose(without(t), without(m), atol=1e-6)
+
+
+def test_the_sim_jacobian_agreement_reads_direction_gain_and_only_moving_nodes() -> None:
+    """``column_agreement``: twice the sim's response is the same direction at gain 2 and
+    relative error 1; the opposite sign reads cosine -1; a node the grasp does not move is left
+    out (here it would spoil the cosines); nothing moving gives no probe."""
+    from topofold_dynamics.evaluate import column_agreement
+
+    rng = np.random.default_rng(0)
+    sim = np.vstack([rng.normal(size=(6, 3)), np.zeros((3, 3))])  # 3 nodes, the last still
+    model = 2.0 * sim
+    model[6:] = rng.normal(size=(3, 3))  # the still node: anything
+    twice = column_agreement(model, sim)
+    assert twice["nodes"] == 2
+    assert [twice[k] for k in ("cos_x", "cos_y", "cos_z")] == pytest.approx([1.0] * 3)
+    assert (twice["gain"], twice["rel_error"]) == (pytest.approx(2.0), pytest.approx(1.0))
+    opposite = column_agreement(-sim, sim)
+    assert [opposite[k] for k in ("cos_x", "cos_y", "cos_z")] == pytest.approx([-1.0] * 3)
+    assert column_agreement(model, np.zeros((9, 3))) is None

@@ -118,6 +118,12 @@ def _patch_points(case: HemCase, strategy: str, inset_m: float) -> np.ndarray:
     raise ValueError(f"strategy {strategy!r}: use one of {STRATEGIES}")
 
 
+def node_errors(case: HemCase, x: np.ndarray) -> dict[int, float]:
+    """The distance (m) of each of the fold's feature nodes from its target, cloth at ``x``."""
+    return {i: float(np.linalg.norm(x[case.node_vertex[i]] - t))
+            for i, t in zip(case.plan.feature_nodes, np.asarray(case.plan.targets), strict=True)}
+
+
 def replay(case: HemCase, strategy: str, bend_stiffness: float | None = None,
            plasticity_per_s: float | None = None, cfg: ControllerConfig | None = None,
            settle_s: float = 2.0) -> HemResult:
@@ -163,13 +169,11 @@ def replay(case: HemCase, strategy: str, bend_stiffness: float | None = None,
         for k in range(1, ticks + 1):
             cloth.pin(vertices, (end + away * drag * k / ticks)[owner] + offsets)
             cloth.step(case.dt_s)
-    released = {i: float(np.linalg.norm(cloth.x[case.node_vertex[i]] - t))
-                for i, t in zip(plan.feature_nodes, targets, strict=True)}
+    released = node_errors(case, cloth.x)
     cloth.unpin()
     for _ in range(round(settle_s / case.dt_s)):
         cloth.step(case.dt_s)
-    errors = {i: float(np.linalg.norm(cloth.x[case.node_vertex[i]] - t))
-              for i, t in zip(plan.feature_nodes, targets, strict=True)}
+    errors = node_errors(case, cloth.x)
     name = strategy if bend_stiffness is None else f"{strategy}_bend_{bend_stiffness:g}"
     if plasticity_per_s is not None:
         name += f"_plastic_{plasticity_per_s:g}"
@@ -212,30 +216,41 @@ def study_seed(seed: int, cases: tuple[str, ...], fold: str = "hem"
 def draw(case: HemCase, results: list[HemResult], path) -> None:
     """Top views: the cloth before the fold, then as each case left it; feature nodes green,
     their targets red, the crease dashed."""
+    what = "body fold of the hem" if case.plan.grasp_between else case.plan.kind + " fold"
+    draw_panels(case, [("before the fold", case.cloth.x)] + [
+        (f"{r.case}: worst {r.worst_m * 100:.1f} cm", r.final_positions) for r in results],
+        f"seed {case.seed}: the first {what} replayed with what is held "
+        "(colour: height, 0-4 cm)", path)
+
+
+def draw_panels(case: HemCase, panels: list[tuple[str, np.ndarray]], title: str, path,
+                same_limits: bool = False) -> None:
+    """One top view per (title, cloth positions) panel: the cloth coloured by height, the
+    fold's feature nodes green, their targets red, the crease dashed; ``same_limits``: every
+    panel over the same area (to show the garment moving)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels = [("before the fold", case.cloth.x)] + [
-        (f"{r.case}: worst {r.worst_m * 100:.1f} cm", r.final_positions) for r in results]
     fig, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.8), squeeze=False)
     targets = np.asarray(case.plan.targets)
     c, d = case.plan.crease.point, case.plan.crease.direction
-    for ax, (title, x) in zip(axes[0], panels, strict=True):
+    every = np.vstack([x for _, x in panels] + [targets])[:, :2]
+    for ax, (name, x) in zip(axes[0], panels, strict=True):
         ax.scatter(x[:, 0], x[:, 1], s=2, c=x[:, 2], cmap="viridis", vmin=0.0, vmax=0.04)
         f = np.array([x[case.node_vertex[i]] for i in case.plan.feature_nodes])
         ax.scatter(f[:, 0], f[:, 1], s=30, c="tab:green", label="feature node")
         ax.scatter(targets[:, 0], targets[:, 1], s=40, c="tab:red", marker="x", label="target")
         ax.plot([c[0] - 0.3 * d[0], c[0] + 0.3 * d[0]], [c[1] - 0.3 * d[1], c[1] + 0.3 * d[1]],
                 "k--", lw=0.8)
-        ax.set_title(title, fontsize=9)
+        ax.set_title(name, fontsize=9)
         ax.set_aspect("equal")
-        ax.set_xlim(x[:, 0].min() - 0.05, x[:, 0].max() + 0.05)
-        ax.set_ylim(x[:, 1].min() - 0.05, x[:, 1].max() + 0.05)
+        lo, hi = (every.min(axis=0), every.max(axis=0)) if same_limits else \
+            (x[:, :2].min(axis=0), x[:, :2].max(axis=0))
+        ax.set_xlim(lo[0] - 0.05, hi[0] + 0.05)
+        ax.set_ylim(lo[1] - 0.05, hi[1] + 0.05)
     axes[0][0].legend(fontsize=7, loc="lower left")
-    what = "body fold of the hem" if case.plan.grasp_between else case.plan.kind + " fold"
-    fig.suptitle(f"seed {case.seed}: the first {what} replayed with what is held "
-                 f"(colour: height, 0-4 cm)", fontsize=10)
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)

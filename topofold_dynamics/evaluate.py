@@ -254,15 +254,34 @@ def _double(g: GraphTensors) -> GraphTensors:
                         robot_prev=None if g.robot_prev is None else g.robot_prev.double())
 
 
+def column_agreement(model_j: np.ndarray, sim_j: np.ndarray, moving_norm: float = 0.05
+                     ) -> dict | None:
+    """One probe: J_f [3N, 3] of a model against the simulator's [3N, 3], over the nodes whose
+    sim rows move with the grasp (Frobenius norm of their 3x3 block > ``moving_norm``):
+    ``nodes``, the cosine of each column (``cos_x``, ``cos_y``, ``cos_z``), ``rel_error``
+    (Frobenius, relative to the sim's) and ``gain`` (the model's norm over the sim's). None if
+    no node moves."""
+    sj = np.asarray(sim_j).reshape(-1, 3, 3)
+    moving = np.linalg.norm(sj, axis=(1, 2)) > moving_norm
+    if not moving.any():
+        return None
+    a = np.asarray(model_j).reshape(-1, 3, 3)[moving].reshape(-1, 3)
+    b = sj[moving].reshape(-1, 3)
+    cos = [float(a[:, c] @ b[:, c] / max(np.linalg.norm(a[:, c]) * np.linalg.norm(b[:, c]),
+                                         1e-12)) for c in range(3)]
+    norm_b = max(float(np.linalg.norm(b)), 1e-12)
+    return {"nodes": int(moving.sum()), "cos_x": cos[0], "cos_y": cos[1], "cos_z": cos[2],
+            "rel_error": float(np.linalg.norm(a - b)) / norm_b,
+            "gain": float(np.linalg.norm(a)) / norm_b}
+
+
 def jacobian_agreement(models: dict[str, ForwardModel], seed: int, every: int = 10,
                        progress=None) -> list[dict]:
     """On a fresh scripted fold of ``seed`` in the sim: at every ``every``-th tick with a grasp,
     each model's J_f on the truth graph vs the simulator's central-difference response (one
-    sim probe for all the models). Rows per probe and model (``model``: its name): the nodes
-    that move with the grasp (sim column norm > 0.05), cosine similarity of
-    each column (x, y, z of the grasp) over those nodes, the relative Frobenius error, and the
-    gain (the model's Frobenius norm over the sim's: above 1, it expects the nodes to move more
-    with the grasp than they do)."""
+    sim probe for all the models). Rows per probe and model (``model``: its name), as
+    ``column_agreement`` (a gain above 1: the model expects the nodes to move more with the
+    grasp than they do)."""
     from msgs_json import RobotAction
     from topofold_sim.probe import finite_difference_jacobian
     from topofold_sim.scripted import ArmFollower, ScriptedFoldConfig, plan_jacket_folds, run_fold
@@ -293,24 +312,13 @@ def jacobian_agreement(models: dict[str, ForwardModel], seed: int, every: int = 
             action = RobotAction(stamp_ns=0, frame_id="table", seq=0,
                                  p_robot=tuple(float(v) for v in obs.grasp_point_m),
                                  gripper=1, grasped_node=grasped)
-            sj = sim_j.reshape(len(ids), 3, 3)
-            moving = np.linalg.norm(sj, axis=(1, 2)) > 0.05
-            if not moving.any():
-                return
-            b = sj[moving].reshape(-1, 3)
             graph = to_tensors(truth, action)
             for name, model in models.items():
                 _, model_j = model.predict_with_jacobian(graph, list(range(len(ids))))
-                a = model_j.numpy().reshape(len(ids), 3, 3)[moving].reshape(-1, 3)
-                cos = [float(a[:, c] @ b[:, c] / max(np.linalg.norm(a[:, c]) *
-                                                      np.linalg.norm(b[:, c]), 1e-12))
-                       for c in range(3)]
-                out.append({"model": name, "seed": seed, "tick": tick["n"],
-                            "nodes": int(moving.sum()),
-                            "cos_x": cos[0], "cos_y": cos[1], "cos_z": cos[2],
-                            "rel_error": float(np.linalg.norm(a - b)
-                                               / max(np.linalg.norm(b), 1e-12)),
-                            "gain": float(np.linalg.norm(a) / max(np.linalg.norm(b), 1e-12))})
+                row = column_agreement(model_j.numpy(), sim_j)
+                if row is None:  # nothing moves with the grasp: no probe
+                    return
+                out.append({"model": name, "seed": seed, "tick": tick["n"], **row})
 
         cfg = ScriptedFoldConfig()
         follower = ArmFollower(session, cfg, on_tick=probe)

@@ -17,15 +17,10 @@ import sys
 
 import numpy as np
 
-from topofold_control.hem_study import HemCase, capture, replay
+from topofold_control.hem_study import HemCase, capture, draw_panels, node_errors, replay
 from topofold_sim.scene import Grasp, GraspConfig
 
 LIFT_M, SPEED_M_S, SETTLE_S, WITHIN_M = 0.03, 0.12, 1.5, 0.02
-
-
-def errors(case: HemCase, x: np.ndarray) -> dict[int, float]:
-    return {i: float(np.linalg.norm(x[case.node_vertex[i]] - t))
-            for i, t in zip(case.plan.feature_nodes, np.asarray(case.plan.targets), strict=True)}
 
 
 def touch_up(case: HemCase, x0: np.ndarray, rounds: int) -> tuple[list[float], list, np.ndarray]:
@@ -33,7 +28,7 @@ def touch_up(case: HemCase, x0: np.ndarray, rounds: int) -> tuple[list[float], l
     cloth.x, cloth.v = x0.copy(), np.zeros_like(x0)
     dt = case.dt_s
     targets = dict(zip(case.plan.feature_nodes, np.asarray(case.plan.targets), strict=True))
-    worst, log = [max(errors(case, cloth.x).values())], []
+    worst, log = [max(node_errors(case, cloth.x).values())], []
     for r in range(rounds):
         if worst[-1] <= WITHIN_M:
             break
@@ -59,36 +54,10 @@ def touch_up(case: HemCase, x0: np.ndarray, rounds: int) -> tuple[list[float], l
         cloth.unpin()
         for _ in range(round(SETTLE_S / dt)):
             cloth.step(dt)
-        now = errors(case, cloth.x)
+        now = node_errors(case, cloth.x)
         log.append((r + 1, int(node), round(released * 100, 1), round(now[node] * 100, 1)))
         worst.append(max(now.values()))
     return worst, log, cloth.x.copy()
-
-
-def draw(case: HemCase, stages: list[tuple[str, np.ndarray]], path: str) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(stages), figsize=(4.2 * len(stages), 4.4), squeeze=False)
-    targets = np.asarray(case.plan.targets)
-    every = np.vstack([x for _, x in stages] + [targets])
-    lo, hi = every[:, :2].min(axis=0) - 0.03, every[:, :2].max(axis=0) + 0.03
-    for ax, (title, x) in zip(axes[0], stages, strict=True):
-        ax.scatter(x[:, 0], x[:, 1], s=2, c=x[:, 2], cmap="viridis", vmin=0.0, vmax=0.04)
-        f = np.array([x[case.node_vertex[i]] for i in case.plan.feature_nodes])
-        ax.scatter(f[:, 0], f[:, 1], s=30, c="tab:green")
-        ax.scatter(targets[:, 0], targets[:, 1], s=40, c="tab:red", marker="x")
-        ax.set_title(title, fontsize=9)
-        ax.set_xlim(lo[0], hi[0])
-        ax.set_ylim(lo[1], hi[1])
-        ax.set_aspect("equal")
-    fig.suptitle(f"seed {case.seed}: one-pinch hem fold, then corners re-placed\n"
-                 "green: feature nodes, red: targets, dots: cloth (colour: height 0-4 cm)",
-                 fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
 
 
 def main() -> None:
@@ -113,11 +82,14 @@ def main() -> None:
                           [round(w * 100, 1) for w in worst],
                           "rounds_node_released_settled_cm": log,
                           "final_cm": {i: round(e * 100, 1)
-                                       for i, e in errors(case, x).items()},
+                                       for i, e in node_errors(case, x).items()},
                           "garment_moved_cm": round(moved[-1] * 100, 1)}), flush=True)
         if png and seed == seeds[0]:
-            draw(case, [("one pinch, settled", one.final_positions),
-                        (f"after {len(log)} re-placings", x)], png)
+            draw_panels(case, [("one pinch, settled", one.final_positions),
+                               (f"after {len(log)} re-placings", x)],
+                        f"seed {seed}: one-pinch hem fold, then corners re-placed\n"
+                        "green: feature nodes, red: targets (colour: height 0-4 cm)", png,
+                        same_limits=True)
     f = np.array(finals)
     print(f"folds {len(f)}, within 2 cm after re-placing {int(np.sum(f <= WITHIN_M))}, "
           f"worst node median {np.median(f) * 100:.1f} cm, max {f.max() * 100:.1f} cm; the "
