@@ -1,4 +1,5 @@
-"""The controller node over DDS with the sim in lockstep: it answers every frame, reaches the
+"""The controller node over DDS with the sim in lockstep: it holds its first tick until the
+awaited subscriber (as a run's bag recorder) has subscribed, answers every frame, reaches the
 lift of its first fold from the ground-truth graph, every command it sends keeps the Panda's
 limits, and malformed graphs and Jacobians are dropped and counted."""
 
@@ -21,7 +22,8 @@ def test_controller_folds_from_truth_in_lockstep(ros_env) -> None:
     from rclpy.node import Node
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
-    from std_msgs.msg import Float64MultiArray, String
+    from std_msgs.msg import Bool, Float64MultiArray, String
+    from visualization_msgs.msg import MarkerArray
 
     from msgs_json import decode
     from topofold_sim import panda
@@ -29,16 +31,24 @@ def test_controller_folds_from_truth_in_lockstep(ros_env) -> None:
     launch = subprocess.Popen(
         [sys.executable, "-m", "topofold.cli", "launch", "control_truth", "-p", "sim.seed:=1",
          "-p", "sim.arrange:=false", "-p", "sim.lockstep_timeout_s:=60.0",
-         "-p", "sim.publish_depth:=false"], env=ros_env, start_new_session=True)
+         "-p", "sim.publish_depth:=false",
+         "-p", "controller.wait_for_subscriber:=control_node_test",
+         "-p", "controller.subscriber_wait_s:=120.0"], env=ros_env, start_new_session=True)
     rclpy.init()
     node = Node("control_node_test")
     reliable = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
     stages: list[str] = []
+    status_stamps: list[int] = []
     commands: list[np.ndarray] = []
     joints: list[tuple[int, np.ndarray]] = []
     diags: list[dict[str, str]] = []
-    node.create_subscription(String, "/topofold/fold_status",
-                             lambda m: stages.append(decode(m.data).stage), reliable)
+
+    def on_status(m: String) -> None:
+        status = decode(m.data)
+        stages.append(status.stage)
+        status_stamps.append(status.stamp_ns)
+
+    node.create_subscription(String, "/topofold/fold_status", on_status, reliable)
     node.create_subscription(Float64MultiArray, "/velocity_controller/commands",
                              lambda m: commands.append(np.array(m.data)), 50)
     node.create_subscription(
@@ -52,8 +62,21 @@ def test_controller_folds_from_truth_in_lockstep(ros_env) -> None:
     bad_graph = node.create_publisher(String, "/sim/garment_truth", reliable)
     bad_jac = node.create_publisher(String, "/topofold/jacobian", reliable)
     try:
+        # The sim's first frame is out and waits (republished with its stamp), the controller
+        # is up, and it does not tick: this node has not subscribed to all its topics yet.
+        assert spin_until(node, lambda: node.count_publishers("/topofold/fold_status") > 0
+                          and len(joints) >= 2, 120), "no sim frame or no controller"
+        seen = len(joints)
+        assert spin_until(node, lambda: len(joints) >= seen + 2, 30), "the sim stopped"
+        assert len({s for s, _ in joints}) == 1 and not commands
+        first_frame_ns = joints[0][0]
+        # the rest of the controller's topics: that releases its first tick
+        node.create_subscription(String, "/topofold/action", lambda m: None, reliable)
+        node.create_subscription(MarkerArray, "/topofold/markers", lambda m: None, 2)
+        node.create_subscription(Bool, "/gripper/command", lambda m: None, 10)
         assert spin_until(node, lambda: "approach" in stages, 120), \
             f"the controller did not start a fold: stages {sorted(set(stages))}"
+        assert status_stamps[0] == first_frame_ns  # the first tick answered the first frame
         for k in range(10):  # malformed inputs while it works (paced: the queues are short)
             bad_graph.publish(String(data='{"schema": "topofold/TopoGraph", "version": 1}'))
             bad_jac.publish(String(data="not json" if k % 2 else '{"nodes": []}'))

@@ -31,6 +31,9 @@ def test_launch_command_picks_the_profile_and_the_mode() -> None:
     assert any(c.startswith("sim.garment:=") for c in cmd)
     assert "/camera/depth/.*" in cmd[cmd.index("--record-exclude") + 1]
     assert not any(c.startswith("sim.render_cues") for c in cmd)
+    from topofold.ros.bag_record import NODE_NAME  # the controller waits for the recorder
+
+    assert f"controller.wait_for_subscriber:={NODE_NAME}" in cmd
     cued = launch_command(argparse.Namespace(**{**vars(args), "render_cues": True}),
                            Path("b"), 5)
     assert "sim.render_cues:=true" in cued

@@ -30,6 +30,7 @@ MODES = {  # mode -> (profile, open loop)
 # Not recorded: the depth image, the segmentation and the debug overlay (~0.5 MB a frame
 # together); the colour image stays, for the strip, the GIF and replaying perception.
 RECORD_EXCLUDE = "/camera/depth/.*|/topofold/segmentation|/topofold/debug/image"
+RECORDER_NODE = "topofold_bag_recorder"  # topofold.ros.bag_record.NODE_NAME, without rclpy
 
 
 class MainJobError(TopofoldError):
@@ -91,7 +92,10 @@ def launch_command(args: argparse.Namespace, bag: Path, domain: int) -> list[str
     profile, open_loop = MODES[args.mode]
     cmd = [sys.executable, "-m", "topofold.cli", "launch", profile, "--record", str(bag),
            "--record-exclude", RECORD_EXCLUDE, "--domain-id", str(domain),
-           "-p", f"sim.seed:={args.seed}", "-p", f"controller.max_folds:={args.max_folds}"]
+           "-p", f"sim.seed:={args.seed}", "-p", f"controller.max_folds:={args.max_folds}",
+           # the first tick (and in lockstep the sim) waits for the recorder: the bag then
+           # holds the fold from its first tick, however slowly the recorder came up
+           "-p", f"controller.wait_for_subscriber:={RECORDER_NODE}"]
     if open_loop:
         cmd += ["-p", "controller.open_loop:=true"]
     if args.garment:

@@ -75,6 +75,12 @@ class ControllerNodeConfig:
     # time and waits (input_wait_s) for its own frame, which in the sim's lockstep makes every
     # tick answer its frame.
     tick_timer: bool = False
+    # The first tick waits (at most subscriber_wait_s, wall) until the node of this name has
+    # subscribed to every topic this node publishes but /diagnostics: a run's bag recorder
+    # (``topofold fold`` sets it), so that the bag holds the fold from its first tick. In
+    # lockstep the sim waits for that first command, so the whole run waits with it.
+    wait_for_subscriber: str = ""
+    subscriber_wait_s: float = 30.0
 
 
 class ControllerNode(Node):
@@ -99,6 +105,7 @@ class ControllerNode(Node):
         self._counts = {"ticks": 0, "dropped_graphs": 0, "dropped_jacobians": 0,
                         "input_waits_timed_out": 0}
         self._last_reason = ""
+        self._subscriber_wait_since: float | None = None
         self.tick_ms: list[float] = []
 
         reliable = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
@@ -177,7 +184,7 @@ class ControllerNode(Node):
             self._tick(self.get_clock().now().nanoseconds)
 
     def _maybe_tick(self) -> None:
-        if self._q is None or self.cfg.tick_timer:
+        if self._q is None or self.cfg.tick_timer or not self._subscriber_ready():
             return
         now_ns = self.get_clock().now().nanoseconds
         now = now_ns * 1e-9
@@ -205,6 +212,36 @@ class ControllerNode(Node):
         period = 1.0 / float(self.cfg.rate_hz)
         self._next_tick_s = max(self._next_tick_s + period, now + 0.5 * period)
         self._tick(now_ns)
+
+    def _awaited_topics(self) -> list[str]:
+        """This node's published topics that ``wait_for_subscriber`` has not subscribed to
+        (or whose publisher has not yet matched every subscription the graph shows)."""
+        name = str(self.cfg.wait_for_subscriber)
+        missing = []
+        for pub in (self._action_pub, self._status_pub, self._marker_pub, self._grip_pub,
+                    self._cmd_pub):
+            infos = self.get_subscriptions_info_by_topic(pub.topic_name)
+            if not any(i.node_name == name for i in infos) or \
+                    pub.get_subscription_count() < len(infos):
+                missing.append(pub.topic_name)
+        return missing
+
+    def _subscriber_ready(self) -> bool:
+        """False while the first tick waits for ``wait_for_subscriber`` (bounded)."""
+        if not self.cfg.wait_for_subscriber or self._counts["ticks"]:
+            return True
+        missing = self._awaited_topics()
+        if not missing:
+            return True
+        if self._subscriber_wait_since is None:
+            self._subscriber_wait_since = time.monotonic()
+        if time.monotonic() - self._subscriber_wait_since < float(self.cfg.subscriber_wait_s):
+            return False
+        self.get_logger().warning(
+            f"{self.cfg.wait_for_subscriber} has not subscribed to {', '.join(missing)} after "
+            f"{float(self.cfg.subscriber_wait_s):g} s: starting without it (is it running, on "
+            f"this ROS_DOMAIN_ID, and not excluding those topics?)", once=True)
+        return True
 
     def _tick(self, now_ns: int) -> None:
         now = now_ns * 1e-9
