@@ -29,6 +29,7 @@ from pathlib import Path
 from msgs_json import DeformationJacobian, TopoGraph, decode, encode
 from topofold.inprocess import DISTURBANCES, FeedbackSource, Nudge, RunResult, run_fold
 from topofold_control.controller import ControllerConfig, ControllerOutput, FoldController
+from topofold_control.law import LawConfig
 from topofold_control.planner import PlannerConfig
 from topofold_sim.scenarios import FlingConfig
 from topofold_sim.session import SessionConfig, SimSession
@@ -159,14 +160,15 @@ class SystemSource(FeedbackSource):
 def run_system(seed: int, mode: str = "full", max_folds: int = 4, max_sim_s: float = 150.0,
                log=lambda _m: None, garment=None, perception_weights: str = "",
                on_tick=None, disturb: str = "none", split_hem_fold: bool = False,
-               render_cues: bool = False, dynamics_weights: str = ""
-               ) -> tuple[RunResult, SystemSource]:
+               render_cues: bool = False, dynamics_weights: str = "",
+               use_jacobian: bool = True) -> tuple[RunResult, SystemSource]:
     """One seeded jacket folded by the node graph's cores in ``mode`` (see :data:`MODES`),
     under the disturbance ``disturb`` (:data:`topofold.inprocess.DISTURBANCES`), the hem's
     body fold in one grasp between its corners or (``split_hem_fold``) one per corner; with
     ``render_cues`` the jacket's look has the render cues (``FlingConfig.render_cues``);
     ``perception_weights`` / ``dynamics_weights``: folders of other weights (see
-    :class:`SystemConfig`)."""
+    :class:`SystemConfig`); ``use_jacobian=False``: the controller never uses J_f (the grasp
+    point on its own path, :class:`~topofold_control.law.LawConfig`)."""
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}: use one of {sorted(MODES)}")
     if disturb not in DISTURBANCES:
@@ -182,7 +184,8 @@ def run_system(seed: int, mode: str = "full", max_folds: int = 4, max_sim_s: flo
                                        perception_weights=perception_weights,
                                        dynamics_weights=dynamics_weights))
     ctrl_cfg = ControllerConfig(open_loop=open_loop, planner=PlannerConfig(
-        max_folds=max_folds, split_hem_fold=split_hem_fold))
+        max_folds=max_folds, split_hem_fold=split_hem_fold),
+        law=LawConfig(use_jacobian=use_jacobian))
     session_cfg = SessionConfig(fling=FlingConfig(render_cues=render_cues))
     result = run_fold(seed, max_sim_s=max_sim_s, session_cfg=session_cfg,
                       controller_cfg=ctrl_cfg, log=log, source=source, garment=garment,
