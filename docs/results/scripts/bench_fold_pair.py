@@ -1,7 +1,10 @@
 """Two `bench fold` runs compared seed by seed (the rows each run left under its --out):
 
     PYTHONPATH=. .venv/bin/python docs/results/scripts/bench_fold_pair.py BASE_OUT OTHER_OUT \
-        [--mode full] [--via inprocess]
+        [--mode full] [--other-mode MODE] [--via inprocess]
+
+(``--other-mode``: OTHER's rows folder when it differs, e.g. ``full+fallback`` for a
+``--law fallback`` run.)
 
 Over the seeds both runs have: folded jackets in each, the mean area ratio, on how many seeds
 OTHER leaves less area than BASE, and the two-sided Wilcoxon signed-rank p of the area
@@ -29,9 +32,11 @@ def main() -> None:
     ap.add_argument("base", type=Path)
     ap.add_argument("other", type=Path)
     ap.add_argument("--mode", default="full")
+    ap.add_argument("--other-mode", default="", help="OTHER's mode folder (default --mode)")
     ap.add_argument("--via", default="inprocess", choices=["inprocess", "ros"])
     args = ap.parse_args()
-    a, b = rows(args.base, args.via, args.mode), rows(args.other, args.via, args.mode)
+    a = rows(args.base, args.via, args.mode)
+    b = rows(args.other, args.via, args.other_mode or args.mode)
     seeds = sorted(set(a) & set(b))
     if not seeds:
         raise SystemExit("the two runs share no seed")
