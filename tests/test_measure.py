@@ -141,14 +141,14 @@ def test_bench_fold_refuses_rows_of_other_weights(tmp_path) -> None:
         bench_fold([0], ["full"], out=tmp_path, dynamics_weights=str(tmp_path))
 
 
-def test_bench_fold_law_ablation_is_checked_and_kept_apart(tmp_path) -> None:
-    """``--law fallback`` (J_f never used): an unknown law or one through ROS stops before any
-    trial runs, and its rows go to their own variant, not over the Jacobian law's."""
+def test_bench_fold_jacobian_ablation_is_checked_and_kept_apart(tmp_path) -> None:
+    """``--jacobian none`` (J_f never used): an unknown choice or one through ROS stops before
+    any trial runs, and its rows go to their own variant, not over the learned J_f's."""
     from topofold.benchfold import _row_file, bench_fold
 
-    with pytest.raises(SystemExit, match="use jacobian or fallback"):
-        bench_fold([0], ["full"], out=tmp_path, law="pseudo")
+    with pytest.raises(SystemExit, match="use learned or none"):
+        bench_fold([0], ["full"], out=tmp_path, jacobian="sim_fd")
     with pytest.raises(SystemExit, match="in process only"):
-        bench_fold([0], ["full"], out=tmp_path, ros=True, law="fallback")
-    assert _row_file(tmp_path, 0, "full", False, "fallback") != \
+        bench_fold([0], ["full"], out=tmp_path, ros=True, jacobian="none")
+    assert _row_file(tmp_path, 0, "full", False, "no_jacobian") != \
         _row_file(tmp_path, 0, "full", False, "")

@@ -35,10 +35,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--hem-fold", choices=("between", "corners"), default="between",
                    help="a hem's body fold: one grasp between its corners (default) or one "
                         "pick-and-place per corner (in process only)")
-    p.add_argument("--law", choices=("jacobian", "fallback"), default="jacobian",
-                   help="fallback: the controller never uses J_f, the grasp point follows its "
-                        "own planned path (the ablation of the learned Jacobian; in process "
-                        "only)")
+    p.add_argument("--jacobian", choices=("learned", "none"), default="learned",
+                   help="none: the controller never uses J_f, the grasp point follows its own "
+                        "planned path (the ablation of the learned Jacobian, as `control fold "
+                        "--jacobian none`; in process only)")
     p.add_argument("--ros", action="store_true",
                    help="run every trial through the ROS node graph (topofold fold's launch)")
     p.add_argument("--workers", type=int, default=1, help="trials in parallel")
@@ -97,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
                    args.garment, args.ros, args.workers, args.out,
                    args.domain_id, args.perception_weights, args.disturb,
                    args.hem_fold, args.render_cues,
-                   args.dynamics_weights, args.law).emit(args.json)
+                   args.dynamics_weights, args.jacobian).emit(args.json)
     elif args.verb == "system":
         from topofold.benchsystem import bench_system
 

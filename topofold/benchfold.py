@@ -26,7 +26,7 @@ from topofold.measure import Report
 def run_trial(seed: int, mode: str, max_folds: int, garment: str, ros: bool,
               domain_id: int, perception_weights: str = "", disturb: str = "none",
               hem_fold: str = "between", render_cues: bool = False,
-              dynamics_weights: str = "", law: str = "jacobian") -> dict[str, Any]:
+              dynamics_weights: str = "", jacobian: str = "learned") -> dict[str, Any]:
     """One trial as a JSON-able row."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
@@ -44,7 +44,7 @@ def run_trial(seed: int, mode: str, max_folds: int, garment: str, ros: bool,
     r, src = run_system(seed, mode, max_folds=max_folds, garment=garment_params(garment),
                         perception_weights=perception_weights, disturb=disturb,
                         split_hem_fold=hem_fold == "corners", render_cues=render_cues,
-                        dynamics_weights=dynamics_weights, use_jacobian=law == "jacobian")
+                        dynamics_weights=dynamics_weights, use_jacobian=jacobian == "learned")
     return {"seed": seed, "mode": mode, **_weights(perception_weights, dynamics_weights),
             "success": trial_success(r.done, r.area_ratio, r.folds_used, r.on_table),
             "area_ratio": r.area_ratio, "folds_used": r.folds_used,
@@ -116,7 +116,7 @@ def bench_fold(seeds: list[int], modes: list[str], max_folds: int = 4, garment: 
                domain_id: int = 120, perception_weights: str = "",
                disturb: str = "none", hem_fold: str = "between",
                render_cues: bool = False, dynamics_weights: str = "",
-               law: str = "jacobian") -> Report:
+               jacobian: str = "learned") -> Report:
     from topofold.inprocess import DISTURBANCES
     from topofold.system import MODES
 
@@ -132,7 +132,7 @@ def bench_fold(seeds: list[int], modes: list[str], max_folds: int = 4, garment: 
         (f" --garment '{garment}'" if garment else "") + (" --ros" if ros else "") + \
         (f" --disturb {disturb}" if disturb != "none" else "") + \
         (f" --hem-fold {hem_fold}" if hem_fold != "between" else "") + \
-        (f" --law {law}" if law != "jacobian" else "") + \
+        (f" --jacobian {jacobian}" if jacobian != "learned" else "") + \
         (" --render-cues" if render_cues else "") + \
         (f" --perception-weights {perception_weights}" if perception_weights else "") + \
         (f" --dynamics-weights {dynamics_weights}" if dynamics_weights else "")
@@ -147,13 +147,13 @@ def bench_fold(seeds: list[int], modes: list[str], max_folds: int = 4, garment: 
         raise SystemExit(f"topofold bench fold: --hem-fold {hem_fold!r}: use between or corners")
     if hem_fold != "between" and ros:
         raise SystemExit("topofold bench fold: --hem-fold runs in process only; drop --ros")
-    if law not in ("jacobian", "fallback"):
-        raise SystemExit(f"topofold bench fold: --law {law!r}: use jacobian or fallback")
-    if law != "jacobian" and ros:
-        raise SystemExit("topofold bench fold: --law fallback runs in process only; drop --ros")
+    if jacobian not in ("learned", "none"):
+        raise SystemExit(f"topofold bench fold: --jacobian {jacobian!r}: use learned or none")
+    if jacobian != "learned" and ros:
+        raise SystemExit("topofold bench fold: --jacobian none runs in process only; drop --ros")
     variant = "+".join([*([disturb] if disturb != "none" else []),
                         *([hem_fold] if hem_fold != "between" else []),
-                        *(["fallback"] if law != "jacobian" else []),
+                        *(["no_jacobian"] if jacobian != "learned" else []),
                         *(["cues"] if render_cues else [])])
     report = Report(command=f"topofold bench fold {flags}")
     jobs = [(s, m) for m in modes for s in seeds]
@@ -176,7 +176,7 @@ def bench_fold(seeds: list[int], modes: list[str], max_folds: int = 4, garment: 
         futures = {pool.submit(run_trial, s, m, max_folds, garment, ros,
                                domain_id + k % max(1, workers), perception_weights,
                                disturb, hem_fold, render_cues, dynamics_weights,
-                               law): (s, m)
+                               jacobian): (s, m)
                    for k, (s, m) in enumerate(todo)}
         for k, fut in enumerate(as_completed(futures), 1):
             s, m = futures[fut]

@@ -29,7 +29,7 @@ class LawConfig:
     max_condition: float = 1e3  # J_f above this: fallback
     max_speed_m_s: float = 0.25
     # False: never use J_f, the grasp point always on its own path (the fallback): the
-    # ablation of the learned Jacobian (``bench fold --law fallback``)
+    # ablation of the learned Jacobian (``bench fold --jacobian none``)
     use_jacobian: bool = True
 
 

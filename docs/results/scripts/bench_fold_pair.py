@@ -3,8 +3,8 @@
     PYTHONPATH=. .venv/bin/python docs/results/scripts/bench_fold_pair.py BASE_OUT OTHER_OUT \
         [--mode full] [--other-mode MODE] [--via inprocess]
 
-(``--other-mode``: OTHER's rows folder when it differs, e.g. ``full+fallback`` for a
-``--law fallback`` run.)
+(``--other-mode``: OTHER's rows folder when it differs, e.g. ``full+no_jacobian`` for a
+``--jacobian none`` run.)
 
 Over the seeds both runs have: folded jackets in each, the mean area ratio, on how many seeds
 OTHER leaves less area than BASE, and the two-sided Wilcoxon signed-rank p of the area
