@@ -180,7 +180,7 @@ class ControllerNode(Node):
 
     # --- ticking --------------------------------------------------------------------------
     def _timer_tick(self) -> None:
-        if self._q is not None:
+        if self._q is not None and self._subscriber_ready():
             self._tick(self.get_clock().now().nanoseconds)
 
     def _maybe_tick(self) -> None:
