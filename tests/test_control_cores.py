@@ -562,10 +562,6 @@ def test_law_inverts_a_known_jacobian_and_falls_back_when_it_cannot() -> None:
     out = jacobian_velocity(singular, ds, np.array([0.003, 0, 0]), DT, LawConfig())
     assert out.mode == "fallback" and np.allclose(out.v_grasp, [0.09, 0, 0])
     out = jacobian_velocity(None, ds, np.full(3, np.nan), DT, LawConfig())
-    # the ablation: a good J_f given and not used, the grasp point on its own path
-    off = jacobian_velocity(jac, ds, np.array([0.003, 0, 0]), DT,
-                            LawConfig(feature_weight=1.0, use_jacobian=False))
-    assert off.mode == "fallback" and np.allclose(off.v_grasp, [0.003 / DT, 0, 0])
     assert out.mode == "hold" and np.all(out.v_grasp == 0)
 
 

@@ -152,3 +152,16 @@ def test_bench_fold_jacobian_ablation_is_checked_and_kept_apart(tmp_path) -> Non
         bench_fold([0], ["full"], out=tmp_path, ros=True, jacobian="none")
     assert _row_file(tmp_path, 0, "full", False, "no_jacobian") != \
         _row_file(tmp_path, 0, "full", False, "")
+
+
+def test_without_the_jacobian_the_controller_runs_its_fallback_law() -> None:
+    """``bench fold --jacobian none`` (run_system(use_jacobian=False)): the source hands the
+    controller no J_f, so no tick runs the Jacobian law (with it, seed 7's sleeve fold has
+    50+ such ticks: tests/test_mainjob.py) and the fold still happens."""
+    from topofold.system import run_system
+
+    modes: list[str] = []
+    result, _ = run_system(7, "truth", max_folds=1, use_jacobian=False,
+                           on_tick=lambda _s, ctrl: modes.append(ctrl.mode))
+    assert result.done and result.folds_used == 1
+    assert "jacobian" not in modes and modes.count("fallback") > 50

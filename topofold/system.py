@@ -29,7 +29,6 @@ from pathlib import Path
 from msgs_json import DeformationJacobian, TopoGraph, decode, encode
 from topofold.inprocess import DISTURBANCES, FeedbackSource, Nudge, RunResult, run_fold
 from topofold_control.controller import ControllerConfig, ControllerOutput, FoldController
-from topofold_control.law import LawConfig
 from topofold_control.planner import PlannerConfig
 from topofold_sim.scenarios import FlingConfig
 from topofold_sim.session import SessionConfig, SimSession
@@ -57,6 +56,10 @@ class SystemConfig:
     # a folder with forward.pt (and feedback.pt, else the committed one): "" = the committed
     # weights (topofold_dynamics.train.load_models)
     dynamics_weights: str = ""
+    # False: the controller gets no J_f, so it runs its fallback law (the grasp point on its
+    # own path), as FeedbackSource(jacobian="none") does for the truth: `bench fold
+    # --jacobian none`, the ablation of the learned Jacobian
+    jacobian: bool = True
 
 
 class SystemSource(FeedbackSource):
@@ -112,7 +115,8 @@ class SystemSource(FeedbackSource):
             self.last_drop = str(err)
             return None, None
         self.counts["frames"] += 1
-        jac = None if result.jacobian is None else _wire(result.jacobian)
+        jac = None if result.jacobian is None or not self.cfg.jacobian else \
+            _wire(result.jacobian)
         return _wire(result.corrected), jac
 
     def _perceive(self, session: SimSession, obs):
@@ -167,8 +171,8 @@ def run_system(seed: int, mode: str = "full", max_folds: int = 4, max_sim_s: flo
     body fold in one grasp between its corners or (``split_hem_fold``) one per corner; with
     ``render_cues`` the jacket's look has the render cues (``FlingConfig.render_cues``);
     ``perception_weights`` / ``dynamics_weights``: folders of other weights (see
-    :class:`SystemConfig`); ``use_jacobian=False``: the controller never uses J_f (the grasp
-    point on its own path, :class:`~topofold_control.law.LawConfig`)."""
+    :class:`SystemConfig`); ``use_jacobian=False``: the controller gets no J_f and runs its
+    fallback law (``SystemConfig.jacobian``)."""
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}: use one of {sorted(MODES)}")
     if disturb not in DISTURBANCES:
@@ -182,10 +186,10 @@ def run_system(seed: int, mode: str = "full", max_folds: int = 4, max_sim_s: flo
     perception, open_loop = MODES[mode]
     source = SystemSource(SystemConfig(perception=perception,
                                        perception_weights=perception_weights,
-                                       dynamics_weights=dynamics_weights))
+                                       dynamics_weights=dynamics_weights,
+                                       jacobian=use_jacobian))
     ctrl_cfg = ControllerConfig(open_loop=open_loop, planner=PlannerConfig(
-        max_folds=max_folds, split_hem_fold=split_hem_fold),
-        law=LawConfig(use_jacobian=use_jacobian))
+        max_folds=max_folds, split_hem_fold=split_hem_fold))
     session_cfg = SessionConfig(fling=FlingConfig(render_cues=render_cues))
     result = run_fold(seed, max_sim_s=max_sim_s, session_cfg=session_cfg,
                       controller_cfg=ctrl_cfg, log=log, source=source, garment=garment,

@@ -28,9 +28,6 @@ class LawConfig:
     feature_weight: float = 0.3  # rows of the feature nodes other than the grasped one
     max_condition: float = 1e3  # J_f above this: fallback
     max_speed_m_s: float = 0.25
-    # False: never use J_f, the grasp point always on its own path (the fallback): the
-    # ablation of the learned Jacobian (``bench fold --jacobian none``)
-    use_jacobian: bool = True
 
 
 @dataclass(frozen=True)
@@ -48,8 +45,7 @@ def jacobian_velocity(jac: np.ndarray | None, ds_f: np.ndarray, grasp_ds: np.nda
     cond = float("inf")
     mode: ControlMode = "fallback"
     v = np.asarray(grasp_ds, dtype=float) / dt
-    if cfg.use_jacobian and jac is not None and jac.shape == (ds_f.size, 3) and \
-            np.all(np.isfinite(jac)):
+    if jac is not None and jac.shape == (ds_f.size, 3) and np.all(np.isfinite(jac)):
         w = np.full(ds_f.size, cfg.feature_weight)
         if grasped_row is not None:
             w[3 * grasped_row:3 * grasped_row + 3] = 1.0
