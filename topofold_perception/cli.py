@@ -86,6 +86,12 @@ def add_train_arguments(verbs: argparse._SubParsersAction) -> None:
                    help="augmentation: zoom by a factor in [1 - S, 1 + S] (0: none)")
     p.add_argument("--seg-weight-power", type=float, default=d.seg_weight_power,
                    help="layer class weights = pixel frequency ** -POWER")
+    p.add_argument("--crop", action="store_true",
+                   help="top-down: train on the garment's box resampled to the input (the "
+                        "weights then run in two passes, frame then box)")
+    p.add_argument("--crop-prob", type=float, default=d.crop_prob,
+                   help="with --crop: the fraction of training frames cropped (the rest "
+                        "whole, for the first pass)")
     p.add_argument("--work-dir", type=Path, default=Path("runs/perception/train"),
                    help="where the resumable checkpoint is kept")
     p.add_argument("--init", type=Path, default=None,
@@ -141,7 +147,8 @@ def run_train(args: argparse.Namespace) -> int:
                           threads=args.threads, max_train_frames=args.max_train_frames,
                           heatmap_sigma_px=args.sigma, heatmap_loss=args.heatmap_loss,
                           seg_weight_power=args.seg_weight_power, rotate_deg=args.rotate_deg,
-                          scale_jitter=args.scale_jitter,
+                          scale_jitter=args.scale_jitter, crop=args.crop,
+                          crop_prob=args.crop_prob,
                           time_limit_s=args.time_limit_min * 60.0)
         changes = {k: v for k, v in (("heatmap_stride", args.heatmap_stride),
                                      ("depth", args.depth),

@@ -6,6 +6,8 @@
 Keypoints are in full-resolution image pixels (u right, v down, origin at the top-left corner);
 an image of another size than the network's input is resized to it and the keypoints scaled
 back. The segmentation is the argmax of the layer logits upsampled (bilinear) to H x W.
+Weights trained on crops (``crop`` stored with them) run top-down: a first pass on the frame
+finds the garment's box, a second reads the box (:mod:`topofold_perception.crop`).
 """
 
 from __future__ import annotations
@@ -18,8 +20,9 @@ import torch
 from torch.nn import functional
 
 from msgs_json import Keypoint
-from topofold_perception.models import TTA_FLIPS, PerceptionNet, from_checkpoint, predict_averaged
-from topofold_perception.peaks import PeakConfig, decode_peaks, to_image_pixels
+from topofold_perception.crop import CropConfig, box_placement, predict_with_crops
+from topofold_perception.models import TTA_FLIPS, PerceptionNet, from_checkpoint
+from topofold_perception.peaks import HeatmapPlacement, PeakConfig, decode_peaks
 from topofold_perception.types import KEYPOINT_TYPES, PerceptionOutput
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
@@ -45,15 +48,18 @@ def check_image(rgb: np.ndarray) -> np.ndarray:
 
 class Perceiver:
     """The keypoint + segmentation network with its peak decoder (one for every node type,
-    or one per type: ``peaks`` {type: PeakConfig}, every type of ``KEYPOINT_TYPES``) and its
-    test-time augmentation ``tta`` (a key of ``TTA_FLIPS``: outputs averaged over flips)."""
+    or one per type: ``peaks`` {type: PeakConfig}, every type of ``KEYPOINT_TYPES``), its
+    test-time augmentation ``tta`` (a key of ``TTA_FLIPS``: outputs averaged over flips) and
+    its ``crop`` (None: one pass on the whole frame)."""
 
     def __init__(self, model: PerceptionNet,
                  peaks: PeakConfig | dict[str, PeakConfig] | None = None,
-                 threads: int | None = None, tta: str = "none") -> None:
+                 threads: int | None = None, tta: str = "none",
+                 crop: CropConfig | None = None) -> None:
         if tta not in TTA_FLIPS:
             raise ValueError(f"test-time augmentation {tta!r}: use one of {sorted(TTA_FLIPS)}")
         self.tta = tta
+        self.crop = crop
         self.model = model.eval()
         if isinstance(peaks, dict):
             missing = set(KEYPOINT_TYPES) - set(peaks)
@@ -70,9 +76,9 @@ class Perceiver:
              peaks: PeakConfig | dict[str, PeakConfig] | None = None,
              threads: int | None = None, tta: str | None = None) -> Perceiver:
         """The network from ``weights_dir/perception.pt`` (default: the committed weights);
-        the decoder settings and test-time augmentation stored with it (per type where it
-        has them; a checkpoint without ``tta`` runs one pass) unless ``peaks`` / ``tta`` are
-        given."""
+        the decoder settings, test-time augmentation and crop stored with it (per type where
+        it has them; a checkpoint without ``tta`` runs one pass, one without ``crop`` reads
+        the whole frame) unless ``peaks`` / ``tta`` are given."""
         path = Path(weights_dir or WEIGHTS_DIR) / WEIGHTS_FILE
         if not path.is_file():
             raise FileNotFoundError(f"no perception weights at {path}; train them with "
@@ -83,39 +89,40 @@ class Perceiver:
             peaks = {k: PeakConfig(**v) for k, v in extra["peaks_by_type"].items()}
         elif peaks is None and extra.get("peaks"):
             peaks = PeakConfig(**extra["peaks"])
+        crop = CropConfig.from_dict(extra["crop"]) if extra.get("crop") else None
         return Perceiver(from_checkpoint(ckpt), peaks, threads,
-                         tta if tta is not None else extra.get("tta", "none"))
+                         tta if tta is not None else extra.get("tta", "none"), crop)
 
     @property
     def image_px(self) -> int:
         return self.model.cfg.image_px
 
     @torch.no_grad()
-    def forward(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def forward(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, HeatmapPlacement]:
         """(heatmaps [3, S/r, S/r] in [0, 1] (r: the model's ``heatmap_stride``), layer
-        logits [5, H, W]) for one image."""
+        logits [5, H, W], where the heatmaps lie in the image) for one image."""
         arr = check_image(rgb)
         h, w = arr.shape[:2]
         x = torch.from_numpy(arr).permute(2, 0, 1)[None].float() / 255.0
-        if (h, w) != (self.image_px, self.image_px):
-            x = functional.interpolate(x, size=(self.image_px, self.image_px), mode="bilinear",
-                              antialias=True, align_corners=False)
-        heat, layers = predict_averaged(self.model, x, self.tta)
+        size = self.image_px
+        if (h, w) != (size, size):
+            x = functional.interpolate(x, size=(size, size), mode="bilinear",
+                                       antialias=True, align_corners=False)
+        heat, layers, boxes = predict_with_crops(self.model, x, self.tta, self.crop)
         layers = functional.interpolate(layers, size=(h, w), mode="bilinear", align_corners=False)
-        return heat[0].numpy(), layers[0].numpy()
+        placement = box_placement(boxes[0], heat.shape[-1]).scaled(w / size, h / size)
+        return heat[0].numpy(), layers[0].numpy(), placement
 
     def run(self, rgb: np.ndarray) -> PerceptionOutput:
-        """Keypoints (full-resolution pixels), segmentation [H, W] uint8, heatmaps, timings."""
+        """Keypoints (full-resolution pixels), segmentation [H, W] uint8, heatmaps (with
+        where they lie in the image), timings."""
         t0 = time.perf_counter()
-        heat, logits = self.forward(rgb)
+        heat, logits, placement = self.forward(rgb)
         t1 = time.perf_counter()
-        h, w = np.asarray(rgb).shape[:2]
-        su, sv = w / heat.shape[2], h / heat.shape[1]
         keypoints = []
         for k, kind in enumerate(KEYPOINT_TYPES):
             for peak in decode_peaks(heat[k], self.peaks_by_type[kind]):
-                u, _ = to_image_pixels(peak.x, peak.y, su)
-                _, v = to_image_pixels(peak.x, peak.y, sv)
+                u, v = placement.to_image(peak.x, peak.y)
                 keypoints.append(Keypoint(type=kind, u=float(u), v=float(v),
                                           score=float(min(max(peak.value, 0.0), 1.0)),
                                           visible=True))
@@ -124,6 +131,7 @@ class Perceiver:
         t3 = time.perf_counter()
         return PerceptionOutput(keypoints=tuple(keypoints), segmentation=segmentation,
                                 heatmaps=heat.astype(np.float32),
+                                heatmap_placement=placement,
                                 timings_ms={"network": (t1 - t0) * 1e3,
                                             "peaks": (t2 - t1) * 1e3,
                                             "segmentation": (t3 - t2) * 1e3,

@@ -89,3 +89,26 @@ def to_heatmap_pixels(u: np.ndarray, v: np.ndarray, stride_px: float
                       ) -> tuple[np.ndarray, np.ndarray]:
     """The inverse of :func:`to_image_pixels`."""
     return np.asarray(u) / stride_px - 0.5, np.asarray(v) / stride_px - 0.5
+
+
+@dataclass(frozen=True)
+class HeatmapPlacement:
+    """Where a heatmap lies in its image: heatmap pixel (x, y) (centres at integers) is image
+    pixel (u0 + (x + 0.5) * su, v0 + (y + 0.5) * sv). The whole frame's heatmap has u0 = v0 =
+    0 and su, sv its stride; a crop's (:mod:`topofold_perception.crop`) is offset and finer."""
+
+    u0: float
+    v0: float
+    su: float
+    sv: float
+
+    @staticmethod
+    def whole(image_w: int, image_h: int, heat_w: int, heat_h: int) -> HeatmapPlacement:
+        return HeatmapPlacement(0.0, 0.0, image_w / heat_w, image_h / heat_h)
+
+    def to_image(self, x: float, y: float) -> tuple[float, float]:
+        return self.u0 + (x + 0.5) * self.su, self.v0 + (y + 0.5) * self.sv
+
+    def scaled(self, fu: float, fv: float) -> HeatmapPlacement:
+        """The same placement in an image resized by (fu, fv)."""
+        return HeatmapPlacement(self.u0 * fu, self.v0 * fv, self.su * fu, self.sv * fv)

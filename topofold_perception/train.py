@@ -32,6 +32,16 @@ import numpy as np
 import torch
 from torch.nn import functional
 
+from topofold_perception.crop import (
+    CropBox,
+    CropConfig,
+    box_placement,
+    crop_batch,
+    crop_labels,
+    garment_box,
+    jitter_box,
+    predict_with_crops,
+)
 from topofold_perception.data import ArraySplit, load_arrays
 from topofold_perception.evaluate import KeypointScore, SegmentationScore, truth_by_type
 from topofold_perception.models import (
@@ -40,9 +50,8 @@ from topofold_perception.models import (
     checkpoint,
     from_checkpoint,
     parameter_count,
-    predict_averaged,
 )
-from topofold_perception.peaks import PeakConfig, decode_peaks, to_image_pixels
+from topofold_perception.peaks import HeatmapPlacement, PeakConfig, decode_peaks
 from topofold_perception.types import KEYPOINT_TYPES, LAYER_CLASSES
 
 HEATMAP_LOSSES = ("bce", "focal")
@@ -72,6 +81,13 @@ class TrainConfig:
     time_limit_s: float = 0.0  # stop early after this much training time (0: none)
     rotate_deg: float = 0.0  # augmentation: a rotation by up to +-rotate_deg (0 = none)
     scale_jitter: float = 0.0  # and a zoom by a factor in [1 - s, 1 + s] (0 = none)
+    # Top-down crops (topofold_perception.crop): train on the garment's box resampled to the
+    # input (a fraction crop_prob of the frames; the rest whole, for the first pass), the box
+    # moved by up to crop_shift of its side and scaled by up to 1 +- crop_scale.
+    crop: bool = False
+    crop_prob: float = 0.75
+    crop_shift: float = 0.04
+    crop_scale: float = 0.1
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch < 1 or self.lr <= 0:
@@ -84,6 +100,10 @@ class TrainConfig:
             raise ValueError("seg_weight_power must be >= 0")
         if not 0 <= self.rotate_deg <= 180 or not 0 <= self.scale_jitter < 1:
             raise ValueError("rotate_deg must lie in [0, 180] and scale_jitter in [0, 1)")
+        if not 0 <= self.crop_prob <= 1 or not 0 <= self.crop_shift < 0.5 \
+                or not 0 <= self.crop_scale < 1:
+            raise ValueError("crop_prob must lie in [0, 1], crop_shift in [0, 0.5) and "
+                             "crop_scale in [0, 1)")
 
 
 @dataclass
@@ -156,10 +176,13 @@ def rotate_and_scale(rgb: np.ndarray, layers: np.ndarray, keypoints: np.ndarray,
 
 
 def augment(rgb: np.ndarray, layers: np.ndarray, keypoints: list[np.ndarray],
-            rng: np.random.Generator, rotate_deg: float = 0.0, scale_jitter: float = 0.0
+            rng: np.random.Generator, rotate_deg: float = 0.0, scale_jitter: float = 0.0,
+            crop: TrainConfig | None = None
             ) -> tuple[torch.Tensor, torch.Tensor, list[np.ndarray]]:
     """Flips, (optionally) rotation and zoom, and colour jitter of a batch: rgb [B, H, W, 3]
-    uint8 -> [B, 3, H, W] float, layers [B, H, W] -> long, keypoints moved to match."""
+    uint8 -> [B, 3, H, W] float, layers [B, H, W] -> long, keypoints moved to match; then,
+    with ``crop`` (a TrainConfig whose ``crop`` is on), the top-down crops of
+    :func:`crop_frames`."""
     b, h, w, _ = rgb.shape
     rgb, layers, kps = rgb.copy(), layers.copy(), [k.copy() for k in keypoints]
     for i in range(b):
@@ -187,7 +210,34 @@ def augment(rgb: np.ndarray, layers: np.ndarray, keypoints: list[np.ndarray],
     x = (mean + (x - mean) * contrast) * gain
     gen = torch.Generator().manual_seed(int(rng.integers(2**31)))
     x = x + noise * torch.randn(x.shape, generator=gen)
-    return x.clamp(0, 1), torch.from_numpy(layers.astype(np.int64)), kps
+    x, labels = x.clamp(0, 1), torch.from_numpy(layers.astype(np.int64))
+    if crop is not None and crop.crop:
+        return crop_frames(x, labels, kps, rng, crop)
+    return x, labels, kps
+
+
+def crop_frames(x: torch.Tensor, layers: torch.Tensor, keypoints: list[np.ndarray],
+                rng: np.random.Generator, cfg: TrainConfig
+                ) -> tuple[torch.Tensor, torch.Tensor, list[np.ndarray]]:
+    """A fraction ``cfg.crop_prob`` of the frames ``x`` [B, 3, S, S] replaced by the crop of
+    their garment's box as the run time draws it from the layer image (here the true one:
+    :func:`topofold_perception.crop.garment_box`), jittered (:func:`crop.jitter_box`); the
+    layers and keypoints (image pixels, [K, 3]) go with them, keypoints outside the crop
+    dropped. The others stay whole (the first pass sees whole frames)."""
+    size = x.shape[-1]
+    boxes = []
+    for i in range(len(x)):
+        box = None
+        if rng.random() < cfg.crop_prob:
+            box = garment_box(layers[i].numpy() > 0, CropConfig())
+        boxes.append(CropBox.whole(size) if box is None
+                     else jitter_box(box, rng, cfg.crop_shift, cfg.crop_scale))
+    out_kps = []
+    for box, kp in zip(boxes, keypoints, strict=True):
+        u, v = box.to_crop(kp[:, 0], kp[:, 1], size)
+        inside = (u >= 0) & (u < size) & (v >= 0) & (v < size)
+        out_kps.append(np.c_[u, v, kp[:, 2]].astype(np.float32)[inside])
+    return crop_batch(x, boxes), crop_labels(layers, boxes), out_kps
 
 
 def class_weights(layers: np.ndarray, power: float = 0.5) -> np.ndarray:
@@ -222,34 +272,35 @@ def losses(model: PerceptionNet, x: torch.Tensor, layers: torch.Tensor,
 
 
 @torch.no_grad()
-def predict(model: PerceptionNet, rgb: np.ndarray, batch: int = 16, tta: str = "none"
-            ) -> tuple[np.ndarray, np.ndarray]:
-    """Heatmaps [F, 3, h, w] in [0, 1] and layer ids [F, H, W] for uint8 images [F, H, W, 3]
-    (``tta``: the test-time flips averaged, :func:`models.predict_averaged`)."""
+def predict(model: PerceptionNet, rgb: np.ndarray, batch: int = 16, tta: str = "none",
+            crop: CropConfig | None = None
+            ) -> tuple[np.ndarray, np.ndarray, list[HeatmapPlacement]]:
+    """Heatmaps [F, 3, h, w] in [0, 1], layer ids [F, H, W] and where each heatmap lies in
+    its image, for uint8 images [F, H, W, 3] (H = W = the network's input; ``tta``: the
+    test-time flips averaged, :func:`models.predict_averaged`; ``crop``: top-down, as
+    :class:`topofold_perception.infer.Perceiver` runs such weights)."""
     model.eval()
-    heats, segs = [], []
+    heats, segs, places = [], [], []
     for k in range(0, len(rgb), batch):
         x = torch.from_numpy(rgb[k:k + batch]).permute(0, 3, 1, 2).float() / 255.0
-        heat, logits = predict_averaged(model, x, tta)
-        up = functional.interpolate(logits, size=x.shape[-2:], mode="bilinear",
-                                    align_corners=False)
+        heat, scores, boxes = predict_with_crops(model, x, tta, crop)
         heats.append(heat.numpy())
-        segs.append(up.argmax(1).numpy().astype(np.uint8))
-    return np.concatenate(heats), np.concatenate(segs)
+        segs.append(scores.argmax(1).numpy().astype(np.uint8))
+        places += [box_placement(b, heat.shape[-1]) for b in boxes]
+    return np.concatenate(heats), np.concatenate(segs), places
 
 
 def score(heats: np.ndarray, segs: np.ndarray, data: ArraySplit,
-          peaks: PeakConfig | dict[str, PeakConfig], image_px: int
+          peaks: PeakConfig | dict[str, PeakConfig], places: list[HeatmapPlacement]
           ) -> tuple[KeypointScore, SegmentationScore]:
-    """Keypoint and layer scores of predictions on ``data``; ``peaks``: one decoder for all
-    types or one per type."""
+    """Keypoint and layer scores of predictions on ``data`` (``places``: where each heatmap
+    lies, from :func:`predict`); ``peaks``: one decoder for all types or one per type."""
     ks, ss = KeypointScore(), SegmentationScore()
-    stride = image_px / heats.shape[-1]
     by_type = peaks if isinstance(peaks, dict) else dict.fromkeys(KEYPOINT_TYPES, peaks)
     for i in range(len(heats)):
         pred = {}
         for t, kind in enumerate(KEYPOINT_TYPES):
-            pts = [to_image_pixels(p.x, p.y, stride)
+            pts = [places[i].to_image(p.x, p.y)
                    for p in decode_peaks(heats[i, t], by_type[kind])]
             pred[kind] = np.asarray(pts).reshape(-1, 2)
         ks.add(pred, truth_by_type(data.keypoints[i]))
@@ -279,28 +330,27 @@ def _type_f1(kind: str, points: list, truths: list[dict[str, np.ndarray]]) -> fl
     return ks.prf(kind, 8.0)[2]
 
 
-def tune_peaks(heats: np.ndarray, segs: np.ndarray, data: ArraySplit, image_px: int
-               ) -> tuple[PeakConfig, float]:
+def tune_peaks(heats: np.ndarray, segs: np.ndarray, data: ArraySplit,
+               places: list[HeatmapPlacement]) -> tuple[PeakConfig, float]:
     """The (threshold, k_h) of a small grid with the best mean F1 at 8 px on ``data``."""
     best = (PeakConfig(), -1.0)
     for cfg in peak_grid():
-        f1 = mean_f1(score(heats, segs, data, cfg, image_px)[0])
+        f1 = mean_f1(score(heats, segs, data, cfg, places)[0])
         if f1 > best[1]:
             best = (cfg, f1)
     return best
 
 
-def tune_peaks_by_type(heats: np.ndarray, data: ArraySplit, image_px: int
+def tune_peaks_by_type(heats: np.ndarray, data: ArraySplit, places: list[HeatmapPlacement]
                        ) -> dict[str, PeakConfig]:
     """Per node type, the (threshold, k_h) of the grid with the best F1 at 8 px on ``data``
-    (ties: the first in grid order). ``heats`` [F, 3, h, w]."""
-    stride = image_px / heats.shape[-1]
+    (ties: the first in grid order). ``heats`` [F, 3, h, w], ``places`` where each lies."""
     truths = [truth_by_type(k) for k in data.keypoints]
     out = {}
     for t, kind in enumerate(KEYPOINT_TYPES):
         best = (PeakConfig(), -1.0)
         for cfg in peak_grid():
-            f1 = _type_f1(kind, [[to_image_pixels(p.x, p.y, stride)
+            f1 = _type_f1(kind, [[places[i].to_image(p.x, p.y)
                                   for p in decode_peaks(heats[i, t], cfg)]
                                  for i in range(len(heats))], truths)
             if f1 > best[1]:
@@ -314,9 +364,12 @@ DECODER_OBJECTIVES = ("f1", "extraction")
 
 def tune_peaks_for_extraction(heats: np.ndarray, segs: list[np.ndarray], frames: list,
                               start: dict[str, PeakConfig], rounds: int = 2,
-                              progress: bool = True) -> tuple[dict[str, PeakConfig], dict]:
+                              progress: bool = True,
+                              places: list[HeatmapPlacement] | None = None
+                              ) -> tuple[dict[str, PeakConfig], dict]:
     """Per node type, the (threshold, k_h) of the grid under which the most of ``frames``
-    (PerceptionFrames; their network outputs: heatmaps ``heats`` [F, 3, h, w] and layer
+    (PerceptionFrames; their network outputs: heatmaps ``heats`` [F, 3, h, w], where each
+    lies in its image ``places`` (default: the whole frame) and layer
     images ``segs`` [H, W] uint8 at the frames' resolution) assemble into a
     graph with the truth's structure (node counts per type and connected: the extraction
     success of :mod:`topofold_perception.evaluate_graph`); ties go to the higher F1@8px of
@@ -337,15 +390,15 @@ def tune_peaks_for_extraction(heats: np.ndarray, segs: list[np.ndarray], frames:
         key = (t, cfg)
         if key not in decoded:
             kind = KEYPOINT_TYPES[t]
-            decoded[key] = [[Keypoint(type=kind, u=to_image_pixels(p.x, p.y, su)[0],
-                                      v=to_image_pixels(p.x, p.y, sv)[1], score=p.value,
-                                      visible=True)
-                             for p in decode_peaks(heats[i, t], cfg)]
-                            for i, (su, sv) in enumerate(scales)]
+            decoded[key] = [[Keypoint(type=kind, u=u, v=v, score=p.value, visible=True)
+                             for p in decode_peaks(heats[i, t], cfg)
+                             for u, v in [places[i].to_image(p.x, p.y)]]
+                            for i in range(len(frames))]
         return decoded[key]
 
-    scales = [(f.rgb.shape[1] / heats.shape[3], f.rgb.shape[0] / heats.shape[2])
-              for f in frames]  # image pixels per heatmap pixel, as Perceiver.run maps them
+    if places is None:  # as Perceiver.run maps a whole frame's heatmaps
+        places = [HeatmapPlacement.whole(f.rgb.shape[1], f.rgb.shape[0], heats.shape[3],
+                                         heats.shape[2]) for f in frames]
     truths = [truth_by_type(np.array([(k.u, k.v, KEYPOINT_TYPES.index(k.type))
                                       for k in f.truth_keypoints()]).reshape(-1, 3))
               for f in frames]
@@ -453,6 +506,7 @@ def train(data_dirs: Path | list[Path], out_dir: Path, model_cfg: ModelConfig | 
     train_set = load_splits(data_dirs, "train", size, cfg.max_train_frames)
     val_set = load_splits(data_dirs, "val", size, cfg.val_frames)
     load_s = time.monotonic() - t_load
+    crop = CropConfig() if cfg.crop else None
     seg_w_np = class_weights(train_set.layers, cfg.seg_weight_power)
     seg_w = torch.from_numpy(seg_w_np)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -479,7 +533,7 @@ def train(data_dirs: Path | list[Path], out_dir: Path, model_cfg: ModelConfig | 
         idx = rng.integers(0, n, cfg.batch)
         x, layers, kps = augment(train_set.rgb[idx], train_set.layers[idx],
                                  [train_set.keypoints[i] for i in idx], rng,
-                                 cfg.rotate_deg, cfg.scale_jitter)
+                                 cfg.rotate_deg, cfg.scale_jitter, cfg)
         kp_loss, seg_loss = losses(model, x, layers, kps, cfg, seg_w)
         loss = kp_loss + cfg.seg_weight * seg_loss
         opt.zero_grad(set_to_none=True)
@@ -492,8 +546,8 @@ def train(data_dirs: Path | list[Path], out_dir: Path, model_cfg: ModelConfig | 
         bar.set_postfix(kp=f"{float(kp_loss):.4f}", seg=f"{float(seg_loss):.3f}")
         done = step + 1
         if done % cfg.val_every == 0 or done == cfg.steps:
-            heats, segs = predict(model, val_set.rgb)
-            ks, ss = score(heats, segs, val_set, PeakConfig(), size)
+            heats, segs, places = predict(model, val_set.rgb, crop=crop)
+            ks, ss = score(heats, segs, val_set, PeakConfig(), places)
             history.val_step.append(done)
             history.val_f1_8px.append(mean_f1(ks))
             history.val_miou.append(ss.mean_iou())
@@ -511,10 +565,10 @@ def train(data_dirs: Path | list[Path], out_dir: Path, model_cfg: ModelConfig | 
             break
     bar.close()
     wall = wall_before + time.monotonic() - t0
-    heats, segs = predict(model, val_set.rgb)
-    peaks, _ = tune_peaks(heats, segs, val_set, size)
-    peaks_by_type = tune_peaks_by_type(heats, val_set, size)
-    ks, ss = score(heats, segs, val_set, peaks_by_type, size)
+    heats, segs, places = predict(model, val_set.rgb, crop=crop)
+    peaks, _ = tune_peaks(heats, segs, val_set, places)
+    peaks_by_type = tune_peaks_by_type(heats, val_set, places)
+    ks, ss = score(heats, segs, val_set, peaks_by_type, places)
     val_f1 = mean_f1(ks)
     summary = {
         "command": train_command(data_dirs, out_dir, cfg, model_cfg, init),
@@ -530,6 +584,7 @@ def train(data_dirs: Path | list[Path], out_dir: Path, model_cfg: ModelConfig | 
     torch.save(checkpoint(model, {"peaks": asdict(peaks),
                                   "peaks_by_type": {k: asdict(v)
                                                     for k, v in peaks_by_type.items()},
+                                  "crop": crop.as_dict() if crop else None,
                                   "summary": _plain(summary)}),
                out_dir / "perception.pt")
     (out_dir / "train.json").write_text(json.dumps({**summary, "history": asdict(history)},
@@ -557,9 +612,11 @@ def retune_decoder(weights: Path, data_dirs: Path | list[Path], out_dir: Path,
     data_dirs = [Path(data_dirs)] if isinstance(data_dirs, str | Path) else list(data_dirs)
     tta = tta if tta is not None else ckpt.get("extra", {}).get("tta", "none")
     val_set = load_splits(data_dirs, "val", model.cfg.image_px, frames)
-    heats, segs = predict(model, val_set.rgb, tta=tta)
-    peaks, _ = tune_peaks(heats, segs, val_set, model.cfg.image_px)
-    peaks_by_type = tune_peaks_by_type(heats, val_set, model.cfg.image_px)
+    stored_crop = ckpt.get("extra", {}).get("crop")
+    crop = CropConfig.from_dict(stored_crop) if stored_crop else None
+    heats, segs, places = predict(model, val_set.rgb, tta=tta, crop=crop)
+    peaks, _ = tune_peaks(heats, segs, val_set, places)
+    peaks_by_type = tune_peaks_by_type(heats, val_set, places)
     decoder = {"command": f"topofold train perception --data "
                           f"{' '.join(map(str, data_dirs))} --init {weights} --out {out_dir} "
                           f"--tune-decoder-only --val-frames {frames} --tta {tta}"
@@ -569,7 +626,7 @@ def retune_decoder(weights: Path, data_dirs: Path | list[Path], out_dir: Path,
         from topofold_perception.data import read_frames
         from topofold_perception.infer import Perceiver
 
-        perceiver = Perceiver(model, tta=tta)
+        perceiver = Perceiver(model, tta=tta, crop=crop)
         picked, outs = [], []
         for d in data_dirs:
             for f in read_frames(d, "val"):
@@ -580,9 +637,9 @@ def retune_decoder(weights: Path, data_dirs: Path | list[Path], out_dir: Path,
                     break
         peaks_by_type, found = tune_peaks_for_extraction(
             np.stack([o.heatmaps for o in outs]), [o.segmentation for o in outs], picked,
-            peaks_by_type)
+            peaks_by_type, places=[o.heatmap_placement for o in outs])
         decoder.update({f"extraction_{k}": v for k, v in found.items()})
-    ks, ss = score(heats, segs, val_set, peaks_by_type, model.cfg.image_px)
+    ks, ss = score(heats, segs, val_set, peaks_by_type, places)
     decoder.update({"val_mean_f1_8px": mean_f1(ks), "val_mean_iou": ss.mean_iou(),
                     "peaks_by_type": {k: asdict(v) for k, v in peaks_by_type.items()}})
     extra = dict(ckpt.get("extra", {}))
@@ -607,6 +664,8 @@ def train_command(data_dirs: list[Path], out_dir: Path, cfg: TrainConfig,
              f"--depth {model_cfg.depth} --head-blocks {model_cfg.head_blocks}",
              f"--rotate-deg {cfg.rotate_deg:g} --scale-jitter {cfg.scale_jitter:g}",
              f"--seg-weight-power {cfg.seg_weight_power:g}"]
+    if cfg.crop:
+        parts.append(f"--crop --crop-prob {cfg.crop_prob:g}")
     if cfg.time_limit_s > 0:
         parts.append(f"--time-limit-min {cfg.time_limit_s / 60:g}")
     if init is not None:

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from msgs_json import GarmentTruth, Keypoint
+from topofold_perception.peaks import HeatmapPlacement
 
 LAYER_CLASSES: tuple[str, ...] = ("background", "sleeve", "body_0", "body_1", "body_2plus")
 KEYPOINT_TYPES: tuple[str, ...] = ("vertex", "crease", "sleeve")  # one heatmap each
@@ -69,6 +70,8 @@ class PerceptionOutput:
     keypoints: tuple[Keypoint, ...]  # decoded peaks, full-resolution pixels, score in [0, 1]
     segmentation: np.ndarray  # [H, W] uint8 LAYER_CLASSES ids, full resolution
     heatmaps: np.ndarray | None = None  # [3, h, w] float32 at the network's resolution
+    # where the heatmaps lie in the image (None: the whole frame); a crop's are offset
+    heatmap_placement: HeatmapPlacement | None = None
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
