@@ -1,0 +1,96 @@
+"""Where the keypoint network misses: recall at 8 px of the visible truth nodes by where they
+lie in the true layer image, on a perception dataset's split:
+
+    PYTHONPATH=. .venv/bin/python docs/results/scripts/recall_by_place.py DATA WEIGHTS... \
+        [--split test] [--edge-px 2.5]
+
+- **outline**: within ``--edge-px`` of the garment's silhouette (garment against background);
+- **layer edge**: not on the outline, within ``--edge-px`` of a boundary between two layer
+  classes inside the garment (a sleeve over the body, a flap's edge): the image shows an
+  edge there only where the render shades it;
+- **interior**: neither: a node in the middle of one layer class, where a same-coloured
+  fabric shows nothing to find it by (a fold's corner lying on the fabric under it).
+
+Also the share of truth nodes in each place. One-to-one matching, closest pairs first, as
+the eval's F1 (topofold_perception.evaluate.match_count). One line per (weights, type, place).
+"""
+import argparse
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from topofold_perception.data import read_frames
+from topofold_perception.infer import Perceiver
+from topofold_perception.types import KEYPOINT_TYPES
+
+PLACES = ("outline", "layer_edge", "interior")
+
+
+def matched_truths(pred: np.ndarray, truth: np.ndarray, radius: float) -> set[int]:
+    if len(pred) == 0 or len(truth) == 0:
+        return set()
+    d = np.linalg.norm(pred[:, None] - truth[None], axis=2)
+    i, j = np.nonzero(d <= radius)
+    used_p, used_t = set(), set()
+    for k in np.argsort(d[i, j], kind="stable"):
+        if i[k] not in used_p and j[k] not in used_t:
+            used_p.add(int(i[k]))
+            used_t.add(int(j[k]))
+    return used_t
+
+
+def edge_distance(labels: np.ndarray) -> np.ndarray:
+    """Pixels' distance to the nearest place where ``labels`` changes between neighbours."""
+    k = np.ones((3, 3), np.uint8)
+    lab = labels.astype(np.uint8)
+    edge = cv2.dilate(lab, k) != cv2.erode(lab, k)
+    return cv2.distanceTransform((~edge).astype(np.uint8), cv2.DIST_L2, 3)
+
+
+def place_of(u: float, v: float, outline: np.ndarray, layer: np.ndarray, px: float) -> str:
+    r = int(np.clip(v, 0, outline.shape[0] - 1))
+    c = int(np.clip(u, 0, outline.shape[1] - 1))
+    if outline[r, c] <= px:
+        return "outline"
+    return "layer_edge" if layer[r, c] <= px else "interior"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("data", type=Path)
+    parser.add_argument("weights", type=Path, nargs="+")
+    parser.add_argument("--split", default="test")
+    parser.add_argument("--edge-px", type=float, default=2.5)
+    parser.add_argument("--radius", type=float, default=8.0)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    frames = list(read_frames(args.data, args.split))
+    for w in args.weights:
+        perceiver = Perceiver.load(w)
+        hits = {(t, p): [0, 0] for t in KEYPOINT_TYPES for p in PLACES}
+        for f in frames:
+            out = perceiver.run(f.rgb)
+            outline = edge_distance(f.layers > 0)
+            layer = edge_distance(f.layers)
+            for t in KEYPOINT_TYPES:
+                truth = np.array([(k.u, k.v) for k in f.truth_keypoints() if k.type == t]
+                                 ).reshape(-1, 2)
+                pred = np.array([(k.u, k.v) for k in out.keypoints if k.type == t]
+                                ).reshape(-1, 2)
+                got = matched_truths(pred, truth, args.radius)
+                for j, (u, v) in enumerate(truth):
+                    h = hits[(t, place_of(u, v, outline, layer, args.edge_px))]
+                    h[0] += j in got
+                    h[1] += 1
+        for t in KEYPOINT_TYPES:
+            total = sum(hits[(t, p)][1] for p in PLACES)
+            for p in PLACES:
+                found, n = hits[(t, p)]
+                print(f"{w}  {t:6s}  {p:10s}  truth {n:5d} ({n / max(total, 1):5.1%})  "
+                      f"recall@{args.radius:g}px {found / max(n, 1):.3f}")
+
+
+if __name__ == "__main__":
+    main()
