@@ -77,7 +77,7 @@ def test_a_crop_reads_the_box_and_maps_pixels_both_ways() -> None:
 def test_heatmap_placement_of_a_box() -> None:
     """Heatmap cell (x, y) of a crop is the image pixel its centre covers."""
     box = CropBox(10.0, 20.0, 128.0)
-    place = box_placement(box, 64)  # a 256 input, stride 4: 2 crop px = 1 frame px ... x2
+    place = box_placement(box, 64)  # a 64-cell heatmap of a 128 px box: 2 px a cell
     u, v = place.to_image(0.0, 0.0)
     assert (u, v) == pytest.approx((10.0 + 1.0, 20.0 + 1.0))
     assert place.to_image(63.0, 63.0) == pytest.approx((10.0 + 127.0, 20.0 + 127.0))

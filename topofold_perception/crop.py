@@ -2,12 +2,13 @@
 
 ViTPose, the paper's keypoint model, is a top-down estimator: it sees a crop around its
 subject, not the whole frame. Here the jacket covers a third to a half of the overhead
-camera's width (its mask's larger side is 84-242 px of 256, median 133), so at the network's
+camera's width (its mask's larger side is 84-242 px of 256, median 133, over 218 frames of
+the perception dataset), so at the network's
 input most tokens see the table. The crop model runs the network twice: once on the whole
 frame, whose layer image gives the garment's box (:func:`garment_box`), then on that box
 resampled to the network's input size; its keypoints are mapped back to the frame and its
 layer scores pasted back into the box (background outside it). A folded jacket, where the
-creases and stacked layers are, is the smallest and gains the most (about 2x its pixels).
+creases and stacked layers are, is the smallest and gains the most (a zoom of about 2x).
 
 The resampling is one ``torch.nn.functional.grid_sample`` in both directions, the same
 function in training (:func:`crop_batch` on augmented frames) and at run time. Coordinates
@@ -178,18 +179,18 @@ def predict_with_crops(model: torch.nn.Module, x: torch.Tensor, tta: str = "none
                        crop: CropConfig | None = None
                        ) -> tuple[torch.Tensor, torch.Tensor, list[CropBox]]:
     """The network's outputs for frames ``x`` [B, 3, S, S] in [0, 1]: heatmap probabilities
-    [B, 3, h, w] (of the crop where there is one), layer scores [B, 5, S, S] in the frame,
-    and the box each heatmap was read from (the whole frame without ``crop``, or where the
-    first pass finds no garment). With ``crop``: a first pass on the frames, whose layer
-    image gives each garment's box (:func:`garment_box`), and a second on the crops."""
+    [B, 3, h, w] (of the crop where there is one), layer scores [B, 5, h', w'] covering the
+    frame (the network's own, at S/4, without ``crop``; pasted back at S with it: upsample
+    them to the size wanted), and the box each heatmap was read from (the whole frame
+    without ``crop``, or where the first pass finds no garment). With ``crop``: a first pass
+    on the frames, whose layer image gives each garment's box (:func:`garment_box`), and a
+    second on the crops."""
     from topofold_perception.models import predict_averaged
 
     size = x.shape[-1]
     heat, scores = predict_averaged(model, x, tta)
     if crop is None:
-        up = functional.interpolate(scores, size=(size, size), mode="bilinear",
-                                    align_corners=False)
-        return heat, up, [CropBox.whole(size)] * len(x)
+        return heat, scores, [CropBox.whole(size)] * len(x)
     first = functional.interpolate(scores, size=(size, size), mode="bilinear",
                                    align_corners=False).argmax(1).numpy() > 0
     boxes = [garment_box(m, crop) or CropBox.whole(size) for m in first]

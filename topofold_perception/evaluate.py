@@ -37,22 +37,29 @@ from topofold_perception.types import KEYPOINT_TYPES, LAYER_CLASSES
 RADII_PX = (4.0, 8.0)
 
 
-def match_count(pred: np.ndarray, truth: np.ndarray, radius_px: float) -> int:
-    """Matched pairs between predicted [N, 2] and truth [M, 2] pixels within ``radius_px``,
-    one-to-one, closest pairs first."""
+def matched_pairs(pred: np.ndarray, truth: np.ndarray, radius_px: float
+                  ) -> list[tuple[int, int]]:
+    """(prediction, truth) index pairs between predicted [N, 2] and truth [M, 2] pixels
+    within ``radius_px``, one-to-one, closest pairs first."""
     pred, truth = np.asarray(pred).reshape(-1, 2), np.asarray(truth).reshape(-1, 2)
     if len(pred) == 0 or len(truth) == 0:
-        return 0
+        return []
     d = np.linalg.norm(pred[:, None, :] - truth[None, :, :], axis=2)
     i, j = np.nonzero(d <= radius_px)
     order = np.argsort(d[i, j], kind="stable")
-    used_p, used_t = set(), set()
+    used_p, used_t, pairs = set(), set(), []
     for k in order:
         a, b = int(i[k]), int(j[k])
         if a not in used_p and b not in used_t:
             used_p.add(a)
             used_t.add(b)
-    return len(used_p)
+            pairs.append((a, b))
+    return pairs
+
+
+def match_count(pred: np.ndarray, truth: np.ndarray, radius_px: float) -> int:
+    """How many of :func:`matched_pairs` there are."""
+    return len(matched_pairs(pred, truth, radius_px))
 
 
 class KeypointScore:

@@ -82,7 +82,7 @@ def _centroid(heatmap: np.ndarray, x: int, y: int) -> tuple[float, float]:
 def to_image_pixels(x: float, y: float, stride_px: float) -> tuple[float, float]:
     """Heatmap pixel (centres at integers) -> image pixel (u, v), origin at the image's
     top-left corner: heatmap cell j covers image columns [j * stride, (j + 1) * stride)."""
-    return (x + 0.5) * stride_px, (y + 0.5) * stride_px
+    return HeatmapPlacement(0.0, 0.0, stride_px, stride_px).to_image(x, y)
 
 
 def to_heatmap_pixels(u: np.ndarray, v: np.ndarray, stride_px: float

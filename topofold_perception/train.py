@@ -284,8 +284,10 @@ def predict(model: PerceptionNet, rgb: np.ndarray, batch: int = 16, tta: str = "
     for k in range(0, len(rgb), batch):
         x = torch.from_numpy(rgb[k:k + batch]).permute(0, 3, 1, 2).float() / 255.0
         heat, scores, boxes = predict_with_crops(model, x, tta, crop)
+        up = functional.interpolate(scores, size=x.shape[-2:], mode="bilinear",
+                                    align_corners=False)
         heats.append(heat.numpy())
-        segs.append(scores.argmax(1).numpy().astype(np.uint8))
+        segs.append(up.argmax(1).numpy().astype(np.uint8))
         places += [box_placement(b, heat.shape[-1]) for b in boxes]
     return np.concatenate(heats), np.concatenate(segs), places
 

@@ -12,7 +12,7 @@ lie in the true layer image, on a perception dataset's split:
   fabric shows nothing to find it by (a fold's corner lying on the fabric under it).
 
 Also the share of truth nodes in each place. One-to-one matching, closest pairs first, as
-the eval's F1 (topofold_perception.evaluate.match_count). One line per (weights, type, place).
+the eval's F1 (topofold_perception.evaluate.matched_pairs). One line per (weights, type, place).
 """
 import argparse
 from pathlib import Path
@@ -22,23 +22,11 @@ import numpy as np
 import torch
 
 from topofold_perception.data import read_frames
+from topofold_perception.evaluate import matched_pairs
 from topofold_perception.infer import Perceiver
 from topofold_perception.types import KEYPOINT_TYPES
 
 PLACES = ("outline", "layer_edge", "interior")
-
-
-def matched_truths(pred: np.ndarray, truth: np.ndarray, radius: float) -> set[int]:
-    if len(pred) == 0 or len(truth) == 0:
-        return set()
-    d = np.linalg.norm(pred[:, None] - truth[None], axis=2)
-    i, j = np.nonzero(d <= radius)
-    used_p, used_t = set(), set()
-    for k in np.argsort(d[i, j], kind="stable"):
-        if i[k] not in used_p and j[k] not in used_t:
-            used_p.add(int(i[k]))
-            used_t.add(int(j[k]))
-    return used_t
 
 
 def edge_distance(labels: np.ndarray) -> np.ndarray:
@@ -79,7 +67,7 @@ def main() -> None:
                                  ).reshape(-1, 2)
                 pred = np.array([(k.u, k.v) for k in out.keypoints if k.type == t]
                                 ).reshape(-1, 2)
-                got = matched_truths(pred, truth, args.radius)
+                got = {j for _, j in matched_pairs(pred, truth, args.radius)}
                 for j, (u, v) in enumerate(truth):
                     h = hits[(t, place_of(u, v, outline, layer, args.edge_px))]
                     h[0] += j in got
