@@ -135,7 +135,9 @@ def test_decoder_tuned_for_extraction_drops_a_spurious_peak(sim_run) -> None:
 
 def test_assembly_geometry_is_on_the_table(sim_run) -> None:
     frame = sim_run[0]["fling"]
-    ex = assemble_output(truth_output(frame), frame.camera)
+    # the truth's own pixels (a sleeve run evened out moves its middle nodes off them)
+    ex = assemble_output(truth_output(frame), frame.camera,
+                         AssemblyConfig(even_sleeve_runs=False))
     truth = {tuple(np.round(n.pixel, 3)): n for n in frame.truth.nodes}
     errors = [np.linalg.norm(np.subtract(n.p[:2], truth[tuple(np.round(n.pixel, 3))].p[:2]))
               for n in ex.graph.nodes]
@@ -279,6 +281,34 @@ def test_surplus_sleeve_detections_are_thinned_into_one_run() -> None:
     assert ex2.ok, ex2.failure
     run = next(r for r in ex2.graph.regions if r.kind == "sleeve")
     assert ex2.graph.node(run.nodes[-1]).pixel[0] == 267.0
+
+
+def test_a_whole_sleeve_run_places_its_middle_nodes_at_equal_arc_length() -> None:
+    """The sleeve's samples are equally spaced along its axis and the heatmap's ridge places
+    them least well along it: a run of max_run_nodes sleeve nodes keeps its armhole and cuff
+    and evens out the nodes between along the run (even_sleeve_runs); a shorter run, where a
+    node may be missing, and a run with a crease keep the peaks' pixels."""
+    from topofold_perception.assembly import even_along
+
+    bent = np.array([[0.0, 0.0], [1.0, 0.0], [3.0, 0.0], [3.0, 3.0]])
+    np.testing.assert_allclose(even_along(bent), [[0, 0], [2, 0], [3, 1], [3, 3]])
+    np.testing.assert_array_equal(even_along(np.zeros((3, 2))), np.zeros((3, 2)))
+    seg = _canvas()
+    seg[60:200, 60:180] = BODY_0
+    seg[120:137, 180:262] = SLEEVE
+    corners = [kp("vertex", 61, 61), kp("vertex", 179, 61), kp("vertex", 179, 199),
+               kp("vertex", 61, 199)]
+
+    def run_us(us: list[float], cfg: AssemblyConfig | None = None) -> list[float]:
+        ex = assemble(corners + [kp("sleeve", u, 128) for u in us], seg, CAMERA, cfg)
+        assert ex.ok, ex.failure
+        (run,) = [r for r in ex.graph.regions if r.kind == "sleeve"]
+        return [ex.graph.node(n).pixel[0] for n in run.nodes]
+
+    np.testing.assert_allclose(run_us([181, 191, 236, 259]), [181, 207, 233, 259])
+    assert run_us([181, 191, 236, 259], AssemblyConfig(even_sleeve_runs=False)) == \
+        [181, 191, 236, 259]
+    assert run_us([181, 215, 259]) == [181, 215, 259]  # three nodes: one may be hidden
 
 
 def test_sleeve_runs_hold_at_most_max_run_creases_crease_nodes() -> None:

@@ -86,6 +86,11 @@ class AssemblyConfig:
     # frame fails as ``unassigned_keypoint``, as before)
     drop_unplaced_creases: bool = True
     sleeve_gap_px: float = 60.0  # the longest step between two nodes of one sleeve run
+    # A run of exactly ``max_run_nodes`` sleeve nodes (a whole sleeve, no crease) keeps its root
+    # and cuff and places the nodes between at equal arc length along the run: the sleeve's
+    # samples are equally spaced along its axis, and the heatmap's ridge along the sleeve
+    # places them least well along it (False: the peaks' own pixels)
+    even_sleeve_runs: bool = True
     fabric_fraction: float = 0.6  # of a sleeve step's segment that must lie on sleeve fabric
     off_garment_px: float = 8.0  # keypoints farther than this from the garment are dropped
     min_region_nodes: int = 2  # a body outline needs at least this many keypoints
@@ -503,6 +508,11 @@ def _build(ctx: _Ctx, groups: list[list[Piece]], links: dict[int, tuple[int, int
                      f"keypoints on its contour ({len(kept)} kept, {len(dropped)} dropped): "
                      "retry on the next frame", kept, dropped)
     sleeve_union = ctx.seg == SLEEVE
+    if cfg.even_sleeve_runs:
+        uv = uv.copy()
+        for run in runs:
+            if len(run) == cfg.max_run_nodes and all(types[i] == "sleeve" for i in run):
+                uv[run] = even_along(uv[run])
     for run in runs:
         parts.extend(_split_run(run, types, len(parts), outer_contour(
             _run_mask(sleeve_union, run, uv))))
@@ -733,6 +743,17 @@ def sleeve_path_cover(ids: list[int], uv: np.ndarray, types: list[str], fabric: 
         runs.append([ids[k] for k in path])
         mask = prev
     return runs[::-1]
+
+
+def even_along(points: np.ndarray) -> np.ndarray:
+    """The polyline ``points`` [K, 2] with its first and last point kept and the ones between
+    moved along it to equal arc length (a degenerate polyline is returned as it is)."""
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    if cum[-1] <= 0:
+        return points.copy()
+    s = np.linspace(0.0, cum[-1], len(points))
+    return np.stack([np.interp(s, cum, points[:, 0]), np.interp(s, cum, points[:, 1])], axis=1)
 
 
 def _run_mask(sleeve: np.ndarray, run: list[int], uv: np.ndarray) -> np.ndarray:
