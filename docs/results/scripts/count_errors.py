@@ -2,13 +2,16 @@
 dataset's split:
 
     PYTHONPATH=. .venv/bin/python docs/results/scripts/count_errors.py DATA WEIGHTS... \
-        [--split test]
+        [--split test] [--set FIELD=VALUE ...]
+
+(``--set``: AssemblyConfig fields, e.g. ``--set even_sleeve_runs=false``.)
 
 Per type, the share of frames whose assembled graph has that type's visible node count equal
 to the truth's, and the signed count error's distribution; then how many frames have every
 type right (the eval's counts_equal) and how many miss on one type only (which one).
 """
 import argparse
+import dataclasses
 from collections import Counter
 from pathlib import Path
 
@@ -16,8 +19,9 @@ import numpy as np
 import torch
 
 from msgs_json import NODE_TYPES
+from topofold_perception.assembly import AssemblyConfig, assemble_output
 from topofold_perception.data import read_frames
-from topofold_perception.evaluate_graph import METHODS, visible_counts
+from topofold_perception.evaluate_graph import visible_counts
 from topofold_perception.infer import Perceiver
 
 
@@ -26,17 +30,25 @@ def main() -> None:
     parser.add_argument("data", type=Path)
     parser.add_argument("weights", type=Path, nargs="+")
     parser.add_argument("--split", default="test")
+    parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE")
     args = parser.parse_args()
+    fields = {f.name: f.type for f in dataclasses.fields(AssemblyConfig)}
+    overrides = {}
+    for item in args.set:
+        name, _, value = item.partition("=")
+        kind = fields[name]
+        overrides[name] = (value.lower() in ("1", "true", "yes") if kind in (bool, "bool")
+                           else float(value) if kind in (float, "float") else int(value))
+    cfg = AssemblyConfig(**overrides)
     torch.set_num_threads(1)
     frames = list(read_frames(args.data, args.split))
-    extract = METHODS["assembly (ours)"]
     for w in args.weights:
         perceiver = Perceiver.load(w)
         err: dict[str, list[int]] = {t: [] for t in NODE_TYPES}
         only = Counter()
-        failed = 0
+        failed = counts_all = 0
         for f in frames:
-            ex = extract(perceiver.run(f.rgb), f)
+            ex = assemble_output(perceiver.run(f.rgb), f.camera, cfg)
             if ex.graph is None:
                 failed += 1
                 continue
@@ -48,7 +60,9 @@ def main() -> None:
                 if counts.get(t, 0) != truth[t]:
                     wrong.append(t)
             only["+".join(wrong) or "none"] += 1
-        print(f"{w}: {len(frames)} frames, {failed} failed extractions")
+            counts_all += not wrong
+        print(f"{w} ({overrides or 'default assembly'}): {len(frames)} frames, {failed} failed "
+              f"extractions, {counts_all} with every count right")
         for t in NODE_TYPES:
             e = np.asarray(err[t])
             print(f"  {t:6s} count equal {np.mean(e == 0):.3f}  under {np.mean(e < 0):.3f}  "
