@@ -26,7 +26,9 @@ Steps (pixels are full-resolution image pixels, ``topofold_perception.types``):
    pair of detections left out, and the graph assembled again without them.
 4. **Connection along contours**: a body region's nodes are ordered along its outline (with the
    regions folded over it: its own crease nodes lie on the flap's edge) and joined in a ring; a
-   sleeve run is a chain, root first.
+   sleeve run is a chain, root first. A whole sleeve's run (``max_run_nodes`` sleeve nodes, no
+   crease) places the nodes between its armhole and cuff at equal arc length along it
+   (``even_sleeve_runs``).
 5. **3D** on the table plane: ``CameraModel.pixel_to_table`` at the height h = (fabric layers
    under the top fabric at the node's pixel) x ``fabric_thickness_m``; a simplification (the
    segmentation counts layers, not millimetres); the corrective model refines h.
