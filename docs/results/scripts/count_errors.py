@@ -10,26 +10,23 @@ Per type, the share of frames whose assembled graph has that type's visible node
 to the truth's, and the signed count error's distribution; then how many frames have every
 type right (the eval's counts_equal) and how many miss on one type only (which one).
 """
-import argparse
 import dataclasses
+import sys
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from msgs_json import NODE_TYPES
 from topofold_perception.assembly import AssemblyConfig, assemble_output
-from topofold_perception.data import read_frames
 from topofold_perception.evaluate_graph import visible_counts
-from topofold_perception.infer import Perceiver
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import network_outputs  # noqa: E402
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser()
-    parser.add_argument("data", type=Path)
-    parser.add_argument("weights", type=Path, nargs="+")
-    parser.add_argument("--split", default="test")
+    parser = network_outputs.parser()
     parser.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE")
     args = parser.parse_args()
     fields = {f.name: f.type for f in dataclasses.fields(AssemblyConfig)}
@@ -40,15 +37,13 @@ def main() -> None:
         overrides[name] = (value.lower() in ("1", "true", "yes") if kind in (bool, "bool")
                            else float(value) if kind in (float, "float") else int(value))
     cfg = AssemblyConfig(**overrides)
-    torch.set_num_threads(1)
-    frames = list(read_frames(args.data, args.split))
-    for w in args.weights:
-        perceiver = Perceiver.load(w)
+    for w, outputs in network_outputs.by_weights(args.data, args.split, args.weights):
         err: dict[str, list[int]] = {t: [] for t in NODE_TYPES}
         only = Counter()
-        failed = counts_all = 0
-        for f in frames:
-            ex = assemble_output(perceiver.run(f.rgb), f.camera, cfg)
+        failed = counts_all = n_frames = 0
+        for f, out in outputs:
+            n_frames += 1
+            ex = assemble_output(out, f.camera, cfg)
             if ex.graph is None:
                 failed += 1
                 continue
@@ -61,7 +56,7 @@ def main() -> None:
                     wrong.append(t)
             only["+".join(wrong) or "none"] += 1
             counts_all += not wrong
-        print(f"{w} ({overrides or 'default assembly'}): {len(frames)} frames, {failed} failed "
+        print(f"{w} ({overrides or 'default assembly'}): {n_frames} frames, {failed} failed "
               f"extractions, {counts_all} with every count right")
         for t in NODE_TYPES:
             e = np.asarray(err[t])

@@ -2,40 +2,39 @@
 visible nodes, per type, at 4 and 8 px, with the sleeve runs' nodes evened out along the run
 and without (``AssemblyConfig.even_sleeve_runs``), on the same network outputs:
 
-    PYTHONPATH=. .venv/bin/python docs/results/scripts/graph_node_f1.py DATA WEIGHTS \
+    PYTHONPATH=. .venv/bin/python docs/results/scripts/graph_node_f1.py DATA WEIGHTS... \
         [--split test]
 
 One-to-one matching, closest pairs first, as the eval's F1
 (topofold_perception.evaluate.matched_pairs). Frames whose extraction fails count their truth
 nodes as missed.
 """
-import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from msgs_json import NODE_TYPES
 from topofold_perception.assembly import AssemblyConfig, assemble_output
-from topofold_perception.data import read_frames
 from topofold_perception.evaluate import matched_pairs
-from topofold_perception.infer import Perceiver
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import network_outputs  # noqa: E402
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser()
-    parser.add_argument("data", type=Path)
-    parser.add_argument("weights", type=Path)
-    parser.add_argument("--split", default="test")
-    args = parser.parse_args()
-    torch.set_num_threads(1)
-    perceiver = Perceiver.load(args.weights)
+    args = network_outputs.parser().parse_args()
     variants = {"peaks' pixels": AssemblyConfig(even_sleeve_runs=False),
                 "sleeve runs evened": AssemblyConfig(even_sleeve_runs=True)}
     radii = (4.0, 8.0)
+    for w, outputs in network_outputs.by_weights(args.data, args.split, args.weights):
+        report(w, args, variants, radii, outputs)
+
+
+def report(w: Path, args, variants: dict[str, AssemblyConfig], radii: tuple[float, ...],
+           outputs) -> None:
     tally = {(v, t, r): [0, 0, 0] for v in variants for t in NODE_TYPES for r in radii}
-    for f in read_frames(args.data, args.split):
-        out = perceiver.run(f.rgb)
+    for f, out in outputs:
         truth = {t: np.array([n.pixel for n in f.truth.nodes if n.type == t and n.visible
                               and n.pixel is not None]).reshape(-1, 2) for t in NODE_TYPES}
         for name, cfg in variants.items():
@@ -49,7 +48,7 @@ def main() -> None:
                     cell[0] += len(matched_pairs(ours, truth[t], r))
                     cell[1] += len(ours)
                     cell[2] += len(truth[t])
-    print(f"{args.weights} on {args.data} {args.split}: graph nodes against visible truth nodes")
+    print(f"{w} on {args.data} {args.split}: graph nodes against visible truth nodes")
     print("variant              type    f1_4px  f1_8px")
     for name in variants:
         for t in NODE_TYPES:

@@ -14,17 +14,17 @@ lie in the true layer image, on a perception dataset's split:
 Also the share of truth nodes in each place. One-to-one matching, closest pairs first, as
 the eval's F1 (topofold_perception.evaluate.matched_pairs). One line per (weights, type, place).
 """
-import argparse
+import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
-import torch
 
-from topofold_perception.data import read_frames
 from topofold_perception.evaluate import matched_pairs
-from topofold_perception.infer import Perceiver
 from topofold_perception.types import KEYPOINT_TYPES
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import network_outputs  # noqa: E402
 
 PLACES = ("outline", "layer_edge", "interior")
 
@@ -46,20 +46,13 @@ def place_of(u: float, v: float, outline: np.ndarray, layer: np.ndarray, px: flo
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser()
-    parser.add_argument("data", type=Path)
-    parser.add_argument("weights", type=Path, nargs="+")
-    parser.add_argument("--split", default="test")
+    parser = network_outputs.parser()
     parser.add_argument("--edge-px", type=float, default=2.5)
     parser.add_argument("--radius", type=float, default=8.0)
     args = parser.parse_args()
-    torch.set_num_threads(1)
-    frames = list(read_frames(args.data, args.split))
-    for w in args.weights:
-        perceiver = Perceiver.load(w)
+    for w, outputs in network_outputs.by_weights(args.data, args.split, args.weights):
         hits = {(t, p): [0, 0] for t in KEYPOINT_TYPES for p in PLACES}
-        for f in frames:
-            out = perceiver.run(f.rgb)
+        for f, out in outputs:
             outline = edge_distance(f.layers > 0)
             layer = edge_distance(f.layers)
             for t in KEYPOINT_TYPES:

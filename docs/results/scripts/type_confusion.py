@@ -8,32 +8,25 @@ Per truth type, the share of its nodes whose nearest peak of each type lies with
 ``--radius`` px (a node can have peaks of several types near it), and the share with none
 near: a crease found as a vertex is a type error, a crease with no peak near is a miss.
 """
-import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from topofold_perception.data import read_frames
-from topofold_perception.infer import Perceiver
 from topofold_perception.types import KEYPOINT_TYPES
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import network_outputs  # noqa: E402
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser()
-    parser.add_argument("data", type=Path)
-    parser.add_argument("weights", type=Path, nargs="+")
-    parser.add_argument("--split", default="test")
+    parser = network_outputs.parser()
     parser.add_argument("--radius", type=float, default=8.0)
     args = parser.parse_args()
-    torch.set_num_threads(1)
-    frames = list(read_frames(args.data, args.split))
-    for w in args.weights:
-        perceiver = Perceiver.load(w)
+    for w, outputs in network_outputs.by_weights(args.data, args.split, args.weights):
         near = {t: {p: 0 for p in (*KEYPOINT_TYPES, "none")} for t in KEYPOINT_TYPES}
         count = {t: 0 for t in KEYPOINT_TYPES}
-        for f in frames:
-            out = perceiver.run(f.rgb)
+        for f, out in outputs:
             peaks = {p: np.array([(k.u, k.v) for k in out.keypoints if k.type == p]
                                  ).reshape(-1, 2) for p in KEYPOINT_TYPES}
             for k in f.truth_keypoints():
