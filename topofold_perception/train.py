@@ -545,7 +545,7 @@ def train(data_dirs: Path | list[Path], out_dir: Path, model_cfg: ModelConfig | 
         history.step.append(step)
         history.kp_loss.append(kp_loss.item())
         history.seg_loss.append(seg_loss.item())
-        bar.set_postfix(kp=f"{float(kp_loss):.4f}", seg=f"{float(seg_loss):.3f}")
+        bar.set_postfix(kp=f"{history.kp_loss[-1]:.4f}", seg=f"{history.seg_loss[-1]:.3f}")
         done = step + 1
         if done % cfg.val_every == 0 or done == cfg.steps:
             heats, segs, places = predict(model, val_set.rgb, crop=crop)
