@@ -465,16 +465,18 @@ def _lr(step: int, cfg: TrainConfig) -> float:
 
 def load_splits(data_dirs: list[Path], split: str, size_px: int, limit: int = 0
                 ) -> ArraySplit:
-    """``split`` of every dataset in ``data_dirs``, concatenated (at most ``limit`` frames)."""
-    parts = [load_arrays(d, split, size_px, limit) for d in data_dirs]
-    out = ArraySplit(rgb=np.concatenate([p.rgb for p in parts]),
-                     layers=np.concatenate([p.layers for p in parts]),
-                     keypoints=[k for p in parts for k in p.keypoints],
-                     kinds=[k for p in parts for k in p.kinds])
-    if limit and len(out.rgb) > limit:
-        out = ArraySplit(out.rgb[:limit], out.layers[:limit], out.keypoints[:limit],
-                         out.kinds[:limit])
-    return out
+    """``split`` of every dataset in ``data_dirs``, concatenated (at most ``limit`` frames:
+    the first ones, in the order of ``data_dirs``; a dataset past the limit is not read)."""
+    parts: list[ArraySplit] = []
+    for d in data_dirs:
+        left = limit - sum(len(p.rgb) for p in parts) if limit else 0
+        if limit and left <= 0:
+            break
+        parts.append(load_arrays(d, split, size_px, left))
+    return ArraySplit(rgb=np.concatenate([p.rgb for p in parts]),
+                      layers=np.concatenate([p.layers for p in parts]),
+                      keypoints=[k for p in parts for k in p.keypoints],
+                      kinds=[k for p in parts for k in p.kinds])
 
 
 def train(data_dirs: Path | list[Path], out_dir: Path, model_cfg: ModelConfig | None = None,
