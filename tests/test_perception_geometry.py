@@ -411,6 +411,30 @@ def test_forward_backward_rejects_an_occluded_node() -> None:
     assert t[1].visible and np.linalg.norm(np.subtract(t[1].pixel, points[1])) < 0.3
 
 
+def test_a_lost_node_found_far_from_where_it_was_held_stays_lost() -> None:
+    """Fabric under an occluder mostly stays put: a node found again farther than
+    ``max_reacquire_px`` from where it was held is not taken back (the eval's folds:
+    Lucas-Kanade from the last-seen image landed 28 px off on the same fabric)."""
+    noise = np.random.default_rng(3).integers(0, 255, (32, 32, 3), dtype=np.uint8)
+    base = cv2.GaussianBlur(cv2.resize(noise, (256, 256), interpolation=cv2.INTER_CUBIC),
+                            (15, 15), 0)  # coarse: Lucas-Kanade reaches 12 px
+    point = (128.0, 128.0)
+    occluded = base.copy()
+    occluded[100:156, 100:156] = 0
+    moved = cv2.warpAffine(base, np.float32([[1, 0, 12], [0, 1, 0]]), (256, 256),
+                           borderMode=cv2.BORDER_REFLECT)  # came back 12 px to the right
+    found = {}
+    for limit in (0.0, 8.0):
+        tracker = NodeTracker(CAMERA, TrackerConfig(max_reacquire_px=limit))
+        tracker.seed(_graph([point]), base)
+        assert not tracker.update(occluded).tracks[0].visible
+        found[limit] = tracker.update(moved).tracks[0]
+    assert found[0.0].visible  # no limit: taken 12 px away
+    assert np.linalg.norm(np.subtract(found[0.0].pixel, (140.0, 128.0))) < 0.5
+    assert not found[8.0].visible and found[8.0].pixel == pytest.approx(point)
+    assert TrackerConfig().max_reacquire_px == 8.0
+
+
 def test_tracker_on_a_sim_fold(sim_run) -> None:
     _, ticks = sim_run
     stats = track_episode(ticks, CAMERA)
@@ -443,6 +467,8 @@ def test_tracked_graph_moves_the_observed_graph(sim_run) -> None:
 def test_tracker_config_and_inputs_are_checked() -> None:
     with pytest.raises(ValueError, match="odd"):
         TrackerConfig(window_px=20)
+    with pytest.raises(ValueError, match="max_reacquire_px"):
+        TrackerConfig(max_reacquire_px=-1.0)
     tracker = NodeTracker(CAMERA)
     with pytest.raises(RuntimeError, match="before seed"):
         tracker.update(_texture())

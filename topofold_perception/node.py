@@ -346,6 +346,7 @@ class TrackerNodeConfig:
     window_px: int = TrackerConfig.window_px
     pyramid_levels: int = TrackerConfig.pyramid_levels
     fb_max_px: float = TrackerConfig.fb_max_px
+    max_reacquire_px: float = TrackerConfig.max_reacquire_px
     image_buffer: int = 30  # recent images kept to seed a graph at its own image
     R_cam_table: tuple[float, ...] = SIM_R_CAM_TABLE
     t_cam_table: tuple[float, ...] = SIM_T_CAM_TABLE
@@ -360,7 +361,8 @@ class TrackerNode(_PerceptionNode):
         self._pose = self._table_pose(cfg)
         self._tracker_cfg = TrackerConfig(window_px=int(cfg.window_px),
                                           pyramid_levels=int(cfg.pyramid_levels),
-                                          fb_max_px=float(cfg.fb_max_px))
+                                          fb_max_px=float(cfg.fb_max_px),
+                                          max_reacquire_px=float(cfg.max_reacquire_px))
         self._tracker: NodeTracker | None = None
         self._images: deque[tuple[int, np.ndarray]] = deque(maxlen=max(1, cfg.image_buffer))
         self._seq = 0

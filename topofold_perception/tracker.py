@@ -54,6 +54,13 @@ class TrackerConfig:
     # the render cues); 0.9 holds the node instead (docs/results/perception.md, session 19).
     min_seed_ncc: float = 0.9
     max_seed_colour_diff: float = 20.0
+    # A lost node found again farther than this from where it was held stays lost (0: no
+    # limit). Fabric under an occluder mostly stays where it was (the eval's folds: a truth
+    # node hidden 2-20 ticks comes back within 4.4 px at p90), while Lucas-Kanade from the
+    # image a node was last seen in can land on like fabric a fold's width away (28 px, and
+    # held there for a whole fold). 8 px at the sim's 256 px: chosen on folds 90000..90003
+    # (docs/results/perception.md, session 27); scale it with the image.
+    max_reacquire_px: float = 8.0
 
     def __post_init__(self) -> None:
         for name in ("window_px", "patch_px"):
@@ -61,8 +68,9 @@ class TrackerConfig:
                 raise ValueError(f"{name} must be odd and >= 3, got {getattr(self, name)}")
         if not 0 <= self.pyramid_levels <= 6 or self.max_iterations < 1:
             raise ValueError("pyramid_levels must be in 0..6 and max_iterations >= 1")
-        if self.search_px < 0:
-            raise ValueError(f"search_px must be >= 0, got {self.search_px}")
+        if self.search_px < 0 or self.max_reacquire_px < 0:
+            raise ValueError(f"search_px and max_reacquire_px must be >= 0, got "
+                             f"{self.search_px} and {self.max_reacquire_px}")
         if self.fb_max_px <= 0 or self.epsilon_px <= 0 or self.min_eigen <= 0:
             raise ValueError("fb_max_px, epsilon_px and min_eigen must be > 0")
         if not (-1 <= self.min_ncc <= 1 and -1 <= self.min_seed_ncc <= 1) or \
@@ -232,6 +240,9 @@ class NodeTracker:
                 if found is not None:
                     fwd[k], patches[k], fb[k] = found, self._patch(rgb, found), 0.0
                     good[k] = self._looks_like_last(np.array([k]), patches[k][None])[0]
+            if self.cfg.max_reacquire_px > 0:
+                jump = np.linalg.norm(fwd - self._uv, axis=1)
+                good &= self._visible | (jump <= self.cfg.max_reacquire_px)
             self._uv = np.where(good[:, None], fwd, self._uv).astype(np.float32)
             self._visible = good
             self._confidence = np.where(good, np.exp(-fb / self.cfg.fb_max_px), 0.0)
