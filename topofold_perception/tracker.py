@@ -8,7 +8,8 @@ cross-correlation, or the mean colour of a flat patch: an occluder moving cohere
 arm, passes the forward-backward check), is occluded:
 it keeps its last position, is marked not visible, and on the next frames is tracked from the
 image it was last seen in, or found again by matching its last-seen patch within
-``search_px`` of where it was held (re-acquired when the checks pass again). Confidence is
+``search_px`` of where it was held (re-acquired when the checks pass again and it lies
+within ``max_reacquire_px`` of where it was held). Confidence is
 ``exp(-fb_error / fb_max_px)`` (0 when occluded). :meth:`NodeTracker.seed` starts over from a new
 observed graph (after every extraction).
 
