@@ -56,7 +56,7 @@ class TrackerConfig:
     min_seed_ncc: float = 0.9
     max_seed_colour_diff: float = 20.0
     # A lost node found again farther than this from where it was held stays lost (0: no
-    # limit). Fabric under an occluder mostly stays where it was (the eval's folds: a truth
+    # limit). Fabric under an occluder mostly stays where it was (seed 90000's folds: a truth
     # node hidden 2-20 ticks comes back within 4.4 px at p90), while Lucas-Kanade from the
     # image a node was last seen in can land on like fabric a fold's width away (28 px, and
     # held there for a whole fold). 8 px at the sim's 256 px: chosen on folds 90000..90003
