@@ -4,6 +4,8 @@ rendered by the sim (ground-truth keypoints and segmentation)."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
@@ -168,6 +170,84 @@ def test_template_fits_flat_but_cannot_fold(sim_run) -> None:
     ex_f = fit_template(folded.truth_keypoints(), folded.camera)
     assert ex_f.graph is None or ex_f.graph.count_by_type()["crease"] == 0
     assert not compare(ex_f, folded.truth).success
+
+
+def _upscaled(frame, k: int):
+    """``frame``'s truth-derived PerceptionOutput and camera as a k times larger image of the
+    same view (nearest-neighbour labels, keypoints and intrinsics times k)."""
+    out = truth_output(frame)
+    seg = cv2.resize(out.segmentation, None, fx=k, fy=k, interpolation=cv2.INTER_NEAREST)
+    kps = tuple(dataclasses.replace(p, u=p.u * k, v=p.v * k) for p in out.keypoints)
+    cam = dataclasses.replace(frame.camera, width=frame.camera.width * k,
+                              height=frame.camera.height * k,
+                              K=np.diag([k, k, 1.0]) @ frame.camera.K)
+    return dataclasses.replace(out, keypoints=kps, segmentation=seg), cam
+
+
+def _structure(graph: TopoGraph) -> tuple:
+    return (graph.count_by_type(), sorted((e.source, e.target) for e in graph.edges))
+
+
+def test_assembly_scales_its_pixel_settings_with_the_image(sim_run) -> None:
+    """The same view at 2x and 3x the sim's 256 px (a camera of another resolution) gives the
+    same graph, node for node, at the same table positions; the settings taken as pixels of
+    the larger image (``reference_px`` 0) break most of them apart."""
+    unscaled_same = 0
+    for kind, frame in sim_run[0].items():
+        base = assemble_output(truth_output(frame), frame.camera)
+        assert base.ok, (kind, base.failure)
+        for k in (2, 3):
+            out, cam = _upscaled(frame, k)
+            ex = assemble_output(out, cam)
+            assert ex.ok, (kind, k, ex.failure)
+            assert _structure(ex.graph) == _structure(base.graph), (kind, k)
+            for a, b in zip(ex.graph.nodes, base.graph.nodes, strict=True):
+                assert np.linalg.norm(np.subtract(a.p, b.p)) < 1e-3, (kind, k, a.id)
+            raw = assemble_output(out, cam, AssemblyConfig(reference_px=0))
+            unscaled_same += raw.ok and _structure(raw.graph) == _structure(base.graph)
+    assert unscaled_same <= 2, unscaled_same  # of 6: scaling is what keeps them
+    scaled = AssemblyConfig().for_image(640, 480)
+    factor = np.sqrt(640 * 480) / 256
+    assert scaled.sleeve_gap_px == pytest.approx(60.0 * factor)
+    assert scaled.min_piece_px == round(12 * factor ** 2) and scaled.max_turn_deg == 50.0
+    assert AssemblyConfig().for_image(256, 256) == AssemblyConfig()
+    flat = sim_run[0]["fling"]
+    out, cam = _upscaled(flat, 2)
+    fit = fit_template(out.keypoints, cam)  # the baseline scales its settings too
+    assert fit.ok and compare(fit, flat.truth).success
+
+
+def _upscaled_ticks(ticks: list[TrackedFrame], k: int) -> list[TrackedFrame]:
+    out = []
+    for t in ticks:
+        nodes = tuple(dataclasses.replace(n, pixel=None if n.pixel is None else
+                                          (n.pixel[0] * k, n.pixel[1] * k))
+                      for n in t.truth.nodes)
+        rgb = cv2.resize(t.rgb, None, fx=k, fy=k, interpolation=cv2.INTER_CUBIC)
+        out.append(TrackedFrame(rgb, dataclasses.replace(t.truth, nodes=nodes), t.reseed))
+    return out
+
+
+def test_tracker_scales_its_windows_with_the_image(sim_run) -> None:
+    """The sim fold at twice the resolution, tracked with the settings scaled (windows 41 px,
+    forward-backward 3 px, ...), errs as at 256 px in image-relative terms; with the 256 px
+    settings taken as pixels of the larger image it keeps fewer nodes."""
+    _, ticks = sim_run
+    cam2 = dataclasses.replace(CAMERA, width=512, height=512,
+                               K=np.diag([2.0, 2.0, 1.0]) @ CAMERA.K)
+    cfg2 = NodeTracker(cam2).cfg
+    assert (cfg2.window_px, cfg2.patch_px, cfg2.max_reacquire_px) == (41, 41, 16.0)
+    assert NodeTracker(CAMERA).cfg == TrackerConfig()
+    big = _upscaled_ticks(ticks, 2)
+    base = track_episode(ticks, CAMERA)
+    scaled = track_episode(big, cam2)
+    raw = track_episode(big, cam2, TrackerConfig(reference_px=0))
+    kept = {name: st.kept_visible / st.truth_visible
+            for name, st in (("base", base), ("scaled", scaled), ("raw", raw))}
+    errors = np.asarray(scaled.errors_px) / 2  # in pixels at 256
+    assert np.median(errors) < 1.0 and np.percentile(errors, 90) < 5.0
+    assert abs(kept["scaled"] - kept["base"]) < 0.1, kept
+    assert kept["raw"] < kept["scaled"] - 0.03, kept  # measured 0.763 against 0.820
 
 
 def test_template_recovers_a_known_similarity() -> None:

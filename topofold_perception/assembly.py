@@ -42,6 +42,7 @@ what was wrong; the caller retries on the next frame.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
@@ -52,7 +53,12 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from msgs_json import GraphEdge, GraphNode, Keypoint, Region, TopoGraph
-from topofold_perception.types import CameraModel, PerceptionOutput
+from topofold_perception.types import (
+    REFERENCE_IMAGE_PX,
+    CameraModel,
+    PerceptionOutput,
+    pixel_scale,
+)
 
 BACKGROUND, SLEEVE, BODY_0, BODY_1, BODY_2PLUS = range(5)
 BODY_CLASSES = (BODY_0, BODY_1, BODY_2PLUS)
@@ -65,7 +71,10 @@ FailureReason = Literal["no_garment", "too_few_keypoints", "unassigned_keypoint"
 
 @dataclass(frozen=True)
 class AssemblyConfig:
-    """Thresholds of the occlusion rules and the assignment, in full-resolution pixels."""
+    """Thresholds of the occlusion rules and the assignment, in pixels of an image of
+    ``reference_px`` x ``reference_px`` (the sim camera's and the network's input). An image of
+    another size scales every pixel length (and ``min_piece_px``, an area, by the square):
+    :meth:`for_image`, which :func:`assemble` applies. ``reference_px`` 0: no scaling."""
 
     min_piece_px: int = 12  # smaller label components are noise
     adjacency_px: int = 2  # pieces this close touch
@@ -99,6 +108,7 @@ class AssemblyConfig:
     fabric_thickness_m: float = 0.004  # one fabric layer (for h)
     outline_on_edge_px: float = 1.0  # an outline this close to its edge gives r_ij = 0
     on_outline_px: float = 6.0  # a node this close to a region's outline is on it
+    reference_px: int = REFERENCE_IMAGE_PX
 
     def __post_init__(self) -> None:
         if self.max_run_nodes < 2 or not 2 <= self.max_cover_nodes <= 16 or \
@@ -114,6 +124,25 @@ class AssemblyConfig:
                 raise ValueError(f"AssemblyConfig.{name} must be > 0, got {getattr(self, name)}")
         if not 0 < self.fabric_fraction <= 1:
             raise ValueError(f"fabric_fraction {self.fabric_fraction} is outside (0, 1]")
+        if self.reference_px < 0:
+            raise ValueError(f"reference_px {self.reference_px} must be >= 0 (0: no scaling)")
+
+    def for_image(self, width: int, height: int) -> AssemblyConfig:
+        """These settings for a ``width`` x ``height`` image: pixel lengths times
+        :func:`pixel_scale` (itself at the reference size, or with ``reference_px`` 0)."""
+        s = pixel_scale(width, height, self.reference_px)
+        if abs(s - 1.0) < 1e-9:
+            return self
+        return dataclasses.replace(
+            self, reference_px=0,
+            min_piece_px=max(1, round(self.min_piece_px * s * s)),
+            adjacency_px=max(1, round(self.adjacency_px * s)),
+            **{name: getattr(self, name) * s for name in _PIXEL_LENGTHS})
+
+
+# AssemblyConfig's lengths in pixels (min_piece_px is an area, adjacency_px a whole radius)
+_PIXEL_LENGTHS = ("band_px", "lower_reach_px", "attach_px", "turn_cost_px", "run_cost_px",
+                  "sleeve_gap_px", "off_garment_px", "outline_on_edge_px", "on_outline_px")
 
 
 @dataclass(frozen=True)
@@ -283,6 +312,7 @@ def assemble(keypoints: Sequence[Keypoint], segmentation: np.ndarray, camera: Ca
                                   f"calibration of this image")
     if seg.max() > BODY_2PLUS:
         return _fail("bad_input", f"segmentation holds class id {int(seg.max())}; ids are 0..4")
+    cfg = cfg.for_image(camera.width, camera.height)
     garment = seg > BACKGROUND
     if garment.sum() < cfg.min_piece_px:
         return _fail("no_garment", "the segmentation shows no garment (check the camera view)")

@@ -179,6 +179,9 @@ class ExtractorNodeConfig:
     R_cam_table: tuple[float, ...] = SIM_R_CAM_TABLE
     t_cam_table: tuple[float, ...] = SIM_T_CAM_TABLE
     fabric_thickness_m: float = AssemblyConfig.fabric_thickness_m
+    # the assembly's pixel thresholds are for a reference_px x reference_px image (the sim's);
+    # a camera of another size scales them by sqrt(width * height) / reference_px (0: off)
+    reference_px: int = AssemblyConfig.reference_px
 
 
 class ExtractorNode(_PerceptionNode):
@@ -190,7 +193,8 @@ class ExtractorNode(_PerceptionNode):
                                        "failed_extractions"))
         self.cfg = cfg = declare_config(self, ExtractorNodeConfig)
         self._pose = self._table_pose(cfg)
-        self._assembly = AssemblyConfig(fabric_thickness_m=float(cfg.fabric_thickness_m))
+        self._assembly = AssemblyConfig(fabric_thickness_m=float(cfg.fabric_thickness_m),
+                                        reference_px=int(cfg.reference_px))
         self._perceiver = None
         self._truth = None
         self._layers: tuple[int, np.ndarray] | None = None
@@ -347,6 +351,9 @@ class TrackerNodeConfig:
     pyramid_levels: int = TrackerConfig.pyramid_levels
     fb_max_px: float = TrackerConfig.fb_max_px
     max_reacquire_px: float = TrackerConfig.max_reacquire_px
+    # the pixel settings above are for a reference_px x reference_px image (the sim's); a
+    # camera of another size scales them by sqrt(width * height) / reference_px (0: off)
+    reference_px: int = TrackerConfig.reference_px
     image_buffer: int = 30  # recent images kept to seed a graph at its own image
     R_cam_table: tuple[float, ...] = SIM_R_CAM_TABLE
     t_cam_table: tuple[float, ...] = SIM_T_CAM_TABLE
@@ -362,7 +369,8 @@ class TrackerNode(_PerceptionNode):
         self._tracker_cfg = TrackerConfig(window_px=int(cfg.window_px),
                                           pyramid_levels=int(cfg.pyramid_levels),
                                           fb_max_px=float(cfg.fb_max_px),
-                                          max_reacquire_px=float(cfg.max_reacquire_px))
+                                          max_reacquire_px=float(cfg.max_reacquire_px),
+                                          reference_px=int(cfg.reference_px))
         self._tracker: NodeTracker | None = None
         self._images: deque[tuple[int, np.ndarray]] = deque(maxlen=max(1, cfg.image_buffer))
         self._seq = 0

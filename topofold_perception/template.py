@@ -16,6 +16,7 @@ template's predicted pixel and are marked not visible.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -26,7 +27,7 @@ from scipy.optimize import linear_sum_assignment
 
 from msgs_json import GraphEdge, GraphNode, Keypoint, Region, TopoGraph
 from topofold_perception.assembly import Extraction, ExtractionFailure
-from topofold_perception.types import CameraModel
+from topofold_perception.types import REFERENCE_IMAGE_PX, CameraModel, pixel_scale
 
 BODY_ORDER = ("hem_right", "armpit_right", "sleeve_right_0", "shoulder_right", "neck_right",
               "neck_left", "shoulder_left", "sleeve_left_0", "armpit_left", "hem_left")
@@ -35,7 +36,8 @@ SLEEVE_SAMPLES = 4  # along each sleeve, armhole first (the sim's SLEEVE_AXIS_NO
 
 @dataclass(frozen=True)
 class TemplateConfig:
-    """Fitting settings (pixels are full-resolution image pixels)."""
+    """Fitting settings, in pixels of an image of ``reference_px`` x ``reference_px`` (scaled
+    for another size by :meth:`for_image`, as :func:`fit_template` does; 0: no scaling)."""
 
     match_px: float = 10.0  # a detection this close to a template node fits the transform
     assign_px: float = 30.0  # ... and this close, after the fit, names it (garments vary)
@@ -43,12 +45,22 @@ class TemplateConfig:
     start_angles: int = 8  # initial rotations tried (and each mirrored)
     ransac_px: float = 6.0
     min_matches: int = 3
+    reference_px: int = REFERENCE_IMAGE_PX
 
     def __post_init__(self) -> None:
         if self.match_px <= 0 or self.assign_px < self.match_px or self.ransac_px <= 0 or \
-                self.iterations < 1 or \
+                self.iterations < 1 or self.reference_px < 0 or \
                 self.start_angles < 1 or self.min_matches < 2:
             raise ValueError(f"TemplateConfig out of range: {self}")
+
+    def for_image(self, width: int, height: int) -> TemplateConfig:
+        """These settings for a ``width`` x ``height`` image (pixel distances times
+        :func:`pixel_scale`)."""
+        s = pixel_scale(width, height, self.reference_px)
+        if abs(s - 1.0) < 1e-9:
+            return self
+        return dataclasses.replace(self, reference_px=0, match_px=self.match_px * s,
+                                   assign_px=self.assign_px * s, ransac_px=self.ransac_px * s)
 
 
 @dataclass(frozen=True)
@@ -111,7 +123,7 @@ def fit_template(keypoints: Sequence[Keypoint], camera: CameraModel,
                  stamp_ns: int = 0, seq: int = 0) -> Extraction:
     """Fit the fixed template to the detected keypoints (crease detections are ignored: the
     template has none); an Extraction with the template-structured graph."""
-    cfg = cfg or TemplateConfig()
+    cfg = (cfg or TemplateConfig()).for_image(camera.width, camera.height)
     tpl = template or default_template()
     kps = [k for k in keypoints if k.visible and k.type in ("vertex", "sleeve")]
     if len(kps) < cfg.min_matches:

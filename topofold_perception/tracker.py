@@ -22,18 +22,22 @@ their nodes.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from msgs_json import GraphEdge, GraphNode, NodeTrack, NodeTracks, TopoGraph
-from topofold_perception.types import CameraModel
+from topofold_perception.types import REFERENCE_IMAGE_PX, CameraModel, pixel_scale
 
 
 @dataclass(frozen=True)
 class TrackerConfig:
-    """Lucas-Kanade and occlusion-check settings (pixels of the full-resolution image)."""
+    """Lucas-Kanade and occlusion-check settings, in pixels of an image of ``reference_px`` x
+    ``reference_px`` (the sim camera's and the network's input). A camera of another size
+    scales the windows and pixel distances (:meth:`for_image`, which :class:`NodeTracker`
+    applies); ``reference_px`` 0: no scaling."""
 
     window_px: int = 21
     pyramid_levels: int = 1  # deeper, the windows at 256 px take in the moving arm
@@ -62,6 +66,7 @@ class TrackerConfig:
     # held there for a whole fold). 8 px at the sim's 256 px: chosen on folds 90000..90003
     # (docs/results/perception.md, session 27); scale it with the image.
     max_reacquire_px: float = 8.0
+    reference_px: int = REFERENCE_IMAGE_PX
 
     def __post_init__(self) -> None:
         for name in ("window_px", "patch_px"):
@@ -79,6 +84,24 @@ class TrackerConfig:
                 self.flat_patch_std < 0:
             raise ValueError("NCC thresholds in [-1, 1], colour differences > 0 and "
                              "flat_patch_std >= 0 needed")
+        if self.reference_px < 0:
+            raise ValueError(f"reference_px {self.reference_px} must be >= 0 (0: no scaling)")
+
+    def for_image(self, width: int, height: int) -> TrackerConfig:
+        """These settings for a ``width`` x ``height`` image: windows (kept odd), the search
+        radius and the pixel distances times :func:`pixel_scale` (itself at the reference
+        size, or with ``reference_px`` 0)."""
+        s = pixel_scale(width, height, self.reference_px)
+        if abs(s - 1.0) < 1e-9:
+            return self
+
+        def odd(n: int) -> int:
+            return max(3, 2 * round((n * s - 1) / 2) + 1)
+
+        return dataclasses.replace(
+            self, reference_px=0, window_px=odd(self.window_px), patch_px=odd(self.patch_px),
+            search_px=round(self.search_px * s), fb_max_px=self.fb_max_px * s,
+            epsilon_px=self.epsilon_px * s, max_reacquire_px=self.max_reacquire_px * s)
 
 
 def to_gray(image: np.ndarray) -> np.ndarray:
@@ -99,7 +122,7 @@ class NodeTracker:
 
     def __init__(self, camera: CameraModel, cfg: TrackerConfig | None = None) -> None:
         self.camera = camera
-        self.cfg = cfg or TrackerConfig()
+        self.cfg = (cfg or TrackerConfig()).for_image(camera.width, camera.height)
         self._criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT,
                           self.cfg.max_iterations, self.cfg.epsilon_px)
         self._graph: TopoGraph | None = None

@@ -24,6 +24,21 @@ LAYER_CLASSES: tuple[str, ...] = ("background", "sleeve", "body_0", "body_1", "b
 KEYPOINT_TYPES: tuple[str, ...] = ("vertex", "crease", "sleeve")  # one heatmap each
 
 
+# The image side (pixels) the geometric half's pixel settings were chosen at: the sim camera's
+# and the network's input. An image of another size scales them (:func:`pixel_scale`).
+REFERENCE_IMAGE_PX = 256
+
+
+def pixel_scale(width: int, height: int, reference_px: int = REFERENCE_IMAGE_PX) -> float:
+    """How many pixels of a ``width`` x ``height`` image one pixel at ``reference_px`` x
+    ``reference_px`` spans: sqrt(width * height) / reference_px (1 at the reference; the network
+    reads every image resized to its square input, so lengths in the image scale with it).
+    ``reference_px`` 0 turns scaling off (1)."""
+    if reference_px <= 0:
+        return 1.0
+    return float(np.sqrt(float(width) * float(height)) / reference_px)
+
+
 @dataclass(frozen=True)
 class CameraModel:
     """Pinhole intrinsics and the table pose in the camera (what CameraInfo + TF give).
