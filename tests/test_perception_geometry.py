@@ -40,7 +40,7 @@ from topofold_perception.tracker import NodeTracker, TrackerConfig, tracked_grap
 from topofold_perception.types import CameraModel
 from topofold_sim.camera import CameraConfig
 
-SLEEVE, BODY_0, BODY_1 = 1, 2, 3
+BACKGROUND, SLEEVE, BODY_0, BODY_1 = 0, 1, 2, 3
 CAMERA = CameraModel.from_sim(CameraConfig())
 
 
@@ -361,6 +361,57 @@ def test_surplus_sleeve_detections_are_thinned_into_one_run() -> None:
     assert ex2.ok, ex2.failure
     run = next(r for r in ex2.graph.regions if r.kind == "sleeve")
     assert ex2.graph.node(run.nodes[-1]).pixel[0] == 267.0
+
+
+def _sleeve_runs_of(ex) -> list[list[float]]:
+    assert ex.ok, ex.failure
+    return [[ex.graph.node(n).pixel[0] for n in r.nodes] for r in ex.graph.regions
+            if r.kind == "sleeve"]
+
+
+def test_a_sleeve_leaving_the_image_has_its_cuff_out_of_view() -> None:
+    """The truth shows no node out of view, and a sleeve's last sample is its cuff: a run whose
+    sleeve fabric leaves the image beyond its tip holds one sleeve node fewer, and its tip may
+    be the one thinned (the network fires along the visible stretch as on a whole sleeve). A
+    sleeve that ends inside the image, or only grazes its edge, keeps its four."""
+    corners = [kp("vertex", 61, 61), kp("vertex", 179, 61), kp("vertex", 179, 199),
+               kp("vertex", 61, 199)]
+    us, scores = [181, 207, 233, 250], [1.0, 0.9, 0.9, 0.7]
+    sleeve = [Keypoint(type="sleeve", u=float(u), v=128.0, score=sc, visible=True)
+              for u, sc in zip(us, scores, strict=True)]
+    seg = _canvas()
+    seg[60:200, 60:180] = BODY_0
+    seg[120:137, 180:256] = SLEEVE  # out of the image at the right
+    ex = assemble(corners + sleeve, seg, CAMERA)
+    assert _sleeve_runs_of(ex) == [[181.0, 207.0, 233.0]]
+    assert any("(250.0, 128.0)" in d and "surplus" in d for d in ex.dropped)
+    off = assemble(corners + sleeve, seg, CAMERA, AssemblyConfig(out_of_view_px=0.0))
+    assert [len(r) for r in _sleeve_runs_of(off)] == [4]
+    inside = seg.copy()
+    inside[120:137, 252:256] = BACKGROUND  # the cuff ends 2 px inside the image
+    assert [len(r) for r in _sleeve_runs_of(assemble(corners + sleeve, inside, CAMERA))] == [4]
+    grazing = inside.copy()
+    grazing[128:130, 252:256] = SLEEVE  # 2 px of fabric reach the edge: not out of view
+    assert [len(r) for r in _sleeve_runs_of(assemble(corners + sleeve, grazing, CAMERA))] == [4]
+
+
+def test_a_second_peak_on_an_armhole_is_dropped() -> None:
+    """A lone sleeve detection within duplicate_root_px of another run's root is a second peak
+    on that armhole (the truth's armholes have another sleeve node that close in 1.4 % of
+    cases): the weaker goes, and the graph keeps one sleeve, not a second of one node."""
+    seg = _canvas()
+    seg[60:200, 60:180] = BODY_0
+    seg[120:137, 180:240] = SLEEVE
+    corners = [kp("vertex", 61, 61), kp("vertex", 179, 61), kp("vertex", 179, 199),
+               kp("vertex", 61, 199)]
+    sleeve = [kp("sleeve", u, 128) for u in (181, 200, 219, 238)]
+    second = Keypoint(type="sleeve", u=176.0, v=121.0, score=0.6, visible=True)
+    ex = assemble(corners + sleeve + [second], seg, CAMERA)
+    assert _sleeve_runs_of(ex) == [[181.0, 200.0, 219.0, 238.0]]
+    assert any("(176.0, 121.0)" in d for d in ex.dropped)
+    off = assemble(corners + sleeve + [second], seg, CAMERA,
+                   AssemblyConfig(duplicate_root_px=0.0))
+    assert sorted(len(r) for r in _sleeve_runs_of(off)) == [1, 4]
 
 
 def test_a_whole_sleeve_run_places_its_middle_nodes_at_equal_arc_length() -> None:

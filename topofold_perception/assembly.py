@@ -103,6 +103,19 @@ class AssemblyConfig:
     # places them least well along it (False: the peaks' own pixels)
     even_sleeve_runs: bool = True
     fabric_fraction: float = 0.6  # of a sleeve step's segment that must lie on sleeve fabric
+    # A sleeve run whose fabric leaves the image (over at least out_of_view_min_px of the
+    # image's edge) within out_of_view_px of its tip, beyond it, has its cuff out of view: it
+    # holds at most max_run_nodes - 1 sleeve nodes (the cuff is the sleeve's last sample), and
+    # its tip is no cuff. The truth shows no node out of view, while the network fires along
+    # the sleeve's visible stretch as on a whole sleeve. 30 / 4 px chosen on the first
+    # dataset's val split (docs/results/perception.md, session 28); 0: off
+    out_of_view_px: float = 30.0
+    out_of_view_min_px: float = 4.0
+    # A run of one sleeve detection this close to another run's root is a second peak on that
+    # armhole: the weaker of the two is left out. In the truth an armhole has another visible
+    # sleeve node this close in 1.4 % of the 560 armholes of the first dataset's val and test
+    # splits (docs/results/perception.md, session 28); 0: off
+    duplicate_root_px: float = 10.0
     off_garment_px: float = 8.0  # keypoints farther than this from the garment are dropped
     min_region_nodes: int = 2  # a body outline needs at least this many keypoints
     fabric_thickness_m: float = 0.004  # one fabric layer (for h)
@@ -124,8 +137,12 @@ class AssemblyConfig:
                 raise ValueError(f"AssemblyConfig.{name} must be > 0, got {getattr(self, name)}")
         if not 0 < self.fabric_fraction <= 1:
             raise ValueError(f"fabric_fraction {self.fabric_fraction} is outside (0, 1]")
-        if self.reference_px < 0:
-            raise ValueError(f"reference_px {self.reference_px} must be >= 0 (0: no scaling)")
+        if min(self.reference_px, self.out_of_view_px, self.out_of_view_min_px,
+               self.duplicate_root_px) < 0:
+            raise ValueError(f"reference_px {self.reference_px}, out_of_view_px "
+                             f"{self.out_of_view_px}, out_of_view_min_px "
+                             f"{self.out_of_view_min_px} and duplicate_root_px "
+                             f"{self.duplicate_root_px} must be >= 0 (0: off)")
 
     def for_image(self, width: int, height: int) -> AssemblyConfig:
         """These settings for a ``width`` x ``height`` image: pixel lengths times
@@ -142,7 +159,8 @@ class AssemblyConfig:
 
 # AssemblyConfig's lengths in pixels (min_piece_px is an area, adjacency_px a whole radius)
 _PIXEL_LENGTHS = ("band_px", "lower_reach_px", "attach_px", "turn_cost_px", "run_cost_px",
-                  "sleeve_gap_px", "off_garment_px", "outline_on_edge_px", "on_outline_px")
+                  "sleeve_gap_px", "off_garment_px", "outline_on_edge_px", "on_outline_px",
+                  "out_of_view_px", "out_of_view_min_px", "duplicate_root_px")
 
 
 @dataclass(frozen=True)
@@ -633,9 +651,12 @@ def _join_detached(runs: list[list[int]], groups: list[int | None], root_dist: l
     than another run's root (by more than ``on_outline_px``) may join that run's tip by its own
     root (not by its tip: two cuffs meeting on the body are two sleeves). A run too long is
     thinned: the closer of two neighbouring sleeve detections is a duplicate; of such a pair
-    the weaker is left out (never the root, never the cuff end, never a crease). Fabric here
+    the weaker is left out (never the root, never the cuff end, never a crease). A run whose
+    fabric leaves the image beyond its tip (``out_of_view_px``) has its cuff out of view: one
+    node fewer, and its tip may go. Fabric here
     reaches ``off_garment_px`` beyond the sleeve's label, as keypoints do (a cuff detected just
     past the label's end is the cuff)."""
+    exits = _exits(fabric) if cfg.out_of_view_px > 0 else np.zeros((0, 2))
     fabric = _dilate(fabric, max(1, int(round(cfg.off_garment_px))))
     while True:
         best: tuple[float, int, int, bool] | None = None
@@ -659,15 +680,18 @@ def _join_detached(runs: list[list[int]], groups: list[int | None], root_dist: l
         _, d, a, flip = best
         runs[a] = runs[a] + (runs[d][::-1] if flip else runs[d])
         del runs[d], groups[d], root_dist[d]
-    surplus: list[int] = []
+    surplus: list[int] = _duplicate_roots(runs, uv, types, scores, cfg.duplicate_root_px)
+    if surplus:
+        return surplus
     for run in runs:
         run = list(run)
-        while sum(types[i] == "sleeve" for i in run) > cfg.max_run_nodes:
+        cut = len(run) > 1 and _leaves_view(uv[run[0]], uv[run[-1]], exits, cfg)
+        while sum(types[i] == "sleeve" for i in run) > cfg.max_run_nodes - cut:
             pairs = [(float(np.linalg.norm(uv[run[k + 1]] - uv[run[k]])), k)
                      for k in range(len(run) - 1)]
             choice = None
             for _, k in sorted(pairs):
-                cands = [m for m in (k, k + 1) if 0 < m < len(run) - 1
+                cands = [m for m in (k, k + 1) if 0 < m < len(run) - (not cut)
                          and types[run[m]] == "sleeve"]
                 if cands:
                     choice = min(cands, key=lambda m: scores[run[m]])
@@ -676,6 +700,47 @@ def _join_detached(runs: list[list[int]], groups: list[int | None], root_dist: l
                 break
             surplus.append(run.pop(choice))
     return surplus
+
+
+def _duplicate_roots(runs: list[list[int]], uv: np.ndarray, types: list[str],
+                     scores: np.ndarray, within_px: float) -> list[int]:
+    """The weaker detection of each run of one sleeve detection lying within ``within_px``
+    of another run's root (a second peak on one armhole)."""
+    out: list[int] = []
+    if within_px <= 0:
+        return out
+    for r, run in enumerate(runs):
+        if len(run) != 1 or types[run[0]] != "sleeve" or run[0] in out:
+            continue
+        for o, other in enumerate(runs):
+            root = other[0]
+            if o != r and types[root] == "sleeve" and root not in out and \
+                    np.linalg.norm(uv[root] - uv[run[0]]) <= within_px:
+                out.append(min((run[0], root), key=lambda i: scores[i]))
+                break
+    return out
+
+
+def _exits(fabric: np.ndarray) -> np.ndarray:
+    """[K, 2] (u, v) pixel centres of ``fabric`` on the image's outermost rows and columns:
+    where the fabric leaves the view."""
+    frame = np.zeros_like(fabric, dtype=bool)
+    frame[0, :] = frame[-1, :] = frame[:, 0] = frame[:, -1] = True
+    ys, xs = np.nonzero(fabric & frame)
+    return np.c_[xs, ys].astype(float) + 0.5
+
+
+def _leaves_view(root: np.ndarray, tip: np.ndarray, exits: np.ndarray,
+                 cfg: AssemblyConfig) -> bool:
+    """Whether the sleeve fabric of a run from ``root`` to ``tip`` leaves the image within
+    ``out_of_view_px`` of the tip, beyond it (farther from the root than the tip is), over
+    ``out_of_view_min_px`` of the image's edge or more (a cuff in view may graze the edge):
+    its cuff, the sleeve's last sample, is then out of view."""
+    if not len(exits) or cfg.out_of_view_px <= 0:
+        return False
+    near = np.linalg.norm(exits - tip, axis=1) <= cfg.out_of_view_px
+    beyond = np.linalg.norm(exits - root, axis=1) > np.linalg.norm(tip - root)
+    return float((near & beyond).sum()) >= max(1.0, cfg.out_of_view_min_px)
 
 
 def _outline_distance(outline: np.ndarray, uv: np.ndarray) -> float:
