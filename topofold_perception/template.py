@@ -132,6 +132,10 @@ def fit_template(keypoints: Sequence[Keypoint], camera: CameraModel,
                                  f"{cfg.min_matches}"), keypoints=tuple(keypoints))
     det = np.array([[k.u, k.v] for k in kps])
     det_types = [k.type for k in kps]
+    # RANSAC draws from OpenCV's per-thread generator, whose state every earlier draw in the
+    # process moves: seeded here, one fit gives one result whatever ran before it (unseeded,
+    # the same 183 test frames gave 12 or 15 exact graphs from one run to the next)
+    cv2.setRNGSeed(0)
     # the template in pixels at the table plane: metres -> pixels by the camera's scale there
     centre = det.mean(axis=0)
     scale_px_m = _pixels_per_metre(camera, centre)

@@ -8,7 +8,8 @@ dataset's split:
 
 Per type, the share of frames whose assembled graph has that type's visible node count equal
 to the truth's, and the signed count error's distribution; then how many frames have every
-type right (the eval's counts_equal) and how many miss on one type only (which one).
+type right (the eval's counts_equal), how many of those are exact graphs (counts and
+connectivity, the eval's extraction success), and how many miss on one type only (which one).
 """
 import dataclasses
 import sys
@@ -19,7 +20,7 @@ import numpy as np
 
 from msgs_json import NODE_TYPES
 from topofold_perception.assembly import AssemblyConfig, assemble_output
-from topofold_perception.evaluate_graph import visible_counts
+from topofold_perception.evaluate_graph import compare, visible_counts
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import network_outputs  # noqa: E402
@@ -40,7 +41,7 @@ def main() -> None:
     for w, outputs in network_outputs.by_weights(args.data, args.split, args.weights):
         err: dict[str, list[int]] = {t: [] for t in NODE_TYPES}
         only = Counter()
-        failed = counts_all = n_frames = 0
+        failed = counts_all = exact = n_frames = 0
         for f, out in outputs:
             n_frames += 1
             ex = assemble_output(out, f.camera, cfg)
@@ -56,8 +57,9 @@ def main() -> None:
                     wrong.append(t)
             only["+".join(wrong) or "none"] += 1
             counts_all += not wrong
+            exact += compare(ex, f.truth).success
         print(f"{w} ({overrides or 'default assembly'}): {n_frames} frames, {failed} failed "
-              f"extractions, {counts_all} with every count right")
+              f"extractions, {counts_all} with every count right, {exact} exact graphs")
         for t in NODE_TYPES:
             e = np.asarray(err[t])
             print(f"  {t:6s} count equal {np.mean(e == 0):.3f}  under {np.mean(e < 0):.3f}  "
