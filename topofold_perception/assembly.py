@@ -698,6 +698,12 @@ def _join_detached(runs: list[list[int]], groups: list[int | None], root_dist: l
                     break
             if choice is None:
                 break
+            if cut and choice < len(run) - 1 and types[run[-1]] == "sleeve" and \
+                    np.linalg.norm(uv[run[choice + 1]] - uv[run[choice - 1]]) > cfg.sleeve_gap_px:
+                # the cuff is out of view and dropping this one would part the run past
+                # sleeve_gap_px (seed 16's fling in the loop, never assembled): the
+                # detection nearest the edge goes instead
+                choice = len(run) - 1
             surplus.append(run.pop(choice))
     return surplus
 
