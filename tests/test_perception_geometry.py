@@ -395,6 +395,25 @@ def test_a_sleeve_leaving_the_image_has_its_cuff_out_of_view() -> None:
     assert [len(r) for r in _sleeve_runs_of(assemble(corners + sleeve, grazing, CAMERA))] == [4]
 
 
+def test_thinning_a_sleeve_out_of_view_never_parts_its_run() -> None:
+    """Seed 16's fling in the loop: thinning the closest pair of a run leaving the image would
+    leave a step longer than sleeve_gap_px, the run fell apart and every extraction failed as
+    disconnected. The detection nearest the edge goes instead, and the run stays whole."""
+    seg = _canvas()
+    seg[60:200, 20:100] = BODY_0
+    seg[120:137, 100:256] = SLEEVE  # out of the image at the right
+    corners = [kp("vertex", 21, 61), kp("vertex", 99, 61), kp("vertex", 99, 199),
+               kp("vertex", 21, 199)]
+    us, scores = [101, 140, 146, 205, 250], [1.0, 0.9, 0.7, 0.9, 0.8]
+    sleeve = [Keypoint(type="sleeve", u=float(u), v=128.0, score=sc, visible=True)
+              for u, sc in zip(us, scores, strict=True)]
+    ex = assemble(corners + sleeve, seg, CAMERA)
+    runs = _sleeve_runs_of(ex)
+    assert len(runs) == 1 and runs[0][0] == 101.0 and len(runs[0]) == 3, runs
+    steps = np.diff(runs[0])
+    assert steps.max() <= AssemblyConfig().sleeve_gap_px, runs
+
+
 def test_a_second_peak_on_an_armhole_is_dropped() -> None:
     """A lone sleeve detection within duplicate_root_px of another run's root is a second peak
     on that armhole (the truth's armholes have another sleeve node that close in 1.4 % of
