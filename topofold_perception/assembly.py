@@ -42,7 +42,6 @@ what was wrong; the caller retries on the next frame.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
@@ -57,7 +56,7 @@ from topofold_perception.types import (
     REFERENCE_IMAGE_PX,
     CameraModel,
     PerceptionOutput,
-    pixel_scale,
+    scaled_settings,
 )
 
 BACKGROUND, SLEEVE, BODY_0, BODY_1, BODY_2PLUS = range(5)
@@ -147,14 +146,8 @@ class AssemblyConfig:
     def for_image(self, width: int, height: int) -> AssemblyConfig:
         """These settings for a ``width`` x ``height`` image: pixel lengths times
         :func:`pixel_scale` (itself at the reference size, or with ``reference_px`` 0)."""
-        s = pixel_scale(width, height, self.reference_px)
-        if abs(s - 1.0) < 1e-9:
-            return self
-        return dataclasses.replace(
-            self, reference_px=0,
-            min_piece_px=max(1, round(self.min_piece_px * s * s)),
-            adjacency_px=max(1, round(self.adjacency_px * s)),
-            **{name: getattr(self, name) * s for name in _PIXEL_LENGTHS})
+        return scaled_settings(self, width, height, lengths=_PIXEL_LENGTHS,
+                               whole=("adjacency_px",), areas=("min_piece_px",))
 
 
 # AssemblyConfig's lengths in pixels (min_piece_px is an area, adjacency_px a whole radius)

@@ -16,7 +16,6 @@ template's predicted pixel and are marked not visible.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -27,7 +26,7 @@ from scipy.optimize import linear_sum_assignment
 
 from msgs_json import GraphEdge, GraphNode, Keypoint, Region, TopoGraph
 from topofold_perception.assembly import Extraction, ExtractionFailure
-from topofold_perception.types import REFERENCE_IMAGE_PX, CameraModel, pixel_scale
+from topofold_perception.types import REFERENCE_IMAGE_PX, CameraModel, scaled_settings
 
 BODY_ORDER = ("hem_right", "armpit_right", "sleeve_right_0", "shoulder_right", "neck_right",
               "neck_left", "shoulder_left", "sleeve_left_0", "armpit_left", "hem_left")
@@ -56,11 +55,8 @@ class TemplateConfig:
     def for_image(self, width: int, height: int) -> TemplateConfig:
         """These settings for a ``width`` x ``height`` image (pixel distances times
         :func:`pixel_scale`)."""
-        s = pixel_scale(width, height, self.reference_px)
-        if abs(s - 1.0) < 1e-9:
-            return self
-        return dataclasses.replace(self, reference_px=0, match_px=self.match_px * s,
-                                   assign_px=self.assign_px * s, ransac_px=self.ransac_px * s)
+        return scaled_settings(self, width, height,
+                               lengths=("match_px", "assign_px", "ransac_px"))
 
 
 @dataclass(frozen=True)

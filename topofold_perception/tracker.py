@@ -22,14 +22,13 @@ their nodes.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from msgs_json import GraphEdge, GraphNode, NodeTrack, NodeTracks, TopoGraph
-from topofold_perception.types import REFERENCE_IMAGE_PX, CameraModel, pixel_scale
+from topofold_perception.types import REFERENCE_IMAGE_PX, CameraModel, scaled_settings
 
 
 @dataclass(frozen=True)
@@ -64,7 +63,7 @@ class TrackerConfig:
     # node hidden 2-20 ticks comes back within 4.4 px at p90), while Lucas-Kanade from the
     # image a node was last seen in can land on like fabric a fold's width away (28 px, and
     # held there for a whole fold). 8 px at the sim's 256 px: chosen on folds 90000..90003
-    # (docs/results/perception.md, session 27); scale it with the image.
+    # (docs/results/perception.md, session 27); scaled with the image (reference_px).
     max_reacquire_px: float = 8.0
     reference_px: int = REFERENCE_IMAGE_PX
 
@@ -91,17 +90,9 @@ class TrackerConfig:
         """These settings for a ``width`` x ``height`` image: windows (kept odd), the search
         radius and the pixel distances times :func:`pixel_scale` (itself at the reference
         size, or with ``reference_px`` 0)."""
-        s = pixel_scale(width, height, self.reference_px)
-        if abs(s - 1.0) < 1e-9:
-            return self
-
-        def odd(n: int) -> int:
-            return max(3, 2 * round((n * s - 1) / 2) + 1)
-
-        return dataclasses.replace(
-            self, reference_px=0, window_px=odd(self.window_px), patch_px=odd(self.patch_px),
-            search_px=round(self.search_px * s), fb_max_px=self.fb_max_px * s,
-            epsilon_px=self.epsilon_px * s, max_reacquire_px=self.max_reacquire_px * s)
+        return scaled_settings(self, width, height, odd=("window_px", "patch_px"),
+                               whole=("search_px",),
+                               lengths=("fb_max_px", "epsilon_px", "max_reacquire_px"))
 
 
 def to_gray(image: np.ndarray) -> np.ndarray:

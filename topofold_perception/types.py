@@ -13,6 +13,7 @@ corner, as the sim's camera uses). Segmentation ids are ``topofold_sim.labels.LA
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -37,6 +38,24 @@ def pixel_scale(width: int, height: int, reference_px: int = REFERENCE_IMAGE_PX)
     if reference_px <= 0:
         return 1.0
     return float(np.sqrt(float(width) * float(height)) / reference_px)
+
+
+def scaled_settings(cfg, width: int, height: int, lengths: tuple[str, ...] = (),
+                    odd: tuple[str, ...] = (), whole: tuple[str, ...] = (),
+                    areas: tuple[str, ...] = ()):
+    """A frozen settings dataclass with a ``reference_px`` field, for a ``width`` x ``height``
+    image: the fields named in ``lengths`` times :func:`pixel_scale`, ``odd`` ones (window
+    sides) to the nearest odd size >= 3, ``whole`` ones rounded (never below 1 where they were
+    1 or more), ``areas`` times its square (at least 1); ``reference_px`` 0 on the result.
+    ``cfg`` itself at the reference size, or with ``reference_px`` 0."""
+    s = pixel_scale(width, height, cfg.reference_px)
+    if abs(s - 1.0) < 1e-9:
+        return cfg
+    changes = {n: getattr(cfg, n) * s for n in lengths}
+    changes |= {n: max(3, 2 * round((getattr(cfg, n) * s - 1) / 2) + 1) for n in odd}
+    changes |= {n: max(min(1, getattr(cfg, n)), round(getattr(cfg, n) * s)) for n in whole}
+    changes |= {n: max(1, round(getattr(cfg, n) * s * s)) for n in areas}
+    return dataclasses.replace(cfg, reference_px=0, **changes)
 
 
 @dataclass(frozen=True)
