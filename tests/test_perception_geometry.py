@@ -295,6 +295,31 @@ def test_rule1_occluded_pieces_join_only_through_upper_fabric() -> None:
     assert [r.nodes for r in ex.graph.regions if r.kind == "sleeve"] == [(4, 5)]
 
 
+def test_body_pieces_parted_by_the_arm_are_one_region() -> None:
+    """The arm across the body is background in the segmentation and parts the body's label
+    (25 of the 69 test frames with the arm in view failed so, session 29): body pieces near
+    each other are one region, with one outline round both."""
+    seg = _canvas()
+    seg[60:110, 60:180] = BODY_0
+    seg[134:200, 60:180] = BODY_0  # a 24 px band of background: the arm
+    kps = [kp("vertex", 61, 61), kp("vertex", 179, 61), kp("vertex", 179, 199),
+           kp("vertex", 61, 199)]
+    before = assemble(kps, seg, CAMERA, AssemblyConfig(near_pieces_px=0))
+    assert not before.ok and before.failure.reason in ("disconnected", "too_few_keypoints")
+    ex = assemble(kps, seg, CAMERA)
+    assert ex.ok, ex.failure
+    body = [r for r in ex.graph.regions if r.kind == "body"]
+    assert len(body) == 1 and sorted(body[0].nodes) == [0, 1, 2, 3]
+    # the ring goes round the body, not across it: each corner joins its two neighbours
+    ring = {frozenset((e.source, e.target)) for e in ex.graph.edges}
+    assert ring == {frozenset(p) for p in ((0, 1), (1, 2), (2, 3), (3, 0))}
+    # pieces of different layer classes join too; pieces farther apart than near_pieces_px
+    # do not (the frame fails, as before)
+    seg[134:200, 60:180] = BODY_1
+    assert assemble(kps, seg, CAMERA).ok
+    assert not assemble(kps, seg, CAMERA, AssemblyConfig(near_pieces_px=20)).ok
+
+
 def _folded_canvas() -> np.ndarray:
     seg = _canvas()
     seg[60:200, 60:180] = BODY_0  # the body...

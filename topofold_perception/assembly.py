@@ -16,6 +16,10 @@ Steps (pixels are full-resolution image pixels, ``topofold_perception.types``):
      fabric, which need not even touch the flap); *adjacent* pieces on different layers without
      a crease are one region (one top fabric over a varying number of layers, e.g. a flap over
      a sleeve shows body_2plus beside body_1). No union may join the two sides of a fold.
+   - *near* pieces that no rule above joins, within ``near_pieces_px`` of each other, are one
+     region (the body is one cloth: what lies between them covers it, e.g. the arm, which the
+     segmentation calls background); the region's outline runs along a corridor between
+     pieces that lie apart across the background.
 3. **Assignment**: crease keypoints to the two regions of their band; vertex keypoints to the
    region with the nearest outline; sleeve keypoints by distance into runs (a run's root is the
    node on a body outline, and the next node is the nearest one joined to the run's tip over
@@ -115,6 +119,16 @@ class AssemblyConfig:
     # sleeve node this close in 1.4 % of the 560 armholes of the first dataset's val and test
     # splits (docs/results/perception.md, session 28); 0: off
     duplicate_root_px: float = 10.0
+    # Body pieces that no other rule joins, of any layer classes, this close to each other are
+    # one region (unless a fold parts them): the body is one piece of cloth, so what lies
+    # between them covers it. That is a sleeve over pieces of two classes, which rule 1 (one
+    # class) does not join, or the arm, which the segmentation calls background: of the 69
+    # test frames with the arm in view, 25 failed to assemble (6 with this rule). A region
+    # whose pieces lie apart across the background gets a corridor between them in its
+    # outline. 60 px is about twice the arm's width in the sim camera's image; the val
+    # split's exact graphs read the same from 45 to 250 px (docs/results/perception.md,
+    # session 29); 0: off
+    near_pieces_px: float = 60.0
     off_garment_px: float = 8.0  # keypoints farther than this from the garment are dropped
     min_region_nodes: int = 2  # a body outline needs at least this many keypoints
     fabric_thickness_m: float = 0.004  # one fabric layer (for h)
@@ -137,11 +151,12 @@ class AssemblyConfig:
         if not 0 < self.fabric_fraction <= 1:
             raise ValueError(f"fabric_fraction {self.fabric_fraction} is outside (0, 1]")
         if min(self.reference_px, self.out_of_view_px, self.out_of_view_min_px,
-               self.duplicate_root_px) < 0:
+               self.duplicate_root_px, self.near_pieces_px) < 0:
             raise ValueError(f"reference_px {self.reference_px}, out_of_view_px "
                              f"{self.out_of_view_px}, out_of_view_min_px "
-                             f"{self.out_of_view_min_px} and duplicate_root_px "
-                             f"{self.duplicate_root_px} must be >= 0 (0: off)")
+                             f"{self.out_of_view_min_px}, duplicate_root_px "
+                             f"{self.duplicate_root_px} and near_pieces_px "
+                             f"{self.near_pieces_px} must be >= 0 (0: off)")
 
     def for_image(self, width: int, height: int) -> AssemblyConfig:
         """These settings for a ``width`` x ``height`` image: pixel lengths times
@@ -153,7 +168,8 @@ class AssemblyConfig:
 # AssemblyConfig's lengths in pixels (min_piece_px is an area, adjacency_px a whole radius)
 _PIXEL_LENGTHS = ("band_px", "lower_reach_px", "attach_px", "turn_cost_px", "run_cost_px",
                   "sleeve_gap_px", "off_garment_px", "outline_on_edge_px", "on_outline_px",
-                  "out_of_view_px", "out_of_view_min_px", "duplicate_root_px")
+                  "out_of_view_px", "out_of_view_min_px", "duplicate_root_px",
+                  "near_pieces_px")
 
 
 @dataclass(frozen=True)
@@ -442,6 +458,12 @@ def _body_regions(ctx: _Ctx, body: list[Piece], uv: np.ndarray, types: list[str]
     for a, b in sorted(pairs, key=lambda ab: -min(ab[0].area_px, ab[1].area_px)):
         if (a.index, b.index) not in folded:
             join(a.index, b.index)  # one top fabric over a varying number of layers
+    if cfg.near_pieces_px > 0:  # one cloth: what lies between near pieces covers it
+        gaps = sorted((float(ctx.body_dist[a.index][b.mask].min()), a.index, b.index)
+                      for a in body for b in body if a.index < b.index)
+        for gap, i, j in gaps:
+            if gap <= cfg.near_pieces_px:
+                join(i, j)
     roots: dict[int, list[Piece]] = {}
     for p in body:
         roots.setdefault(uf.find(p.index), []).append(p)
@@ -455,15 +477,46 @@ def _body_regions(ctx: _Ctx, body: list[Piece], uv: np.ndarray, types: list[str]
     return groups, links
 
 
+def _parts(mask: np.ndarray, own: np.ndarray) -> int:
+    """How many connected components of ``mask`` hold pixels of ``own``."""
+    _, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    return int((np.unique(labels[own]) > 0).sum())
+
+
+def _connect_parts(mask: np.ndarray, own: np.ndarray, width_px: int = 3) -> np.ndarray:
+    """``mask`` with its components that hold pixels of ``own`` joined, the largest to the
+    nearest of the others in turn, by a straight corridor ``width_px`` wide between their
+    closest pixels."""
+    out = mask.astype(np.uint8)
+    while True:
+        _, labels, stats, _ = cv2.connectedComponentsWithStats(out, connectivity=8)
+        ids = [k for k in np.unique(labels[own]) if k > 0]
+        if len(ids) < 2:
+            return out.astype(bool)
+        base = max(ids, key=lambda k: stats[k, cv2.CC_STAT_AREA])
+        dist = _distance_to(labels == base)
+        others = np.isin(labels, [k for k in ids if k != base])
+        ys, xs = np.nonzero(others)
+        m = int(np.argmin(dist[ys, xs]))
+        yb, xb = np.nonzero(labels == base)
+        n = int(np.argmin((xb - xs[m]) ** 2 + (yb - ys[m]) ** 2))
+        cv2.line(out, (int(xs[m]), int(ys[m])), (int(xb[n]), int(yb[n])), 1, width_px)
+
+
 def _region_mask(ctx: _Ctx, group: list[Piece]) -> np.ndarray:
     """A body region's pieces plus the upper fabric inside their convex hull (what occludes
-    the region's own fabric)."""
+    the region's own fabric), and a corridor between pieces that lie apart across the
+    background (``near_pieces_px``)."""
     own = np.zeros(ctx.seg.shape, bool)
     for p in group:
         own |= p.mask
     garment = ctx.seg > BACKGROUND
     filled = own | (garment & hull_mask(own) & (ctx.seg > min(p.cls for p in group)))
     filled |= own
+    if ctx.cfg.near_pieces_px > 0 and len(group) > 1 and \
+            _parts(filled | (garment & hull_mask(own)), own) > 1:
+        # pieces apart across the background (an arm over the body): one outline round them
+        filled = _connect_parts(filled, own)
     # keep the part connected to the region's own fabric
     _, labels = cv2.connectedComponents(filled.astype(np.uint8), connectivity=8)
     keep = np.unique(labels[own])
