@@ -125,9 +125,9 @@ class AssemblyConfig:
     # class) does not join, or the arm, which the segmentation calls background: of the 69
     # test frames with the arm in view, 25 failed to assemble (6 with this rule). A region
     # whose pieces lie apart across the background gets a corridor between them in its
-    # outline. 60 px is about twice the arm's width in the sim camera's image; the val
-    # split's exact graphs read the same from 45 to 250 px (docs/results/perception.md,
-    # session 29); 0: off
+    # outline. The val split's exact graphs and failures read the same from 45 to 250 px
+    # (30 px: six more failures), 60 px near the plateau's low end (docs/results/
+    # perception.md, session 29); 0: off
     near_pieces_px: float = 60.0
     off_garment_px: float = 8.0  # keypoints farther than this from the garment are dropped
     min_region_nodes: int = 2  # a body outline needs at least this many keypoints
