@@ -511,10 +511,11 @@ def _region_mask(ctx: _Ctx, group: list[Piece]) -> np.ndarray:
     for p in group:
         own |= p.mask
     garment = ctx.seg > BACKGROUND
-    filled = own | (garment & hull_mask(own) & (ctx.seg > min(p.cls for p in group)))
+    hull = hull_mask(own)
+    filled = own | (garment & hull & (ctx.seg > min(p.cls for p in group)))
     filled |= own
-    if ctx.cfg.near_pieces_px > 0 and len(group) > 1 and \
-            _parts(filled | (garment & hull_mask(own)), own) > 1:
+    if ctx.cfg.near_pieces_px > 0 and len(group) > 1 and _parts(filled | (garment & hull),
+                                                                   own) > 1:
         # pieces apart across the background (an arm over the body): one outline round them
         filled = _connect_parts(filled, own)
     # keep the part connected to the region's own fabric
