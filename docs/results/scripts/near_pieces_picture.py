@@ -14,15 +14,12 @@ import argparse
 import sys
 from pathlib import Path
 
-import cv2
-import numpy as np
-
 from topofold_perception.assembly import AssemblyConfig, assemble_output
 from topofold_perception.data import read_frames
 from topofold_perception.infer import Perceiver
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from sleeve_rules_picture import tile  # noqa: E402
+from sleeve_rules_picture import write_sheet  # noqa: E402
 
 
 def main() -> None:
@@ -45,16 +42,8 @@ def main() -> None:
         if not assemble_output(out, f.camera, before).ok and \
                 assemble_output(out, f.camera, after).ok:
             picked[key] = (f, out)
-    rows = [np.hstack([tile(f, out, before, f"{f.kind} {f.seed} before"),
-                       tile(f, out, after, "after")])
-            for f, out in (picked[k] for k in want if k in picked)]
-    if not rows:
-        raise SystemExit(f"no frame of {args.frames} in {args.data}'s test split changes")
-    pairs = [np.hstack(rows[i:i + 2]) if i + 1 < len(rows)
-             else np.hstack([rows[i], np.zeros_like(rows[i])]) for i in range(0, len(rows), 2)]
-    cv2.imwrite(str(args.out), cv2.cvtColor(np.vstack(pairs), cv2.COLOR_RGB2BGR))
-    print(f"{len(rows)} frames -> {args.out}")
-
+    write_sheet([picked[k] for k in want if k in picked], before, after, args.out,
+                f"no frame of {args.frames} in {args.data}'s test split changes")
 
 if __name__ == "__main__":
     main()

@@ -62,15 +62,21 @@ def main() -> None:
         counts = [sleeve_count(assemble_output(out, f.camera, c)) for c in (before, after)]
         if key not in picked or counts[0] != counts[1]:  # of a state's looks, one that changes
             picked[key] = (f, out, counts[0] != counts[1])
+    write_sheet([(f, out) for f, out, _ in (picked[k] for k in want if k in picked)],
+                before, after, args.out, f"none of {args.frames} in {args.data}'s test split")
+
+
+def write_sheet(frames: list[tuple], before: AssemblyConfig, after: AssemblyConfig, out_png: Path,
+                none_message: str) -> None:
+    """A PNG of (frame, network output) pairs, before | after, two pairs to a row."""
     rows = [np.hstack([tile(f, out, before, f"{f.kind} {f.seed} before"),
-                       tile(f, out, after, "after")])
-            for f, out, _ in (picked[k] for k in want if k in picked)]
+                       tile(f, out, after, "after")]) for f, out in frames]
     if not rows:
-        raise SystemExit(f"none of {args.frames} in {args.data}'s test split")
+        raise SystemExit(none_message)
     pairs = [np.hstack(rows[i:i + 2]) if i + 1 < len(rows)
              else np.hstack([rows[i], np.zeros_like(rows[i])]) for i in range(0, len(rows), 2)]
-    cv2.imwrite(str(args.out), cv2.cvtColor(np.vstack(pairs), cv2.COLOR_RGB2BGR))
-    print(f"{len(rows)} frames -> {args.out}")
+    cv2.imwrite(str(out_png), cv2.cvtColor(np.vstack(pairs), cv2.COLOR_RGB2BGR))
+    print(f"{len(rows)} frames -> {out_png}")
 
 
 if __name__ == "__main__":
