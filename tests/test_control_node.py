@@ -70,13 +70,22 @@ def test_controller_folds_from_truth_in_lockstep(ros_env) -> None:
         assert spin_until(node, lambda: len(joints) >= seen + 2, 30), "the sim stopped"
         assert len({s for s, _ in joints}) == 1 and not commands
         first_frame_ns = joints[0][0]
-        # the rest of the controller's topics: that releases its first tick
+        # the rest of the controller's outputs: it still waits, for this node to subscribe to
+        # its inputs too (a recorder of the graph and the Jacobian)
         node.create_subscription(String, "/topofold/action", lambda m: None, reliable)
         node.create_subscription(MarkerArray, "/topofold/markers", lambda m: None, 2)
         node.create_subscription(Bool, "/gripper/command", lambda m: None, 10)
+        seen = len(joints)
+        assert spin_until(node, lambda: len(joints) >= seen + 2, 30), "the sim stopped"
+        assert len({s for s, _ in joints}) == 1 and not commands
+        # its inputs: that releases its first tick
+        inputs = [node.create_subscription(String, t, lambda m: None, reliable)
+                  for t in ("/sim/garment_truth", "/topofold/jacobian")]
         assert spin_until(node, lambda: "approach" in stages, 120), \
             f"the controller did not start a fold: stages {sorted(set(stages))}"
         assert status_stamps[0] == first_frame_ns  # the first tick answered the first frame
+        for sub in inputs:  # not needed past the first tick
+            node.destroy_subscription(sub)
         for k in range(10):  # malformed inputs while it works (paced: the queues are short)
             bad_graph.publish(String(data='{"schema": "topofold/TopoGraph", "version": 1}'))
             bad_jac.publish(String(data="not json" if k % 2 else '{"nodes": []}'))

@@ -76,7 +76,8 @@ class ControllerNodeConfig:
     # tick answer its frame.
     tick_timer: bool = False
     # The first tick waits (at most subscriber_wait_s, wall) until the node of this name has
-    # subscribed to every topic this node publishes but /diagnostics: a run's bag recorder
+    # subscribed to every topic this node publishes but /diagnostics, and to its graph and
+    # Jacobian inputs: a run's bag recorder
     # (``topofold fold`` sets it), so that the bag holds the fold from its first tick. In
     # lockstep the sim waits for that first command, so the whole run waits with it.
     wait_for_subscriber: str = ""
@@ -215,7 +216,10 @@ class ControllerNode(Node):
 
     def _awaited_topics(self) -> list[str]:
         """This node's published topics that ``wait_for_subscriber`` has not subscribed to
-        (or whose publisher has not yet matched every subscription the graph shows)."""
+        (or whose publisher has not yet matched every subscription the graph shows), and its
+        graph and Jacobian inputs that it has not subscribed to (their publisher, the dynamics
+        node, may come up last: a recorder subscribes to a topic only once it sees it, and a
+        bag lacked the first 11 graphs of a fold when the ticks began before that)."""
         name = str(self.cfg.wait_for_subscriber)
         missing = []
         for pub in (self._action_pub, self._status_pub, self._marker_pub, self._grip_pub,
@@ -224,6 +228,9 @@ class ControllerNode(Node):
             if not any(i.node_name == name for i in infos) or \
                     pub.get_subscription_count() < len(infos):
                 missing.append(pub.topic_name)
+        for topic in (self.cfg.graph_topic, "/topofold/jacobian"):
+            if not any(i.node_name == name for i in self.get_subscriptions_info_by_topic(topic)):
+                missing.append(topic)
         return missing
 
     def _subscriber_ready(self) -> bool:
