@@ -313,6 +313,9 @@ def test_body_pieces_parted_by_the_arm_are_one_region() -> None:
     # the ring goes round the body, not across it: each corner joins its two neighbours
     ring = {frozenset((e.source, e.target)) for e in ex.graph.edges}
     assert ring == {frozenset(p) for p in ((0, 1), (1, 2), (2, 3), (3, 0))}
+    # and its outline runs round both pieces (a corridor over the arm), not the larger alone
+    outline = next(r.outline for r in ex.regions if r.kind == "body")
+    assert outline[:, 1].min() < 70 and outline[:, 1].max() > 190
     # pieces of different layer classes join too; pieces farther apart than near_pieces_px
     # do not (the frame fails, as before)
     seg[134:200, 60:180] = BODY_1

@@ -223,6 +223,9 @@ class _Ctx:
     seg: np.ndarray
     pieces: list[Piece]
     body_dist: dict[int, np.ndarray] = field(default_factory=dict)  # piece -> distance map
+    # (gap px, piece, piece) of every pair of body pieces, nearest first: the pieces stay the
+    # same over an image's assembly passes, so this is measured once (near_pieces_px)
+    body_gaps: list[tuple[float, int, int]] | None = None
 
 
 # --- pieces and occlusion rules ----------------------------------------------------------
@@ -459,11 +462,13 @@ def _body_regions(ctx: _Ctx, body: list[Piece], uv: np.ndarray, types: list[str]
         if (a.index, b.index) not in folded:
             join(a.index, b.index)  # one top fabric over a varying number of layers
     if cfg.near_pieces_px > 0:  # one cloth: what lies between near pieces covers it
-        gaps = sorted((float(ctx.body_dist[a.index][b.mask].min()), a.index, b.index)
-                      for a in body for b in body if a.index < b.index)
-        for gap, i, j in gaps:
-            if gap <= cfg.near_pieces_px:
-                join(i, j)
+        if ctx.body_gaps is None:
+            ctx.body_gaps = sorted((float(ctx.body_dist[a.index][b.mask].min()), a.index,
+                                    b.index) for a in body for b in body if a.index < b.index)
+        for gap, i, j in ctx.body_gaps:
+            if gap > cfg.near_pieces_px:
+                break
+            join(i, j)
     roots: dict[int, list[Piece]] = {}
     for p in body:
         roots.setdefault(uf.find(p.index), []).append(p)
