@@ -87,11 +87,54 @@ def test_refinement_gives_sub_pixel_positions() -> None:
     assert (q.x, q.y) == (10, 21)
 
 
+def test_dark_finds_a_gaussian_peak_s_centre_where_the_centroid_is_pulled_to_its_cell(
+        ) -> None:
+    # a peak's log is a quadratic, so DARK's Taylor step lands on the centre; the 3x3
+    # centroid of a sigma-2 peak (the training targets' width) stays near the grid cell
+    for x, y in [(10.3, 20.6), (31.45, 8.2), (17.0, 17.0), (44.8, 40.35)]:
+        heat = gaussian_map((64, 64), [(x, y, 0.9)], sigma=2.0)
+        dark = decode_peaks(heat, PeakConfig(subpixel="dark"))[0]
+        centroid = decode_peaks(heat, PeakConfig(subpixel="centroid"))[0]
+        assert np.hypot(dark.x - x, dark.y - y) < 1e-6
+        cell = np.hypot(round(x) - x, round(y) - y)
+        assert np.hypot(centroid.x - x, centroid.y - y) >= 0.5 * cell
+        # a Gaussian blurred by a Gaussian is a Gaussian with the same centre
+        blurred = decode_peaks(heat, PeakConfig(subpixel="dark", blur_px=1.0))[0]
+        assert np.hypot(blurred.x - x, blurred.y - y) < 0.05
+        # the blur moves where a peak is, never which peaks are found or their values
+        assert blurred.value == dark.value == centroid.value
+
+
+def test_dark_falls_back_to_the_centroid_without_a_maximum() -> None:
+    from topofold_perception.peaks import _centroid, _taylor
+
+    # a saddle in the log heatmap (a ridge along one diagonal meeting one along the other):
+    # the expansion has no maximum
+    heat = np.array([[0.85, 0.8, 0.01], [0.8, 0.9, 0.7], [0.01, 0.6, 0.85]])
+    assert _taylor(np.log(heat), heat, 1, 1) == _centroid(heat, 1, 1) != (1.0, 1.0)
+    ridge = gaussian_map((16, 16), [(5.3, 0.0, 0.9)], sigma=2.0)  # on the border row
+    q = decode_peaks(ridge, PeakConfig(subpixel="dark"))[0]
+    assert (q.x, q.y) == pytest.approx(
+        tuple(getattr(decode_peaks(ridge, PeakConfig(subpixel="centroid"))[0], k)
+              for k in "xy"))
+    # a step never leaves the peak's cell neighbourhood, whatever the heatmap
+    noisy = np.random.default_rng(0).random((32, 32))
+    cells = decode_peaks(noisy, PeakConfig(threshold=0.5, k_h=0.5, refine=False))
+    found = decode_peaks(noisy, PeakConfig(threshold=0.5, k_h=0.5, subpixel="dark"))
+    assert len(found) == len(cells) > 3
+    for peak, cell in zip(found, cells, strict=True):
+        assert abs(peak.x - cell.x) <= 1.0 and abs(peak.y - cell.y) <= 1.0
+
+
 def test_peak_config_and_input_are_checked() -> None:
     with pytest.raises(ValueError, match="threshold"):
         PeakConfig(threshold=1.5)
     with pytest.raises(ValueError, match="k_h"):
         PeakConfig(k_h=0.0)
+    with pytest.raises(ValueError, match="subpixel 'quadratic'"):
+        PeakConfig(subpixel="quadratic")
+    with pytest.raises(ValueError, match="blur_px"):
+        PeakConfig(blur_px=-1.0)
     with pytest.raises(ValueError, match="2-D"):
         decode_peaks(np.zeros((3, 4, 4)))
 
