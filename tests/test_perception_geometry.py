@@ -128,11 +128,17 @@ def test_decoder_tuned_for_extraction_drops_a_spurious_peak(sim_run) -> None:
     start = dict.fromkeys(KEYPOINT_TYPES, PeakConfig(threshold=0.2, k_h=0.3))
     chosen, found = tune_peaks_for_extraction(heats, [frame.layers], [frame], start,
                                               rounds=1, progress=False)
-    assert found == {"successes_start": 0, "successes": 1, "frames": 1}
+    assert found == {"successes_start": 0, "successes": 1, "frames": 1,
+                     "successes_starts": [0]}
     truth_vertices = int((pts[:, 2] == 0).sum())
     assert len(decode_peaks(heats[0, 0], start["vertex"])) == truth_vertices + 1
     assert len(decode_peaks(heats[0, 0], chosen["vertex"])) == truth_vertices
     assert chosen["crease"] == start["crease"] and chosen["sleeve"] == start["sleeve"]
+    # of several starts the ascent takes the one that assembles the most frames
+    again, found = tune_peaks_for_extraction(heats, [frame.layers], [frame], [start, chosen],
+                                             rounds=1, progress=False)
+    assert found["successes_starts"] == [0, 1] and found["successes_start"] == 1
+    assert again == chosen
 
 
 def test_assembly_geometry_is_on_the_table(sim_run) -> None:

@@ -25,7 +25,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -316,11 +316,17 @@ def mean_f1(ks: KeypointScore, radius: float = 8.0) -> float:
 
 PEAK_THRESHOLDS = (0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6)
 PEAK_K_H = (0.1, 0.15, 0.2, 0.3, 0.5, 0.8)
+# DARK's blur (heatmap pixels) the per-type F1 tuner chooses from; it moves the peaks found,
+# never which ones are found (the committed weights on the first dataset's val split: vertex
+# 1.0, crease 0, sleeve 0.5; docs/results/perception.md, session 30)
+PEAK_BLUR_PX = (0.0, 0.5, 1.0)
 
 
-def peak_grid() -> list[PeakConfig]:
-    """The decoder settings every tuner searches, in grid order (threshold, then k_h)."""
-    return [PeakConfig(threshold=t, k_h=k) for t in PEAK_THRESHOLDS for k in PEAK_K_H]
+def peak_grid(base: PeakConfig | None = None) -> list[PeakConfig]:
+    """The decoder settings every tuner searches, in grid order (threshold, then k_h), with
+    the other fields of ``base`` (default: PeakConfig's)."""
+    base = base or PeakConfig()
+    return [replace(base, threshold=t, k_h=k) for t in PEAK_THRESHOLDS for k in PEAK_K_H]
 
 
 def _type_f1(kind: str, points: list, truths: list[dict[str, np.ndarray]]) -> float:
@@ -345,13 +351,15 @@ def tune_peaks(heats: np.ndarray, segs: np.ndarray, data: ArraySplit,
 
 def tune_peaks_by_type(heats: np.ndarray, data: ArraySplit, places: list[HeatmapPlacement]
                        ) -> dict[str, PeakConfig]:
-    """Per node type, the (threshold, k_h) of the grid with the best F1 at 8 px on ``data``
-    (ties: the first in grid order). ``heats`` [F, 3, h, w], ``places`` where each lies."""
+    """Per node type, the (threshold, k_h) of the grid and DARK's blur (``PEAK_BLUR_PX``)
+    with the best F1 at 8 px on ``data`` (ties: the first in grid order, the least blur).
+    ``heats`` [F, 3, h, w], ``places`` where each lies."""
     truths = [truth_by_type(k) for k in data.keypoints]
     out = {}
+    grid = [cfg for blur in PEAK_BLUR_PX for cfg in peak_grid(PeakConfig(blur_px=blur))]
     for t, kind in enumerate(KEYPOINT_TYPES):
         best = (PeakConfig(), -1.0)
-        for cfg in peak_grid():
+        for cfg in grid:
             f1 = _type_f1(kind, [[places[i].to_image(p.x, p.y)
                                   for p in decode_peaks(heats[i, t], cfg)]
                                  for i in range(len(heats))], truths)
@@ -365,11 +373,13 @@ DECODER_OBJECTIVES = ("f1", "extraction")
 
 
 def tune_peaks_for_extraction(heats: np.ndarray, segs: list[np.ndarray], frames: list,
-                              start: dict[str, PeakConfig], rounds: int = 2,
+                              start: dict[str, PeakConfig] | list[dict[str, PeakConfig]],
+                              rounds: int = 2,
                               progress: bool = True,
                               places: list[HeatmapPlacement] | None = None
                               ) -> tuple[dict[str, PeakConfig], dict]:
-    """Per node type, the (threshold, k_h) of the grid under which the most of ``frames``
+    """Per node type, the (threshold, k_h) of the grid (the rest of the decoder as in
+    ``start``) under which the most of ``frames``
     (PerceptionFrames; their network outputs: heatmaps ``heats`` [F, 3, h, w], where each
     lies in its image ``places`` (default: the whole frame) and layer
     images ``segs`` [H, W] uint8 at the frames' resolution) assemble into a
@@ -377,15 +387,17 @@ def tune_peaks_for_extraction(heats: np.ndarray, segs: list[np.ndarray], frames:
     success of :mod:`topofold_perception.evaluate_graph`); ties go to the higher F1@8px of
     that type. Coordinate ascent from ``start`` (one type at a time, the others held),
     ``rounds`` passes. What the fold uses of perception is the graph's structure, which the
-    F1-tuned decoder (:func:`tune_peaks_by_type`) does not aim at. Returns the decoders and
-    {"successes_start", "successes", "frames"}."""
+    F1-tuned decoder (:func:`tune_peaks_by_type`) does not aim at. ``start`` may be a list of
+    decoders: the ascent starts from the one with the most successes (ties: the first), so
+    the result is never worse than any of them (e.g. the decoder it replaces). Returns the
+    decoders and {"successes_start" (the best start's), "successes", "frames",
+    "successes_starts" (each start's)}."""
     from tqdm import tqdm
 
     from topofold_perception.assembly import assemble
     from topofold_perception.evaluate_graph import compare
     from topofold_perception.types import Keypoint
 
-    grid = peak_grid()
     decoded: dict[tuple[int, PeakConfig], list[list[Keypoint]]] = {}
 
     def peaks_of(t: int, cfg: PeakConfig) -> list[list[Keypoint]]:
@@ -435,14 +447,17 @@ def tune_peaks_for_extraction(heats: np.ndarray, segs: list[np.ndarray], frames:
         return sum(success(i, [k for lst in lists for k in lst[i]])
                    for i in range(len(frames)))
 
-    chosen = dict(start)
-    first = best = successes(chosen)
-    bar = tqdm(total=rounds * len(KEYPOINT_TYPES) * len(grid), desc="decoder for extraction",
+    starts = [start] if isinstance(start, dict) else list(start)
+    counts = [successes(c) for c in starts]
+    first = best = max(counts)
+    chosen = dict(starts[counts.index(first)])
+    grids = {kind: peak_grid(chosen[kind]) for kind in KEYPOINT_TYPES}
+    bar = tqdm(total=rounds * sum(map(len, grids.values())), desc="decoder for extraction",
                unit="setting", disable=not progress)
     for _ in range(rounds):
         for t, kind in enumerate(KEYPOINT_TYPES):
             best_key = (best, f1_of(t, chosen[kind]))
-            for cfg in grid:
+            for cfg in grids[kind]:
                 bar.update()
                 if cfg == chosen[kind] or surplus(t, cfg):
                     continue
@@ -453,7 +468,8 @@ def tune_peaks_for_extraction(heats: np.ndarray, segs: list[np.ndarray], frames:
             best = best_key[0]
             bar.set_postfix(successes=best)
     bar.close()
-    return chosen, {"successes_start": first, "successes": best, "frames": len(frames)}
+    return chosen, {"successes_start": first, "successes": best, "frames": len(frames),
+                    "successes_starts": counts}
 
 
 def _lr(step: int, cfg: TrainConfig) -> float:
@@ -639,9 +655,17 @@ def retune_decoder(weights: Path, data_dirs: Path | list[Path], out_dir: Path,
                     outs.append(perceiver.run(f.rgb))
                 if frames and len(picked) >= frames:
                     break
+        # from the F1 choice, or from the checkpoint's own decoder (its thresholds, the F1
+        # choice's sub-pixel refinement) where that assembles more frames
+        stored = {k: PeakConfig(**v) for k, v in
+                  ckpt.get("extra", {}).get("peaks_by_type", {}).items()}
+        starts = [peaks_by_type] + ([{k: replace(stored[k], subpixel=v.subpixel,
+                                                 blur_px=v.blur_px)
+                                      for k, v in peaks_by_type.items()}]
+                                    if set(stored) == set(peaks_by_type) else [])
         peaks_by_type, found = tune_peaks_for_extraction(
             np.stack([o.heatmaps for o in outs]), [o.segmentation for o in outs], picked,
-            peaks_by_type, places=[o.heatmap_placement for o in outs])
+            starts, places=[o.heatmap_placement for o in outs])
         decoder.update({f"extraction_{k}": v for k, v in found.items()})
     ks, ss = score(heats, segs, val_set, peaks_by_type, places)
     decoder.update({"val_mean_f1_8px": mean_f1(ks), "val_mean_iou": ss.mean_iou(),
