@@ -124,6 +124,8 @@ def test_dark_falls_back_to_the_centroid_without_a_maximum() -> None:
     assert len(found) == len(cells) > 3
     for peak, cell in zip(found, cells, strict=True):
         assert abs(peak.x - cell.x) <= 1.0 and abs(peak.y - cell.y) <= 1.0
+    assert any((peak.x, peak.y) != (cell.x, cell.y) for peak, cell in zip(found, cells,
+                                                                          strict=True))
 
 
 def test_peak_config_and_input_are_checked() -> None:

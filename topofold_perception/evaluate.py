@@ -121,6 +121,13 @@ def truth_by_type(keypoints: np.ndarray) -> dict[str, np.ndarray]:
     return {t: kp[kp[:, 2] == i, :2] for i, t in enumerate(KEYPOINT_TYPES)}
 
 
+def frame_truth_by_type(frame) -> dict[str, np.ndarray]:
+    """A PerceptionFrame's visible truth nodes: type -> [N, 2] pixels."""
+    kps = frame.truth_keypoints()
+    return {t: np.array([(k.u, k.v) for k in kps if k.type == t]).reshape(-1, 2)
+            for t in KEYPOINT_TYPES}
+
+
 TRACK_SEEDS = (90_000, 90_001)  # fling seeds of the tracking folds: no dataset episode's
 # (a dataset of seed S uses S * 100000 + k for its k-th episode)
 GOAL_F1_8PX = 0.90
@@ -170,8 +177,7 @@ def evaluate(data_dir: Path, weights_dir: Path | None = None, split: str = "test
         out = perceiver.run(frame.rgb)
         times.append((time.perf_counter() - t0) * 1e3)
         pred = _pred_by_type(out)
-        truth = {t: np.array([(k.u, k.v) for k in frame.truth_keypoints() if k.type == t]
-                             ).reshape(-1, 2) for t in KEYPOINT_TYPES}
+        truth = frame_truth_by_type(frame)
         kinds = by_kind.setdefault(frame.kind, (KeypointScore(), SegmentationScore()))
         kind_frames[frame.kind] = kind_frames.get(frame.kind, 0) + 1
         for ks, ss in ((kp_score, seg_score), kinds):

@@ -29,6 +29,18 @@ WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 WEIGHTS_FILE = "perception.pt"
 
 
+def decode_keypoints(heatmaps: np.ndarray, placement: HeatmapPlacement,
+                     peaks_by_type: dict[str, PeakConfig]) -> tuple[Keypoint, ...]:
+    """The keypoints of heatmaps [3, h, w] (``KEYPOINT_TYPES`` order) lying in the image at
+    ``placement``, each type decoded with its ``peaks_by_type`` setting: image pixels, the
+    peak's value (clipped to [0, 1]) as the score."""
+    return tuple(Keypoint(type=kind, u=float(u), v=float(v),
+                          score=float(min(max(peak.value, 0.0), 1.0)), visible=True)
+                 for k, kind in enumerate(KEYPOINT_TYPES)
+                 for peak in decode_peaks(heatmaps[k], peaks_by_type[kind])
+                 for u, v in [placement.to_image(peak.x, peak.y)])
+
+
 class PerceptionInputError(ValueError):
     """An image the networks cannot take (wrong shape, dtype or size)."""
 
@@ -119,17 +131,11 @@ class Perceiver:
         t0 = time.perf_counter()
         heat, logits, placement = self.forward(rgb)
         t1 = time.perf_counter()
-        keypoints = []
-        for k, kind in enumerate(KEYPOINT_TYPES):
-            for peak in decode_peaks(heat[k], self.peaks_by_type[kind]):
-                u, v = placement.to_image(peak.x, peak.y)
-                keypoints.append(Keypoint(type=kind, u=float(u), v=float(v),
-                                          score=float(min(max(peak.value, 0.0), 1.0)),
-                                          visible=True))
+        keypoints = decode_keypoints(heat, placement, self.peaks_by_type)
         t2 = time.perf_counter()
         segmentation = logits.argmax(axis=0).astype(np.uint8)
         t3 = time.perf_counter()
-        return PerceptionOutput(keypoints=tuple(keypoints), segmentation=segmentation,
+        return PerceptionOutput(keypoints=keypoints, segmentation=segmentation,
                                 heatmaps=heat.astype(np.float32),
                                 heatmap_placement=placement,
                                 timings_ms={"network": (t1 - t0) * 1e3,

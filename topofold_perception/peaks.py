@@ -13,9 +13,9 @@ h_max at p_max), and ``refine`` reports each kept peak at a sub-pixel position r
   the grid maximum, x* = x - H^-1 g (g, H the gradient and Hessian of log h by central
   differences), after a Gaussian blur of ``blur_px`` heatmap pixels (0: none): DARK (Zhang et
   al., "Distribution-Aware Coordinate Representation for Human Pose Estimation", CVPR 2020),
-  the refinement of heatmap pose estimators such as ViTPose. A Gaussian peak's log is a
-  quadratic, so its centre comes out exact; where the expansion has no maximum (a flat or
-  saddle-shaped neighbourhood, a peak on the border) the centroid below is used, and the
+  as mmpose's heatmap codecs refine ViTPose's peaks. A Gaussian peak's log is a
+  quadratic, so its centre comes out exact; where the expansion has no maximum (a
+  saddle-shaped neighbourhood) or the peak is on the border the centroid below is used, and the
   step is at most one heatmap pixel.
 - ``subpixel="centroid"``: the weighted centroid of the 3x3 neighbourhood, which pulls every
   peak towards its grid cell: at the network's heatmap stride of 4 image pixels, its vertex
@@ -110,7 +110,7 @@ def _taylor(log_h: np.ndarray, heatmap: np.ndarray, x: int, y: int) -> tuple[flo
     hxx, hyy = n[1, 2] - 2.0 * n[1, 1] + n[1, 0], n[2, 1] - 2.0 * n[1, 1] + n[0, 1]
     hxy = 0.25 * (n[2, 2] - n[2, 0] - n[0, 2] + n[0, 0])
     det = hxx * hyy - hxy * hxy
-    if not (hxx < 0.0 and hyy < 0.0 and det > 1e-12):  # no maximum: flat, saddle or a ridge
+    if not (hxx < 0.0 and hyy < 0.0 and det > 1e-12):  # no maximum (a saddle)
         return _centroid(heatmap, x, y)
     dx = -(hyy * gx - hxy * gy) / det
     dy = -(hxx * gy - hxy * gx) / det

@@ -17,12 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
-from msgs_json import Keypoint
 from topofold_perception.assembly import assemble_output
-from topofold_perception.evaluate import KeypointScore, matched_pairs, truth_by_type
+from topofold_perception.evaluate import KeypointScore, frame_truth_by_type, matched_pairs
 from topofold_perception.evaluate_graph import compare
-from topofold_perception.infer import Perceiver
-from topofold_perception.peaks import PeakConfig, decode_peaks
+from topofold_perception.infer import Perceiver, decode_keypoints
+from topofold_perception.peaks import PeakConfig
 from topofold_perception.types import KEYPOINT_TYPES
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -54,21 +53,15 @@ def row(pairs: list, cfgs: dict[str, PeakConfig]) -> str:
     exact = failed = 0
     edge_f1 = []
     for frame, out in pairs:
-        kps = []
-        for k, kind in enumerate(KEYPOINT_TYPES):
-            for p in decode_peaks(out.heatmaps[k], cfgs[kind]):
-                u, v = out.heatmap_placement.to_image(p.x, p.y)
-                kps.append(Keypoint(type=kind, u=float(u), v=float(v),
-                                    score=float(min(max(p.value, 0.0), 1.0)), visible=True))
+        kps = decode_keypoints(out.heatmaps, out.heatmap_placement, cfgs)
         pred = {t: np.array([(q.u, q.v) for q in kps if q.type == t]).reshape(-1, 2)
                 for t in KEYPOINT_TYPES}
-        truth = truth_by_type(np.array([(q.u, q.v, KEYPOINT_TYPES.index(q.type))
-                                        for q in frame.truth_keypoints()]).reshape(-1, 3))
+        truth = frame_truth_by_type(frame)
         ks.add(pred, truth)
         for t in KEYPOINT_TYPES:
             errors[t] += [float(np.linalg.norm(pred[t][a] - truth[t][b]))
                           for a, b in matched_pairs(pred[t], truth[t], 8.0)]
-        ex = assemble_output(dataclasses.replace(out, keypoints=tuple(kps)), frame.camera)
+        ex = assemble_output(dataclasses.replace(out, keypoints=kps), frame.camera)
         match = compare(ex, frame.truth)
         exact += match.success
         failed += ex.graph is None
