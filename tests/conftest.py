@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+import topofold  # noqa: F401  (OpenBLAS's kernels pinned before any test loads numpy)
+
 REPO = Path(__file__).resolve().parent.parent
 _domain_counter = itertools.count()
 

@@ -50,7 +50,11 @@ def test_one_episode_records_graphs_and_actions_at_the_control_rate(dataset) -> 
                                         g0[a.grasped_node].p))
              for g, a in zip(graphs, actions, strict=True) if a.gripper]
     assert max(moved) > 0.05
-    assert (tmp_path / "CARD.md").read_text().startswith("# Fold dataset card")
+    text = (tmp_path / "CARD.md").read_text()
+    assert text.startswith("# Fold dataset card")
+    # which draw and which machine: two draws agree exactly when their digests do
+    assert len(card["episodes_digest"]) == 16 and card["episodes_digest"] in text
+    assert card["machine"]["openblas_core"] and card["machine"]["openblas_core"] in text
 
 
 def test_wide_jackets_are_held_out_for_test() -> None:

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from msgs_json import RobotAction, encode
+from topofold.repro import digest_files, machine_line, machine_record, warn_if_unpinned
 from topofold_sim.garment import JACKET_RANGES
 from topofold_sim.scripted import (
     ArmFollower,
@@ -194,6 +195,7 @@ def generate(out_dir: Path, episodes: int, seed: int, workers: int = 2, max_fold
     from tqdm import tqdm
 
     out_dir.mkdir(parents=True, exist_ok=True)
+    warn_if_unpinned("topofold data folds")
     seeds = [seed * 100_000 + k for k in range(episodes)]
     t0 = time.monotonic()
     summaries = [s for s in (recorded_summary(out_dir, seed) for seed in seeds) if s]
@@ -224,6 +226,10 @@ def generate(out_dir: Path, episodes: int, seed: int, workers: int = 2, max_fold
         "generation_wall_s": wall,
         "episode_wall_s_total": float(np.nansum([s.wall_s for s in summaries])),
         "workers": workers,
+        # the episodes' graphs and actions, and the machine and OpenBLAS kernels that drew
+        # them (topofold/repro.py)
+        "episodes_digest": digest_files([episode_path(out_dir, s.seed) for s in summaries]),
+        "machine": machine_record(),
         "episodes_detail": [asdict(s) for s in summaries],
     }
     (out_dir / "card.json").write_text(json.dumps(card, indent=1))
@@ -247,7 +253,10 @@ def _card_markdown(card: dict) -> str:
             f"{k} {v[0]}-{v[1]}" for k, v in card["garment_ranges"].items()),
         "- each line of episodes/ep_SEED.jsonl.gz: tick, the GarmentTruth graph (positions,"
         " velocities, h, regions, edges with d_ij/p_ij/r_ij, pixels, visibility) and the"
-        " RobotAction", ""])
+        " RobotAction",
+        f"- episodes digest {card.get('episodes_digest', 'not recorded')} (two draws hold the "
+        "same episodes when it agrees)",
+        machine_line(card.get("machine")), ""])
 
 
 def read_episode(path: Path) -> list[dict]:

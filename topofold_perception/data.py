@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from msgs_json import GarmentTruth, decode, encode
+from topofold.repro import digest_files, machine_line, machine_record, warn_if_unpinned
 from topofold_perception.types import CameraModel, PerceptionFrame
 
 SPLITS = ("train", "val", "test")
@@ -276,6 +277,7 @@ def generate(out_dir: Path, frames: int, seed: int = 0, workers: int = 1,
 
     if frames < 1:
         raise PerceptionDataError("--frames must be at least 1")
+    warn_if_unpinned("topofold data perception")
     episodes_dir = out_dir / "episodes"
     episodes_dir.mkdir(parents=True, exist_ok=True)
     for old in [*episodes_dir.glob("ep_*.npz"), *episodes_dir.glob("ep_*.json")]:
@@ -359,6 +361,10 @@ def _card(out_dir: Path, frames: int, seed: int, workers: int,
         "generation_wall_s": wall,
         "frames_per_s": sum(s.frames for s in summaries) / max(wall, 1e-9),
         "workers": workers,
+        # the episodes' labels and truth graphs (every position at full precision), and the
+        # machine and OpenBLAS kernels that drew them (topofold/repro.py)
+        "truth_digest": digest_files(sorted((out_dir / "episodes").glob("ep_*.json"))),
+        "machine": machine_record(),
         "episodes_detail": [asdict(s) for s in summaries],
     }
 
@@ -397,6 +403,9 @@ def card_markdown(card: dict) -> str:
         f"{card['held_out']['garment_hue']}",
         "- garment parameter ranges (m, deg): " + ", ".join(
             f"{k} {v[0]}-{v[1]}" for k, v in card["garment_ranges"].items()),
+        f"- truth digest {card.get('truth_digest', 'not recorded')} (the episodes' JSON: "
+        "two draws hold the same frames when it agrees)",
+        machine_line(card.get("machine")),
         "- layout: episodes/ep_SEED.npz (rgb, layers) + ep_SEED.json (kind, split, camera, look,"
         " truth per frame)", ""])
 

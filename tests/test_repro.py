@@ -1,0 +1,93 @@
+"""The same numbers on every machine: OpenBLAS's kernels pinned (topofold/repro.py), and the
+sim's numbers held to the draw the datasets were made with."""
+
+from __future__ import annotations
+
+import gzip
+import json
+import os
+import platform
+import subprocess
+import sys
+
+import pytest
+
+from tests.test_sim_physics import _HASH_SCRIPT
+from topofold import repro
+
+CAN_PIN = repro.core_for(platform.machine(), repro.cpu_flags()) is not None
+needs_pin = pytest.mark.skipif(not CAN_PIN, reason="this CPU cannot run OpenBLAS's Haswell "
+                               "kernels (x86-64 with AVX2 and FMA): nothing is pinned here")
+# The positions (sha256 of the float64 array) after the quick fling of seed 5 and 15 control
+# periods (tests/test_sim_physics.py's script) with OpenBLAS's Haswell kernels, as drawn by
+# session 32 (data/perception of seed 0: truth digest in its card). A change to the sim that
+# moves the cloth changes it: then update it here and redraw the datasets.
+FLING_5_SHA256 = "8e6acbee28fd41b79a788c2fd955c82403092624135f87d682989843226baa2c"
+
+
+def _python(code: str, *args: str, **env: str) -> subprocess.CompletedProcess:
+    e = {k: v for k, v in os.environ.items() if k != repro.ENV}
+    e.update(env)
+    out = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True,
+                         timeout=300, env=e)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return out
+
+
+def test_the_pinned_kernels_where_the_cpu_runs_them() -> None:
+    assert repro.core_for("x86_64", {"sse2", "avx2", "fma"}) == "Haswell"
+    assert repro.core_for("x86_64", {"sse2", "avx"}) is None
+    assert repro.core_for("aarch64", {"avx2", "fma"}) is None
+
+
+@needs_pin
+def test_a_fresh_process_gets_the_pinned_kernels_by_importing_any_package() -> None:
+    code = ("import json, topofold_sim; from topofold.repro import blas_report; "
+            "print(json.dumps(blas_report()))")
+    rep = json.loads(_python(code).stdout.strip().splitlines()[-1])
+    assert rep["openblas_core"] == "Haswell" and rep["pinned"] and not rep["warning"]
+
+
+@needs_pin
+def test_a_users_choice_is_kept_and_a_late_pin_is_reported() -> None:
+    code = ("import json, topofold_sim; from topofold.repro import blas_report; "
+            "print(json.dumps(blas_report()))")
+    rep = json.loads(_python(code, OPENBLAS_CORETYPE="Sandybridge").stdout.splitlines()[-1])
+    assert rep["openblas_core"] == "Sandybridge" and rep["pinned"]
+    # numpy loaded with other kernels before the pin could act: said, not hidden
+    late = ("import os, json, numpy; os.environ['OPENBLAS_CORETYPE'] = 'Haswell'; "
+            "from topofold.repro import blas_report; print(json.dumps(blas_report()))")
+    rep = json.loads(_python(late, OPENBLAS_CORETYPE="Sandybridge").stdout.splitlines()[-1])
+    assert not rep["pinned"] and "Sandybridge kernels, not Haswell" in rep["warning"]
+
+
+@needs_pin
+def test_the_sims_numbers_are_the_recorded_draws_and_depend_on_the_kernels() -> None:
+    pinned = _python(_HASH_SCRIPT, "5").stdout.strip().splitlines()[-1]
+    assert pinned == FLING_5_SHA256, (
+        "the quick fling of seed 5 no longer lands where the datasets' draw put it: if the "
+        "sim changed on purpose, update FLING_5_SHA256 and redraw the datasets; if not, the "
+        "numerics under it changed (numpy or scipy build, CPU dispatch: topofold/repro.py)")
+    other = _python(_HASH_SCRIPT, "5", OPENBLAS_CORETYPE="Sandybridge").stdout.split()[-1]
+    assert other != pinned  # why the kernels are pinned at all
+
+
+def test_a_digest_reads_gzip_contents_not_their_time_stamps(tmp_path) -> None:
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir(), b.mkdir()
+    (a / "ep.jsonl.gz").write_bytes(gzip.compress(b'{"tick": 0}\n', mtime=1))
+    (b / "ep.jsonl.gz").write_bytes(gzip.compress(b'{"tick": 0}\n', mtime=2))
+    assert (a / "ep.jsonl.gz").read_bytes() != (b / "ep.jsonl.gz").read_bytes()
+    assert repro.digest_files([a / "ep.jsonl.gz"]) == repro.digest_files([b / "ep.jsonl.gz"])
+    (a / "c.json").write_text('{"tick": 1}')
+    assert repro.digest_files([a / "ep.jsonl.gz", a / "c.json"]) != \
+        repro.digest_files([a / "c.json"])
+    assert len(repro.digest_files([a / "c.json"])) == 16
+
+
+def test_a_card_line_names_the_kernels() -> None:
+    rec = repro.machine_record()
+    assert rec["numpy"] and rec["openblas_core"]
+    line = repro.machine_line(rec)
+    assert rec["openblas_core"] in line and ("not pinned" in line) != rec["openblas_pinned"]
+    assert "not recorded" in repro.machine_line(None)
