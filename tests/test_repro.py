@@ -12,25 +12,25 @@ import sys
 
 import pytest
 
-from tests.test_sim_physics import _HASH_SCRIPT
 from topofold import repro
+from topofold_sim import fingerprint
 
 CAN_PIN = repro.core_for(platform.machine(), repro.cpu_flags()) is not None
 needs_pin = pytest.mark.skipif(not CAN_PIN, reason="this CPU cannot run OpenBLAS's Haswell "
                                "kernels (x86-64 with AVX2 and FMA): nothing is pinned here")
-# The positions (sha256 of the float64 array) after the quick fling of seed 5 and 15 control
-# periods (tests/test_sim_physics.py's script) with OpenBLAS's Haswell kernels, as drawn by
-# session 32 (data/perception of seed 0: truth digest in its card). A change to the sim that
-# moves the cloth changes it: then update it here and redraw the datasets.
-FLING_5_SHA256 = "8e6acbee28fd41b79a788c2fd955c82403092624135f87d682989843226baa2c"
 
 
-def _python(code: str, *args: str, **env: str) -> subprocess.CompletedProcess:
+def _python(code: str, *args: str, ok: bool | None = True, **env: str
+            ) -> subprocess.CompletedProcess:
+    """``python -c code args`` (or ``-m`` where ``code`` starts with it) in a fresh process
+    whose environment has no OPENBLAS_CORETYPE but what ``env`` sets; ``ok``: whether it
+    must succeed (None: either)."""
     e = {k: v for k, v in os.environ.items() if k != repro.ENV}
     e.update(env)
-    out = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True,
-                         timeout=300, env=e)
-    assert out.returncode == 0, out.stderr[-2000:]
+    cmd = [sys.executable, *code.split()] if code.startswith("-m ") else \
+        [sys.executable, "-c", code]
+    out = subprocess.run([*cmd, *args], capture_output=True, text=True, timeout=300, env=e)
+    assert ok is None or (out.returncode == 0) == ok, out.stdout[-1000:] + out.stderr[-2000:]
     return out
 
 
@@ -63,13 +63,18 @@ def test_a_users_choice_is_kept_and_a_late_pin_is_reported() -> None:
 
 @needs_pin
 def test_the_sims_numbers_are_the_recorded_draws_and_depend_on_the_kernels() -> None:
-    pinned = _python(_HASH_SCRIPT, "5").stdout.strip().splitlines()[-1]
-    assert pinned == FLING_5_SHA256, (
+    fp = "-m topofold.cli sim fingerprint --json"
+    rep = json.loads(_python(fp, ok=None).stdout)["figures"]
+    assert rep["positions_sha256"] == fingerprint.RECORDED and rep["matches_recorded"] == 1, (
         "the quick fling of seed 5 no longer lands where the datasets' draw put it: if the "
-        "sim changed on purpose, update FLING_5_SHA256 and redraw the datasets; if not, the "
-        "numerics under it changed (numpy or scipy build, CPU dispatch: topofold/repro.py)")
-    other = _python(_HASH_SCRIPT, "5", OPENBLAS_CORETYPE="Sandybridge").stdout.split()[-1]
-    assert other != pinned  # why the kernels are pinned at all
+        "sim changed on purpose, update topofold_sim/fingerprint.py's RECORDED and draw the "
+        "datasets again; if not, the numerics under it changed (numpy or scipy build, CPU "
+        "dispatch: topofold/repro.py)")
+    # another kernel set moves the cloth (why the kernels are pinned at all), and the command
+    # says so with its exit status
+    other = _python(fp, ok=False, OPENBLAS_CORETYPE="Sandybridge")
+    assert json.loads(other.stdout)["figures"]["matches_recorded"] == 0
+    assert "elsewhere than the recorded draw" in other.stderr
 
 
 def test_a_digest_reads_gzip_contents_not_their_time_stamps(tmp_path) -> None:

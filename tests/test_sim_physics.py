@@ -17,14 +17,9 @@ from topofold_sim.session import SessionConfig, SimSession
 QUICK = SessionConfig(fling=FlingConfig(max_drags=0, sleeve_across_probability=0.0))
 
 _HASH_SCRIPT = """
-import hashlib, sys
-from topofold_sim.session import SimSession, SessionConfig
-from topofold_sim.scenarios import FlingConfig
-s = SimSession(SessionConfig(fling=FlingConfig(max_drags=0, sleeve_across_probability=0.0)))
-s.reset(int(sys.argv[1]))
-for _ in range(15):
-    s.step(__import__('numpy').zeros(7), False)
-print(hashlib.sha256(s.bench.cloth_positions().tobytes()).hexdigest())
+import sys
+from topofold_sim.fingerprint import positions_sha256
+print(positions_sha256(int(sys.argv[1])))
 """
 
 

@@ -83,6 +83,14 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
+def _blas() -> dict[str, Any]:
+    """The OpenBLAS kernels this process runs (``topofold/repro.py``): a figure's machine."""
+    from topofold.repro import blas_report
+
+    rep = blas_report()
+    return {"openblas_core": rep["openblas_core"], "openblas_pinned": rep["pinned"]}
+
+
 @dataclass
 class Report:
     """Everything one measuring command found: figures (name -> number) and tables."""
@@ -111,7 +119,8 @@ class Report:
 
         return {
             "command": self.command,
-            "machine": {"python": platform.python_version(), "platform": platform.platform()},
+            "machine": {"python": platform.python_version(), "platform": platform.platform(),
+                        **_blas()},
             "figures": {k: clean(v) for k, v in self.figures.items()},
             "tables": {t.title: [{k: clean(v) for k, v in r.items()} for r in t.rows]
                        for t in self.tables},

@@ -4,6 +4,7 @@
     topofold sim fold-demo --seed 3                         # scripted sleeves + body fold
     topofold sim fold-demo --seeds 0..19 --json             # a table over seeds
     topofold sim cantilever --bend 0.02,0.2,1               # the fabric's bending length
+    topofold sim fingerprint                                # does this machine draw our data?
 
 Every seed runs in a fresh process: Bullet's soft-body code keeps process-global random state
 that advances with every cloth loaded, so only a fresh process reproduces a seed exactly.
@@ -44,6 +45,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="bending stiffnesses per sweep, comma-separated (the sim's: 0.02)")
     p.add_argument("--overhangs-cm", default="5,7.5,10")
     add_json_flag(p)
+    p = verbs.add_parser("fingerprint", help="where a seeded quick fling leaves the cloth, "
+                                             "against the recorded draw; exit 1 if it differs")
+    p.add_argument("--seed", type=int, default=None, help="another seed (nothing recorded)")
+    p.add_argument("--ticks", type=int, default=None, help="other control periods after it")
+    add_json_flag(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -51,6 +57,8 @@ def run(args: argparse.Namespace) -> int:
         return _fling(args)
     if args.verb == "cantilever":
         return _cantilever(args)
+    if args.verb == "fingerprint":
+        return _fingerprint(args)
     if args.seeds:
         return _many(args)
     return _one(args)
@@ -71,6 +79,33 @@ def _cantilever(args: argparse.Namespace) -> int:
                       bending_length_cm=round(r.bending_length_m * 100, 2))
     report.figure("areal_density_kg_m2", round(jacket_areal_density(), 4))
     report.emit(args.json)
+    return 0
+
+
+def _fingerprint(args: argparse.Namespace) -> int:
+    from topofold.repro import blas_report
+    from topofold_sim import fingerprint
+
+    seed = fingerprint.SEED if args.seed is None else args.seed
+    ticks = fingerprint.TICKS if args.ticks is None else args.ticks
+    recorded = fingerprint.RECORDED if (seed, ticks) == (fingerprint.SEED,
+                                                         fingerprint.TICKS) else None
+    digest = fingerprint.positions_sha256(seed, ticks)
+    blas = blas_report()
+    report = Report(command=f"topofold sim fingerprint --seed {seed} --ticks {ticks}")
+    report.figure("positions_sha256", digest)
+    report.figure("recorded_sha256", recorded or "none for this seed and ticks")
+    report.figure("matches_recorded", None if recorded is None else int(digest == recorded))
+    report.figure("openblas_core", blas["openblas_core"])
+    report.figure("openblas_pinned", int(blas["pinned"]))
+    report.emit(args.json)
+    if recorded is not None and digest != recorded:
+        print("this machine moves the cloth elsewhere than the recorded draw: its datasets "
+              "will differ from TopoFold's. " + (blas["warning"] or "The OpenBLAS kernels are "
+              "the pinned ones, so numpy, scipy or the CPU's own dispatch differ: see "
+              "topofold/repro.py and README \"The same numbers on every machine\"."),
+              file=sys.stderr)
+        return 1
     return 0
 
 
