@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -97,14 +98,22 @@ def _fingerprint(args: argparse.Namespace) -> int:
     report.figure("recorded_sha256", recorded or "none for this seed and ticks")
     report.figure("matches_recorded", None if recorded is None else int(digest == recorded))
     report.figure("openblas_core", blas["openblas_core"])
-    report.figure("openblas_pinned", int(blas["pinned"]))
+    report.figure("recorded_openblas_core", fingerprint.RECORDED_OPENBLAS_CORE)
     report.emit(args.json)
     if recorded is not None and digest != recorded:
+        core = blas["openblas_core"] or "unknown"
+        if blas["warning"]:
+            why = blas["warning"]
+        elif core.lower() != fingerprint.RECORDED_OPENBLAS_CORE.lower():
+            why = (f"This process runs OpenBLAS's {core} kernels (OPENBLAS_CORETYPE="
+                   f"{os.environ.get('OPENBLAS_CORETYPE', 'unset')}), the recorded draw "
+                   f"{fingerprint.RECORDED_OPENBLAS_CORE}'s.")
+        else:
+            why = (f"The OpenBLAS kernels are the recorded draw's ({core}), so numpy, scipy or "
+                   "the CPU's own dispatch differ.")
         print("this machine moves the cloth elsewhere than the recorded draw: its datasets "
-              "will differ from TopoFold's. " + (blas["warning"] or "The OpenBLAS kernels are "
-              "the pinned ones, so numpy, scipy or the CPU's own dispatch differ: see "
-              "topofold/repro.py and README \"The same numbers on every machine\"."),
-              file=sys.stderr)
+              f"will differ from TopoFold's. {why} See topofold/repro.py and the README's "
+              "\"The same numbers on every machine\".", file=sys.stderr)
         return 1
     return 0
 

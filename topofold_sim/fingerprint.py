@@ -19,6 +19,7 @@ TICKS = 15
 # periods with the arm still, on OpenBLAS's Haswell kernels (session 32: data/perception of
 # seed 0 drawn with it holds truth digest b8c28e63483b79bd)
 RECORDED = "8e6acbee28fd41b79a788c2fd955c82403092624135f87d682989843226baa2c"
+RECORDED_OPENBLAS_CORE = "Haswell"
 
 
 def positions_sha256(seed: int = SEED, ticks: int = TICKS) -> str:
