@@ -87,17 +87,19 @@ def pin_blas_kernels() -> bool:
 
 
 def blas_report() -> dict:
-    """Which OpenBLAS kernels numpy runs in this process, and whether they are the ones
-    wanted: ``{"openblas_core", "openblas_version", "wanted_core", "pinned", "warning"}``
-    (``warning`` empty when all is well). Loads numpy."""
+    """Which OpenBLAS kernels this process runs (numpy's OpenBLAS, and scipy's where scipy is
+    loaded), and whether they are the ones wanted: ``{"openblas_core", "openblas_version",
+    "wanted_core", "pinned", "warning"}``, each library's core and version joined by ", " in
+    load order where they differ (``warning`` empty when all is well). Loads numpy."""
     import numpy as np  # noqa: F401  (threadpoolctl reports the libraries loaded)
     from threadpoolctl import threadpool_info
 
     infos = [i for i in threadpool_info() if i.get("internal_api") == "openblas"]
-    core = infos[0].get("architecture") if infos else None
-    version = infos[0].get("version") if infos else None
+    cores = list(dict.fromkeys(str(i.get("architecture")) for i in infos))
+    core = ", ".join(cores) or None
+    version = ", ".join(dict.fromkeys(str(i.get("version")) for i in infos)) or None
     want = wanted_core()
-    pinned = want is not None and core is not None and core.lower() == want.lower()
+    pinned = want is not None and bool(cores) and all(c.lower() == want.lower() for c in cores)
     warning = ""
     if want is not None and not pinned:
         warning = (f"numpy runs OpenBLAS's {core or 'unknown'} kernels, not {want}: the sim's "
