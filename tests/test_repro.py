@@ -18,6 +18,9 @@ from topofold_sim import fingerprint
 CAN_PIN = repro.core_for(platform.machine(), repro.cpu_flags()) is not None
 needs_pin = pytest.mark.skipif(not CAN_PIN, reason="this CPU cannot run OpenBLAS's Haswell "
                                "kernels (x86-64 with AVX2 and FMA): nothing is pinned here")
+# The recorded draw was checked on an AVX2 CPU without AVX-512; numpy's own AVX-512 loops, which
+# such a CPU runs, were not measured (topofold/repro.py): there the draw is expected, not known
+AVX512 = "avx512f" in repro.cpu_flags()
 
 
 def _python(code: str, *args: str, ok: bool | None = True, **env: str
@@ -62,6 +65,8 @@ def test_a_users_choice_is_kept_and_a_late_pin_is_reported() -> None:
 
 
 @needs_pin
+@pytest.mark.xfail(AVX512, strict=False, reason="unmeasured: numpy's AVX-512 loops may move the "
+                   "cloth on this CPU even with the pinned OpenBLAS kernels (topofold/repro.py)")
 def test_the_sims_numbers_are_the_recorded_draws_and_depend_on_the_kernels() -> None:
     fp = "-m topofold.cli sim fingerprint --json"
     rep = json.loads(_python(fp, ok=None).stdout)["figures"]
