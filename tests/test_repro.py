@@ -23,18 +23,25 @@ needs_pin = pytest.mark.skipif(not CAN_PIN, reason="this CPU cannot run OpenBLAS
 AVX512 = "avx512f" in repro.cpu_flags()
 
 
-def _python(code: str, *args: str, ok: bool | None = True, **env: str
-            ) -> subprocess.CompletedProcess:
-    """``python -c code args`` (or ``-m`` where ``code`` starts with it) in a fresh process
-    whose environment has no OPENBLAS_CORETYPE but what ``env`` sets; ``ok``: whether it
-    must succeed (None: either)."""
+# A fresh process's view: the kernels it runs, and OPENBLAS_CORETYPE as the pin left it
+PROBE = ("import json, os, topofold_sim; from topofold.repro import blas_report; "
+         "print(json.dumps({**blas_report(), 'env': os.environ.get('OPENBLAS_CORETYPE')}))")
+FINGERPRINT = ["-m", "topofold.cli", "sim", "fingerprint", "--json"]
+
+
+def _python(args: list[str], ok: bool | None = True, **env: str) -> subprocess.CompletedProcess:
+    """``python ARGS`` in a fresh process whose environment has no OPENBLAS_CORETYPE but what
+    ``env`` sets; ``ok``: whether it must succeed (None: either)."""
     e = {k: v for k, v in os.environ.items() if k != repro.ENV}
     e.update(env)
-    cmd = [sys.executable, *code.split()] if code.startswith("-m ") else \
-        [sys.executable, "-c", code]
-    out = subprocess.run([*cmd, *args], capture_output=True, text=True, timeout=300, env=e)
+    out = subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=300,
+                         env=e)
     assert ok is None or (out.returncode == 0) == ok, out.stdout[-1000:] + out.stderr[-2000:]
     return out
+
+
+def _probe(**env: str) -> dict:
+    return json.loads(_python(["-c", PROBE], **env).stdout.strip().splitlines()[-1])
 
 
 def test_the_pinned_kernels_where_the_cpu_runs_them() -> None:
@@ -45,22 +52,23 @@ def test_the_pinned_kernels_where_the_cpu_runs_them() -> None:
 
 @needs_pin
 def test_a_fresh_process_gets_the_pinned_kernels_by_importing_any_package() -> None:
-    code = ("import json, topofold_sim; from topofold.repro import blas_report; "
-            "print(json.dumps(blas_report()))")
-    rep = json.loads(_python(code).stdout.strip().splitlines()[-1])
+    rep = _probe()
+    # the pin itself set it (the environment had none; on an AVX2 CPU OpenBLAS would pick
+    # Haswell's kernels anyway, so the core alone would not show that the pin acted)
+    assert rep["env"] == "Haswell"
     assert rep["openblas_core"] == "Haswell" and rep["pinned"] and not rep["warning"]
 
 
 @needs_pin
 def test_a_users_choice_is_kept_and_a_late_pin_is_reported() -> None:
-    code = ("import json, topofold_sim; from topofold.repro import blas_report; "
-            "print(json.dumps(blas_report()))")
-    rep = json.loads(_python(code, OPENBLAS_CORETYPE="Sandybridge").stdout.splitlines()[-1])
+    rep = _probe(OPENBLAS_CORETYPE="Sandybridge")
+    assert rep["env"] == "Sandybridge"
     assert rep["openblas_core"] == "Sandybridge" and rep["pinned"]
     # numpy loaded with other kernels before the pin could act: said, not hidden
     late = ("import os, json, numpy; os.environ['OPENBLAS_CORETYPE'] = 'Haswell'; "
             "from topofold.repro import blas_report; print(json.dumps(blas_report()))")
-    rep = json.loads(_python(late, OPENBLAS_CORETYPE="Sandybridge").stdout.splitlines()[-1])
+    out = _python(["-c", late], OPENBLAS_CORETYPE="Sandybridge")
+    rep = json.loads(out.stdout.splitlines()[-1])
     assert not rep["pinned"] and "Sandybridge kernels, not Haswell" in rep["warning"]
 
 
@@ -68,8 +76,7 @@ def test_a_users_choice_is_kept_and_a_late_pin_is_reported() -> None:
 @pytest.mark.xfail(AVX512, strict=False, reason="unmeasured: numpy's AVX-512 loops may move the "
                    "cloth on this CPU even with the pinned OpenBLAS kernels (topofold/repro.py)")
 def test_the_sims_numbers_are_the_recorded_draws_and_depend_on_the_kernels() -> None:
-    fp = "-m topofold.cli sim fingerprint --json"
-    rep = json.loads(_python(fp, ok=None).stdout)["figures"]
+    rep = json.loads(_python(FINGERPRINT, ok=None).stdout)["figures"]
     assert rep["positions_sha256"] == fingerprint.RECORDED and rep["matches_recorded"] == 1, (
         "the quick fling of seed 5 no longer lands where the datasets' draw put it: if the "
         "sim changed on purpose, update topofold_sim/fingerprint.py's RECORDED and draw the "
@@ -77,7 +84,7 @@ def test_the_sims_numbers_are_the_recorded_draws_and_depend_on_the_kernels() -> 
         "dispatch: topofold/repro.py)")
     # another kernel set moves the cloth (why the kernels are pinned at all), and the command
     # says so with its exit status
-    other = _python(fp, ok=False, OPENBLAS_CORETYPE="Sandybridge")
+    other = _python(FINGERPRINT, ok=False, OPENBLAS_CORETYPE="Sandybridge")
     assert json.loads(other.stdout)["figures"]["matches_recorded"] == 0
     assert "elsewhere than the recorded draw" in other.stderr
 

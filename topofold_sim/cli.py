@@ -84,7 +84,7 @@ def _cantilever(args: argparse.Namespace) -> int:
 
 
 def _fingerprint(args: argparse.Namespace) -> int:
-    from topofold.repro import blas_report
+    from topofold.repro import PINNED_OPENBLAS_CORE, blas_report
     from topofold_sim import fingerprint
 
     seed = fingerprint.SEED if args.seed is None else args.seed
@@ -98,16 +98,16 @@ def _fingerprint(args: argparse.Namespace) -> int:
     report.figure("recorded_sha256", recorded or "none for this seed and ticks")
     report.figure("matches_recorded", None if recorded is None else int(digest == recorded))
     report.figure("openblas_core", blas["openblas_core"])
-    report.figure("recorded_openblas_core", fingerprint.RECORDED_OPENBLAS_CORE)
+    report.figure("recorded_openblas_core", PINNED_OPENBLAS_CORE)
     report.emit(args.json)
     if recorded is not None and digest != recorded:
         core = blas["openblas_core"] or "unknown"
         if blas["warning"]:
             why = blas["warning"]
-        elif core.lower() != fingerprint.RECORDED_OPENBLAS_CORE.lower():
+        elif core.lower() != PINNED_OPENBLAS_CORE.lower():
             why = (f"This process runs OpenBLAS's {core} kernels (OPENBLAS_CORETYPE="
                    f"{os.environ.get('OPENBLAS_CORETYPE', 'unset')}), the recorded draw "
-                   f"{fingerprint.RECORDED_OPENBLAS_CORE}'s.")
+                   f"{PINNED_OPENBLAS_CORE}'s.")
         else:
             why = (f"The OpenBLAS kernels are the recorded draw's ({core}), so numpy, scipy or "
                    "the CPU's own dispatch differ.")

@@ -16,10 +16,9 @@ import numpy as np
 SEED = 5
 TICKS = 15
 # sha256 of the float64 [N, 3] cloth positions after SEED's quick fling and TICKS control
-# periods with the arm still, on OpenBLAS's Haswell kernels (session 32: data/perception of
-# seed 0 drawn with it holds truth digest b8c28e63483b79bd)
+# periods with the arm still, on OpenBLAS's pinned kernels (repro.PINNED_OPENBLAS_CORE;
+# session 32: data/perception of seed 0 drawn with them holds truth digest b8c28e63483b79bd)
 RECORDED = "8e6acbee28fd41b79a788c2fd955c82403092624135f87d682989843226baa2c"
-RECORDED_OPENBLAS_CORE = "Haswell"
 
 
 def positions_sha256(seed: int = SEED, ticks: int = TICKS) -> str:
