@@ -56,7 +56,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from topofold_dynamics.compiled import CompiledCore
+from topofold_dynamics.compiled import CompiledCore, by_tangent
 from topofold_dynamics.graphs import (
     EDGE_FEATURES,
     NODE_FEATURES,
@@ -198,6 +198,11 @@ def normalise(v: torch.Tensor, mean: torch.Tensor, scale: torch.Tensor) -> torch
     return torch.where(scale > 2 * MIN_SCALE, (v - mean) / scale, torch.zeros_like(v))
 
 
+def normalise_array(v: np.ndarray, mean: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """``normalise`` in numpy, with the same float32 operations (the compiled pass's inputs)."""
+    return np.where(scale > 2 * MIN_SCALE, (v - mean) / scale, 0)
+
+
 def _slopes(scale: torch.Tensor, dtype: torch.dtype, seen: torch.Tensor | float = 1.0
             ) -> torch.Tensor:
     """[3 tangents, 1, 3]: d(normalised input) / d(grasp position) for an input seen with slope
@@ -321,9 +326,7 @@ class ForwardModel(nn.Module):
     def predict(self, g: GraphTensors) -> torch.Tensor:
         """``forward(g)`` for inference, through the compiled pass (no autograd)."""
         with torch.no_grad():
-            node, edge = self._stack(g, g.robot, tangents=False)
-            return g.positions() + self._pin(g, g.robot,
-                                             self._compiled_decode(node, edge, g))[0]
+            return g.positions() + self._pin(g, g.robot, self._compiled(g, tangents=False))[0]
 
     def _core_graph(self, g: GraphTensors) -> GraphTensors:
         """The graph the core's region step sees: ``g``, with the whole garment as one more
@@ -351,22 +354,70 @@ class ForwardModel(nn.Module):
         out[1:, rows] = torch.eye(3, dtype=out.dtype)[:out.shape[0] - 1, None, :]
         return out
 
-    def _compiled_decode(self, node: torch.Tensor, edge: torch.Tensor, g: GraphTensors
-                         ) -> torch.Tensor:
-        """``_decode(core(node, edge))`` [T, N, 3] through :mod:`topofold_dynamics.compiled`."""
+    def _compiled(self, g: GraphTensors, tangents: bool) -> torch.Tensor:
+        """``_decode(core(*_stack(g, g.robot, tangents)))`` [T, N, 3] through
+        :mod:`topofold_dynamics.compiled`. Without the ``relative`` and ``gripper_offsets``
+        options (the committed weights) the inputs are made in numpy (``_input_rows``: a
+        fraction of the torch ops' time) and only the grasped node's tangents enter the
+        encoder."""
         decoders = (self.decoder, self.shift_decoder) if self.cfg.garment_shift else \
             (self.decoder,)
         cc = CompiledCore.for_module(self, self.core, decoders)
-        stack, n = node.shape[:2]
-        h, _ = cc.run(node, edge, self._core_graph(g))
-        out = torch.from_numpy(cc.decode(h, 0, n).reshape(stack, n, 3))
+        n = g.num_nodes
+        if self.cfg.relative or self.cfg.gripper_offsets:
+            node, edge = self._stack(g, g.robot, tangents)
+            h, _ = cc.run(node, edge, self._core_graph(g))
+        else:
+            node, edge, rows = self._input_rows(g, cc, tangents)
+            h, _ = cc.run(node, edge, self._core_graph(g), stack=4 if tangents else 1,
+                          node_tan_rows=rows, edge_tangents=False)
+        stack = h.shape[0] // n
+        out = torch.from_numpy(np.ascontiguousarray(cc.decode(h, 0, stack)))
         if self.cfg.garment_shift:
-            pooled, node_graph = _garment_means(torch.from_numpy(h).reshape(stack, n, -1), g)
-            graphs = pooled.shape[1]
-            shift = cc.decode(np.ascontiguousarray(pooled.reshape(stack * graphs, -1).numpy()),
-                              1, graphs)
-            out = out + torch.from_numpy(shift.reshape(stack, graphs, 3))[:, node_graph]
+            latents = torch.from_numpy(np.ascontiguousarray(by_tangent(h, stack)))
+            pooled, node_graph = _garment_means(latents, g)  # [T, G, L]
+            shift = cc.decode(pooled.transpose(0, 1).reshape(-1, pooled.shape[2]).numpy(), 1,
+                              stack)
+            out = out + torch.from_numpy(np.ascontiguousarray(shift))[:, node_graph]
         return self._decode_scaled(out)
+
+    def _input_rows(self, g: GraphTensors, cc: CompiledCore, tangents: bool
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``_stack(g, g.robot, tangents)`` (no ``relative``, no ``gripper_offsets``) as the
+        compiled pass's numpy rows, with the same float32 operations (tested equal): the
+        node rows (the primal, then each tangent's grasped rows: the only nonzero ones), the
+        edge rows (the primal: the edge inputs do not depend on the grasp) and the grasped
+        rows."""
+        s = cc.state
+        x = g.x.numpy()
+        pos = x[:, 0:3]
+        if not self.cfg.velocity:
+            x = x.copy()
+            x[:, 3:6] = 0.0
+        grasped = g.grasped.numpy()
+        robot = g.robot.numpy()
+        on = grasped[:, None].astype(robot.dtype)
+        prev = robot if g.robot_prev is None else g.robot_prev.numpy().astype(robot.dtype)
+        node = np.concatenate([
+            normalise_array(x, s["x_mean"], s["x_scale"]),
+            s["type_embedding.weight"][g.node_type.numpy()],
+            s["gripper_embedding.weight"][grasped],
+            on * normalise_array(robot, s["robot_mean"], s["robot_scale"]),
+            on * (robot - pos - s["robot_rel_mean"]) / s["robot_rel_scale"],
+            on * (robot - prev - s["robot_step_mean"]) / s["robot_step_scale"]], axis=1)
+        rows = np.flatnonzero(grasped)
+        if tangents:  # d(node input)/d(grasp position) on the grasped rows, as _slopes
+            width = node.shape[1]
+            tan = np.zeros((3, len(rows), width), dtype=node.dtype)
+            for part, name in enumerate(("robot_scale", "robot_rel_scale", "robot_step_scale")):
+                scale = s[name]
+                inv = np.where(scale > 2 * MIN_SCALE, 1.0 / scale, 0)
+                for t in range(3):
+                    tan[t, :, width - 9 + 3 * part + t] = inv[t]
+            node = np.concatenate([node, tan.reshape(-1, width)])
+        edge = normalise_array(g.edge_attr.numpy(), s["e_mean"], s["e_scale"])
+        return (np.ascontiguousarray(node, dtype=cc.dtype),
+                np.ascontiguousarray(edge, dtype=cc.dtype), rows)
 
     def _decode_scaled(self, out: torch.Tensor) -> torch.Tensor:
         out = out * self.dp_scale
@@ -380,10 +431,10 @@ class ForwardModel(nn.Module):
         if int(g.grasped.sum()) != 1:
             raise ValueError("the Jacobian needs exactly one grasped node")
         with torch.no_grad():
-            node, edge = self._stack(g, g.robot, tangents=True)
             if compiled:
-                out = self._compiled_decode(node, edge, g)
+                out = self._compiled(g, tangents=True)
             else:
+                node, edge = self._stack(g, g.robot, tangents=True)
                 h, _ = self.core(node, edge, self._core_graph(g))
                 out = self._decode(h, g)
             out = self._pin(g, g.robot, out)
@@ -437,14 +488,28 @@ class FeedbackModel(nn.Module):
                              run_mlp(self.edge_decoder, e)[0])
 
     def infer(self, o: ObservedTensors) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``forward(o)`` for inference, through the compiled pass (no autograd)."""
-        with torch.no_grad():
-            node, edge = self._inputs(o)
-            cc = CompiledCore.for_module(self, self.core,
-                                         (self.node_decoder, self.edge_decoder))
-            h, e = cc.run(node, edge, o.graph)
-            return self._outputs(o, torch.from_numpy(cc.decode(h, 0, node.shape[1])),
-                                 torch.from_numpy(cc.decode(e, 1, edge.shape[1])))
+        """``forward(o)`` for inference, through the compiled pass (no autograd), its inputs
+        and outputs in numpy with the same float32 operations (tested equal)."""
+        cc = CompiledCore.for_module(self, self.core, (self.node_decoder, self.edge_decoder))
+        s, g = cc.state, o.graph
+        robot, grasped = g.robot.numpy(), g.grasped.numpy()
+        on = grasped[:, None].astype(robot.dtype)
+        est = o.current_estimate.numpy()
+        node = np.concatenate([
+            normalise_array(g.x.numpy(), s["x_mean"], s["x_scale"]),
+            s["type_embedding.weight"][g.node_type.numpy()],
+            s["gripper_embedding.weight"][grasped],
+            on * (robot - s["robot_mean"]) / s["robot_scale"],
+            on * (robot - est - s["robot_rel_mean"]) / s["robot_rel_scale"]], axis=1)
+        edge = normalise_array(g.edge_attr.numpy(), s["e_mean"], s["e_scale"])
+        h, e = cc.run(np.ascontiguousarray(node, dtype=cc.dtype),
+                      np.ascontiguousarray(edge, dtype=cc.dtype), g, stack=1)
+        dp = cc.decode(h, 0)[0] * s["dp_scale"] + s["dp_mean"]
+        out = cc.decode(e, 1)[0] * s["edge_out_scale"] + s["edge_out_mean"]
+        out = (out + out[o.reverse_edge.numpy()]) / 2  # as _outputs
+        return (torch.from_numpy(est + dp),
+                torch.from_numpy(o.observed_max_length.numpy() + out[:, 0]),
+                torch.from_numpy(o.edge_midpoint.numpy() + out[:, 1:4]))
 
     def _inputs(self, o: ObservedTensors) -> tuple[torch.Tensor, torch.Tensor]:
         g = o.graph

@@ -67,6 +67,11 @@ class Topology:
     def num_nodes(self) -> int:
         return len(self.node_ids)
 
+    @cached_property
+    def index(self) -> dict[int, int]:
+        """Node id → row."""
+        return {nid: k for k, nid in enumerate(self.node_ids)}
+
     def key(self) -> tuple:
         """Equal for equal topologies (node ids and types, edges, region membership)."""
         return (self.node_ids, self.node_types.tobytes(), self.edges.tobytes(),

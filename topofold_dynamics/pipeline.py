@@ -150,17 +150,23 @@ class DynamicsPipeline:
         if tracks.graph_seq != self.graph_seq:
             raise InputError(f"tracks of graph seq {tracks.graph_seq}, but the current "
                              f"observed graph is seq {self.graph_seq}")
-        index = {nid: k for k, nid in enumerate(self.topology.node_ids)}
+        index = self.topology.index
         n = self.topology.num_nodes
-        est = np.full((n, 3), np.nan)
-        vis = np.zeros(n, dtype=bool)
+        rows, points = [], []
         for t in tracks.tracks:
             k = index.get(t.node_id)
             if k is None:
                 raise InputError(f"track of node {t.node_id}, not in observed graph seq "
                                  f"{self.graph_seq}")
-            if t.visible and t.p is not None and np.isfinite(t.p).all():
-                est[k], vis[k] = t.p, True
+            if t.visible and t.p is not None:
+                rows.append(k)
+                points.append(t.p)
+        est = np.full((n, 3), np.nan)
+        vis = np.zeros(n, dtype=bool)
+        if rows:  # one array for the visible tracks; a non-finite one counts as unseen
+            rows_a, p = np.array(rows), np.array(points, dtype=float).reshape(-1, 3)
+            ok = np.isfinite(p).all(axis=1)
+            est[rows_a[ok]], vis[rows_a[ok]] = p[ok], True
         self.history.push(est, vis)
 
     # -- one frame ---------------------------------------------------------------------------
