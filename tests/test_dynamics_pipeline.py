@@ -290,6 +290,66 @@ def test_compiled_pass_equals_the_torch_modules() -> None:
             assert fast.shape == slow.shape and torch.allclose(fast, slow, atol=1e-6)
 
 
+def _random_normalisation(model: torch.nn.Module, seed: int) -> None:
+    """Random means and scales in every statistics buffer, one feature held constant."""
+    gen = torch.Generator().manual_seed(seed)
+    stats = {}
+    for name, buf in model.named_buffers():
+        if name.endswith("_mean"):
+            key = name[:-5]
+            scale = 0.5 + torch.rand(buf.shape, generator=gen)
+            scale[0] = 1e-9  # a feature the training set held constant
+            stats[key] = (torch.randn(buf.shape, generator=gen), scale)
+    model.set_normalisation(stats)
+
+
+@pytest.mark.parametrize("options", [{}, {"velocity": False}])
+def test_numpy_inputs_of_the_compiled_pass_equal_the_torch_stack(options) -> None:
+    """The compiled pass's inputs, made in numpy (``_input_rows``), are ``_stack``'s to the
+    bit: the primal rows, the grasped node's tangent rows (every other tangent row of the
+    torch stack zero), the edge rows (their tangents zero), with a gripper step."""
+    from topofold_dynamics.compiled import CompiledCore
+
+    g = synthetic_graph(24, seed=4)
+    grasp = g.nodes[9].id
+    t = to_tensors(g, _action(grasp, p=(0.12, 0.03, 0.05)),
+                   previous=_action(grasp, p=(0.11, 0.035, 0.04)))
+    model = _model(3, **options)
+    _random_normalisation(model, 8)
+    cc = CompiledCore.for_module(model, model.core, (model.decoder,))
+    node, edge, rows = model._input_rows(t, cc, tangents=True)
+    with torch.no_grad():
+        want_node, want_edge = (x.numpy() for x in model._stack(t, t.robot, tangents=True))
+    assert list(rows) == [9]
+    assert np.array_equal(node[:24], want_node[0])
+    assert np.array_equal(node[24:], want_node[1:, 9])
+    assert not want_node[1:, [k for k in range(24) if k != 9]].any()
+    assert np.array_equal(edge, want_edge[0]) and not want_edge[1:].any()
+    assert np.abs(node[24:]).max() > 0.5  # the tangents are there, not zeros
+
+
+def test_sparse_tangents_through_the_compiled_core_equal_the_full_stack() -> None:
+    """Only the grasped node's tangent rows and no edge tangents enter the compiled encoders;
+    the latents equal those of the whole [4, N, ·] stack (zeros included) to float32
+    rounding, and a tangent is nonzero beyond the grasped node after the processor."""
+    from topofold_dynamics.compiled import CompiledCore, by_tangent
+
+    g = synthetic_graph(32, seed=6)
+    t = to_tensors(g, _action(g.nodes[30].id))
+    model = _model(2)
+    _random_normalisation(model, 3)
+    cc = CompiledCore.for_module(model, model.core, (model.decoder,))
+    node, edge, rows = model._input_rows(t, cc, tangents=True)
+    h, e = cc.run(node, edge, t, stack=4, node_tan_rows=rows, edge_tangents=False)
+    with torch.no_grad():
+        full_node, full_edge = model._stack(t, t.robot, tangents=True)
+    h_full, e_full = cc.run(full_node, full_edge, t)
+    assert h.shape == (32 * 4, model.cfg.latent) and e.shape == e_full.shape
+    assert np.allclose(h, h_full, atol=1e-5) and np.allclose(e, e_full, atol=1e-5)
+    tangents = by_tangent(h, 4)[1:]
+    assert (np.abs(tangents).max(axis=(0, 2)) > 1e-6).sum() > 1
+
+
 def test_compiled_pass_follows_a_training_step() -> None:
     """The compiled snapshot of the weights is rebuilt when a parameter changes."""
     g = synthetic_graph(16)
