@@ -23,7 +23,7 @@ from functools import cached_property
 import numpy as np
 import torch
 
-from msgs_json import GraphEdge, GraphNode, RobotAction, TopoGraph
+from msgs_json import GraphEdge, GraphNode, Region, RobotAction, TopoGraph
 from msgs_json.types import NODE_TYPES
 from topofold_dynamics.graphs import GraphTensors, ObservedTensors, region_centres
 
@@ -71,6 +71,28 @@ class Topology:
     def index(self) -> dict[int, int]:
         """Node id → row."""
         return {nid: k for k, nid in enumerate(self.node_ids)}
+
+    @cached_property
+    def type_names(self) -> tuple[str, ...]:
+        return tuple(NODE_TYPES[int(t)] for t in self.node_types)
+
+    @cached_property
+    def node_regions(self) -> tuple[tuple[int, ...], ...]:
+        """Each node's region ids, in region order."""
+        membership: list[list[int]] = [[] for _ in self.node_ids]
+        for node, region in zip(self.member_node, self.member_region, strict=True):
+            membership[int(node)].append(self.region_ids[int(region)])
+        return tuple(tuple(m) for m in membership)
+
+    @cached_property
+    def regions(self) -> tuple[Region, ...]:
+        """The regions as messages (their node ids in membership order)."""
+        members: dict[int, list[int]] = {rid: [] for rid in self.region_ids}
+        for node, region in zip(self.member_node, self.member_region, strict=True):
+            members[self.region_ids[int(region)]].append(self.node_ids[int(node)])
+        return tuple(Region(id=rid, kind=kind, layer=layer, nodes=tuple(members[rid]))
+                     for rid, kind, layer in zip(self.region_ids, self.region_kinds,
+                                                 self.region_layers, strict=True))
 
     def key(self) -> tuple:
         """Equal for equal topologies (node ids and types, edges, region membership)."""
@@ -226,20 +248,17 @@ def graph_from_estimates(topology: Topology, positions: np.ndarray, previous: np
                          seq: int, visible: np.ndarray | None = None) -> TopoGraph:
     """A TopoGraph over ``topology`` with node positions [N, 3] (velocity from ``previous``),
     per undirected edge d_ij [E] and p_ij [E, 3] (r_ij from p_ij's offset off the edge)."""
-    from msgs_json import Region
-
     pos = np.asarray(positions, dtype=float)
     vel = (pos - np.asarray(previous, dtype=float)) * CONTROL_HZ
     centres = topology.region_centres(pos)
-    membership: dict[int, list[int]] = {k: [] for k in range(topology.num_nodes)}
-    for node, region in zip(topology.member_node, topology.member_region, strict=True):
-        membership[int(node)].append(topology.region_ids[int(region)])
+    membership = topology.node_regions
     vis = [True] * topology.num_nodes if visible is None else [bool(v) for v in visible]
     p_l, v_l, c_l, h_l = pos.tolist(), vel.tolist(), centres.tolist(), \
         np.maximum(pos[:, 2], 0.0).tolist()
+    types = topology.type_names
     nodes = tuple(GraphNode(
-        id=nid, type=NODE_TYPES[int(topology.node_types[k])], p=tuple(p_l[k]),
-        velocity=tuple(v_l[k]), h=h_l[k], p_c=tuple(c_l[k]), regions=tuple(membership[k]),
+        id=nid, type=types[k], p=tuple(p_l[k]),
+        velocity=tuple(v_l[k]), h=h_l[k], p_c=tuple(c_l[k]), regions=membership[k],
         pixel=None, visible=vis[k]) for k, nid in enumerate(topology.node_ids))
     i, j = topology.edges.T
     a, b = pos[i], pos[j]
@@ -253,16 +272,11 @@ def graph_from_estimates(topology: Topology, positions: np.ndarray, previous: np
     norm = np.linalg.norm(off, axis=1, keepdims=True)
     r = np.where(norm > 1e-6, off / np.maximum(norm, 1e-12), 0.0)
     ids = topology.node_ids
-    edges = [GraphEdge(source=ids[int(ii)], target=ids[int(jj)], length=ln, stretch=ln / dd,
+    edges = [GraphEdge(source=ids[ii], target=ids[jj], length=ln, stretch=ln / dd,
                        d_ij=dd, p_ij=tuple(pp), r_ij=tuple(rr))
-             for ii, jj, ln, dd, pp, rr in zip(i, j, length.tolist(), d.tolist(),
+             for ii, jj, ln, dd, pp, rr in zip(i.tolist(), j.tolist(), length.tolist(), d.tolist(),
                                                p_ij.tolist(), r.tolist(), strict=True)]
-    members: dict[int, list[int]] = {rid: [] for rid in topology.region_ids}
-    for node, region in zip(topology.member_node, topology.member_region, strict=True):
-        members[topology.region_ids[int(region)]].append(topology.node_ids[int(node)])
-    regions = tuple(Region(id=rid, kind=kind, layer=layer, nodes=tuple(members[rid]))
-                    for rid, kind, layer in zip(topology.region_ids, topology.region_kinds,
-                                                topology.region_layers, strict=True))
+    regions = topology.regions
     return TopoGraph(stamp_ns=stamp_ns, frame_id="table", seq=seq, source=source,
                      nodes=nodes, edges=tuple(edges), regions=regions)
 
