@@ -1,23 +1,31 @@
 """The GNN core's inference pass compiled with numba: the same arithmetic as
-:class:`topofold_dynamics.model.GraphNet` and ``run_mlp`` over a [T, N, ·] stack of primal and
-tangents, in one call instead of hundreds of small torch ops.
+:class:`topofold_dynamics.model.GraphNet` and ``run_mlp`` over a stack of primal and tangents,
+in one call instead of hundreds of small torch ops.
 
 Why: at the paper's sizes (MLPs 2×32, 64 nodes) a torch pass is bound by per-op dispatch, not
 arithmetic (profiled: its 36 matrix products are a fifth of its time), and the frame budget the
 dynamics node needs at 30 Hz is ~3 ms for correct + predict + Jacobian (issue 4). Training
-stays in torch (autograd); this is inference only, rebuilt from the module whenever a weight
-changed (``CompiledCore.for_module`` checks the parameters' versions), and tested equal to the
-torch pass (``tests/test_dynamics_model.py``).
+stays in torch (autograd); this is inference only, rebuilt from the module whenever a weight or
+a normalisation buffer changed (``CompiledCore.for_module`` checks the tensors' versions), and
+tested equal to the torch pass (``tests/test_dynamics_pipeline.py``).
+
+Where the time goes (session 33, forward at 64 nodes with three tangents): OpenBLAS's sgemm,
+called by numba's ``np.dot``, runs these products at 110-140 GFLOP/s, a third of the pass; the
+rest are the loops (gathers, scatters, bias and ReLU masks), which are fast only when LLVM
+vectorises them. Two things are done for that: loops run over slices or rows (a flat array
+indexed with a computed offset was 7x slower), and the ReLU's mask goes to a buffer before it
+is applied (3x). Two others cut the arithmetic: f_E's first layer applies to the node latents
+before the gather (``_message_layer``), and the encoders compute only the tangent rows that
+can be nonzero (``_encode``: the grasped node's; the edge inputs carry no tangent).
 
 Layout: every MLP layer's weight is stored transposed ([in, out], C order) in one flat float32
 buffer with offsets; layer ``3 m + j`` is layer ``j`` of MLP ``m``, MLPs numbered node encoder
 0, edge encoder 1, then f_R, f_E, f_V of step k at 2 + 3k, 3 + 3k, 4 + 3k, then the model's
 decoders. Stacks are 2-D and node-major: row i·T + t is tangent t of node (edge, region) i, t = 0
 the primal, so a node's primal and tangents lie together and every gather, scatter and mask
-runs over contiguous blocks of T·features (the [T, N, ·] order made them strided, and these
-loops, not the matrix products, were two thirds of the pass). A linear layer adds its bias to
-the primal rows only and a ReLU zeroes every row of the stack where the primal is ≤ 0
-(forward-mode differentiation, as ``run_mlp``).
+runs over contiguous blocks of T·features (the [T, N, ·] order made them strided). A linear
+layer adds its bias to the primal rows only and a ReLU multiplies every row of a group by its
+primal's mask (forward-mode differentiation, as ``run_mlp``).
 """
 
 from __future__ import annotations
@@ -212,9 +220,9 @@ class CompiledCore:
         optimiser step, ``load_state_dict`` or new normalisation statistics bump the tensors'
         versions). The tensor list is kept from the first call: walking the module tree each
         frame cost 0.5 ms (under cProfile)."""
-        tensors = getattr(module, "_compiled_params", None)
+        tensors = getattr(module, "_compiled_tensors", None)
         if tensors is None:
-            tensors = module._compiled_params = [*module.parameters(), *module.buffers()]
+            tensors = module._compiled_tensors = [*module.parameters(), *module.buffers()]
         versions = tuple(p._version for p in tensors)
         cached = getattr(module, "_compiled_core", None)
         if cached is None or cached.versions != versions:
