@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 
 from tests.helpers.truth_checks import truth_problems
-from topofold_sim.scenarios import FlingConfig
+from topofold_sim import fingerprint
 from topofold_sim.scene import Bench
-from topofold_sim.session import SessionConfig, SimSession
+from topofold_sim.session import SimSession
 
-# A plain drop (no drags, no sleeves moved): the quickest valid fling, for tests.
-QUICK = SessionConfig(fling=FlingConfig(max_drags=0, sleeve_across_probability=0.0))
+# A plain drop (no drags, no sleeves moved): the quickest valid fling, the fingerprint's.
+QUICK = fingerprint.quick_config()
 
 _HASH_SCRIPT = """
 import sys

@@ -10,8 +10,9 @@ a normalisation buffer changed (``CompiledCore.for_module`` checks the tensors' 
 tested equal to the torch pass (``tests/test_dynamics_pipeline.py``).
 
 Where the time goes (session 33, forward at 64 nodes with three tangents): OpenBLAS's sgemm,
-called by numba's ``np.dot``, runs these products at 110-140 GFLOP/s, a third of the pass; the
-rest are the loops (gathers, scatters, bias and ReLU masks), which are fast only when LLVM
+called by numba's ``np.dot``, runs these products at 110-140 GFLOP/s, about a third of the
+pass by their sizes at that rate (an estimate, not timed apart); the rest are the loops
+(gathers, scatters, bias and ReLU masks), which are fast only when LLVM
 vectorises them. Two things are done for that: loops run over slices or rows (a flat array
 indexed with a computed offset was 7x slower), and the ReLU's mask goes to a buffer before it
 is applied (3x). Two others cut the arithmetic: f_E's first layer applies to the node latents

@@ -203,6 +203,19 @@ def normalise_array(v: np.ndarray, mean: np.ndarray, scale: np.ndarray) -> np.nd
     return np.where(scale > 2 * MIN_SCALE, (v - mean) / scale, 0)
 
 
+def _array_inputs(state: dict[str, np.ndarray], g: GraphTensors, x: np.ndarray
+                  ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """What both models' compiled inputs start with, in numpy (the float32 operations of their
+    torch inputs): [the normalised node features ``x``, the type and gripper embeddings], the
+    grasped flag [N, 1], and the normalised edge rows."""
+    grasped = g.grasped.numpy()
+    parts = [normalise_array(x, state["x_mean"], state["x_scale"]),
+             state["type_embedding.weight"][g.node_type.numpy()],
+             state["gripper_embedding.weight"][grasped]]
+    edge = normalise_array(g.edge_attr.numpy(), state["e_mean"], state["e_scale"])
+    return parts, grasped[:, None].astype(g.robot.numpy().dtype), edge
+
+
 def _slopes(scale: torch.Tensor, dtype: torch.dtype, seen: torch.Tensor | float = 1.0
             ) -> torch.Tensor:
     """[3 tangents, 1, 3]: d(normalised input) / d(grasp position) for an input seen with slope
@@ -394,18 +407,14 @@ class ForwardModel(nn.Module):
         if not self.cfg.velocity:
             x = x.copy()
             x[:, 3:6] = 0.0
-        grasped = g.grasped.numpy()
+        parts, on, edge = _array_inputs(s, g, x)
         robot = g.robot.numpy()
-        on = grasped[:, None].astype(robot.dtype)
         prev = robot if g.robot_prev is None else g.robot_prev.numpy().astype(robot.dtype)
         node = np.concatenate([
-            normalise_array(x, s["x_mean"], s["x_scale"]),
-            s["type_embedding.weight"][g.node_type.numpy()],
-            s["gripper_embedding.weight"][grasped],
-            on * normalise_array(robot, s["robot_mean"], s["robot_scale"]),
+            *parts, on * normalise_array(robot, s["robot_mean"], s["robot_scale"]),
             on * (robot - pos - s["robot_rel_mean"]) / s["robot_rel_scale"],
             on * (robot - prev - s["robot_step_mean"]) / s["robot_step_scale"]], axis=1)
-        rows = np.flatnonzero(grasped)
+        rows = np.flatnonzero(g.grasped.numpy())
         if tangents:  # d(node input)/d(grasp position) on the grasped rows, as _slopes
             width = node.shape[1]
             tan = np.zeros((3, len(rows), width), dtype=node.dtype)
@@ -415,7 +424,6 @@ class ForwardModel(nn.Module):
                 for t in range(3):
                     tan[t, :, width - 9 + 3 * part + t] = inv[t]
             node = np.concatenate([node, tan.reshape(-1, width)])
-        edge = normalise_array(g.edge_attr.numpy(), s["e_mean"], s["e_scale"])
         return (np.ascontiguousarray(node, dtype=cc.dtype),
                 np.ascontiguousarray(edge, dtype=cc.dtype), rows)
 
@@ -489,27 +497,20 @@ class FeedbackModel(nn.Module):
 
     def infer(self, o: ObservedTensors) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``forward(o)`` for inference, through the compiled pass (no autograd), its inputs
-        and outputs in numpy with the same float32 operations (tested equal)."""
+        made in numpy with ``_inputs``' float32 operations (tested equal)."""
         cc = CompiledCore.for_module(self, self.core, (self.node_decoder, self.edge_decoder))
         s, g = cc.state, o.graph
-        robot, grasped = g.robot.numpy(), g.grasped.numpy()
-        on = grasped[:, None].astype(robot.dtype)
-        est = o.current_estimate.numpy()
+        parts, on, edge = _array_inputs(s, g, g.x.numpy())
+        robot = g.robot.numpy()
         node = np.concatenate([
-            normalise_array(g.x.numpy(), s["x_mean"], s["x_scale"]),
-            s["type_embedding.weight"][g.node_type.numpy()],
-            s["gripper_embedding.weight"][grasped],
-            on * (robot - s["robot_mean"]) / s["robot_scale"],
-            on * (robot - est - s["robot_rel_mean"]) / s["robot_rel_scale"]], axis=1)
-        edge = normalise_array(g.edge_attr.numpy(), s["e_mean"], s["e_scale"])
+            *parts, on * (robot - s["robot_mean"]) / s["robot_scale"],
+            on * (robot - o.current_estimate.numpy() - s["robot_rel_mean"]) /
+            s["robot_rel_scale"]], axis=1)
         h, e = cc.run(np.ascontiguousarray(node, dtype=cc.dtype),
                       np.ascontiguousarray(edge, dtype=cc.dtype), g, stack=1)
-        dp = cc.decode(h, 0)[0] * s["dp_scale"] + s["dp_mean"]
-        out = cc.decode(e, 1)[0] * s["edge_out_scale"] + s["edge_out_mean"]
-        out = (out + out[o.reverse_edge.numpy()]) / 2  # as _outputs
-        return (torch.from_numpy(est + dp),
-                torch.from_numpy(o.observed_max_length.numpy() + out[:, 0]),
-                torch.from_numpy(o.edge_midpoint.numpy() + out[:, 1:4]))
+        with torch.no_grad():
+            return self._outputs(o, torch.from_numpy(cc.decode(h, 0)[0]),
+                                 torch.from_numpy(cc.decode(e, 1)[0]))
 
     def _inputs(self, o: ObservedTensors) -> tuple[torch.Tensor, torch.Tensor]:
         g = o.graph

@@ -21,14 +21,20 @@ TICKS = 15
 RECORDED = "8e6acbee28fd41b79a788c2fd955c82403092624135f87d682989843226baa2c"
 
 
-def positions_sha256(seed: int = SEED, ticks: int = TICKS) -> str:
-    """sha256 of the cloth's positions after ``seed``'s quick fling (a plain drop: no drags,
-    no sleeves moved) and ``ticks`` control periods with the arm still."""
+def quick_config():
+    """The quick fling's session settings: a plain drop, no drags, no sleeves moved."""
     from topofold_sim.scenarios import FlingConfig
-    from topofold_sim.session import SessionConfig, SimSession
+    from topofold_sim.session import SessionConfig
 
-    session = SimSession(SessionConfig(fling=FlingConfig(max_drags=0,
-                                                         sleeve_across_probability=0.0)))
+    return SessionConfig(fling=FlingConfig(max_drags=0, sleeve_across_probability=0.0))
+
+
+def positions_sha256(seed: int = SEED, ticks: int = TICKS) -> str:
+    """sha256 of the cloth's positions after ``seed``'s quick fling (``quick_config``) and
+    ``ticks`` control periods with the arm still."""
+    from topofold_sim.session import SimSession
+
+    session = SimSession(quick_config())
     try:
         session.reset(seed)
         for _ in range(ticks):
