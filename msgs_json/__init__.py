@@ -9,6 +9,7 @@ from msgs_json.types import (
     MESSAGE_TYPES,
     NODE_TYPES,
     DeformationJacobian,
+    ExtractionStatus,
     FoldStatus,
     GarmentTruth,
     GraphEdge,
@@ -25,7 +26,7 @@ from msgs_json.types import (
 
 __all__ = [
     "MESSAGE_TYPES", "NODE_TYPES", "DecodeError", "DeformationJacobian", "EncodeError",
-    "FoldStatus", "GarmentTruth", "GraphEdge", "GraphNode", "Keypoint", "KeypointSet", "Message",
-    "MessageError", "NodeTrack", "NodeTracks", "Region", "RobotAction", "TopoGraph", "decode",
-    "encode", "from_dict", "load_schema", "to_dict",
+    "ExtractionStatus", "FoldStatus", "GarmentTruth", "GraphEdge", "GraphNode", "Keypoint",
+    "KeypointSet", "Message", "MessageError", "NodeTrack", "NodeTracks", "Region",
+    "RobotAction", "TopoGraph", "decode", "encode", "from_dict", "load_schema", "to_dict",
 ]

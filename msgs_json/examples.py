@@ -11,6 +11,7 @@ import math
 
 from msgs_json.types import (
     DeformationJacobian,
+    ExtractionStatus,
     FoldStatus,
     GarmentTruth,
     GraphEdge,
@@ -120,6 +121,9 @@ def examples() -> dict[str, object]:
                                  tracks=tuple(NodeTrack(node_id=n.id, pixel=n.pixel, p=n.p,
                                                         visible=True, confidence=1.0)
                                               for n in g.nodes)),
+        "ExtractionStatus": ExtractionStatus(stamp_ns=stamp, frame_id="camera_color_optical",
+                                             seq=0, outcome="extracted", graph_seq=g.seq,
+                                             reason=""),
         "RobotAction": RobotAction(stamp_ns=stamp, frame_id="table", seq=0,
                                    p_robot=(0.66, -0.12, 0.05), gripper=1, grasped_node=8),
         "DeformationJacobian": DeformationJacobian(

@@ -22,6 +22,7 @@ RegionKind = Literal["body", "sleeve"]
 FoldKind = Literal["none", "sleeve_left", "sleeve_right", "body"]
 FoldStage = Literal["idle", "extract", "approach", "lift", "place", "leave", "done"]
 ControlMode = Literal["jacobian", "fallback", "hold"]
+ExtractionOutcome = Literal["extracted", "failed", "skipped"]
 
 NODE_TYPES: tuple[str, ...] = ("vertex", "crease", "sleeve")
 
@@ -242,6 +243,27 @@ class NodeTracks(Message):
         return [] if len(set(ids)) == len(ids) else ["track node ids are not unique"]
 
 
+@dataclass(frozen=True)
+class ExtractionStatus(Message):
+    """The extractor's verdict on the image of ``stamp_ns``: ``extracted`` (observed graph
+    ``graph_seq`` was published for it, before this message), ``failed`` (``reason`` says
+    why; it is retried on a later image) or ``skipped`` (no extraction was due: ``reason``
+    says why). One per image, so a node that must act on every image in the extractor's order
+    (the tracker in the sim's lockstep) knows when it has heard all there is."""
+
+    SCHEMA: ClassVar[str] = "topofold/ExtractionStatus"
+
+    outcome: ExtractionOutcome
+    graph_seq: int | None
+    reason: str
+
+    def invariant_errors(self) -> list[str]:
+        if (self.outcome == "extracted") != (self.graph_seq is not None):
+            return [f"graph_seq is {self.graph_seq} for outcome {self.outcome!r}: a graph_seq "
+                    "belongs to 'extracted' alone"]
+        return []
+
+
 # --- Dynamics and control -----------------------------------------------------------------
 
 
@@ -305,6 +327,6 @@ class FoldStatus(Message):
 
 
 MESSAGE_TYPES: tuple[type[Message], ...] = (
-    TopoGraph, GarmentTruth, KeypointSet, NodeTracks, RobotAction, DeformationJacobian,
-    FoldStatus,
+    TopoGraph, GarmentTruth, KeypointSet, NodeTracks, ExtractionStatus, RobotAction,
+    DeformationJacobian, FoldStatus,
 )

@@ -95,3 +95,46 @@ def test_main_job_folds_through_the_node_graph_as_in_process(tmp_path: Path, ros
     ros = [(s.stamp_ns, s.stage, s.control_mode) for s in read_fold(run / "bag").statuses]
     assert len(ros) > len(ticks) > 300
     assert ros[:len(ticks)] == ticks  # the node graph and the in-process run agree
+
+
+def test_main_job_with_full_perception_is_the_in_process_run(tmp_path: Path, ros_env,
+                                                              monkeypatch) -> None:
+    """The learned perception through the node graph (extractor, tracker in the extractor's
+    order, the network on one torch thread) gives the in-process run's graphs and actions to
+    the bit, frame for frame, over a whole sleeve fold with its extractions."""
+    out = subprocess.run([sys.executable, "-m", "topofold.cli", "fold", "--seed", str(SEED),
+                          "--mode", "full", "--max-folds", "1", "--no-gif", "--runs-dir",
+                          str(tmp_path), "--domain-id", ros_env["ROS_DOMAIN_ID"]],
+                         env=ros_env, capture_output=True, text=True, timeout=600)
+    text = out.stdout + out.stderr
+    assert out.returncode == 0, text[-3000:]
+    assert "Traceback" not in text and "timed out" not in text.lower(), text[-3000:]
+    run = next(p for p in tmp_path.iterdir() if p.name != "latest")
+    log = read_fold(run / "bag")
+
+    import topofold.system as system
+
+    graphs, actions = {}, {}
+    frame, after_tick = system.SystemSource.frame, system.SystemSource.after_tick
+
+    def traced_frame(self, session, obs, ctrl):
+        graph, jac = frame(self, session, obs, ctrl)
+        graphs[obs.stamp_ns] = graph
+        return graph, jac
+
+    def traced_after_tick(self, out) -> None:
+        actions[out.action.stamp_ns] = system._wire(out.action)
+        after_tick(self, out)
+
+    monkeypatch.setattr(system.SystemSource, "frame", traced_frame)
+    monkeypatch.setattr(system.SystemSource, "after_tick", traced_after_tick)
+    result, source = system.run_system(SEED, "full", max_folds=1)
+    assert result.done and result.folds_used == 1 and source.counts["extractions"] >= 2
+    fed = sorted(s for s, g in graphs.items() if g is not None)
+    assert len(actions) > 300 and len(fed) > 300
+    # every command and every corrected graph, to the bit
+    differ = [s for s in sorted(actions) if log.actions.get(s) != actions[s]]
+    differ += [s for s in fed if s not in log.graphs or log.graphs[s].nodes != graphs[s].nodes]
+    assert not differ, (f"{len(set(differ))} of {len(actions)} frames differ, the first at "
+                        f"{min(differ) * 1e-9:.3f} s of sim time (in process "
+                        f"{source.counts}); the node graph's log: {text[-2000:]}")

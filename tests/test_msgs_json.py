@@ -129,6 +129,12 @@ def test_jacobian_and_status_invariants() -> None:
     body["targets"] = []
     with pytest.raises(DecodeError, match="0 targets for 1 feature nodes"):
         decode(json.dumps(body))
+    body = to_dict(EXAMPLES["ExtractionStatus"])
+    body["outcome"] = "skipped"  # a graph_seq belongs to an extraction alone
+    with pytest.raises(DecodeError, match="graph_seq is 0 for outcome 'skipped'"):
+        decode(json.dumps(body))
+    body["graph_seq"] = None
+    assert decode(json.dumps(body)).outcome == "skipped"
 
 
 def test_encode_refuses_invalid_objects() -> None:

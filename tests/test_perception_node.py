@@ -58,7 +58,8 @@ def test_bridge_extractor_tracker_flow(ros_env, sim_frame, tmp_path) -> None:
     rclpy.init()
     node = Node("perception_node_test")
     reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-    got: dict[str, list] = {k: [] for k in ("graph", "tracks", "keypoints", "seg", "debug")}
+    got: dict[str, list] = {k: [] for k in ("graph", "tracks", "keypoints", "seg", "debug",
+                                            "verdict")}
     diags: dict[str, dict[str, str]] = {}
     def on_graph(m: String) -> None:
         try:
@@ -71,6 +72,8 @@ def test_bridge_extractor_tracker_flow(ros_env, sim_frame, tmp_path) -> None:
                              lambda m: got["tracks"].append(decode(m.data)), reliable)
     node.create_subscription(String, "/topofold/keypoints",
                              lambda m: got["keypoints"].append(decode(m.data)), reliable)
+    node.create_subscription(String, "/topofold/extraction",
+                             lambda m: got["verdict"].append(decode(m.data)), reliable)
     node.create_subscription(Image, "/topofold/segmentation", got["seg"].append, reliable)
     node.create_subscription(Image, "/topofold/debug/image", got["debug"].append, reliable)
     node.create_subscription(
@@ -110,6 +113,12 @@ def test_bridge_extractor_tracker_flow(ros_env, sim_frame, tmp_path) -> None:
         assert spin_until(node, lambda: got["keypoints"] and got["debug"], 30), \
             f"no keypoints or debug image: diagnostics {diags}"
         assert got["keypoints"][-1].image_width == 256
+        # a verdict on every image: the extracted ones name the graph published before them
+        assert spin_until(node, lambda: any(v.outcome == "extracted" for v in got["verdict"]),
+                          30), f"no extraction status: diagnostics {diags}"
+        extracted = [v for v in got["verdict"] if v.outcome == "extracted"]
+        assert all(v.graph_seq in graphs() for v in extracted), (extracted, sorted(graphs()))
+        assert all(v.stamp_ns == graphs()[v.graph_seq].stamp_ns for v in extracted)
         # malformed inputs are dropped, counted and do not stop the nodes
         for _ in range(3):
             image_pub.publish(Image(height=2, width=2, encoding="16UC1", step=4,

@@ -53,6 +53,9 @@ class SystemConfig:
     extract_period_s: float = 1.0
     use_feedback: bool = True  # f_feedback corrects the observed graph
     perception_weights: str = ""  # a folder with perception.pt ("" = the committed weights)
+    # torch threads for the perception network (0: torch's default): its low bits depend on
+    # the count, so 1, the extractor node's default, makes this run the node graph's
+    perception_threads: int = 1
     # a folder with forward.pt (and feedback.pt, else the committed one): "" = the committed
     # weights (topofold_dynamics.train.load_models)
     dynamics_weights: str = ""
@@ -91,7 +94,8 @@ class SystemSource(FeedbackSource):
             from topofold_perception.infer import Perceiver
 
             self.perceiver = Perceiver.load(Path(cfg.perception_weights)
-                                            if cfg.perception_weights else None)
+                                            if cfg.perception_weights else None,
+                                            threads=cfg.perception_threads or None)
 
     # -- the nodes, in lockstep order ---------------------------------------------------------
     def frame(self, session: SimSession, obs, ctrl: FoldController

@@ -33,12 +33,21 @@ from dataclasses import dataclass
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import String
 
-from msgs_json import DecodeError, FoldStatus, KeypointSet, TopoGraph, decode, encode
+from msgs_json import (
+    DecodeError,
+    ExtractionStatus,
+    FoldStatus,
+    KeypointSet,
+    TopoGraph,
+    decode,
+    encode,
+)
 from topofold.ros.common import declare_config, run_node
 from topofold_perception.assembly import AssemblyConfig, assemble, draw_graph
 from topofold_perception.bridge import (
@@ -54,6 +63,7 @@ from topofold_perception.types import CameraModel, PerceptionOutput
 CAMERA_FRAME = "camera_color_optical"
 IMAGE_TOPIC = "/camera/color/image_raw"
 INFO_TOPIC = "/camera/color/camera_info"
+EXTRACTION_TOPIC = "/topofold/extraction"  # the extractor's verdict on every image
 # The sim's overhead camera looking straight down from 1.1 m (topofold_sim.camera).
 SIM_R_CAM_TABLE = (1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0)
 SIM_T_CAM_TABLE = (0.0, 0.0, 1.1)
@@ -175,6 +185,19 @@ class ExtractorNodeConfig:
     # /topofold/fold_status says "extract" (the sim_fold profiles: a new extraction renumbers
     # the nodes, so none is made while a fold's plan holds node ids; the tracker carries them)
     extract_when: str = "always"
+    # between_folds: before deciding on an image, wait at most this long (wall) for the
+    # controller's status of the frame before it, so the decision takes the status the
+    # in-process run takes (0 = decide on the status at hand)
+    status_wait_s: float = 0.0
+    # before the first extraction, wait at most subscriber_wait_s (wall) until these nodes
+    # (comma-separated names) subscribe to /topofold/graph/observed, a node on
+    # /topofold/extraction also to the image, and every such subscription is matched: in the
+    # lockstep the first graph is then heard by all (the sim republishes its waiting frame)
+    wait_for_subscribers: str = ""
+    subscriber_wait_s: float = 30.0
+    # torch threads for the network: its low bits (and so its peaks) depend on the count; 1
+    # is what `bench fold` and the in-process run use (0 = torch's default)
+    threads: int = 1
     publish_debug: bool = True
     R_cam_table: tuple[float, ...] = SIM_R_CAM_TABLE
     t_cam_table: tuple[float, ...] = SIM_T_CAM_TABLE
@@ -189,8 +212,8 @@ class ExtractorNode(_PerceptionNode):
 
     def __init__(self) -> None:
         super().__init__("extractor", ("dropped_infos", "dropped_truths", "dropped_statuses",
-                                       "extractions",
-                                       "failed_extractions"))
+                                       "extractions", "failed_extractions",
+                                       "status_waits_timed_out", "status_waits_cut_short"))
         self.cfg = cfg = declare_config(self, ExtractorNodeConfig)
         self._pose = self._table_pose(cfg)
         self._assembly = AssemblyConfig(fabric_thickness_m=float(cfg.fabric_thickness_m),
@@ -200,24 +223,40 @@ class ExtractorNode(_PerceptionNode):
         self._layers: tuple[int, np.ndarray] | None = None
         self._last_extract_ns: int | None = None
         self._seq = 0
+        self._verdict_seq = 0
         self._extract_ms: deque[float] = deque(maxlen=300)
         if cfg.perception == "model":
-            self._perceiver = _load_perceiver(cfg.weights)
+            self._perceiver = _load_perceiver(cfg.weights, int(cfg.threads))
         elif cfg.perception != "truth":
             raise ValueError(f"perception:={cfg.perception!r}: use 'model' or 'truth'")
         if cfg.extract_when not in ("always", "between_folds"):
             raise ValueError(f"extract_when:={cfg.extract_when!r}: use 'always' or "
                              "'between_folds'")
         self._fold_stage = "extract"
+        self._status_ns: int | None = None  # the stamp of the last status heard
         self._extracted = False
         self._last_image_ns: int | None = None
+        self._prev_image_ns: int | None = None  # the new image before the last one
+        # an image waiting for the status of the frame before it: (stamp, rgb, since)
+        self._pending: tuple[int, np.ndarray, float] | None = None
+        # the last verdict and, when it was an extraction, its graph: said again for a
+        # waiting frame published again
+        self._last_verdict: tuple[str, str | None] | None = None
+        self._awaited = [n.strip() for n in cfg.wait_for_subscribers.split(",") if n.strip()]
+        self._subscriber_wait_since: float | None = None
         reliable = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
         self._kp_pub = self.create_publisher(String, "/topofold/keypoints", reliable)
         self._seg_pub = self.create_publisher(Image, "/topofold/segmentation", reliable)
         self._graph_pub = self.create_publisher(String, "/topofold/graph/observed", reliable)
+        self._verdict_pub = self.create_publisher(String, EXTRACTION_TOPIC,
+                                                  QoSProfile(depth=10,
+                                                             reliability=ReliabilityPolicy.RELIABLE))
         self._debug_pub = self.create_publisher(Image, "/topofold/debug/image", reliable)
         self.create_subscription(CameraInfo, INFO_TOPIC, self._on_info, reliable)
         self.create_subscription(Image, IMAGE_TOPIC, self._on_image, reliable)
+        if cfg.status_wait_s > 0:  # the bounded wait for a status, on the wall clock
+            self.create_timer(0.01, self._pending_timeout,
+                              clock=Clock(clock_type=ClockType.STEADY_TIME))
         if cfg.extract_when == "between_folds":
             self.create_subscription(String, "/topofold/fold_status", self._on_status, reliable)
         if cfg.perception == "truth":
@@ -247,6 +286,9 @@ class ExtractorNode(_PerceptionNode):
         status = self._decoded(msg, FoldStatus, "dropped_statuses", "/topofold/fold_status")
         if status is not None:
             self._fold_stage = status.stage
+            self._status_ns = status.stamp_ns
+            if self._pending is not None and self._status_heard(self._pending[0]):
+                self._decide_pending()
 
     def _on_layers(self, msg: Image) -> None:
         try:
@@ -279,22 +321,72 @@ class ExtractorNode(_PerceptionNode):
         if rgb is None:
             return
         stamp = _stamp_ns(msg.header)
-        if stamp == self._last_image_ns:
-            return  # a frame published again (the sim waiting in lockstep)
-        self._last_image_ns = stamp
+        if stamp == self._last_image_ns:  # a frame published again (the sim waiting in lockstep)
+            if self._pending is None:
+                self._say_again(stamp)
+            return
+        if not self._subscribers_ready():
+            return  # not taken: the sim publishes its waiting frame again
+        if self._pending is not None:  # a newer image: decide the waiting one on what is known
+            self._counts["status_waits_cut_short"] += 1
+            self._decide_pending()
+        self._prev_image_ns, self._last_image_ns = self._last_image_ns, stamp
+        if self._needs_status() and not self._status_heard(stamp):
+            self._pending = (stamp, rgb, time.monotonic())
+            return
+        self._decide(rgb, stamp)
+
+    # -- the verdict on each image, in the order of the in-process run (topofold.system) ----
+    def _needs_status(self) -> bool:
+        """Whether the decision on the next image depends on the controller's status."""
+        return self.cfg.extract_when == "between_folds" and self._extracted and \
+            self.cfg.status_wait_s > 0
+
+    def _status_heard(self, stamp: int) -> bool:
+        """Whether the status of the frame before ``stamp`` (the new image before it) or a
+        later one has arrived."""
+        prev = self._prev_image_ns
+        return prev is None or (self._status_ns is not None and self._status_ns >= prev)
+
+    def _pending_timeout(self) -> None:
+        if self._pending is not None and \
+                time.monotonic() - self._pending[2] >= float(self.cfg.status_wait_s):
+            self._counts["status_waits_timed_out"] += 1
+            self.get_logger().warning(
+                f"no /topofold/fold_status of the frame before {self._pending[0]} ns after "
+                f"{float(self.cfg.status_wait_s):g} s: deciding on the stage "
+                f"{self._fold_stage!r} (is the controller running?)", throttle_duration_sec=5.0)
+            self._decide_pending()
+
+    def _decide_pending(self) -> None:
+        stamp, rgb, _ = self._pending
+        self._pending = None
+        self._decide(rgb, stamp)
+
+    def _skip_reason(self, stamp: int) -> str:
+        """Why no extraction is due on the image of ``stamp`` ("" = one is due)."""
         if self.cfg.extract_when == "between_folds" and self._extracted and \
                 self._fold_stage != "extract":
-            return
+            return f"between_folds: the controller's stage is {self._fold_stage!r}"
         period_ns = int(self.cfg.extract_period_s * 1e9)
         if self._last_extract_ns is not None and 0 <= stamp - self._last_extract_ns < period_ns:
+            return f"within extract_period_s ({self.cfg.extract_period_s:g} s) of the last one"
+        return ""
+
+    def _decide(self, rgb: np.ndarray, stamp: int) -> None:
+        skip = self._skip_reason(stamp)
+        if skip:
+            self._verdict(stamp, "skipped", skip)
             return
         t0 = time.perf_counter()
         out = self._perceive(rgb)
         if out is None:
+            self._verdict(stamp, "failed", self._last_reason)
             return
         if out.segmentation.shape != rgb.shape[:2]:
             self._drop("dropped_images", f"segmentation {out.segmentation.shape} does not match "
                                          f"the image {rgb.shape[:2]}")
+            self._verdict(stamp, "failed", self._last_reason)
             return
         h, w = rgb.shape[:2]
         ex = assemble(out.keypoints, out.segmentation, self._camera, self._assembly, stamp,
@@ -310,15 +402,65 @@ class ExtractorNode(_PerceptionNode):
         self._seg_pub.publish(image_msg(out.segmentation, stamp, "mono8"))
         if ex.graph is not None:
             self._counts["extractions"] += 1
-            self._graph_pub.publish(String(data=encode(ex.graph)))
+            graph_text = encode(ex.graph)
+            self._graph_pub.publish(String(data=graph_text))
+            self._verdict(stamp, "extracted", "", ex.graph.seq, graph_text)
         else:
             self._drop("failed_extractions", f"extraction failed ({ex.failure.reason}): "
                                              f"{ex.failure.message}")
+            self._verdict(stamp, "failed", f"{ex.failure.reason}: {ex.failure.message}")
         if self.cfg.publish_debug:
             label = "ok" if ex.graph is not None else f"failed: {ex.failure.reason}"
             self._debug_pub.publish(image_msg(draw_graph(rgb, ex.graph, out.segmentation,
                                                          label=label), stamp))
         self._seq += 1
+
+    def _verdict(self, stamp: int, outcome: str, reason: str, graph_seq: int | None = None,
+                 graph_text: str | None = None) -> None:
+        text = encode(ExtractionStatus(stamp_ns=stamp, frame_id=CAMERA_FRAME,
+                                       seq=self._verdict_seq, outcome=outcome,
+                                       graph_seq=graph_seq, reason=reason[:1024]))
+        self._verdict_seq += 1
+        self._last_verdict = (text, graph_text)
+        self._verdict_pub.publish(String(data=text))
+
+    def _say_again(self, stamp: int) -> None:
+        """A waiting frame came again: its graph and verdict again, for a node that came up
+        late (the nodes skip what they already have)."""
+        if self._last_verdict is None or decode(self._last_verdict[0]).stamp_ns != stamp:
+            return
+        text, graph_text = self._last_verdict
+        if graph_text is not None:
+            self._graph_pub.publish(String(data=graph_text))
+        self._verdict_pub.publish(String(data=text))
+
+    def _subscribers_ready(self) -> bool:
+        """False while the first extraction waits for ``wait_for_subscribers`` (bounded)."""
+        if not self._awaited or self._extracted:
+            return True
+        missing = []
+        graph_subs = self.get_subscriptions_info_by_topic(self._graph_pub.topic_name)
+        missing += [f"{n} on {self._graph_pub.topic_name}" for n in self._awaited
+                    if not any(i.node_name == n for i in graph_subs)]
+        on_image = {i.node_name for i in self.get_subscriptions_info_by_topic(IMAGE_TOPIC)}
+        missing += [f"{n} on {IMAGE_TOPIC}" for n in sorted(
+            {i.node_name for i in self.get_subscriptions_info_by_topic(EXTRACTION_TOPIC)})
+            if n not in on_image]
+        for pub in (self._graph_pub, self._verdict_pub):
+            if pub.get_subscription_count() < len(self.get_subscriptions_info_by_topic(
+                    pub.topic_name)):
+                missing.append(f"matching on {pub.topic_name}")
+        if not missing:
+            return True
+        if self._subscriber_wait_since is None:
+            self._subscriber_wait_since = time.monotonic()
+        if time.monotonic() - self._subscriber_wait_since < float(self.cfg.subscriber_wait_s):
+            return False
+        self.get_logger().warning(
+            f"still waiting for {', '.join(missing)} after {float(self.cfg.subscriber_wait_s):g}"
+            f" s: extracting without them (are those nodes running on this ROS_DOMAIN_ID?)",
+            once=True)
+        return True
 
     def _extra_diagnostics(self) -> list[tuple[str, str]]:
         ms = list(self._extract_ms)
@@ -326,8 +468,9 @@ class ExtractorNode(_PerceptionNode):
                 ("extract_ms_p99", f"{np.percentile(ms, 99):.1f}" if ms else "n/a")]
 
 
-def _load_perceiver(weights: str):
-    """The learned half, or a clear error saying what is missing and what to do."""
+def _load_perceiver(weights: str, threads: int = 0):
+    """The learned half on ``threads`` torch threads (0: torch's default), or a clear error
+    saying what is missing and what to do."""
     try:
         from topofold_perception.infer import Perceiver
     except ImportError as err:
@@ -336,7 +479,7 @@ def _load_perceiver(weights: str):
                            f", or run the extractor with -p perception:=truth on the sim's "
                            f"ground truth") from err
     try:
-        return Perceiver.load(weights) if weights else Perceiver.load()
+        return Perceiver.load(weights or None, threads=threads or None)
     except (OSError, ValueError, RuntimeError) as err:
         raise RuntimeError(f"cannot load the perception weights {weights or '(default)'}: "
                            f"{err}") from err
@@ -355,6 +498,13 @@ class TrackerNodeConfig:
     # camera of another size scales them by sqrt(width * height) / reference_px (0: off)
     reference_px: int = TrackerConfig.reference_px
     image_buffer: int = 30  # recent images kept to seed a graph at its own image
+    # take every image in the extractor's order: wait (at most extractor_wait_s, wall) for
+    # its verdict on the image (/topofold/extraction); an image it extracted seeds the
+    # tracker and gets no tracks (the dynamics node has its observed graph), any other is
+    # tracked. The lockstep profiles set it: the run is then the in-process run, frame for
+    # frame. Off, a graph seeds the tracker whenever it arrives.
+    wait_for_extractor: bool = False
+    extractor_wait_s: float = 5.0
     R_cam_table: tuple[float, ...] = SIM_R_CAM_TABLE
     t_cam_table: tuple[float, ...] = SIM_T_CAM_TABLE
 
@@ -363,7 +513,8 @@ class TrackerNode(_PerceptionNode):
     """Image + observed graph -> tracks of every node, every image."""
 
     def __init__(self) -> None:
-        super().__init__("tracker", ("dropped_infos", "dropped_graphs", "seeds", "tracks"))
+        super().__init__("tracker", ("dropped_infos", "dropped_graphs", "dropped_verdicts",
+                                     "seeds", "tracks", "extractor_waits_timed_out"))
         self.cfg = cfg = declare_config(self, TrackerNodeConfig)
         self._pose = self._table_pose(cfg)
         self._tracker_cfg = TrackerConfig(window_px=int(cfg.window_px),
@@ -380,6 +531,18 @@ class TrackerNode(_PerceptionNode):
         self.create_subscription(CameraInfo, INFO_TOPIC, self._on_info, reliable)
         self.create_subscription(Image, IMAGE_TOPIC, self._on_image, reliable)
         self.create_subscription(String, "/topofold/graph/observed", self._on_graph, reliable)
+        # wait_for_extractor: images not yet taken (stamp, rgb, since), and what the
+        # extractor said of recent images
+        self._queue: deque[tuple[int, np.ndarray, float]] = deque()
+        self._verdicts: dict[int, ExtractionStatus] = {}
+        self._graphs: dict[int, TopoGraph] = {}
+        self._seeded_ns = -1  # the stamp of the graph the tracker was last seeded with
+        if cfg.wait_for_extractor:
+            self.create_subscription(String, EXTRACTION_TOPIC, self._on_verdict,
+                                     QoSProfile(depth=10,
+                                                reliability=ReliabilityPolicy.RELIABLE))
+            self.create_timer(0.01, self._take_images,
+                              clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def _on_graph(self, msg: String) -> None:
         try:
@@ -391,14 +554,77 @@ class TrackerNode(_PerceptionNode):
             self._drop("dropped_graphs", f"dropped a {type(graph).__name__} where a TopoGraph "
                                          f"belongs")
             return
+        if self.cfg.wait_for_extractor:
+            self._graphs[graph.stamp_ns] = graph
+            self._trim(self._graphs)
+            self._take_images()
+            return
         if self._camera is None or not self._images:
             self._drop("dropped_graphs", "dropped a graph: no image or camera_info yet")
             return
         # seed at the graph's own image when it is still buffered, else the latest
         image = next((im for s, im in self._images if s == graph.stamp_ns), self._images[-1][1])
+        self._seed(graph, image)
+
+    def _seed(self, graph: TopoGraph, image: np.ndarray) -> None:
+        self._seeded_ns = graph.stamp_ns
         self._tracker = NodeTracker(self._camera, self._tracker_cfg)
         self._tracker.seed(graph, image)
         self._counts["seeds"] += 1
+
+    def _trim(self, by_stamp: dict) -> None:
+        """Keep what is said of the last image_buffer images or so."""
+        while len(by_stamp) > max(8, 2 * int(self.cfg.image_buffer)):
+            del by_stamp[min(by_stamp)]
+
+    def _on_verdict(self, msg: String) -> None:
+        try:
+            verdict = decode(msg.data, ExtractionStatus)
+        except DecodeError as err:
+            self._drop("dropped_verdicts", f"dropped an extraction status: {err}")
+            return
+        self._verdicts[verdict.stamp_ns] = verdict
+        self._trim(self._verdicts)
+        self._take_images()
+
+    def _take_images(self) -> None:
+        """Take the waiting images in order, each once the extractor's verdict on it (and,
+        when it extracted, its graph) is here, or extractor_wait_s has passed."""
+        while self._queue:
+            stamp, rgb, since = self._queue[0]
+            verdict = self._verdicts.get(stamp)
+            graph = self._graphs.get(stamp)
+            ready = verdict is not None and (verdict.outcome != "extracted" or graph is not None)
+            if not ready:
+                if time.monotonic() - since < float(self.cfg.extractor_wait_s):
+                    return
+                self._counts["extractor_waits_timed_out"] += 1
+                self._drop("extractor_waits_timed_out",
+                           f"no extraction status (or its graph) for the image of {stamp} ns "
+                           f"after {float(self.cfg.extractor_wait_s):g} s: tracking it (is "
+                           f"the extractor running?)")
+            self._queue.popleft()
+            if ready and verdict.outcome == "extracted":
+                self._seed(graph, rgb)  # the dynamics node takes the observed graph
+                continue
+            # a graph of an image this node never had (it came up late): seeded here
+            missed = [s for s in self._graphs if self._seeded_ns < s < stamp]
+            if missed:
+                graph = self._graphs[max(missed)]
+                self.get_logger().warning(f"seeding graph {graph.seq}, of an image this node "
+                                          f"did not receive, at the image of {stamp} ns")
+                self._seed(graph, rgb)
+            self._track(rgb, stamp)
+
+    def _track(self, rgb: np.ndarray, stamp: int) -> None:
+        if self._tracker is None:
+            return
+        t0 = time.perf_counter()
+        tracks = self._tracker.update(rgb, stamp_ns=stamp, seq=self._seq)
+        self._step_ms.append((time.perf_counter() - t0) * 1e3)
+        self._tracks_pub.publish(String(data=encode(tracks)))
+        self._counts["tracks"] += 1
+        self._seq += 1
 
     def _on_image(self, msg: Image) -> None:
         rgb = self._image(msg)
@@ -408,14 +634,11 @@ class TrackerNode(_PerceptionNode):
         if self._images and stamp == self._images[-1][0]:
             return  # a frame published again (the sim waiting in lockstep)
         self._images.append((stamp, rgb))
-        if self._tracker is None:
+        if self.cfg.wait_for_extractor:
+            self._queue.append((stamp, rgb, time.monotonic()))
+            self._take_images()
             return
-        t0 = time.perf_counter()
-        tracks = self._tracker.update(rgb, stamp_ns=stamp, seq=self._seq)
-        self._step_ms.append((time.perf_counter() - t0) * 1e3)
-        self._tracks_pub.publish(String(data=encode(tracks)))
-        self._counts["tracks"] += 1
-        self._seq += 1
+        self._track(rgb, stamp)
 
     def _extra_diagnostics(self) -> list[tuple[str, str]]:
         ms = list(self._step_ms)

@@ -12,10 +12,11 @@ nodes:
   - name: extractor
     module: topofold_perception.node
     parameters: {role: extractor, perception: model, use_sim_time: true,
-                 extract_when: between_folds, extract_period_s: 1.0}
+                 extract_when: between_folds, extract_period_s: 1.0, status_wait_s: 5.0,
+                 wait_for_subscribers: "tracker,dynamics"}
   - name: tracker
     module: topofold_perception.node
-    parameters: {role: tracker, use_sim_time: true}
+    parameters: {role: tracker, use_sim_time: true, wait_for_extractor: true}
   - name: dynamics
     module: topofold_dynamics.node
     parameters: {use_sim_time: true}
