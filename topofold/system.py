@@ -83,16 +83,16 @@ class SystemSource(FeedbackSource):
         self.perceiver = None
         self.camera = None
         self.tracker = None
-        self._stage = "extract"
-        self._extracted = False
-        self._last_extract_ns: int | None = None
+        self.schedule = None
         self._seq = 0
         self.counts = {"extractions": 0, "failed_extractions": 0, "frames": 0,
                        "dropped_frames": 0}
         self.failures: dict[str, int] = {}
         if cfg.perception == "model":
             from topofold_perception.infer import Perceiver
+            from topofold_perception.schedule import ExtractionSchedule
 
+            self.schedule = ExtractionSchedule("between_folds", cfg.extract_period_s)
             self.perceiver = Perceiver.load(Path(cfg.perception_weights)
                                             if cfg.perception_weights else None,
                                             threads=cfg.perception_threads or None)
@@ -131,16 +131,13 @@ class SystemSource(FeedbackSource):
         if self.camera is None:
             self.camera = CameraModel.from_sim(session.cfg.sim.camera)
         rgb, stamp = obs.frame.rgb, obs.stamp_ns
-        due = self._last_extract_ns is None or \
-            stamp - self._last_extract_ns >= int(self.cfg.extract_period_s * 1e9)
-        if (self._stage == "extract" or not self._extracted) and due:
+        if not self.schedule.skip_reason(stamp):
             out = self.perceiver.run(rgb)
             ex = assemble(out.keypoints, out.segmentation, self.camera, stamp_ns=stamp,
                           seq=self._seq)
             self._seq += 1
             if ex.graph is not None:
-                self._last_extract_ns = stamp
-                self._extracted = True
+                self.schedule.on_extracted(stamp)
                 self.counts["extractions"] += 1
                 graph = _wire(ex.graph)
                 self.tracker = NodeTracker(self.camera)
@@ -162,7 +159,8 @@ class SystemSource(FeedbackSource):
         self.pipeline.on_action(_wire(out.action))
         status = _wire(out.status)
         self.pipeline.on_status(status)
-        self._stage = status.stage
+        if self.schedule is not None:
+            self.schedule.on_status(status.stage)
 
 
 def run_system(seed: int, mode: str = "full", max_folds: int = 4, max_sim_s: float = 150.0,

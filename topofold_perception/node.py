@@ -57,6 +57,7 @@ from topofold_perception.bridge import (
     fit_to_calibration,
     load_calibration,
 )
+from topofold_perception.schedule import ExtractionSchedule, InExtractorOrder
 from topofold_perception.tracker import NodeTracker, TrackerConfig
 from topofold_perception.types import CameraModel, PerceptionOutput
 
@@ -221,7 +222,6 @@ class ExtractorNode(_PerceptionNode):
         self._perceiver = None
         self._truth = None
         self._layers: tuple[int, np.ndarray] | None = None
-        self._last_extract_ns: int | None = None
         self._seq = 0
         self._verdict_seq = 0
         self._extract_ms: deque[float] = deque(maxlen=300)
@@ -229,12 +229,11 @@ class ExtractorNode(_PerceptionNode):
             self._perceiver = _load_perceiver(cfg.weights, int(cfg.threads))
         elif cfg.perception != "truth":
             raise ValueError(f"perception:={cfg.perception!r}: use 'model' or 'truth'")
-        if cfg.extract_when not in ("always", "between_folds"):
-            raise ValueError(f"extract_when:={cfg.extract_when!r}: use 'always' or "
-                             "'between_folds'")
-        self._fold_stage = "extract"
+        try:
+            self._schedule = ExtractionSchedule(cfg.extract_when, float(cfg.extract_period_s))
+        except ValueError as err:
+            raise ValueError(f"extract_when:={cfg.extract_when!r}: {err}") from err
         self._status_ns: int | None = None  # the stamp of the last status heard
-        self._extracted = False
         self._last_image_ns: int | None = None
         self._prev_image_ns: int | None = None  # the new image before the last one
         # an image waiting for the status of the frame before it: (stamp, rgb, since)
@@ -285,7 +284,7 @@ class ExtractorNode(_PerceptionNode):
     def _on_status(self, msg: String) -> None:
         status = self._decoded(msg, FoldStatus, "dropped_statuses", "/topofold/fold_status")
         if status is not None:
-            self._fold_stage = status.stage
+            self._schedule.on_status(status.stage)
             self._status_ns = status.stamp_ns
             if self._pending is not None and self._status_heard(self._pending[0]):
                 self._decide_pending()
@@ -339,8 +338,7 @@ class ExtractorNode(_PerceptionNode):
     # -- the verdict on each image, in the order of the in-process run (topofold.system) ----
     def _needs_status(self) -> bool:
         """Whether the decision on the next image depends on the controller's status."""
-        return self.cfg.extract_when == "between_folds" and self._extracted and \
-            self.cfg.status_wait_s > 0
+        return self._schedule.stage_matters and self.cfg.status_wait_s > 0
 
     def _status_heard(self, stamp: int) -> bool:
         """Whether the status of the frame before ``stamp`` (the new image before it) or a
@@ -355,7 +353,8 @@ class ExtractorNode(_PerceptionNode):
             self.get_logger().warning(
                 f"no /topofold/fold_status of the frame before {self._pending[0]} ns after "
                 f"{float(self.cfg.status_wait_s):g} s: deciding on the stage "
-                f"{self._fold_stage!r} (is the controller running?)", throttle_duration_sec=5.0)
+                f"{self._schedule.stage!r} (is the controller running?)",
+                throttle_duration_sec=5.0)
             self._decide_pending()
 
     def _decide_pending(self) -> None:
@@ -363,18 +362,8 @@ class ExtractorNode(_PerceptionNode):
         self._pending = None
         self._decide(rgb, stamp)
 
-    def _skip_reason(self, stamp: int) -> str:
-        """Why no extraction is due on the image of ``stamp`` ("" = one is due)."""
-        if self.cfg.extract_when == "between_folds" and self._extracted and \
-                self._fold_stage != "extract":
-            return f"between_folds: the controller's stage is {self._fold_stage!r}"
-        period_ns = int(self.cfg.extract_period_s * 1e9)
-        if self._last_extract_ns is not None and 0 <= stamp - self._last_extract_ns < period_ns:
-            return f"within extract_period_s ({self.cfg.extract_period_s:g} s) of the last one"
-        return ""
-
     def _decide(self, rgb: np.ndarray, stamp: int) -> None:
-        skip = self._skip_reason(stamp)
+        skip = self._schedule.skip_reason(stamp)
         if skip:
             self._verdict(stamp, "skipped", skip)
             return
@@ -393,8 +382,7 @@ class ExtractorNode(_PerceptionNode):
                       self._seq)
         self._extract_ms.append((time.perf_counter() - t0) * 1e3)
         if ex.graph is not None:  # a failed extraction is retried on the next image
-            self._last_extract_ns = stamp
-            self._extracted = True
+            self._schedule.on_extracted(stamp)
         kps = tuple(k for k in out.keypoints if 0 <= k.u <= w and 0 <= k.v <= h)
         self._kp_pub.publish(String(data=encode(KeypointSet(
             stamp_ns=stamp, frame_id=CAMERA_FRAME, seq=self._seq, image_width=w,
@@ -436,7 +424,7 @@ class ExtractorNode(_PerceptionNode):
 
     def _subscribers_ready(self) -> bool:
         """False while the first extraction waits for ``wait_for_subscribers`` (bounded)."""
-        if not self._awaited or self._extracted:
+        if not self._awaited or self._schedule.extracted:
             return True
         missing = []
         graph_subs = self.get_subscriptions_info_by_topic(self._graph_pub.topic_name)
@@ -531,12 +519,9 @@ class TrackerNode(_PerceptionNode):
         self.create_subscription(CameraInfo, INFO_TOPIC, self._on_info, reliable)
         self.create_subscription(Image, IMAGE_TOPIC, self._on_image, reliable)
         self.create_subscription(String, "/topofold/graph/observed", self._on_graph, reliable)
-        # wait_for_extractor: images not yet taken (stamp, rgb, since), and what the
-        # extractor said of recent images
-        self._queue: deque[tuple[int, np.ndarray, float]] = deque()
-        self._verdicts: dict[int, ExtractionStatus] = {}
-        self._graphs: dict[int, TopoGraph] = {}
-        self._seeded_ns = -1  # the stamp of the graph the tracker was last seeded with
+        # wait_for_extractor: the images in the extractor's order
+        self._order = InExtractorOrder(float(cfg.extractor_wait_s),
+                                       keep=2 * int(cfg.image_buffer))
         if cfg.wait_for_extractor:
             self.create_subscription(String, EXTRACTION_TOPIC, self._on_verdict,
                                      QoSProfile(depth=10,
@@ -555,8 +540,7 @@ class TrackerNode(_PerceptionNode):
                                          f"belongs")
             return
         if self.cfg.wait_for_extractor:
-            self._graphs[graph.stamp_ns] = graph
-            self._trim(self._graphs)
+            self._order.on_graph(graph)
             self._take_images()
             return
         if self._camera is None or not self._images:
@@ -567,15 +551,9 @@ class TrackerNode(_PerceptionNode):
         self._seed(graph, image)
 
     def _seed(self, graph: TopoGraph, image: np.ndarray) -> None:
-        self._seeded_ns = graph.stamp_ns
         self._tracker = NodeTracker(self._camera, self._tracker_cfg)
         self._tracker.seed(graph, image)
         self._counts["seeds"] += 1
-
-    def _trim(self, by_stamp: dict) -> None:
-        """Keep what is said of the last image_buffer images or so."""
-        while len(by_stamp) > max(8, 2 * int(self.cfg.image_buffer)):
-            del by_stamp[min(by_stamp)]
 
     def _on_verdict(self, msg: String) -> None:
         try:
@@ -583,38 +561,27 @@ class TrackerNode(_PerceptionNode):
         except DecodeError as err:
             self._drop("dropped_verdicts", f"dropped an extraction status: {err}")
             return
-        self._verdicts[verdict.stamp_ns] = verdict
-        self._trim(self._verdicts)
+        self._order.on_verdict(verdict)
         self._take_images()
 
     def _take_images(self) -> None:
-        """Take the waiting images in order, each once the extractor's verdict on it (and,
-        when it extracted, its graph) is here, or extractor_wait_s has passed."""
-        while self._queue:
-            stamp, rgb, since = self._queue[0]
-            verdict = self._verdicts.get(stamp)
-            graph = self._graphs.get(stamp)
-            ready = verdict is not None and (verdict.outcome != "extracted" or graph is not None)
-            if not ready:
-                if time.monotonic() - since < float(self.cfg.extractor_wait_s):
-                    return
-                self._counts["extractor_waits_timed_out"] += 1
+        """The waiting images that can be taken now, in order: each once the extractor's
+        verdict on it (and, when it extracted, its graph) is here, or extractor_wait_s on."""
+        for take in self._order.take(time.monotonic()):
+            if take.timed_out:  # counted and logged
                 self._drop("extractor_waits_timed_out",
-                           f"no extraction status (or its graph) for the image of {stamp} ns "
-                           f"after {float(self.cfg.extractor_wait_s):g} s: tracking it (is "
-                           f"the extractor running?)")
-            self._queue.popleft()
-            if ready and verdict.outcome == "extracted":
-                self._seed(graph, rgb)  # the dynamics node takes the observed graph
+                           f"no extraction status (or its graph) for the image of "
+                           f"{take.stamp_ns} ns after {self._order.wait_s:g} s: tracking it "
+                           f"(is the extractor running?)")
+            if take.kind == "seed":  # the dynamics node takes the observed graph
+                self._seed(take.graph, take.image)
                 continue
-            # a graph of an image this node never had (it came up late): seeded here
-            missed = [s for s in self._graphs if self._seeded_ns < s < stamp]
-            if missed:
-                graph = self._graphs[max(missed)]
-                self.get_logger().warning(f"seeding graph {graph.seq}, of an image this node "
-                                          f"did not receive, at the image of {stamp} ns")
-                self._seed(graph, rgb)
-            self._track(rgb, stamp)
+            if take.graph is not None:
+                self.get_logger().warning(f"seeding graph {take.graph.seq}, of an image this "
+                                          f"node did not receive, at the image of "
+                                          f"{take.stamp_ns} ns")
+                self._seed(take.graph, take.image)
+            self._track(take.image, take.stamp_ns)
 
     def _track(self, rgb: np.ndarray, stamp: int) -> None:
         if self._tracker is None:
@@ -635,7 +602,7 @@ class TrackerNode(_PerceptionNode):
             return  # a frame published again (the sim waiting in lockstep)
         self._images.append((stamp, rgb))
         if self.cfg.wait_for_extractor:
-            self._queue.append((stamp, rgb, time.monotonic()))
+            self._order.push_image(stamp, rgb, time.monotonic())
             self._take_images()
             return
         self._track(rgb, stamp)
