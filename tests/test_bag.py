@@ -306,6 +306,10 @@ def test_playback_clock_and_qos() -> None:
     assert playback_qos(latched, 10) == QosProfile(depth=10, durability="transient_local")
     with pytest.raises(BagError, match="rate"):
         PlayConfig(rate=0)
+    with pytest.raises(BagError, match="cannot --loop"):
+        PlayConfig(lockstep_topic="/topofold/graph", loop=True)
+    with pytest.raises(BagError, match="lockstep_timeout_s"):
+        PlayConfig(lockstep_timeout_s=-1)
 
 
 def test_choose_topics() -> None:

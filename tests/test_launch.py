@@ -522,3 +522,26 @@ def test_a_bag_replaces_the_camera_bridge_and_ends_the_launch(tmp_path: Path) ->
     player = specs[names.index(PLAYER_NAME)]
     assert player.exit_shuts_down and set(REPLAY_TOPICS) <= set(player.argv)
     assert specs[-1].argv[-2:] == ("--exclude", "/camera/.*")
+
+
+def test_the_replay_profile_needs_a_bag_and_plays_it_in_lockstep(tmp_path: Path) -> None:
+    from topofold.launch.cli import PLAYER_NAME, RECORDER_NODE_NAME, process_specs
+
+    profile = load_profile("replay")
+    assert profile.replay_lockstep_on == "/topofold/graph"
+    with pytest.raises(LaunchError, match="replays a recorded run: give it one with --bag"):
+        process_specs(profile, None)
+    (tmp_path / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
+    specs = process_specs(profile, str(tmp_path / "rec"), bag=str(tmp_path))
+    argv = next(s for s in specs if s.name == PLAYER_NAME).argv
+    assert argv[argv.index("--lockstep") + 1] == "/topofold/graph"
+    # every node of the profile, and the recorder, is up before the first frame
+    waited = argv[argv.index("--wait-for-nodes") + 1].split(",")
+    assert waited == ["extractor", "tracker", "dynamics", RECORDER_NODE_NAME]
+    assert "--lockstep" not in next(s for s in process_specs(
+        load_profile("perception"), None, bag=str(tmp_path)) if s.name == PLAYER_NAME).argv
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("description: x\nreplay: {lockstep_on: topofold/graph}\n"
+                   "nodes: [{name: a, module: m}]\n")
+    with pytest.raises(LaunchError, match="'lockstep_on' must be an absolute topic"):
+        load_profile(str(bad))

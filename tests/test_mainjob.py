@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
 
 from topofold.foldrun import read_fold
 from topofold.mainjob import MODES, MainJobError, launch_command
@@ -101,7 +102,8 @@ def test_main_job_with_full_perception_is_the_in_process_run(tmp_path: Path, ros
                                                               monkeypatch) -> None:
     """The learned perception through the node graph (extractor, tracker in the extractor's
     order, the network on one torch thread) gives the in-process run's graphs and actions to
-    the bit, frame for frame, over a whole sleeve fold with its extractions."""
+    the bit, frame for frame, over a whole sleeve fold with its extractions; the run's bag
+    replayed frame by frame gives its graphs again."""
     out = subprocess.run([sys.executable, "-m", "topofold.cli", "fold", "--seed", str(SEED),
                           "--mode", "full", "--max-folds", "1", "--no-gif", "--runs-dir",
                           str(tmp_path), "--domain-id", ros_env["ROS_DOMAIN_ID"]],
@@ -140,3 +142,27 @@ def test_main_job_with_full_perception_is_the_in_process_run(tmp_path: Path, ros
     assert not differ, (f"{len(set(differ))} of {len(actions)} frames differ, the first at "
                         f"{min(differ) * 1e-9:.3f} s of sim time (in process "
                         f"{source.counts}); the node graph's log: {text[-2000:]}")
+
+    # The run's bag replayed frame by frame (the replay profile) gives the run's graphs again
+    replayed = tmp_path / "replayed"
+    out = subprocess.run([sys.executable, "-m", "topofold.cli", "launch", "replay", "--bag",
+                          str(run / "bag"), "--record", str(replayed), "--domain-id",
+                          ros_env["ROS_DOMAIN_ID"]],
+                         env=ros_env, capture_output=True, text=True, timeout=300)
+    text = out.stdout + out.stderr
+    assert out.returncode == 0, text[-3000:]
+    assert "0 waits timed out" in text, text[-3000:]
+    again = _graphs(replayed)
+    assert len(again) >= len(log.graphs) - 3, (len(again), len(log.graphs))
+    assert all(log.graphs[s].nodes == g.nodes for s, g in again.items() if s in log.graphs)
+
+
+def _graphs(bag: Path) -> dict:
+    """The corrected graphs of a bag by stamp."""
+    from msgs_json import decode
+    from topofold.bag.reader import BagReader
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    return {g.stamp_ns: g for g in (
+        decode(store.deserialize_cdr(m.data, "std_msgs/msg/String").data)
+        for m in BagReader(bag).messages(["/topofold/graph"]))}

@@ -20,6 +20,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from topofold.errors import TopofoldError
+from topofold.launch.cli import RECORDER_NODE_NAME
 
 MODES = {  # mode -> (profile, open loop)
     "full": ("sim_fold", False),
@@ -30,7 +31,6 @@ MODES = {  # mode -> (profile, open loop)
 # Not recorded: the depth image, the segmentation and the debug overlay (~0.5 MB a frame
 # together); the colour image stays, for the strip, the GIF and replaying perception.
 RECORD_EXCLUDE = "/camera/depth/.*|/topofold/segmentation|/topofold/debug/image"
-RECORDER_NODE = "topofold_bag_recorder"  # topofold.ros.bag_record.NODE_NAME, without rclpy
 
 
 class MainJobError(TopofoldError):
@@ -95,7 +95,7 @@ def launch_command(args: argparse.Namespace, bag: Path, domain: int) -> list[str
            "-p", f"sim.seed:={args.seed}", "-p", f"controller.max_folds:={args.max_folds}",
            # the first tick (and in lockstep the sim) waits for the recorder: the bag then
            # holds the fold from its first tick, however slowly the recorder came up
-           "-p", f"controller.wait_for_subscriber:={RECORDER_NODE}"]
+           "-p", f"controller.wait_for_subscriber:={RECORDER_NODE_NAME}"]
     if open_loop:
         cmd += ["-p", "controller.open_loop:=true"]
     if args.garment:

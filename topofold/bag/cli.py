@@ -64,6 +64,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="wait until every topic has N matched subscribers before playing "
                            "(error after --wait-timeout); default: wait at most "
                            "--discovery-wait for the subscribers already known")
+    play.add_argument("--wait-for-nodes", default="", metavar="A,B",
+                      help="also wait until these nodes (comma-separated) subscribe to a "
+                           "played topic and are matched (error after --wait-timeout)")
+    play.add_argument("--lockstep", default="", metavar="TOPIC",
+                      help="play as fast as the nodes answer: before each message on "
+                           "--lockstep-gate (stamped T), wait until a message stamped T is "
+                           "heard on TOPIC (e.g. /topofold/graph: a fold run replayed frame "
+                           "by frame, each frame's inputs in the run's order)")
+    play.add_argument("--lockstep-gate", default=play_defaults.lockstep_gate, metavar="TOPIC",
+                      help="the played topic whose messages wait (default %(default)s)")
+    play.add_argument("--lockstep-timeout", type=float, metavar="S",
+                      default=play_defaults.lockstep_timeout_s,
+                      help="the longest wait for one frame (default %(default)s); a wait that "
+                           "runs out is counted and the play goes on")
     play.add_argument("--wait-timeout", type=float, metavar="S",
                       default=play_defaults.wait_timeout_s,
                       help="bound of --wait-for-subscribers (default %(default)s)")
@@ -106,7 +120,12 @@ def _play(args: argparse.Namespace) -> int:
                         clock_hz=args.clock,
                         topics=tuple(absolute_topic(t) for t in args.topics),
                         wait_for_subscribers=args.wait_for_subscribers,
-                        wait_timeout_s=args.wait_timeout, discovery_wait_s=args.discovery_wait)
+                        wait_timeout_s=args.wait_timeout, discovery_wait_s=args.discovery_wait,
+                        wait_for_nodes=tuple(n.strip() for n in args.wait_for_nodes.split(",")
+                                             if n.strip()),
+                        lockstep_topic=absolute_topic(args.lockstep) if args.lockstep else "",
+                        lockstep_gate=absolute_topic(args.lockstep_gate),
+                        lockstep_timeout_s=args.lockstep_timeout)
     reader = BagReader(args.bag)
     for problem in reader.problems:
         print(f"warning: {problem}")

@@ -37,6 +37,23 @@ class PlayConfig:
     # History kept per publisher, so bursts (high --rate) are not overwritten before readers
     # acknowledge them; the recorded depth is used when larger.
     min_queue_depth: int = 100
+    # Before the first message, also wait (wait_timeout_s) until each of these nodes
+    # subscribes to a played topic and every subscription the graph shows is matched.
+    wait_for_nodes: tuple[str, ...] = ()
+    # Lockstep: play as fast as the nodes answer, not at the recorded timing; before a
+    # message on lockstep_gate (a JSON payload with stamp_ns T), wait (at most
+    # lockstep_timeout_s) until a JSON message stamped T is heard on lockstep_topic. Replaying
+    # a fold run this way gives each frame t the inputs of the run in its order: the
+    # controller's action of tick t is played once the replayed graph of frame t is out.
+    lockstep_topic: str = ""
+    lockstep_gate: str = "/topofold/action"
+    lockstep_timeout_s: float = 10.0
+    # While a gate waits, the frame's messages on these topics are published again this often,
+    # as the sim republishes a waiting frame (a node that was not ready misses none; the nodes
+    # skip a frame they already have)
+    lockstep_republish: tuple[str, ...] = ("/camera/color/camera_info",
+                                           "/camera/color/image_raw")
+    lockstep_republish_s: float = 1.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate) and self.rate > 0):
@@ -47,11 +64,14 @@ class PlayConfig:
             raise BagError(f"clock rate {self.clock_hz} Hz must be >= 0")
         if self.wait_for_subscribers < 0:
             raise BagError(f"wait for {self.wait_for_subscribers} subscribers: must be >= 0")
-        for name in ("wait_timeout_s", "discovery_wait_s", "match_settle_s", "ack_timeout_s"):
+        for name in ("wait_timeout_s", "discovery_wait_s", "match_settle_s", "ack_timeout_s",
+                     "lockstep_timeout_s", "lockstep_republish_s"):
             if not getattr(self, name) >= 0:
                 raise BagError(f"{name} {getattr(self, name)} must be >= 0")
         if self.min_queue_depth < 1:
             raise BagError(f"min_queue_depth {self.min_queue_depth} must be >= 1")
+        if self.lockstep_topic and self.loop:
+            raise BagError("--lockstep plays a run once: it cannot --loop")
 
 
 @dataclass(frozen=True)

@@ -31,6 +31,7 @@ from topofold.launch.profile import (
 from topofold.launch.supervisor import ProcessSpec, Supervisor, SupervisorConfig
 
 RECORDER_NAME = "recorder"
+RECORDER_NODE_NAME = "topofold_bag_recorder"  # topofold.ros.bag_record.NODE_NAME, without rclpy
 PLAYER_NAME = "player"
 # What a replay plays into the profile: the camera, and the controller's actions and fold
 # status (the dynamics node's inputs besides perception's).
@@ -104,6 +105,9 @@ def process_specs(profile: LaunchProfile, record: str | None,
                   record_exclude: str = "", bag: str | None = None) -> list[ProcessSpec]:
     """One supervised process per node, plus the recorder with ``--record BAG`` and the
     player with ``--bag BAG`` (which replaces the nodes marked ``replaced_by_bag``)."""
+    if profile.replay_lockstep_on and bag is None:
+        raise LaunchError(f"profile {profile.name} replays a recorded run: give it one with "
+                          f"--bag BAG (e.g. --bag runs/latest/bag)")
     nodes = [n for n in profile.nodes if bag is None or not n.replaced_by_bag]
     specs = [ProcessSpec(name=node.name, argv=node_command(node), env=node.env,
                          respawn=node.respawn, respawn_delay_s=node.respawn_delay_s,
@@ -115,6 +119,10 @@ def process_specs(profile: LaunchProfile, record: str | None,
                               f"folder's bag/, e.g. runs/latest/bag")
         argv = (sys.executable, "-m", "topofold.cli", "bag", "play", str(bag), "--topics",
                 *REPLAY_TOPICS, "--wait-for-subscribers", "1", "--wait-timeout", "60")
+        if profile.replay_lockstep_on:  # frame by frame, once every node (and recorder) is up
+            waited = [n.name for n in nodes] + ([RECORDER_NODE_NAME] if record else [])
+            argv += ("--lockstep", profile.replay_lockstep_on, "--wait-for-nodes",
+                     ",".join(waited))
         specs.append(ProcessSpec(name=PLAYER_NAME, argv=argv, env=MappingProxyType({}),
                                  exit_shuts_down=True))
     if record is not None:

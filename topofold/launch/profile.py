@@ -13,6 +13,8 @@ A profile::
         respawn_delay_s: 1.0
         exit_shuts_down: false             # its clean exit stops the launch with 0
         env: {RCUTILS_LOGGING_SEVERITY: DEBUG}  # optional, added to the environment
+    replay: {lockstep_on: /topofold/graph}  # optional: a profile that needs --bag, played
+                                           # frame by frame (bag play --lockstep TOPIC)
 
 Each node becomes ``python -m MODULE --ros-args -r __node:=NAME --params-file F -p k:=v ...
 -r from:=to``. The params file comes before the ``-p`` rules because rcl applies them in order
@@ -47,7 +49,8 @@ _PARAM_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*$")
 _OVERRIDE = re.compile(r"^(?P<node>[A-Za-z_][A-Za-z0-9_]*)\.(?P<param>[^:=]+):=(?P<value>.*)$")
 _ENV_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
-_PROFILE_KEYS = frozenset({"description", "nodes"})
+_PROFILE_KEYS = frozenset({"description", "nodes", "replay"})
+_REPLAY_KEYS = frozenset({"lockstep_on"})
 _NODE_KEYS = frozenset({"name", "module", "parameters", "params_file", "remappings", "respawn",
                         "respawn_delay_s", "exit_shuts_down", "env", "replaced_by_bag"})
 
@@ -91,6 +94,8 @@ class LaunchProfile:
     path: Path
     description: str
     nodes: tuple[NodeSpec, ...]
+    # a replay profile: it runs only with --bag, played in lockstep with this topic ("": none)
+    replay_lockstep_on: str = ""
 
     def node(self, name: str) -> NodeSpec:
         """The node called ``name``; LaunchError naming the profile's nodes otherwise."""
@@ -181,8 +186,16 @@ def parse_profile(data: Any, path: Path, ros_ws: Path) -> LaunchProfile:
             raise LaunchError(f"{where}: nodes[{index}]: key 'name': node name {node.name!r} "
                               f"is used twice")
         nodes.append(node)
+    replay = data.get("replay", {})
+    if not isinstance(replay, dict):
+        raise LaunchError(f"{where}: key 'replay' must be a mapping, got {_kind(replay)}")
+    _check_keys(replay, _REPLAY_KEYS, f"{where}: replay")
+    lockstep_on = replay.get("lockstep_on", "")
+    if not isinstance(lockstep_on, str) or (lockstep_on and not lockstep_on.startswith("/")):
+        raise LaunchError(f"{where}: replay: key 'lockstep_on' must be an absolute topic "
+                          f"name, got {lockstep_on!r}")
     return LaunchProfile(name=path.stem, path=path, description=description.strip(),
-                         nodes=tuple(nodes))
+                         nodes=tuple(nodes), replay_lockstep_on=lockstep_on)
 
 
 def _parse_node(data: Any, where: str, ros_ws: Path) -> NodeSpec:

@@ -1,4 +1,5 @@
-"""``topofold bag play``: republish a bag's raw messages at their recorded timing.
+"""``topofold bag play``: republish a bag's raw messages at their recorded timing, or in
+lockstep with the nodes (``--lockstep``: see :class:`topofold.bag.playback.PlayConfig`).
 
 Publishers offer the recorded QoS (see :func:`topofold.bag.playback.playback_qos`). Before the
 first message the player waits for subscribers to match (bounded), and before it exits it waits
@@ -8,10 +9,12 @@ message in order. Status lines go to stdout.
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from collections.abc import Iterator
 
+import rclpy
 from builtin_interfaces.msg import Time
 from rclpy.duration import Duration
 from rclpy.node import Node
@@ -22,7 +25,9 @@ from rclpy.qos import (
     QoSProfile,
     ReliabilityPolicy,
 )
+from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
+from std_msgs.msg import String
 
 from topofold.bag.errors import BagError
 from topofold.bag.metadata import QosProfile, TopicInfo
@@ -78,6 +83,49 @@ class BagPlayer(Node):
         self._clock_pub = (self.create_publisher(Clock, "/clock", _CLOCK_QOS)
                            if config.clock_hz > 0 else None)
         self._next_clock_ns = 0
+        self._heard: set[int] = set()  # lockstep: stamps heard on the lockstep topic
+        self._since_gate: list[BagMessage] = []  # lockstep: the frame's messages to republish
+        self.lockstep_waits = self.lockstep_timeouts = 0
+        if config.lockstep_topic:
+            if config.lockstep_gate not in self._pubs:
+                raise BagError(f"--lockstep-gate {config.lockstep_gate} is not a played "
+                               f"topic ({', '.join(self._pubs)})")
+            self.create_subscription(String, config.lockstep_topic, self._on_answer,
+                                     QoSProfile(depth=100,
+                                                reliability=ReliabilityPolicy.RELIABLE))
+
+    def _on_answer(self, msg: String) -> None:
+        try:
+            stamp = json.loads(msg.data)["stamp_ns"]
+        except (ValueError, KeyError, TypeError):
+            return  # not ours: the wait goes on until a stamped one or the timeout
+        self._heard.add(int(stamp))
+
+    def _gate(self, message: BagMessage, stop: StopFlag) -> None:
+        """Lockstep: before a message on the gate topic stamped T, wait for T's answer."""
+        try:
+            stamp = int(json.loads(deserialize_message(message.data, String).data)["stamp_ns"])
+        except (ValueError, KeyError, TypeError):
+            return
+        self.lockstep_waits += 1
+        start = time.monotonic()
+        deadline = start + self._config.lockstep_timeout_s
+        every = self._config.lockstep_republish_s
+        again = 1
+        while stamp not in self._heard and not stop:
+            if every > 0 and time.monotonic() - start >= again * every:
+                again += 1
+                for m in self._since_gate:
+                    self._pubs[m.topic].publish(m.data)
+            if time.monotonic() >= deadline:
+                self.lockstep_timeouts += 1
+                print(f"warning: nothing stamped {stamp} on {self._config.lockstep_topic} "
+                      f"within {self._config.lockstep_timeout_s:g} s: playing on",
+                      file=sys.stderr, flush=True)
+                return
+            rclpy.spin_once(self, timeout_sec=_POLL_S)
+        self._heard = {s for s in self._heard if s >= stamp}
+        self._since_gate = []
 
     def matched(self) -> dict[str, int]:
         """Subscriptions matched per played topic (and /clock with --clock)."""
@@ -95,26 +143,41 @@ class BagPlayer(Node):
         """
         cfg = self._config
         need = cfg.wait_for_subscribers
-        deadline = time.monotonic() + (cfg.wait_timeout_s if need else cfg.discovery_wait_s)
+        strict = need or cfg.wait_for_nodes
+        deadline = time.monotonic() + (cfg.wait_timeout_s if strict else cfg.discovery_wait_s)
         while not stop:
             matched = self.matched()
+            seen = {t: self.count_subscribers(t) for t in matched}
+            absent = self._absent_nodes()
+            all_matched = all(matched[t] >= seen[t] for t in matched)
             if need:
                 ok = all(n >= need for n in matched.values())
             else:
-                seen = {t: self.count_subscribers(t) for t in matched}
-                ok = any(seen.values()) and all(matched[t] >= seen[t] for t in matched)
+                ok = any(seen.values()) and all_matched
+            if cfg.wait_for_nodes:  # the named nodes are there, and matched
+                ok = ok and not absent and all_matched
             if ok:
                 if any(matched.values()):
                     time.sleep(cfg.match_settle_s)
                 return matched
             if time.monotonic() >= deadline:
-                if need:
+                if strict:
                     short = [f"{t} ({n})" for t, n in matched.items() if n < need]
-                    raise BagError(f"fewer than {need} subscribers matched within "
-                                   f"{cfg.wait_timeout_s:g} s on {', '.join(short)}")
+                    short += [f"node {n}" for n in absent]
+                    raise BagError(f"not every subscriber matched within "
+                                   f"{cfg.wait_timeout_s:g} s: {', '.join(short) or 'matching'}")
                 return matched
-            time.sleep(_POLL_S)
+            if self._config.lockstep_topic:
+                rclpy.spin_once(self, timeout_sec=_POLL_S)
+            else:
+                time.sleep(_POLL_S)
         return self.matched()
+
+    def _absent_nodes(self) -> list[str]:
+        """The ``wait_for_nodes`` that subscribe to no played topic yet."""
+        subscribed = {i.node_name for t in self._pubs
+                      for i in self.get_subscriptions_info_by_topic(t)}
+        return [n for n in self._config.wait_for_nodes if n not in subscribed]
 
     def _sleep_until(self, bag_ns: int, clock: PlaybackClock, stop: StopFlag) -> None:
         """Sleep until the wall time of bag time ``bag_ns``, publishing /clock ticks on the way
@@ -139,14 +202,21 @@ class BagPlayer(Node):
         for message in messages:
             if stop:
                 break
-            if clock is None:
-                clock = PlaybackClock(message.log_time_ns, time.monotonic_ns(),
-                                      self._config.rate)
-                self._next_clock_ns = 0
-            self._sleep_until(message.log_time_ns, clock, stop)
+            if self._config.lockstep_topic:
+                if message.topic == self._config.lockstep_gate:
+                    self._gate(message, stop)
+            else:
+                if clock is None:
+                    clock = PlaybackClock(message.log_time_ns, time.monotonic_ns(),
+                                          self._config.rate)
+                    self._next_clock_ns = 0
+                self._sleep_until(message.log_time_ns, clock, stop)
             if stop:
                 break
             self._pubs[message.topic].publish(message.data)
+            if self._config.lockstep_topic and \
+                    message.topic in self._config.lockstep_republish:
+                self._since_gate.append(message)
             count += 1
         return count
 
@@ -193,5 +263,7 @@ def play(reader: BagReader, config: PlayConfig) -> int:
     if late:
         print(f"warning: not every subscriber acknowledged {', '.join(late)} within "
               f"{config.ack_timeout_s:g} s; it may have missed messages", file=sys.stderr)
-    print(f"Played {played} messages", flush=True)
+    lockstep = (f"; lockstep on {config.lockstep_topic}: {player.lockstep_waits} frames, "
+                f"{player.lockstep_timeouts} waits timed out") if config.lockstep_topic else ""
+    print(f"Played {played} messages{lockstep}", flush=True)
     return 0
