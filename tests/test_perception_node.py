@@ -135,3 +135,32 @@ def test_bridge_extractor_tracker_flow(ros_env, sim_frame, tmp_path) -> None:
         node.destroy_node()
         rclpy.try_shutdown()
         stop_process_group(launch)
+
+
+def test_a_half_built_rclpy_future_dies_quietly_and_other_unraisables_do_not(capsys) -> None:
+    """A Ctrl-C inside rclpy's Future.__init__ leaves a future whose __del__ raises at exit;
+    the nodes' unraisable hook drops exactly that (it made a node graph's clean stop print a
+    traceback), and passes anything else on."""
+    import gc
+
+    from rclpy.task import Future
+
+    from topofold.ros.common import _quiet_half_built_futures
+
+    class Loud:
+        def __del__(self):
+            raise ValueError("this one is reported")
+
+    saved = sys.unraisablehook
+    sys.unraisablehook = _quiet_half_built_futures
+    try:
+        half = Future.__new__(Future)  # no __init__: no _exception, as after the Ctrl-C
+        del half
+        gc.collect()
+        assert "Traceback" not in capsys.readouterr().err
+        loud = Loud()
+        del loud
+        gc.collect()
+        assert "this one is reported" in capsys.readouterr().err
+    finally:
+        sys.unraisablehook = saved

@@ -111,6 +111,25 @@ class _PerceptionNode(Node):
         self._camera: CameraModel | None = None
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_timer(1.0, self._publish_diagnostics)
+        self._poll_timer = None
+
+    def _poll_soon(self) -> None:
+        """Call ``_on_poll`` every 20 ms of wall time while it says something waits. The timer
+        runs only then: an idle node's timer would make an executor task every tick, and a
+        Ctrl-C landing in one makes rclpy print a traceback at exit."""
+        if self._poll_timer is None:
+            self._poll_timer = self.create_timer(0.02, self._poll,
+                                                 clock=Clock(clock_type=ClockType.STEADY_TIME))
+        elif self._poll_timer.is_canceled():
+            self._poll_timer.reset()
+
+    def _poll(self) -> None:
+        if not self._on_poll():
+            self._poll_timer.cancel()
+
+    def _on_poll(self) -> bool:
+        """The bounded waits' check; True while something still waits."""
+        return False
 
     def _drop(self, counter: str, reason: str) -> None:
         self._counts[counter] = self._counts.get(counter, 0) + 1
@@ -253,9 +272,6 @@ class ExtractorNode(_PerceptionNode):
         self._debug_pub = self.create_publisher(Image, "/topofold/debug/image", reliable)
         self.create_subscription(CameraInfo, INFO_TOPIC, self._on_info, reliable)
         self.create_subscription(Image, IMAGE_TOPIC, self._on_image, reliable)
-        if cfg.status_wait_s > 0:  # the bounded wait for a status, on the wall clock
-            self.create_timer(0.01, self._pending_timeout,
-                              clock=Clock(clock_type=ClockType.STEADY_TIME))
         if cfg.extract_when == "between_folds":
             self.create_subscription(String, "/topofold/fold_status", self._on_status, reliable)
         if cfg.perception == "truth":
@@ -332,6 +348,7 @@ class ExtractorNode(_PerceptionNode):
         self._prev_image_ns, self._last_image_ns = self._last_image_ns, stamp
         if self._needs_status() and not self._status_heard(stamp):
             self._pending = (stamp, rgb, time.monotonic())
+            self._poll_soon()  # the wait is bounded
             return
         self._decide(rgb, stamp)
 
@@ -346,7 +363,7 @@ class ExtractorNode(_PerceptionNode):
         prev = self._prev_image_ns
         return prev is None or (self._status_ns is not None and self._status_ns >= prev)
 
-    def _pending_timeout(self) -> None:
+    def _on_poll(self) -> bool:
         if self._pending is not None and \
                 time.monotonic() - self._pending[2] >= float(self.cfg.status_wait_s):
             self._counts["status_waits_timed_out"] += 1
@@ -356,6 +373,7 @@ class ExtractorNode(_PerceptionNode):
                 f"{self._schedule.stage!r} (is the controller running?)",
                 throttle_duration_sec=5.0)
             self._decide_pending()
+        return self._pending is not None
 
     def _decide_pending(self) -> None:
         stamp, rgb, _ = self._pending
@@ -526,8 +544,6 @@ class TrackerNode(_PerceptionNode):
             self.create_subscription(String, EXTRACTION_TOPIC, self._on_verdict,
                                      QoSProfile(depth=10,
                                                 reliability=ReliabilityPolicy.RELIABLE))
-            self.create_timer(0.01, self._take_images,
-                              clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def _on_graph(self, msg: String) -> None:
         try:
@@ -582,6 +598,12 @@ class TrackerNode(_PerceptionNode):
                                           f"{take.stamp_ns} ns")
                 self._seed(take.graph, take.image)
             self._track(take.image, take.stamp_ns)
+        if self._order.waiting:
+            self._poll_soon()  # the wait is bounded
+
+    def _on_poll(self) -> bool:
+        self._take_images()
+        return self._order.waiting > 0
 
     def _track(self, rgb: np.ndarray, stamp: int) -> None:
         if self._tracker is None:

@@ -6,6 +6,7 @@ Message types are named as in ``ros2 topic`` (``sensor_msgs/msg/Image``).
 from __future__ import annotations
 
 import importlib
+import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -144,12 +145,26 @@ def stop_process_group(proc, timeout_s: float = 15.0) -> None:
         proc.wait(timeout=timeout_s)
 
 
+def _quiet_half_built_futures(unraisable) -> None:
+    """``sys.unraisablehook`` for nodes: a Ctrl-C landing inside rclpy's ``Future.__init__``
+    (an executor making a task for a callback) leaves a future without ``_exception``, whose
+    ``__del__`` then raises AttributeError at exit and prints a traceback for nothing. That
+    one is dropped; anything else goes to the default hook."""
+    obj = getattr(unraisable, "object", None)
+    if isinstance(unraisable.exc_value, AttributeError) and \
+            getattr(obj, "__qualname__", "") == "Future.__del__" and \
+            getattr(obj, "__module__", "") == "rclpy.task":
+        return
+    sys.__unraisablehook__(unraisable)
+
+
 def run_node(make_node: Callable[[], Node], args: list[str] | None = None,
              finished: Callable[[Node], Future] | None = None) -> None:
     """The Jazzy ``main()`` idiom, once: init, build the node, spin (until ``finished(node)``
     completes when given), stop quietly on Ctrl-C or an external shutdown, destroy the node
     and ``rclpy.try_shutdown()``."""
     rclpy.init(args=args)
+    sys.unraisablehook = _quiet_half_built_futures
     node = None
     try:
         node = make_node()
