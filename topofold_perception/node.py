@@ -112,6 +112,7 @@ class _PerceptionNode(Node):
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_timer(1.0, self._publish_diagnostics)
         self._poll_timer = None
+        self._held_image: Image | None = None
 
     def _poll_soon(self) -> None:
         """Call ``_on_poll`` every 20 ms of wall time while it says something waits. The timer
@@ -151,7 +152,11 @@ class _PerceptionNode(Node):
                                         f"{msg.height}, fx {K[0, 0]}, fy {K[1, 1]}")
             return
         R, t = self._pose
+        first = self._camera is None
         self._camera = CameraModel(int(msg.width), int(msg.height), K, R, t)
+        held, self._held_image = self._held_image, None
+        if first and held is not None and hasattr(self, "_on_image"):
+            self._on_image(held)  # the image that came before the first camera_info
 
     def _image(self, msg: Image) -> np.ndarray | None:
         """The message as an rgb array matching the camera info, or None (dropped)."""
@@ -165,8 +170,10 @@ class _PerceptionNode(Node):
             self._drop("dropped_images", f"dropped an image: {msg.encoding} where rgb8 or bgr8 "
                                          f"belongs")
             return None
-        if self._camera is None:
-            self._drop("dropped_images", "dropped an image: no camera_info received yet")
+        if self._camera is None:  # the latest such image is taken with the first camera_info
+            self._held_image = msg  # (a camera publishes the image first, then its info)
+            self.get_logger().info("an image before any camera_info: held until it comes",
+                                   throttle_duration_sec=1.0)
             return None
         if (self._camera.width, self._camera.height) != (rgb.shape[1], rgb.shape[0]):
             self._drop("dropped_images", f"dropped a {rgb.shape[1]}x{rgb.shape[0]} image: the "
