@@ -99,7 +99,9 @@ class DynamicsNode(Node):
             self._frame(tracks, tracks.stamp_ns)
 
     def _seen(self, stamp_ns: int) -> bool:
-        return stamp_ns == self._last_frame_ns
+        """A frame this node has had, or an older one (a waiting frame's graph said again
+        after the next frame's tracks)."""
+        return self._last_frame_ns is not None and stamp_ns <= self._last_frame_ns
 
     def _on_action(self, msg: String) -> None:
         action = self._decode(msg, RobotAction)

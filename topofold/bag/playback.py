@@ -48,9 +48,9 @@ class PlayConfig:
     lockstep_topic: str = ""
     lockstep_gate: str = "/topofold/action"
     lockstep_timeout_s: float = 10.0
-    # While a gate waits, the frame's messages on these topics are published again this often,
-    # as the sim republishes a waiting frame (a node that was not ready misses none; the nodes
-    # skip a frame they already have)
+    # While a gate waits, the latest message on each of these topics (the waiting frame) is
+    # published again this often, as the sim republishes a waiting frame (a node that was not
+    # ready misses none; the nodes skip a frame they already have)
     lockstep_republish: tuple[str, ...] = ("/camera/color/camera_info",
                                            "/camera/color/image_raw")
     lockstep_republish_s: float = 1.0

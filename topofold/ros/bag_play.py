@@ -84,7 +84,8 @@ class BagPlayer(Node):
                            if config.clock_hz > 0 else None)
         self._next_clock_ns = 0
         self._heard: set[int] = set()  # lockstep: stamps heard on the lockstep topic
-        self._since_gate: list[BagMessage] = []  # lockstep: the frame's messages to republish
+        # lockstep: the latest message of each republished topic (the waiting frame)
+        self._frame: dict[str, BagMessage] = {}
         self.lockstep_waits = self.lockstep_timeouts = 0
         if config.lockstep_topic:
             if config.lockstep_gate not in self._pubs:
@@ -107,25 +108,30 @@ class BagPlayer(Node):
             stamp = int(json.loads(deserialize_message(message.data, String).data)["stamp_ns"])
         except (ValueError, KeyError, TypeError):
             return
+        first = self.lockstep_waits == 0
         self.lockstep_waits += 1
         start = time.monotonic()
         deadline = start + self._config.lockstep_timeout_s
         every = self._config.lockstep_republish_s
         again = 1
-        while stamp not in self._heard and not stop:
+        # The first frame waits for one republish at least: a node whose readers matched the
+        # player (or the extractor) a moment late then has it too, as under the sim, which
+        # republishes its first frame while the node graph comes up
+        while (stamp not in self._heard or (first and again == 1 and every > 0)) and not stop:
             if every > 0 and time.monotonic() - start >= again * every:
                 again += 1
-                for m in self._since_gate:
-                    self._pubs[m.topic].publish(m.data)
+                for topic in self._config.lockstep_republish:  # the info before the image
+                    if topic in self._frame:
+                        self._pubs[topic].publish(self._frame[topic].data)
             if time.monotonic() >= deadline:
                 self.lockstep_timeouts += 1
+                heard = max(self._heard, default=None)
                 print(f"warning: nothing stamped {stamp} on {self._config.lockstep_topic} "
-                      f"within {self._config.lockstep_timeout_s:g} s: playing on",
-                      file=sys.stderr, flush=True)
+                      f"within {self._config.lockstep_timeout_s:g} s (the latest heard: "
+                      f"{heard}): playing on", file=sys.stderr, flush=True)
                 return
             rclpy.spin_once(self, timeout_sec=_POLL_S)
         self._heard = {s for s in self._heard if s >= stamp}
-        self._since_gate = []
 
     def matched(self) -> dict[str, int]:
         """Subscriptions matched per played topic (and /clock with --clock)."""
@@ -216,7 +222,7 @@ class BagPlayer(Node):
             self._pubs[message.topic].publish(message.data)
             if self._config.lockstep_topic and \
                     message.topic in self._config.lockstep_republish:
-                self._since_gate.append(message)
+                self._frame[message.topic] = message
             count += 1
         return count
 
