@@ -55,13 +55,8 @@ def test_launch_command_picks_the_profile_and_the_mode() -> None:
 
 
 def test_main_job_folds_through_the_node_graph_as_in_process(tmp_path: Path, ros_env) -> None:
-    out = subprocess.run([sys.executable, "-m", "topofold.cli", "fold", "--seed", str(SEED),
-                          "--mode", "truth", "--max-folds", "1", "--no-gif", "--runs-dir",
-                          str(tmp_path), "--domain-id", ros_env["ROS_DOMAIN_ID"]],
-                         env=ros_env, capture_output=True, text=True, timeout=480)
-    text = out.stdout + out.stderr
-    assert out.returncode == 0, text[-3000:]
-    assert "Traceback" not in text and "exception" not in text.lower(), text[-3000:]
+    text = _fold(tmp_path, ros_env, "truth")
+    assert "exception" not in text.lower(), text[-3000:]
     runs = [p for p in tmp_path.iterdir() if p.name != "latest"]
     assert len(runs) == 1 and (tmp_path / "latest").resolve() == runs[0].resolve()
     run = runs[0]
@@ -104,13 +99,8 @@ def test_main_job_with_full_perception_is_the_in_process_run(tmp_path: Path, ros
     order, the network on one torch thread) gives the in-process run's graphs and actions to
     the bit, frame for frame, over a whole sleeve fold with its extractions; the run's bag
     replayed frame by frame gives its graphs again."""
-    out = subprocess.run([sys.executable, "-m", "topofold.cli", "fold", "--seed", str(SEED),
-                          "--mode", "full", "--max-folds", "1", "--no-gif", "--runs-dir",
-                          str(tmp_path), "--domain-id", ros_env["ROS_DOMAIN_ID"]],
-                         env=ros_env, capture_output=True, text=True, timeout=600)
-    text = out.stdout + out.stderr
-    assert out.returncode == 0, text[-3000:]
-    assert "Traceback" not in text and "timed out" not in text.lower(), text[-3000:]
+    text = _fold(tmp_path, ros_env, "full")
+    assert "timed out" not in text.lower(), text[-3000:]
     run = next(p for p in tmp_path.iterdir() if p.name != "latest")
     log = read_fold(run / "bag")
 
@@ -155,6 +145,19 @@ def test_main_job_with_full_perception_is_the_in_process_run(tmp_path: Path, ros
     again = _graphs(replayed)
     assert len(again) >= len(log.graphs) - 3, (len(again), len(log.graphs))
     assert all(log.graphs[s].nodes == g.nodes for s, g in again.items() if s in log.graphs)
+
+
+def _fold(runs: Path, ros_env, mode: str) -> str:
+    """``topofold fold`` of SEED, one fold, in ``mode``; its output (it exited 0, no
+    traceback)."""
+    out = subprocess.run([sys.executable, "-m", "topofold.cli", "fold", "--seed", str(SEED),
+                          "--mode", mode, "--max-folds", "1", "--no-gif", "--runs-dir",
+                          str(runs), "--domain-id", ros_env["ROS_DOMAIN_ID"]],
+                         env=ros_env, capture_output=True, text=True, timeout=600)
+    text = out.stdout + out.stderr
+    assert out.returncode == 0, text[-3000:]
+    assert "Traceback" not in text, text[-3000:]
+    return text
 
 
 def _graphs(bag: Path) -> dict:

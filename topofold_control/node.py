@@ -38,7 +38,7 @@ from std_msgs.msg import Bool, ColorRGBA, Float64MultiArray, String
 from visualization_msgs.msg import Marker, MarkerArray
 
 from msgs_json import DecodeError, DeformationJacobian, TopoGraph, decode, encode
-from topofold.ros.common import declare_config, run_node
+from topofold.ros.common import BoundedWait, declare_config, run_node
 from topofold_control.controller import (
     ControllerConfig,
     ControllerInput,
@@ -106,7 +106,7 @@ class ControllerNode(Node):
         self._counts = {"ticks": 0, "dropped_graphs": 0, "dropped_jacobians": 0,
                         "input_waits_timed_out": 0}
         self._last_reason = ""
-        self._subscriber_wait_since: float | None = None
+        self._subscriber_wait = BoundedWait(float(cfg.subscriber_wait_s))
         self.tick_ms: list[float] = []
 
         reliable = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
@@ -237,18 +237,11 @@ class ControllerNode(Node):
         """False while the first tick waits for ``wait_for_subscriber`` (bounded)."""
         if not self.cfg.wait_for_subscriber or self._counts["ticks"]:
             return True
-        missing = self._awaited_topics()
-        if not missing:
-            return True
-        if self._subscriber_wait_since is None:
-            self._subscriber_wait_since = time.monotonic()
-        if time.monotonic() - self._subscriber_wait_since < float(self.cfg.subscriber_wait_s):
-            return False
-        self.get_logger().warning(
-            f"{self.cfg.wait_for_subscriber} has not subscribed to {', '.join(missing)} after "
-            f"{float(self.cfg.subscriber_wait_s):g} s: starting without it (is it running, on "
-            f"this ROS_DOMAIN_ID, and not excluding those topics?)", once=True)
-        return True
+        return self._subscriber_wait.done(
+            self._awaited_topics(), self.get_logger(),
+            f"{self.cfg.wait_for_subscriber} has not subscribed to {{missing}} after {{limit}} "
+            f"s: starting without it (is it running, on this ROS_DOMAIN_ID, and not excluding "
+            f"those topics?)")
 
     def _tick(self, now_ns: int) -> None:
         now = now_ns * 1e-9

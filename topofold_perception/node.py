@@ -48,7 +48,7 @@ from msgs_json import (
     decode,
     encode,
 )
-from topofold.ros.common import declare_config, run_node
+from topofold.ros.common import BoundedWait, declare_config, run_node
 from topofold_perception.assembly import AssemblyConfig, assemble, draw_graph
 from topofold_perception.bridge import (
     BridgeError,
@@ -268,7 +268,7 @@ class ExtractorNode(_PerceptionNode):
         # waiting frame published again
         self._last_verdict: tuple[str, str | None] | None = None
         self._awaited = [n.strip() for n in cfg.wait_for_subscribers.split(",") if n.strip()]
-        self._subscriber_wait_since: float | None = None
+        self._subscriber_wait = BoundedWait(float(cfg.subscriber_wait_s))
         reliable = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
         self._kp_pub = self.create_publisher(String, "/topofold/keypoints", reliable)
         self._seg_pub = self.create_publisher(Image, "/topofold/segmentation", reliable)
@@ -463,17 +463,9 @@ class ExtractorNode(_PerceptionNode):
             if pub.get_subscription_count() < len(self.get_subscriptions_info_by_topic(
                     pub.topic_name)):
                 missing.append(f"matching on {pub.topic_name}")
-        if not missing:
-            return True
-        if self._subscriber_wait_since is None:
-            self._subscriber_wait_since = time.monotonic()
-        if time.monotonic() - self._subscriber_wait_since < float(self.cfg.subscriber_wait_s):
-            return False
-        self.get_logger().warning(
-            f"still waiting for {', '.join(missing)} after {float(self.cfg.subscriber_wait_s):g}"
-            f" s: extracting without them (are those nodes running on this ROS_DOMAIN_ID?)",
-            once=True)
-        return True
+        return self._subscriber_wait.done(
+            missing, self.get_logger(), "still waiting for {missing} after {limit} s: "
+            "extracting without them (are those nodes running on this ROS_DOMAIN_ID?)")
 
     def _extra_diagnostics(self) -> list[tuple[str, str]]:
         ms = list(self._extract_ms)

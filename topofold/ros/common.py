@@ -145,6 +145,28 @@ def stop_process_group(proc, timeout_s: float = 15.0) -> None:
         proc.wait(timeout=timeout_s)
 
 
+class BoundedWait:
+    """A node's wait (wall clock, at most ``limit_s``) until nothing it needs is missing;
+    when it gives up, it logs once what was still missing."""
+
+    def __init__(self, limit_s: float) -> None:
+        self.limit_s = float(limit_s)
+        self._since: float | None = None
+
+    def done(self, missing: list[str], logger, give_up: str) -> bool:
+        """True once ``missing`` is empty or the wait has run out (``give_up`` is logged, its
+        ``{missing}`` and ``{limit}`` filled in)."""
+        if not missing:
+            return True
+        if self._since is None:
+            self._since = time.monotonic()
+        if time.monotonic() - self._since < self.limit_s:
+            return False
+        logger.warning(give_up.format(missing=", ".join(missing), limit=f"{self.limit_s:g}"),
+                       once=True)
+        return True
+
+
 def _quiet_half_built_futures(unraisable) -> None:
     """``sys.unraisablehook`` for nodes: a Ctrl-C landing inside rclpy's ``Future.__init__``
     (an executor making a task for a callback) leaves a future without ``_exception``, whose
