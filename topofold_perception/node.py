@@ -5,13 +5,17 @@ bridge, thin shells over ``assembly``, ``tracker`` and ``bridge``.
   ``/camera/color/camera_info``; publishes ``/topofold/keypoints`` (KeypointSet JSON),
   ``/topofold/segmentation`` (mono8 class ids), ``/topofold/graph/observed`` (TopoGraph JSON,
   when the extraction succeeds; a failure is logged with its reason and counted) and
-  ``/topofold/debug/image`` (rgb8 overlay). ``perception:=model`` (default) runs the learned
+  ``/topofold/debug/image`` (rgb8 overlay), and its verdict on every image on
+  ``/topofold/extraction`` (ExtractionStatus JSON: extracted, after the graph; failed or
+  skipped, with the reason). ``perception:=model`` (default) runs the learned
   half (``topofold_perception.infer.Perceiver``; a clear error if it or its weights are
   missing). ``perception:=truth`` is the explicit ground-truth mode: keypoints from
   ``/sim/garment_truth`` and the layer image from ``truth_layers_topic`` (mono8), for tests and
   for measuring the geometric half alone.
 - **tracker** subscribes the image, the camera info and ``/topofold/graph/observed``; tracks
-  every node on every image and publishes ``/topofold/tracks`` (NodeTracks JSON).
+  every node on every image and publishes ``/topofold/tracks`` (NodeTracks JSON). With
+  ``wait_for_extractor`` it takes the images in the extractor's order
+  (``schedule.InExtractorOrder``): an extracted image seeds it, any other is tracked.
 - **camera_bridge** publishes the camera topics from a video file, an image folder or a V4L2
   device with a calibration YAML (``bridge.py``).
 
