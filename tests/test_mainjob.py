@@ -93,8 +93,7 @@ def test_main_job_folds_through_the_node_graph_as_in_process(tmp_path: Path, ros
     assert ros[:len(ticks)] == ticks  # the node graph and the in-process run agree
 
 
-def test_main_job_with_full_perception_is_the_in_process_run(tmp_path: Path, ros_env,
-                                                              monkeypatch) -> None:
+def test_main_job_with_full_perception_is_the_in_process_run(tmp_path: Path, ros_env) -> None:
     """The learned perception through the node graph (extractor, tracker in the extractor's
     order, the network on one torch thread) gives the in-process run's graphs and actions to
     the bit, frame for frame, over a whole sleeve fold with its extractions; the run's bag
@@ -104,25 +103,12 @@ def test_main_job_with_full_perception_is_the_in_process_run(tmp_path: Path, ros
     run = next(p for p in tmp_path.iterdir() if p.name != "latest")
     log = read_fold(run / "bag")
 
-    import topofold.system as system
+    from topofold.system import run_system
 
-    graphs, actions = {}, {}
-    frame, after_tick = system.SystemSource.frame, system.SystemSource.after_tick
-
-    def traced_frame(self, session, obs, ctrl):
-        graph, jac = frame(self, session, obs, ctrl)
-        graphs[obs.stamp_ns] = graph
-        return graph, jac
-
-    def traced_after_tick(self, out) -> None:
-        actions[out.action.stamp_ns] = system._wire(out.action)
-        after_tick(self, out)
-
-    monkeypatch.setattr(system.SystemSource, "frame", traced_frame)
-    monkeypatch.setattr(system.SystemSource, "after_tick", traced_after_tick)
-    result, source = system.run_system(SEED, "full", max_folds=1)
+    result, source = run_system(SEED, "full", max_folds=1, trace=True)
     assert result.done and result.folds_used == 1 and source.counts["extractions"] >= 2
-    fed = sorted(s for s, g in graphs.items() if g is not None)
+    graphs, actions = source.trace_graphs, source.trace_actions
+    fed = sorted(graphs)
     assert len(actions) > 300 and len(fed) > 300
     # every command and every corrected graph, to the bit (the bag may lack the first graphs,
     # sent before the recorder's subscription matched the dynamics node)

@@ -59,6 +59,10 @@ class SystemConfig:
     # a folder with forward.pt (and feedback.pt, else the committed one): "" = the committed
     # weights (topofold_dynamics.train.load_models)
     dynamics_weights: str = ""
+    # keep every frame's corrected graph and every tick's action, by stamp, as the nodes
+    # publish them (SystemSource.trace_graphs / trace_actions): to compare with a node
+    # graph's bag (docs/results/scripts/node_graph_vs_in_process.py, tests/test_mainjob.py)
+    trace: bool = False
     # False: the controller gets no J_f, so it runs its fallback law (the grasp point on its
     # own path), as FeedbackSource(jacobian="none") does for the truth: `bench fold
     # --jacobian none`, the ablation of the learned Jacobian
@@ -87,6 +91,8 @@ class SystemSource(FeedbackSource):
         self._seq = 0
         self.counts = {"extractions": 0, "failed_extractions": 0, "frames": 0,
                        "dropped_frames": 0}
+        self.trace_graphs: dict[int, TopoGraph] = {}
+        self.trace_actions: dict[int, object] = {}
         self.failures: dict[str, int] = {}
         if cfg.perception == "model":
             from topofold_perception.infer import Perceiver
@@ -121,7 +127,10 @@ class SystemSource(FeedbackSource):
         self.counts["frames"] += 1
         jac = None if result.jacobian is None or not self.cfg.jacobian else \
             _wire(result.jacobian)
-        return _wire(result.corrected), jac
+        graph = _wire(result.corrected)
+        if self.cfg.trace:
+            self.trace_graphs[obs.stamp_ns] = graph
+        return graph, jac
 
     def _perceive(self, session: SimSession, obs):
         from topofold_perception.assembly import assemble
@@ -156,7 +165,10 @@ class SystemSource(FeedbackSource):
         return self.pipeline.frame(tracks, stamp)
 
     def after_tick(self, out: ControllerOutput) -> None:
-        self.pipeline.on_action(_wire(out.action))
+        action = _wire(out.action)
+        if self.cfg.trace:
+            self.trace_actions[action.stamp_ns] = action
+        self.pipeline.on_action(action)
         status = _wire(out.status)
         self.pipeline.on_status(status)
         if self.schedule is not None:
@@ -167,14 +179,16 @@ def run_system(seed: int, mode: str = "full", max_folds: int = 4, max_sim_s: flo
                log=lambda _m: None, garment=None, perception_weights: str = "",
                on_tick=None, disturb: str = "none", split_hem_fold: bool = False,
                render_cues: bool = False, dynamics_weights: str = "",
-               use_jacobian: bool = True) -> tuple[RunResult, SystemSource]:
+               use_jacobian: bool = True, trace: bool = False
+               ) -> tuple[RunResult, SystemSource]:
     """One seeded jacket folded by the node graph's cores in ``mode`` (see :data:`MODES`),
     under the disturbance ``disturb`` (:data:`topofold.inprocess.DISTURBANCES`), the hem's
     body fold in one grasp between its corners or (``split_hem_fold``) one per corner; with
     ``render_cues`` the jacket's look has the render cues (``FlingConfig.render_cues``);
     ``perception_weights`` / ``dynamics_weights``: folders of other weights (see
     :class:`SystemConfig`); ``use_jacobian=False``: the controller gets no J_f and runs its
-    fallback law (``SystemConfig.jacobian``)."""
+    fallback law (``SystemConfig.jacobian``); ``trace``: keep the graphs and actions
+    (``SystemConfig.trace``)."""
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}: use one of {sorted(MODES)}")
     if disturb not in DISTURBANCES:
@@ -189,7 +203,7 @@ def run_system(seed: int, mode: str = "full", max_folds: int = 4, max_sim_s: flo
     source = SystemSource(SystemConfig(perception=perception,
                                        perception_weights=perception_weights,
                                        dynamics_weights=dynamics_weights,
-                                       jacobian=use_jacobian))
+                                       jacobian=use_jacobian, trace=trace))
     ctrl_cfg = ControllerConfig(open_loop=open_loop, planner=PlannerConfig(
         max_folds=max_folds, split_hem_fold=split_hem_fold))
     session_cfg = SessionConfig(fling=FlingConfig(render_cues=render_cues))

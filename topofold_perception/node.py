@@ -270,7 +270,7 @@ class ExtractorNode(_PerceptionNode):
         self._pending: tuple[int, np.ndarray, float] | None = None
         # the last verdict and, when it was an extraction, its graph: said again for a
         # waiting frame published again
-        self._last_verdict: tuple[str, str | None] | None = None
+        self._last_verdict: tuple[int, str, str | None] | None = None  # stamp, text, graph
         self._awaited = [n.strip() for n in cfg.wait_for_subscribers.split(",") if n.strip()]
         self._subscriber_wait = BoundedWait(float(cfg.subscriber_wait_s))
         reliable = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
@@ -313,7 +313,7 @@ class ExtractorNode(_PerceptionNode):
         if status is not None:
             self._schedule.on_status(status.stage)
             self._status_ns = status.stamp_ns
-            if self._pending is not None and self._status_heard(self._pending[0]):
+            if self._pending is not None and self._status_heard():
                 self._decide_pending()
 
     def _on_layers(self, msg: Image) -> None:
@@ -357,7 +357,7 @@ class ExtractorNode(_PerceptionNode):
             self._counts["status_waits_cut_short"] += 1
             self._decide_pending()
         self._prev_image_ns, self._last_image_ns = self._last_image_ns, stamp
-        if self._needs_status() and not self._status_heard(stamp):
+        if self._needs_status() and not self._status_heard():
             self._pending = (stamp, rgb, time.monotonic())
             self._poll_soon()  # the wait is bounded
             return
@@ -368,9 +368,9 @@ class ExtractorNode(_PerceptionNode):
         """Whether the decision on the next image depends on the controller's status."""
         return self._schedule.stage_matters and self.cfg.status_wait_s > 0
 
-    def _status_heard(self, stamp: int) -> bool:
-        """Whether the status of the frame before ``stamp`` (the new image before it) or a
-        later one has arrived."""
+    def _status_heard(self) -> bool:
+        """Whether the status of the frame before the last image (the new image before it)
+        or a later one has arrived."""
         prev = self._prev_image_ns
         return prev is None or (self._status_ns is not None and self._status_ns >= prev)
 
@@ -438,15 +438,15 @@ class ExtractorNode(_PerceptionNode):
                                        seq=self._verdict_seq, outcome=outcome,
                                        graph_seq=graph_seq, reason=reason[:1024]))
         self._verdict_seq += 1
-        self._last_verdict = (text, graph_text)
+        self._last_verdict = (stamp, text, graph_text)
         self._verdict_pub.publish(String(data=text))
 
     def _say_again(self, stamp: int) -> None:
         """A waiting frame came again: its graph and verdict again, for a node that came up
         late (the nodes skip what they already have)."""
-        if self._last_verdict is None or decode(self._last_verdict[0]).stamp_ns != stamp:
+        if self._last_verdict is None or self._last_verdict[0] != stamp:
             return
-        text, graph_text = self._last_verdict
+        _, text, graph_text = self._last_verdict
         if graph_text is not None:
             self._graph_pub.publish(String(data=graph_text))
         self._verdict_pub.publish(String(data=text))
