@@ -93,3 +93,63 @@ def test_hz_reads_a_30_hz_publisher(ros_env, publisher) -> None:
     figures = json.loads(out.stdout)["figures"]
     assert figures["rate_hz"] == pytest.approx(30, abs=1), figures
     assert figures["window"] >= 90
+
+
+def _echo_beside(env: dict[str, str], *args: str) -> subprocess.Popen:
+    return subprocess.Popen([*TOPOFOLD, "topic", "echo", *args], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_pub_once_reaches_an_echo_with_the_fields_given(ros_env) -> None:
+    echo = _echo_beside(ros_env, "/velocity_controller/commands", "--once", "--timeout", "30")
+    # pub waits for the echo's subscription (which waits for pub's publisher) and then
+    # for the reliable message's acknowledgement
+    out = _topofold(ros_env, "topic", "pub", "/velocity_controller/commands",
+                    "std_msgs/msg/Float64MultiArray", "{data: [0, 0, 0.1, 0, 0, 0, 0]}", "-1")
+    assert out.returncode == 0, out.stderr
+    assert "publishing #1" in out.stdout
+    text, err = echo.communicate(timeout=30)
+    assert echo.returncode == 0, err
+    assert "data: [0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 0.0]" in text
+
+
+def test_pub_file_sends_a_validated_topofold_message(ros_env, tmp_path) -> None:
+    from msgs_json import encode
+
+    graph = tmp_path / "graph.json"
+    graph.write_text(encode(flat_jacket_graph()))
+    echo = _echo_beside(ros_env, "/topofold/graph/observed", "--once", "--summary",
+                        "--timeout", "30")
+    out = _topofold(ros_env, "topic", "pub", "/topofold/graph/observed", "--file", str(graph),
+                    "--once")
+    assert out.returncode == 0, out.stderr
+    text, err = echo.communicate(timeout=30)
+    assert echo.returncode == 0, err
+    assert "nodes=12 (vertex=6 crease=0 sleeve=6)" in text
+
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({**json.loads(encode(flat_jacket_graph())), "nodes": "none"}))
+    out = _topofold(ros_env, "topic", "pub", "/topofold/graph/observed", "--file", str(bad),
+                    "--once")
+    assert out.returncode == 1 and "is not a valid TopoFold message" in out.stderr
+
+
+def test_pub_refuses_a_value_that_does_not_fit_its_field() -> None:
+    from geometry_msgs.msg import PoseArray
+    from std_msgs.msg import Float64, UInt8
+
+    from topofold.errors import TopofoldError
+    from topofold.ros.topic_pub import checked, fill_message
+
+    with pytest.raises(TopofoldError, match=r"field data \(double\): 'abc' does not fit"):
+        fill_message(checked(Float64), {"data": "abc"})
+    with pytest.raises(TopofoldError, match=r"field data \(uint8\): 300 does not fit"):
+        fill_message(checked(UInt8), {"data": 300})
+    with pytest.raises(TopofoldError, match="has no field dat "):
+        fill_message(checked(Float64), {"dat": 1.0})
+    with pytest.raises(TopofoldError, match=r"field poses\.1\.position\.y"):
+        fill_message(checked(PoseArray), {"poses": [{}, {"position": {"y": "q"}}]})
+    msg = fill_message(checked(PoseArray), {"header": {"frame_id": "table"},
+                                            "poses": [{"position": {"x": 1}}]})
+    assert msg.header.frame_id == "table" and msg.poses[0].position.x == 1.0
+    assert fill_message(checked(Float64), {"data": 2}).data == 2.0

@@ -17,7 +17,9 @@ from topofold.errors import TopofoldError
 COMMANDS: dict[str, tuple[str, str]] = {
     "fold": ("topofold.mainjob", "the main job: run the node graph, write a run folder"),
     "launch": ("topofold.launch.cli", "start a node graph profile from ros_ws/launch"),
-    "topic": ("topofold.ros.topic", "list, echo and measure topics (like ros2 topic)"),
+    "topic": ("topofold.ros.topic", "list, inspect, echo and measure topics (like ros2 topic)"),
+    "node": ("topofold.ros.node_cli", "list nodes and show their topics (like ros2 node)"),
+    "param": ("topofold.ros.param_cli", "list, get, set and dump parameters (like ros2 param)"),
     "bag": ("topofold.bag.cli", "record, play and inspect rosbag2 MCAP bags (like ros2 bag)"),
     "sim": ("topofold_sim.cli", "the simulated bench: seeded flings and the scripted fold"),
     "data": ("topofold.modelcli:data", "generate datasets in the sim (progress, seeds, cards)"),

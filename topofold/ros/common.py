@@ -6,6 +6,7 @@ Message types are named as in ``ros2 topic`` (``sensor_msgs/msg/Image``).
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -28,6 +29,17 @@ class RosToolError(TopofoldError):
 # JSON payloads of our own messages travel in std_msgs/String on these topic prefixes.
 JSON_TYPE = "std_msgs/msg/String"
 
+# Without a daemon, the tools discover the graph themselves. DDS discovery takes 0.3-2 s here
+# and up to one announcement period (~3 s) when the first announcements are missed, so a
+# listing answers once another node is known and what it lists has been unchanged for
+# DISCOVERY_SETTLE_S (and at least DISCOVERY_MIN_S passed), or after its --wait seconds.
+DISCOVERY_MIN_S = 1.0
+DISCOVERY_SETTLE_S = 0.5
+DISCOVERY_MAX_S = 5.0
+# Nodes whose names start with this are hidden from listings (rclpy's and ros2cli's rule);
+# the tools' own nodes carry it.
+HIDDEN_PREFIX = "_"
+
 
 def resolve_msg_type(type_name: str) -> type:
     """The Python class of ``pkg/msg/Type`` (``pkg/Type`` also accepted)."""
@@ -49,6 +61,66 @@ def type_name_of(msg_class: type) -> str:
     """``pkg/msg/Type`` of a message class."""
     module = msg_class.__module__.split(".")
     return f"{module[0]}/{module[1]}/{msg_class.__name__}"
+
+
+def tool_node_name(command: str) -> str:
+    """A name for a tool's own node: hidden (``HIDDEN_PREFIX``), and unique enough for two
+    tools started at once."""
+    return f"{HIDDEN_PREFIX}topofold_{command}_{os.getpid()}_{int(time.time() * 1000) % 100000}"
+
+
+def qualified_name(name: str, namespace: str) -> str:
+    """``/ns/name`` (``/name`` in the root namespace)."""
+    return f"{namespace.rstrip('/')}/{name}"
+
+
+def is_hidden(qualified: str) -> bool:
+    return qualified.rsplit("/", 1)[-1].startswith(HIDDEN_PREFIX)
+
+
+def settle(node: Node, wait_s: float, snapshot: Callable[[], Any],
+           ready: Callable[[Any], bool] = lambda _: True) -> Any:
+    """Spin ``node`` until ``snapshot()`` has been unchanged for DISCOVERY_SETTLE_S, at least
+    DISCOVERY_MIN_S (at most ``wait_s``) passed, another node is known and ``ready`` holds
+    for it; what it last returned (also when ``wait_s`` runs out)."""
+    start = time.monotonic()
+    deadline = start + max(wait_s, 0.0)
+    earliest = start + min(DISCOVERY_MIN_S, wait_s)
+    last = snapshot()
+    stable_since = start
+    while time.monotonic() < deadline:
+        rclpy.spin_once(node, timeout_sec=0.05)
+        now = snapshot()
+        t = time.monotonic()
+        if now != last:
+            last, stable_since = now, t
+        elif (t >= earliest and t - stable_since >= DISCOVERY_SETTLE_S
+              and len(node.get_node_names()) > 1 and ready(now)):
+            break
+    return last
+
+
+def find_node(node: Node, target: str, timeout_s: float) -> tuple[str, str]:
+    """(name, namespace) of the node ``target`` (``/ns/name``, or ``name`` in any namespace)
+    once discovery shows it; RosToolError naming the nodes it did find on timeout."""
+    want = target if target.startswith("/") else None
+    deadline = time.monotonic() + timeout_s
+    while True:
+        known = node.get_node_names_and_namespaces()
+        hits = [(n, ns) for n, ns in known
+                if (qualified_name(n, ns) == want if want else n == target)]
+        if len(hits) > 1:
+            raise RosToolError(f"several nodes are called {target}: "
+                               f"{', '.join(sorted(qualified_name(*h) for h in hits))}; "
+                               "name one with its namespace")
+        if hits:
+            return hits[0]
+        if time.monotonic() >= deadline:
+            seen = sorted(qualified_name(n, ns) for n, ns in known
+                          if not n.startswith(HIDDEN_PREFIX))
+            raise RosToolError(f"no node {target} appeared within {timeout_s:g} s (nodes seen: "
+                               f"{', '.join(seen) or 'none'}; check ROS_DOMAIN_ID)")
+        rclpy.spin_once(node, timeout_sec=0.05)
 
 
 @contextmanager
@@ -120,12 +192,21 @@ def message_to_plain(msg: Any, truncate: int | None = 128) -> Any:
 
 def declare_config(node: Node, config_type: type) -> Any:
     """Declare one ROS parameter per field of the dataclass ``config_type`` (its defaults) and
-    return the instance built from the parameters' values."""
+    return the instance built from the parameters' values.
+
+    The node reads them once, at startup, so they are declared read-only: a ``topofold param
+    set`` on a running node is refused with the reason, rather than accepted and ignored."""
     from dataclasses import fields
 
+    from rcl_interfaces.msg import ParameterDescriptor
+
     defaults = config_type()
+    name = node.get_name()
     for f in fields(config_type):
-        node.declare_parameter(f.name, getattr(defaults, f.name))
+        node.declare_parameter(f.name, getattr(defaults, f.name), ParameterDescriptor(
+            description=(f"{config_type.__name__}.{f.name}, read at startup: relaunch with "
+                         f"-p {name}.{f.name}:=VALUE to change it"),
+            read_only=True))
     return config_type(**{f.name: node.get_parameter(f.name).value
                           for f in fields(config_type)})
 

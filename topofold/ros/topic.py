@@ -1,4 +1,4 @@
-"""``topofold topic list | echo | hz``: the ``ros2 topic`` verbs over real DDS.
+"""``topofold topic list | info | echo | pub | hz``: the ``ros2 topic`` verbs over real DDS.
 
 ``echo`` resolves the topic's type from the ROS graph, converts any message by introspection
 and, for our JSON payloads (``std_msgs/String`` carrying a msgs_json message), decodes,
@@ -21,29 +21,38 @@ from rclpy.serialization import deserialize_message
 
 from msgs_json import DecodeError, TopoGraph, decode, to_dict
 from topofold.measure import Report, add_json_flag
+from topofold.ros import topic_pub
 from topofold.ros.common import (
+    DISCOVERY_MAX_S,
     JSON_TYPE,
     RosToolError,
     matching_qos,
     message_to_plain,
+    qualified_name,
     resolve_msg_type,
     ros_node,
+    settle,
+    tool_node_name,
     wait_for_topic_type,
 )
-
-# Without a daemon, `list` must discover the graph itself. DDS discovery takes 0.3-2 s here and
-# up to one announcement period (~3 s) when the first announcements are missed, so `list`
-# answers once another node is known and the topic set has been unchanged for
-# DISCOVERY_SETTLE_S (and at least DISCOVERY_MIN_S passed), or after --wait seconds.
-DISCOVERY_MIN_S = 1.0
-DISCOVERY_SETTLE_S = 0.5
-DISCOVERY_MAX_S = 5.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     verbs = parser.add_subparsers(dest="verb", metavar="VERB", required=True)
     p = verbs.add_parser("list", help="topics on the graph")
     p.add_argument("-t", "--show-types", action="store_true", help="also print each type")
+    p.add_argument("--wait", type=float, default=DISCOVERY_MAX_S,
+                   help="longest discovery wait, seconds (default %(default)s)")
+
+    p = verbs.add_parser("info", help="type, publishers and subscribers of a topic",
+                         description="The topic's type and its publisher and subscription "
+                                     "counts; with -v each endpoint's node, GID and QoS. Pairs "
+                                     "of a publisher and a subscription whose QoS cannot match "
+                                     "(a best-effort publisher and a reliable subscription, "
+                                     "say: that subscription gets nothing) are named.")
+    p.add_argument("topic")
+    p.add_argument("-v", "--verbose", action="store_true",
+                   help="each endpoint's node, GID and QoS profile")
     p.add_argument("--wait", type=float, default=DISCOVERY_MAX_S,
                    help="longest discovery wait, seconds (default %(default)s)")
 
@@ -61,6 +70,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout", type=float, default=10.0,
                    help="seconds to wait for a publisher (default %(default)s)")
 
+    topic_pub.add_arguments(verbs)
+
     p = verbs.add_parser("hz", help="publishing rate and jitter of a topic")
     p.add_argument("topic")
     p.add_argument("--window", type=int, default=1000, help="samples in the moving window")
@@ -72,8 +83,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    verb = {"list": _list, "echo": _echo, "hz": _hz}[args.verb]
-    with ros_node(f"topofold_topic_{args.verb}_{int(time.time() * 1000) % 100000}") as node:
+    verb = {"list": _list, "info": _info, "echo": _echo, "pub": topic_pub.run_pub,
+            "hz": _hz}[args.verb]
+    with ros_node(tool_node_name(f"topic_{args.verb}")) as node:
         try:
             return verb(node, args)
         except KeyboardInterrupt:
@@ -84,22 +96,101 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _list(node: Node, args: argparse.Namespace) -> int:
-    start = time.monotonic()
-    deadline = start + max(args.wait, 0.0)
-    earliest = start + min(DISCOVERY_MIN_S, args.wait)
-    last: list[tuple[str, list[str]]] = []
-    stable_since = start
-    while time.monotonic() < deadline:
-        rclpy.spin_once(node, timeout_sec=0.05)
-        now = sorted(node.get_topic_names_and_types())
-        t = time.monotonic()
-        if now != last:
-            last, stable_since = now, t
-        elif (t >= earliest and t - stable_since >= DISCOVERY_SETTLE_S
-              and len(node.get_node_names()) > 1):
-            break
-    for name, types in last:
+    topics = settle(node, args.wait, lambda: sorted(node.get_topic_names_and_types()))
+    for name, types in topics:
         print(f"{name} [{', '.join(types)}]" if args.show_types else name)
+    return 0
+
+
+# --- info ---------------------------------------------------------------------------------
+
+
+def _policy(value: Any) -> str:
+    return value.name if hasattr(value, "name") else str(value)
+
+
+def _duration(d: Any) -> str:
+    """A QoS duration as ``ros2 topic info -v`` prints it: Infinite, or nanoseconds."""
+    ns = int(getattr(d, "nanoseconds", 0))
+    return "Infinite" if ns <= 0 or ns >= 0x7FFFFFFFFFFFFFFF else f"{ns} nanoseconds"
+
+
+def endpoint_text(info: Any) -> str:
+    """One endpoint of ``topic info -v`` (a TopicEndpointInfo), in ros2's layout."""
+    q = info.qos_profile
+    history = _policy(q.history)  # discovery does not carry the history, ros2 prints UNKNOWN
+    history += "" if history == "UNKNOWN" else f" ({q.depth})"
+    gid = ".".join(f"{b:02x}" for b in info.endpoint_gid)
+    return "\n".join([
+        f"Node name: {info.node_name}",
+        f"Node namespace: {info.node_namespace}",
+        f"Topic type: {info.topic_type}",
+        f"Endpoint type: {_policy(info.endpoint_type)}",
+        f"GID: {gid}",
+        "QoS profile:",
+        f"  Reliability: {_policy(q.reliability)}",
+        f"  History (Depth): {history}",
+        f"  Durability: {_policy(q.durability)}",
+        f"  Lifespan: {_duration(q.lifespan)}",
+        f"  Deadline: {_duration(q.deadline)}",
+        f"  Liveliness: {_policy(q.liveliness)}",
+        f"  Liveliness lease duration: {_duration(q.liveliness_lease_duration)}",
+    ])
+
+
+def qos_mismatches(publishers: list, subscriptions: list) -> list[str]:
+    """One line per (publisher, subscription) pair of TopicEndpointInfos whose QoS cannot
+    match (rclpy's ``qos_check_compatible`` says ERROR): that subscription gets nothing from
+    that publisher."""
+    from rclpy.qos import QoSCompatibility, qos_check_compatible
+
+    lines = []
+    for pub in publishers:
+        for sub in subscriptions:
+            verdict, reason = qos_check_compatible(pub.qos_profile, sub.qos_profile)
+            if verdict == QoSCompatibility.ERROR:
+                why = reason.removeprefix("ERROR:").strip().rstrip(";")
+                lines.append(f"{qualified_name(sub.node_name, sub.node_namespace)} gets "
+                             f"nothing from {qualified_name(pub.node_name, pub.node_namespace)}"
+                             f": {why}")
+    return lines
+
+
+def _info(node: Node, args: argparse.Namespace) -> int:
+    topic = args.topic if args.topic.startswith("/") else f"/{args.topic}"
+
+    def endpoints() -> tuple[list, list]:
+        subs = [i for i in node.get_subscriptions_info_by_topic(topic)
+                if i.node_name != node.get_name()]
+        return node.get_publishers_info_by_topic(topic), subs
+
+    def snapshot() -> tuple:
+        pubs, subs = endpoints()
+        return (tuple(dict(node.get_topic_names_and_types()).get(topic, [])),
+                tuple(sorted((i.node_name, i.node_namespace, bytes(i.endpoint_gid))
+                             for i in [*pubs, *subs])))
+
+    types, _ = settle(node, args.wait, snapshot, ready=lambda s: bool(s[0]))
+    pubs, subs = endpoints()
+    if not types:
+        raise RosToolError(f"no topic {topic} appeared within {args.wait:g} s (check the name "
+                           f"with `topofold topic list` and ROS_DOMAIN_ID)")
+    print(f"Type: {', '.join(types)}\n")
+    print(f"Publisher count: {len(pubs)}")
+    if args.verbose:
+        print()
+        for info in pubs:
+            print(endpoint_text(info) + "\n")
+    print(f"Subscription count: {len(subs)}")
+    if args.verbose:
+        print()
+        for info in subs:
+            print(endpoint_text(info) + "\n")
+    mismatches = qos_mismatches(pubs, subs)
+    if mismatches:
+        print("\nQoS that cannot match (`-v` shows the profiles):")
+        for line in mismatches:
+            print(f"  {line}")
     return 0
 
 
