@@ -1,7 +1,8 @@
-"""``topofold bag record | play | info | reindex`` — rosbag2 MCAP bags, like ``ros2 bag``.
+"""``topofold bag record | play | info | export | reindex`` — rosbag2 MCAP bags, like
+``ros2 bag`` (``export``: the messages as PNG/MP4 and JSON lines).
 
-``info`` and ``reindex`` never load rclpy; ``record`` and ``play`` import their ROS modules
-only when they run.
+``info``, ``export`` and ``reindex`` never load rclpy; ``record`` and ``play`` import their
+ROS modules only when they run.
 """
 
 from __future__ import annotations
@@ -92,6 +93,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                         "not closed cleanly.")
     info.add_argument("bag", type=Path, metavar="BAG")
 
+    exp = verbs.add_parser("export", help="write a bag's messages as PNG/MP4 and JSON lines",
+                           description="Write a bag's messages as files: each image topic as "
+                                       "PNGs (or an MP4 with --video), TopoFold's JSON "
+                                       "payloads decoded and validated, and every other "
+                                       "message by its fields, one JSON line per message; "
+                                       "OUT/export.json says what was written. No ROS "
+                                       "installation needed.")
+    exp.add_argument("bag", type=Path, metavar="BAG")
+    exp.add_argument("-o", "--out", type=Path, required=True, metavar="DIR",
+                     help="folder to create (not overwritten)")
+    exp.add_argument("--topics", nargs="+", metavar="T", default=[],
+                     help="export only these topics (default: all)")
+    exp.add_argument("--every", type=int, default=1, metavar="N",
+                     help="every N-th message of each topic (default %(default)s)")
+    exp.add_argument("--start", type=float, metavar="S", help="from S seconds into the bag")
+    exp.add_argument("--end", type=float, metavar="S", help="up to S seconds into the bag")
+    exp.add_argument("--video", type=float, default=0.0, metavar="FPS",
+                     help="images as one MP4 per topic at FPS instead of PNGs")
+
     fix = verbs.add_parser("reindex", help="rebuild metadata.yaml of a damaged bag",
                            description="Rewrite metadata.yaml from the files; MCAP files that "
                                        "were not closed are rewritten from their readable part "
@@ -140,6 +160,20 @@ def _info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export(args: argparse.Namespace) -> int:
+    from topofold.bag.export import ExportConfig, export
+
+    config = ExportConfig(topics=tuple(absolute_topic(t) for t in args.topics),
+                          every=args.every, start_s=args.start, end_s=args.end,
+                          video_fps=args.video)
+    report = export(args.bag, args.out, config)
+    for topic, r in report.items():
+        skipped = "".join(f"; skipped {n}: {why}" for why, n in r["skipped"].items())
+        print(f"{topic}: {r['written']} -> {args.out / r.get('path', '')}{skipped}")
+    print(f"Wrote {args.out / 'export.json'}")
+    return 0
+
+
 def _reindex(args: argparse.Namespace) -> int:
     report = reindex(args.bag)
     meta = report.metadata
@@ -152,5 +186,6 @@ def _reindex(args: argparse.Namespace) -> int:
 
 def run(args: argparse.Namespace) -> int:
     """Run the verb; BagError (a TopofoldError) is reported by the caller as one line."""
-    verbs = {"record": _record, "play": _play, "info": _info, "reindex": _reindex}
+    verbs = {"record": _record, "play": _play, "info": _info, "export": _export,
+             "reindex": _reindex}
     return verbs[args.bag_command](args)
