@@ -1,0 +1,307 @@
+"""``topofold doctor``: is this machine ready to run TopoFold, and if not, what to do.
+
+Each check runs on its own and says ok, warn (runs, but not as TopoFold measured it) or FAIL
+(something will not run), with what it found and, where it is not ok, what to do:
+
+- Python and the installed dependencies against the pins TopoFold was installed with;
+- rclpy with its RMW, and two processes finding each other over DDS on this machine's
+  ``ROS_DOMAIN_ID`` (the time it took);
+- OpenBLAS's kernels (the sim's numbers depend on them: ``topofold/repro.py``);
+- torch (a CPU build, its threads), pybullet's deformable world, pinocchio with the Panda
+  URDF the sim loads, numba's compiler and its cache;
+- the committed weights, loaded as the nodes load them (``torch.load(weights_only=True)``);
+- free disk for run folders.
+
+Exit 1 when any check FAILs. ``--json`` prints the same as one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+OK, WARN, FAIL = "ok", "warn", "FAIL"
+MIN_FREE_GB = 2.0
+DDS_TIMEOUT_S = 15.0
+
+
+@dataclass(frozen=True)
+class Check:
+    name: str
+    status: str  # OK, WARN or FAIL
+    detail: str
+    fix: str = ""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", action="store_true", help="one JSON object")
+    parser.add_argument("--skip", nargs="+", default=[], metavar="CHECK",
+                        help=f"leave out these checks ({', '.join(CHECKS)})")
+
+
+def pin_problems(requirements: list[str], installed: Callable[[str], str | None]
+                 ) -> list[str]:
+    """One line per requirement (``name==1.2`` / ``name>=1,<2``, markers ignored unless an
+    extra) that the installed version (``installed(name)``, None: missing) does not meet."""
+    from packaging.requirements import Requirement
+
+    lines = []
+    for text in requirements:
+        req = Requirement(text)
+        if req.marker is not None and "extra" in str(req.marker):
+            continue
+        have = installed(req.name)
+        if have is None:
+            lines.append(f"{req.name} is not installed (wanted {req.specifier})")
+        elif req.specifier and not req.specifier.contains(have, prereleases=True):
+            lines.append(f"{req.name} {have} is installed, {req.specifier} wanted")
+    return lines
+
+
+def _installed(name: str) -> str | None:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(name)
+    except PackageNotFoundError:
+        return None
+
+
+def check_python() -> Check:
+    v = sys.version_info
+    if v < (3, 11):
+        return Check("python", FAIL, f"Python {v.major}.{v.minor}",
+                     "TopoFold needs Python 3.11 or newer (TOPOFOLD_PYTHON=/path/to/python3.11)")
+    return Check("python", OK, f"Python {sys.version.split()[0]} at {sys.executable}")
+
+
+def check_dependencies() -> Check:
+    from importlib.metadata import PackageNotFoundError, requires
+
+    try:
+        reqs = requires("topofold") or []
+    except PackageNotFoundError:
+        return Check("dependencies", FAIL, "the topofold package is not installed",
+                     "run ./run once (it creates .venv and installs everything)")
+    problems = pin_problems(reqs, _installed)
+    base = [r for r in reqs if "extra" not in r.partition(";")[2]]
+    if problems:
+        return Check("dependencies", FAIL, "; ".join(problems),
+                     "reinstall: ./run reinstalls when pyproject.toml changed, or "
+                     ".venv/bin/pip install -e '.[dev]'")
+    return Check("dependencies", OK, f"{len(base)} requirements met, torch {_installed('torch')}"
+                 f", numpy {_installed('numpy')}, pybullet {_installed('pybullet')}")
+
+
+def check_ros() -> Check:
+    try:
+        import rclpy  # noqa: F401
+        from rclpy.utilities import get_rmw_implementation_identifier
+    except ImportError as err:
+        return Check("ros", FAIL, f"rclpy does not import: {err}",
+                     "install ros-jazzy-rclpy with an RMW (ros-jazzy-rmw-fastrtps-cpp), as "
+                     "pyproject.toml does")
+    rmw = get_rmw_implementation_identifier()
+    domain = os.environ.get("ROS_DOMAIN_ID", "0 (unset)")
+    scope = os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "SUBNET (unset)")
+    detail = f"rclpy with {rmw}; ROS_DOMAIN_ID {domain}, discovery range {scope}"
+    if not scope.startswith("LOCALHOST"):
+        return Check("ros", WARN, detail, "set ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST to keep "
+                     "the node graph on this machine (./run does)")
+    return Check("ros", OK, detail)
+
+
+_TALKER = textwrap.dedent("""
+    import sys, time, rclpy
+    from std_msgs.msg import String
+    rclpy.init()
+    node = rclpy.create_node("_topofold_doctor_talker")
+    pub = node.create_publisher(String, sys.argv[1], 10)
+    end = time.monotonic() + float(sys.argv[2])
+    while rclpy.ok() and time.monotonic() < end:
+        pub.publish(String(data="ping"))
+        rclpy.spin_once(node, timeout_sec=0.05)
+    node.destroy_node()
+    rclpy.try_shutdown()
+""")
+
+
+def check_dds(timeout_s: float = DDS_TIMEOUT_S) -> Check:
+    """A child process publishes; this one must hear it within ``timeout_s``."""
+    import rclpy
+    from std_msgs.msg import String
+
+    topic = f"/topofold_doctor_{os.getpid()}"
+    child = subprocess.Popen([sys.executable, "-c", _TALKER, topic, str(timeout_s + 2)],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    heard: list[float] = []
+    start = time.monotonic()
+    rclpy.init()
+    try:
+        node = rclpy.create_node("_topofold_doctor", start_parameter_services=False)
+        node.create_subscription(String, topic, lambda _m: heard.append(time.monotonic()), 10)
+        while not heard and time.monotonic() - start < timeout_s and child.poll() is None:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+        died = child.poll()  # before it was told to stop: the publisher itself failed
+        child.terminate()
+        try:
+            _, err = child.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            child.kill()
+            _, err = child.communicate()
+    if heard:
+        return Check("dds", OK, f"a second process heard in {heard[0] - start:.1f} s (its "
+                                "start, discovery and the first message)")
+    if died is not None and died != 0:
+        return Check("dds", FAIL, f"the test publisher failed: {(err or '').strip()[-300:]}",
+                     "see the error; rclpy must import in a fresh process")
+    return Check("dds", FAIL, f"nothing heard from a second process in {timeout_s:g} s",
+                 "processes on this machine do not find each other: check that "
+                 "ROS_DOMAIN_ID is the same for both and ROS_AUTOMATIC_DISCOVERY_RANGE="
+                 "LOCALHOST, that loopback multicast / shared memory is not blocked "
+                 "(containers: --ipc=host or FASTDDS_BUILTIN_TRANSPORTS=UDPv4)")
+
+
+def check_blas() -> Check:
+    from topofold.repro import blas_report
+
+    rep = blas_report()
+    detail = (f"OpenBLAS {rep['openblas_version']} runs its {rep['openblas_core']} kernels "
+              f"(wanted: {rep['wanted_core'] or 'any, this CPU has no pinned kernels'})")
+    if rep["warning"]:
+        return Check("blas", WARN, detail, rep["warning"])
+    return Check("blas", OK, detail)
+
+
+def check_torch() -> Check:
+    import torch
+
+    detail = f"torch {torch.__version__}, {torch.get_num_threads()} threads"
+    if torch.cuda.is_available():
+        return Check("torch", OK, detail + f", CUDA {torch.version.cuda} (TopoFold runs on "
+                     "the CPU; its figures are CPU figures)")
+    t = torch.ones(64, 64)
+    if float((t @ t).sum()) != 64.0 ** 3:
+        return Check("torch", FAIL, detail + ": a matrix product came out wrong",
+                     "reinstall torch==2.13.0")
+    return Check("torch", OK, detail + ", CPU build")
+
+
+def check_pybullet() -> Check:
+    import pybullet as p
+
+    cid = p.connect(p.DIRECT)
+    try:
+        p.resetSimulation(p.RESET_USE_DEFORMABLE_WORLD, physicsClientId=cid)
+        p.setGravity(0, 0, -9.8, physicsClientId=cid)
+        p.stepSimulation(physicsClientId=cid)
+    finally:
+        p.disconnect(cid)
+    return Check("pybullet", OK, "a deformable world steps (headless, DIRECT)")
+
+
+def check_pinocchio() -> Check:
+    import pinocchio as pin
+
+    from topofold_sim import panda
+
+    urdf = panda.urdf_path()
+    if not urdf.is_file():
+        return Check("pinocchio", FAIL, f"no Panda URDF at {urdf}",
+                     "reinstall pybullet (it ships pybullet_data with the URDF)")
+    model = pin.buildModelFromUrdf(str(urdf))
+    return Check("pinocchio", OK, f"pinocchio {pin.__version__}: the Panda ({model.nq} joints) "
+                 f"from {urdf.name}")
+
+
+def check_numba() -> Check:
+    import numba
+
+    @numba.njit(cache=False)
+    def twice(x):
+        return 2.0 * x
+
+    if twice(2.0) != 4.0:
+        return Check("numba", FAIL, "a compiled function came out wrong", "reinstall numba")
+    cache = os.environ.get("NUMBA_CACHE_DIR", "")
+    where = Path(cache) if cache else Path(__file__).resolve().parent.parent
+    writable = os.access(where, os.W_OK)
+    detail = f"numba {numba.__version__} compiles; cache in {cache or 'the source tree'}"
+    if not writable:
+        return Check("numba", WARN, detail + " is not writable",
+                     "set NUMBA_CACHE_DIR to a writable folder, or every process compiles the "
+                     "dynamics pass again (seconds at start)")
+    return Check("numba", OK, detail)
+
+
+def check_weights() -> Check:
+    from topofold_dynamics.train import load_models
+    from topofold_perception.infer import Perceiver
+
+    perceiver = Perceiver.load()
+    load_models()
+    n = sum(p.numel() for p in perceiver.model.parameters())
+    return Check("weights", OK, f"the committed perception network ({n} parameters), "
+                 "f_forward and f_feedback load with weights_only=True")
+
+
+def check_disk() -> Check:
+    free = shutil.disk_usage(Path.cwd()).free / 1e9
+    detail = f"{free:.1f} GB free in {Path.cwd()}"
+    if free < MIN_FREE_GB:
+        return Check("disk", WARN, detail, f"a fold run's folder takes ~10 MB and a dataset "
+                     f"up to a few hundred MB: free at least {MIN_FREE_GB:g} GB")
+    return Check("disk", OK, detail)
+
+
+CHECKS: dict[str, Callable[[], Check]] = {
+    "python": check_python, "dependencies": check_dependencies, "ros": check_ros,
+    "dds": check_dds, "blas": check_blas, "torch": check_torch, "pybullet": check_pybullet,
+    "pinocchio": check_pinocchio, "numba": check_numba, "weights": check_weights,
+    "disk": check_disk,
+}
+
+
+def run_checks(names: list[str]) -> list[Check]:
+    """Each named check; one that raises is a FAIL naming the error."""
+    out = []
+    for name in names:
+        try:
+            out.append(CHECKS[name]())
+        except Exception as err:  # a check must report, never stop the others
+            out.append(Check(name, FAIL, f"{type(err).__name__}: {err}",
+                             "see the error; ./run reinstalls the environment"))
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    unknown = [s for s in args.skip if s not in CHECKS]
+    if unknown:
+        from topofold.errors import TopofoldError
+
+        raise TopofoldError(f"no check called {', '.join(unknown)} (checks: "
+                            f"{', '.join(CHECKS)})")
+    checks = run_checks([n for n in CHECKS if n not in args.skip])
+    failed = any(c.status == FAIL for c in checks)
+    if args.json:
+        print(json.dumps({"ok": not failed, "checks": [asdict(c) for c in checks]}, indent=2))
+    else:
+        width = max(len(c.name) for c in checks)
+        for c in checks:
+            print(f"{c.status:>4}  {c.name:<{width}}  {c.detail}")
+            if c.fix and c.status != OK:
+                print(f"{'':>4}  {'':<{width}}  -> {c.fix}")
+        print("ready" if not failed else "not ready: fix the FAIL lines above")
+    return 1 if failed else 0
