@@ -47,6 +47,52 @@ def schema_documents() -> dict[str, dict[str, Any]]:
     return docs
 
 
+def bundled_schema(schema: str) -> dict[str, Any]:
+    """The JSON Schema of the message ``schema`` (``topofold/TopoGraph``) as one document:
+    each other schema document it refers to (``common.v1.json``, ``TopoGraph.v1.json``) is
+    copied whole into its ``$defs`` (as ``doc_common_v1``) and every reference rewritten to
+    point inside, for tools that resolve no reference to another document (Foxglove reads a
+    channel's schema this way)."""
+    if schema not in _BY_SCHEMA:
+        raise DecodeError(f"unknown schema {schema!r}; known: {sorted(_BY_SCHEMA)}")
+    root = schema_file_name(_BY_SCHEMA[schema])
+    docs = schema_documents()
+    embedded: dict[str, Any] = {}
+
+    def key(name: str) -> str:
+        return "doc_" + name.removesuffix(".json").replace(".", "_")
+
+    def rewrite(value: Any, current: str) -> Any:
+        if isinstance(value, list):
+            return [rewrite(v, current) for v in value]
+        if not isinstance(value, dict):
+            return value
+        out = {}
+        for k, v in value.items():
+            if k == "$ref" and isinstance(v, str):
+                name, _, pointer = v.partition("#")
+                target = name or current
+                if target != root:
+                    embed(target)
+                    pointer = f"/$defs/{key(target)}{pointer}"
+                out[k] = "#" + pointer
+            else:
+                out[k] = rewrite(v, current)
+        return out
+
+    def embed(name: str) -> None:
+        if key(name) in embedded:
+            return
+        embedded[key(name)] = None  # a document that refers back to one being embedded
+        doc = {k: v for k, v in docs[name].items() if k not in ("$id", "$schema")}
+        embedded[key(name)] = rewrite(doc, name)
+
+    out = rewrite(docs[root], root)
+    out.pop("$id", None)
+    out.setdefault("$defs", {}).update(embedded)
+    return out
+
+
 @cache
 def _registry() -> jsonschema_rs.Registry:
     return jsonschema_rs.Registry([(doc["$id"], doc) for doc in schema_documents().values()])

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from topofold import doctor
+from topofold.ros import doctor
 
 
 def test_pin_problems_name_each_unmet_requirement() -> None:

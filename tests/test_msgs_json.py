@@ -296,3 +296,18 @@ def valid_graphs(draw: st.DrawFn) -> TopoGraph:
 def test_fuzz_valid_graphs_round_trip(graph: TopoGraph) -> None:
     assert decode(encode(graph)) == graph
     assert _oracle_graph_ok(json.loads(encode(graph)))
+
+
+@pytest.mark.parametrize("name", sorted(EXAMPLES))
+def test_a_bundled_schema_stands_alone_and_judges_as_the_schemas_do(name: str) -> None:
+    from msgs_json import bundled_schema
+
+    msg = EXAMPLES[name]
+    doc = bundled_schema(msg.SCHEMA)
+    assert "common.v1.json" not in json.dumps(doc) and jsonschema_rs.meta.is_valid(doc)
+    alone = jsonschema_rs.validator_for(doc)  # no registry: every reference is inside
+    body = to_dict(msg)
+    assert alone.is_valid(body)
+    assert not alone.is_valid({**body, "stamp_ns": -1})
+    with pytest.raises(DecodeError, match="unknown schema"):
+        bundled_schema("topofold/Nothing")

@@ -27,7 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("topofold.modelcli:eval", "evaluate the learned models against baselines"),
     "control": ("topofold_control.cli", "the fold controller in the sim, in one process"),
     "bench": ("topofold.benchcli", "measured benchmarks (--json for one JSON object)"),
-    "doctor": ("topofold.doctor", "check this machine can run TopoFold; say what to fix"),
+    "doctor": ("topofold.ros.doctor", "check this machine can run TopoFold; say what to fix"),
 }
 
 

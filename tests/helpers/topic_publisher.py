@@ -1,6 +1,6 @@
 """Test helper: publish the example TopoGraph (JSON in std_msgs/String) or a std_msgs/Float64
 at a fixed rate until killed, reliable (default) or best effort.
-Usage: topic_publisher.py TOPIC RATE_HZ {graph,float} [best_effort]."""
+Usage: topic_publisher.py TOPIC RATE_HZ {graph,float,text} [best_effort] (text: "hello N")."""
 
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ class TopicPublisher(Node):
         self._kind = kind
         self._seq = 0
         self._graph = flat_jacket_graph()
-        msg_type = String if kind == "graph" else Float64
+        msg_type = Float64 if kind == "float" else String
         qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT if best_effort
                          else ReliabilityPolicy.RELIABLE)
         self._pub = self.create_publisher(msg_type, topic, qos)
@@ -33,6 +33,8 @@ class TopicPublisher(Node):
         if self._kind == "graph":
             g = dataclasses.replace(self._graph, seq=self._seq)
             self._pub.publish(String(data=encode(g)))
+        elif self._kind == "text":
+            self._pub.publish(String(data=f"hello {self._seq}"))
         else:
             self._pub.publish(Float64(data=float(self._seq)))
         self._seq += 1

@@ -235,10 +235,13 @@ def check_numba() -> Check:
 
     if twice(2.0) != 4.0:
         return Check("numba", FAIL, "a compiled function came out wrong", "reinstall numba")
+    import topofold_dynamics
+
     cache = os.environ.get("NUMBA_CACHE_DIR", "")
-    where = Path(cache) if cache else Path(__file__).resolve().parent.parent
+    # numba caches the compiled dynamics pass beside its source unless told otherwise
+    where = Path(cache) if cache else Path(topofold_dynamics.__file__).resolve().parent
     writable = os.access(where, os.W_OK)
-    detail = f"numba {numba.__version__} compiles; cache in {cache or 'the source tree'}"
+    detail = f"numba {numba.__version__} compiles; its cache in {where}"
     if not writable:
         return Check("numba", WARN, detail + " is not writable",
                      "set NUMBA_CACHE_DIR to a writable folder, or every process compiles the "
