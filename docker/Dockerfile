@@ -3,6 +3,8 @@
 #   docker build -f docker/Dockerfile -t topofold .
 #   docker run --rm -v "$PWD/runs:/home/topofold/topofold/runs" topofold            # main job
 #   docker run --rm topofold ./run test -q                                           # tests
+#   docker run --rm -p 8765:8765 topofold bash -c \
+#     './run launch sim_fold & ./run launch foxglove -p foxglove_bridge.host:=0.0.0.0'  # Foxglove
 FROM python:3.11-slim-bookworm
 
 # git: used by setuptools for the editable install; libgl/libglib: OpenCV and PyBullet rendering.
@@ -23,5 +25,8 @@ COPY --chown=1000:1000 . .
 ENV ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST \
     PYTHONUNBUFFERED=1
 RUN ./run --version
+
+# the Foxglove bridge's WebSocket (./run launch foxglove; bind 0.0.0.0 in a container)
+EXPOSE 8765
 
 CMD ["./run", "fold"]

@@ -6,6 +6,7 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from types import SimpleNamespace
@@ -83,11 +84,14 @@ def test_topic_info_counts_endpoints_and_names_a_qos_that_cannot_match(dynamics)
     pub = subprocess.Popen([sys.executable, str(HELPER), "/topofold/action", "5", "graph",
                             "best_effort"], env=dynamics)
     try:
-        assert _topofold(dynamics, "node", "info", "topic_publisher", "--wait", "20"
-                         ).returncode == 0
-        out = _topofold(dynamics, "topic", "info", "/topofold/action", "-v")
-        assert out.returncode == 0, out.stderr
-        text = out.stdout
+        # a new process discovers the graph anew: ask until it shows both endpoints
+        deadline = time.monotonic() + 30
+        while True:
+            out = _topofold(dynamics, "topic", "info", "/topofold/action", "-v")
+            assert out.returncode == 0, out.stderr
+            text = out.stdout
+            if "Publisher count: 1" in text or time.monotonic() > deadline:
+                break
         assert "Type: std_msgs/msg/String" in text
         assert "Publisher count: 1" in text and "Subscription count: 1" in text
         assert "Node name: dynamics" in text and "Node name: topic_publisher" in text

@@ -78,11 +78,29 @@ def is_hidden(qualified: str) -> bool:
     return qualified.rsplit("/", 1)[-1].startswith(HIDDEN_PREFIX)
 
 
+def endpoints_known(node: Node) -> bool:
+    """Whether discovery has brought at least one endpoint of every node ``node`` knows: a
+    node's name comes before its publishers and subscriptions (every rclpy node has some,
+    /rosout at least), and a listing made in between would miss them."""
+    me = (node.get_name(), node.get_namespace())
+    for name, ns in node.get_node_names_and_namespaces():
+        if (name, ns) == me:
+            continue
+        try:
+            if not (node.get_publisher_names_and_types_by_node(name, ns)
+                    or node.get_subscriber_names_and_types_by_node(name, ns)):
+                return False
+        except Exception:  # gone between the two queries
+            return False
+    return True
+
+
 def settle(node: Node, wait_s: float, snapshot: Callable[[], Any],
            ready: Callable[[Any], bool] = lambda _: True) -> Any:
     """Spin ``node`` until ``snapshot()`` has been unchanged for DISCOVERY_SETTLE_S, at least
-    DISCOVERY_MIN_S (at most ``wait_s``) passed, another node is known and ``ready`` holds
-    for it; what it last returned (also when ``wait_s`` runs out)."""
+    DISCOVERY_MIN_S (at most ``wait_s``) passed, another node is known, the endpoints of
+    every node known have come (:func:`endpoints_known`) and ``ready`` holds for it; what it
+    last returned (also when ``wait_s`` runs out)."""
     start = time.monotonic()
     deadline = start + max(wait_s, 0.0)
     earliest = start + min(DISCOVERY_MIN_S, wait_s)
@@ -95,7 +113,7 @@ def settle(node: Node, wait_s: float, snapshot: Callable[[], Any],
         if now != last:
             last, stable_since = now, t
         elif (t >= earliest and t - stable_since >= DISCOVERY_SETTLE_S
-              and len(node.get_node_names()) > 1 and ready(now)):
+              and len(node.get_node_names()) > 1 and ready(now) and endpoints_known(node)):
             break
     return last
 
