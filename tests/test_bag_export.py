@@ -140,3 +140,17 @@ def test_a_depth_image_is_written_in_millimetres() -> None:
         data=np.frombuffer(depth.tobytes(), np.uint8))
     mm = image_array(msg)
     assert mm.dtype == np.uint16 and mm.tolist() == [[500, 1250], [0, 2000]]
+
+
+def test_a_reader_that_goes_away_stops_a_command_quietly(bag) -> None:
+    """`topofold ... | head`: the pipe closes before the output is written."""
+    import subprocess
+    import sys
+
+    path, _ = bag
+    proc = subprocess.Popen([sys.executable, "-m", "topofold.cli", "bag", "info", str(path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc.stdout.close()
+    err = proc.stderr.read()
+    assert proc.wait(timeout=60) == 0, err
+    assert "Traceback" not in err and "BrokenPipe" not in err

@@ -153,3 +153,13 @@ def test_pub_refuses_a_value_that_does_not_fit_its_field() -> None:
                                             "poses": [{"position": {"x": 1}}]})
     assert msg.header.frame_id == "table" and msg.poses[0].position.x == 1.0
     assert fill_message(checked(Float64), {"data": 2}).data == 2.0
+
+
+def test_a_byte_field_reads_as_a_number_and_a_byte_array_as_a_list() -> None:
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from sensor_msgs.msg import Image
+
+    from topofold.ros.common import message_to_plain
+
+    assert message_to_plain(DiagnosticStatus(level=b"\x02"))["level"] == 2
+    assert message_to_plain(Image(data=[1, 2, 3]))["data"] == [1, 2, 3]

@@ -64,6 +64,13 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:
+        # the reader went away (`topofold topic echo ... | head`): stop quietly, as a pipe
+        # stage should; Python would print a traceback at exit flushing stdout otherwise
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":

@@ -192,8 +192,11 @@ def message_to_plain(msg: Any, truncate: int | None = 128) -> Any:
     Arrays and strings longer than ``truncate`` are cut, as ``ros2 topic echo`` does.
     """
     if hasattr(msg, "get_fields_and_field_types"):
-        return {field: message_to_plain(getattr(msg, field), truncate)
-                for field in msg.get_fields_and_field_types()}
+        return {field: (getattr(msg, field)[0] if kind in ("octet", "byte", "uint8") and
+                        isinstance(getattr(msg, field), bytes | bytearray) and
+                        len(getattr(msg, field)) == 1  # one byte: a number, not a list
+                        else message_to_plain(getattr(msg, field), truncate))
+                for field, kind in msg.get_fields_and_field_types().items()}
     if isinstance(msg, bytes | bytearray):
         msg = list(msg)
     if isinstance(msg, str):
