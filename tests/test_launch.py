@@ -545,3 +545,35 @@ def test_the_replay_profile_needs_a_bag_and_plays_it_in_lockstep(tmp_path: Path)
                    "nodes: [{name: a, module: m}]\n")
     with pytest.raises(LaunchError, match="'lockstep_on' must be an absolute topic"):
         load_profile(str(bad))
+
+
+def test_with_adds_a_profiles_nodes_and_overrides_reach_them(capsys) -> None:
+    code = topofold_main(["launch", "sim_fold", "--with", "foxglove", "--show",
+                          "-p", "foxglove_bridge.port:=9000"])
+    out = capsys.readouterr().out.splitlines()
+    assert code == 0
+    names = [line.split(":")[0] for line in out[2:]]
+    assert names[-1] == "foxglove_bridge" and names[:-1] == [
+        n.name for n in load_profile("sim_fold").nodes]
+    assert "-m topofold.ros.foxglove_bridge" in out[-1] and "-p port:=9000" in out[-1]
+    # a node name once only, and no replay profile as an extra
+    assert topofold_main(["launch", "sim_fold", "--with", "sim", "--show"]) == 1
+    assert "a node named 'sim' is already in the launch" in capsys.readouterr().err
+    assert topofold_main(["launch", "sim_fold", "--with", "replay", "--show"]) == 1
+    assert "a replay profile runs on its own" in capsys.readouterr().err
+
+
+def test_the_main_job_can_serve_itself_to_foxglove() -> None:
+    import argparse
+
+    from topofold.mainjob import add_arguments, launch_command
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    plain = launch_command(parser.parse_args([]), Path("bag"), 7)
+    assert "--with" not in plain
+    cmd = launch_command(parser.parse_args(["--foxglove"]), Path("bag"), 7)
+    assert cmd[cmd.index("--with") + 1] == "foxglove"
+    assert "foxglove_bridge.port:=8765" in cmd
+    cmd = launch_command(parser.parse_args(["--foxglove", "9001"]), Path("bag"), 7)
+    assert "foxglove_bridge.port:=9001" in cmd

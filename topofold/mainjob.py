@@ -64,6 +64,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--runs-dir", type=Path, default=Path("runs"),
                         help="where run folders are written (default %(default)s)")
     parser.add_argument("--no-gif", action="store_true", help="skip the animation")
+    parser.add_argument("--foxglove", type=int, nargs="?", const=8765, default=None,
+                        metavar="PORT",
+                        help="also serve the run live to the Foxglove app "
+                             "(ws://localhost:PORT, default 8765; the foxglove profile)")
     parser.add_argument("--domain-id", type=int, default=None,
                         help="ROS_DOMAIN_ID for the run (default: $ROS_DOMAIN_ID, else a "
                              "private id derived from the process id)")
@@ -98,6 +102,9 @@ def launch_command(args: argparse.Namespace, bag: Path, domain: int) -> list[str
            "-p", f"controller.wait_for_subscriber:={RECORDER_NODE_NAME}"]
     if open_loop:
         cmd += ["-p", "controller.open_loop:=true"]
+    port = getattr(args, "foxglove", None)
+    if port is not None:
+        cmd += ["--with", "foxglove", "-p", f"foxglove_bridge.port:={port}"]
     if args.garment:
         cmd += ["-p", f"sim.garment:={json.dumps(args.garment)}"]
     if args.render_cues:

@@ -27,6 +27,7 @@ from topofold.launch.profile import (
     load_profile,
     node_command,
     with_overrides,
+    with_profiles,
 )
 from topofold.launch.supervisor import ProcessSpec, Supervisor, SupervisorConfig
 
@@ -50,6 +51,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-p", "--param", dest="overrides", action="append", default=[],
                         metavar="NODE.PARAM:=VALUE",
                         help="override a node's parameter (VALUE is YAML); repeatable")
+    parser.add_argument("--with", dest="with_profiles", action="append", default=[],
+                        metavar="PROFILE",
+                        help="also start the nodes of PROFILE (e.g. foxglove: watch the run "
+                             "live); repeatable, -p overrides reach its nodes too")
     parser.add_argument("--record", metavar="BAG",
                         help="also record all topics to the bag folder BAG (stopped last)")
     parser.add_argument("--record-exclude", default="", metavar="REGEX",
@@ -73,7 +78,9 @@ def run(args: argparse.Namespace) -> int:
         return _list_profiles(ros_ws)
     if args.profile is None:
         raise LaunchError("name a PROFILE (see `topofold launch --list`)")
-    profile = with_overrides(load_profile(args.profile, ros_ws), args.overrides)
+    profile = with_profiles(load_profile(args.profile, ros_ws),
+                            [load_profile(p, ros_ws) for p in args.with_profiles])
+    profile = with_overrides(profile, args.overrides)
     env = launch_env(os.environ, args.domain_id)
     specs = process_specs(profile, args.record, args.record_exclude, args.bag)
     if args.show:

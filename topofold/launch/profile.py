@@ -389,6 +389,22 @@ def with_overrides(profile: LaunchProfile, overrides: Sequence[str]) -> LaunchPr
     return replace(profile, nodes=tuple(nodes.values()))
 
 
+def with_profiles(profile: LaunchProfile, extras: Sequence[LaunchProfile]) -> LaunchProfile:
+    """``profile`` with the nodes of ``extras`` started after its own (``launch --with``): a
+    node name may appear once, and a replay profile is not one to add."""
+    nodes = list(profile.nodes)
+    for extra in extras:
+        if extra.replay_lockstep_on:
+            raise LaunchError(f"--with {extra.name}: a replay profile runs on its own, with "
+                              f"--bag")
+        for spec in extra.nodes:
+            if any(n.name == spec.name for n in nodes):
+                raise LaunchError(f"--with {extra.name} ({extra.path}): a node named "
+                                  f"{spec.name!r} is already in the launch")
+            nodes.append(spec)
+    return replace(profile, nodes=tuple(nodes))
+
+
 def node_command(spec: NodeSpec, python: str = sys.executable) -> tuple[str, ...]:
     """The argv that runs ``spec``: ``python -m MODULE --ros-args ...``."""
     argv = [python, "-m", spec.module, "--ros-args", "-r", f"__node:={spec.name}"]
