@@ -129,6 +129,11 @@ def test_export_says_what_is_wrong(bag, tmp_path: Path, capsys) -> None:
         width=2, encoding="yuv422", is_bigendian=0, step=4, data=np.zeros(8, np.uint8))
     with pytest.raises(BagError, match="encoding 'yuv422'"):
         image_array(msg)
+    # an image shorter than its header says is one BagError, not a reshape's ValueError
+    short = t["sensor_msgs/msg/Image"](header=msg.header, height=4, width=4, encoding="rgb8",
+                                       is_bigendian=0, step=12, data=np.zeros(20, np.uint8))
+    with pytest.raises(BagError, match="fewer than its size says"):
+        image_array(short)
 
 
 def test_a_depth_image_is_written_in_millimetres() -> None:
@@ -148,8 +153,11 @@ def test_a_reader_that_goes_away_stops_a_command_quietly(bag) -> None:
     import sys
 
     path, _ = bag
+    import os
+
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}  # stdout buffered
     proc = subprocess.Popen([sys.executable, "-m", "topofold.cli", "bag", "info", str(path)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     proc.stdout.close()
     err = proc.stderr.read()
     assert proc.wait(timeout=60) == 0, err

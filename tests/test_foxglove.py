@@ -4,6 +4,7 @@ TopoFold's JSON payloads with their schema and other messages as CDR with their 
 from __future__ import annotations
 
 import json
+import queue
 import re
 import signal
 import subprocess
@@ -46,7 +47,8 @@ def test_the_sink_serves_json_and_cdr_channels_and_the_time() -> None:
                 time.sleep(0.05)
 
         threading.Thread(target=feed, daemon=True).start()
-        channels, got, times = foxglove_client.collect(sink.port, ["/topofold/graph", "/value"])
+        channels, got, times, _ = foxglove_client.collect(sink.port,
+                                                          ["/topofold/graph", "/value"])
     finally:
         stop.set()
         sink.close()
@@ -60,6 +62,17 @@ def test_the_sink_serves_json_and_cdr_channels_and_the_time() -> None:
         ("cdr", "std_msgs/msg/Float64", "ros2msg")
     assert deserialize_message(got["/value"][0][1], Float64).data == 2.5
     assert got["/value"][0][0] >= 1_000 and times and times[0] >= 1_000
+
+
+def test_a_port_taken_is_one_clear_error() -> None:
+    from topofold.viz import VizError
+
+    first = FoxgloveSink(port=0)
+    try:
+        with pytest.raises(VizError, match=f"cannot serve Foxglove on 127.0.0.1:{first.port}"):
+            FoxgloveSink(port=first.port)
+    finally:
+        first.close()
 
 
 def test_config_payloads_and_rate() -> None:
@@ -91,23 +104,28 @@ def test_the_bridge_node_forwards_the_live_graph(ros_env) -> None:
                               env=ros_env, stderr=subprocess.PIPE, text=True)
     procs.append(bridge)
     try:
-        port = None
-        deadline = time.monotonic() + 30
+        lines: queue.Queue[str] = queue.Queue()
+        threading.Thread(target=lambda: [lines.put(x) for x in bridge.stderr],
+                         daemon=True).start()  # reads (and drains) the bridge's log
+        port, deadline = None, time.monotonic() + 30
         while port is None and time.monotonic() < deadline:
-            line = bridge.stderr.readline()
-            m = re.search(r"ws://127\.0\.0\.1:(\d+)", line)
+            try:
+                m = re.search(r"ws://127\.0\.0\.1:(\d+)", lines.get(timeout=1.0))
+            except queue.Empty:
+                continue
             port = int(m.group(1)) if m else None
-        assert port, "the bridge did not say its port"
-        threading.Thread(target=bridge.stderr.read, daemon=True).start()  # keep it draining
-        channels, got, _ = foxglove_client.collect(port, ["/topofold/graph", "/chatter"])
+        assert port, "the bridge did not say its port within 30 s"
+        channels, got, _, advertised = foxglove_client.collect(
+            port, ["/topofold/graph", "/chatter"], graph_shows="/value", timeout_s=60)
         assert channels["/topofold/graph"]["encoding"] == "json"
         assert decode(got["/topofold/graph"][0][1]).nodes == flat_jacket_graph().nodes
         # a String that is not a TopoFold payload goes as it is, CDR with its definition
         chatter = channels["/chatter"]
         assert (chatter["encoding"], chatter["schemaName"]) == ("cdr", "std_msgs/msg/String")
         assert deserialize_message(got["/chatter"][0][1], String).data.startswith("hello ")
-        # an excluded topic is not advertised (the graph and chatter already were)
-        assert "/value" not in channels
+        # an excluded topic is not advertised, though the bridge has seen its publisher (its
+        # connection graph lists it)
+        assert "/value" not in advertised and "/topofold/graph" in advertised
     finally:
         for p in procs:
             p.send_signal(signal.SIGINT)

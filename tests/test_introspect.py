@@ -29,6 +29,18 @@ def _topofold(env: dict[str, str], *args: str, timeout: float = 60
                           timeout=timeout)
 
 
+def _until(env: dict[str, str], shows: list[str], *args: str, timeout_s: float = 40
+           ) -> subprocess.CompletedProcess:
+    """``topofold ARGS`` again until its output holds every text of ``shows`` (or the time is
+    up): each run is a new process that discovers the graph anew, and discovery can bring a
+    node's endpoints a moment apart."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        out = _topofold(env, *args)
+        if all(t in out.stdout for t in shows) or time.monotonic() > deadline:
+            return out
+
+
 def _stop(proc: subprocess.Popen) -> None:
     proc.send_signal(signal.SIGINT)
     try:
@@ -55,7 +67,8 @@ def dynamics(ros_env: dict[str, str]) -> Iterator[dict[str, str]]:
 
 @pytest.mark.ros
 def test_node_list_and_info_show_the_running_node(dynamics) -> None:
-    out = _topofold(dynamics, "node", "info", "dynamics")
+    out = _until(dynamics, ["/topofold/tracks: ", "/topofold/jacobian: ", "SetParameters"],
+                 "node", "info", "dynamics", "--wait", "20")
     assert out.returncode == 0, out.stderr
     text = out.stdout
     assert text.startswith("/dynamics\n")
@@ -84,14 +97,10 @@ def test_topic_info_counts_endpoints_and_names_a_qos_that_cannot_match(dynamics)
     pub = subprocess.Popen([sys.executable, str(HELPER), "/topofold/action", "5", "graph",
                             "best_effort"], env=dynamics)
     try:
-        # a new process discovers the graph anew: ask until it shows both endpoints
-        deadline = time.monotonic() + 30
-        while True:
-            out = _topofold(dynamics, "topic", "info", "/topofold/action", "-v")
-            assert out.returncode == 0, out.stderr
-            text = out.stdout
-            if "Publisher count: 1" in text or time.monotonic() > deadline:
-                break
+        out = _until(dynamics, ["Publisher count: 1", "Subscription count: 1"],
+                     "topic", "info", "/topofold/action", "-v")
+        assert out.returncode == 0, out.stderr
+        text = out.stdout
         assert "Type: std_msgs/msg/String" in text
         assert "Publisher count: 1" in text and "Subscription count: 1" in text
         assert "Node name: dynamics" in text and "Node name: topic_publisher" in text
@@ -111,27 +120,31 @@ def test_params_of_a_running_node_read_only_as_it_reads_them(dynamics) -> None:
     names = out.stdout.split()[1:]
     assert {"observed_topic", "use_feedback", "weights_dir", "use_sim_time"} <= set(names)
 
-    out = _topofold(dynamics, "param", "get", "dynamics", "use_feedback")
+    out = _topofold(dynamics, "param", "get", "dynamics", "use_feedback", "--timeout", "20")
     assert out.returncode == 0 and out.stdout.strip() == "Boolean value is: False"
 
-    out = _topofold(dynamics, "param", "describe", "/dynamics", "observed_topic")
+    out = _topofold(dynamics, "param", "describe", "/dynamics", "observed_topic",
+                    "--timeout", "20")
     assert "Type: string" in out.stdout and "Read only: True" in out.stdout
     assert "relaunch with -p dynamics.observed_topic:=VALUE" in out.stdout
 
     # the node reads its configuration at startup: a change is refused, with the reason
-    out = _topofold(dynamics, "param", "set", "dynamics", "use_feedback", "true")
+    out = _topofold(dynamics, "param", "set", "dynamics", "use_feedback", "true",
+                    "--timeout", "20")
     assert out.returncode == 1
     assert "read-only" in out.stderr
     # rclpy's own use_sim_time is live, and takes effect
-    out = _topofold(dynamics, "param", "set", "dynamics", "use_sim_time", "true")
+    out = _topofold(dynamics, "param", "set", "dynamics", "use_sim_time", "true",
+                    "--timeout", "20")
     assert out.returncode == 0 and "Set parameter successful" in out.stdout
 
-    out = _topofold(dynamics, "param", "dump", "dynamics")
+    out = _topofold(dynamics, "param", "dump", "dynamics", "--timeout", "20")
     dumped = yaml.safe_load(out.stdout)["/dynamics"]["ros__parameters"]
     assert dumped["use_feedback"] is False and dumped["use_sim_time"] is True
     assert dumped["observed_topic"] == "/topofold/graph/observed"
 
-    out = _topofold(dynamics, "param", "get", "dynamics", "no_such_parameter")
+    out = _topofold(dynamics, "param", "get", "dynamics", "no_such_parameter",
+                    "--timeout", "20")
     assert out.returncode == 1 and "no parameter no_such_parameter" in out.stderr
 
 
@@ -146,6 +159,16 @@ def test_a_parameter_value_takes_the_declared_numeric_type() -> None:
     assert parameter_value("[a, b]", integer).type == ParameterType.PARAMETER_STRING_ARRAY
     assert parameter_value("/x/y", ParameterType.PARAMETER_STRING).string_value == "/x/y"
     assert value_text(parameter_value("0.5", double)) == "Double value is: 0.5"
+    # a string parameter takes the text as given; an empty list fits any array
+    string = ParameterType.PARAMETER_STRING
+    assert parameter_value("5", string).string_value == "5"
+    assert parameter_value("true", string).string_value == "true"
+    empty = parameter_value("[]", ParameterType.PARAMETER_INTEGER_ARRAY)
+    assert empty.type == ParameterType.PARAMETER_INTEGER_ARRAY
+    assert list(empty.integer_array_value) == []
+    from rcl_interfaces.msg import ParameterValue
+
+    assert value_text(ParameterValue()) == "Parameter not set."
 
 
 def test_qos_mismatches_name_the_pairs_that_cannot_match() -> None:

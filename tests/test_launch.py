@@ -566,7 +566,7 @@ def test_with_adds_a_profiles_nodes_and_overrides_reach_them(capsys) -> None:
 def test_the_main_job_can_serve_itself_to_foxglove() -> None:
     import argparse
 
-    from topofold.mainjob import add_arguments, launch_command
+    from topofold.mainjob import MainJobError, add_arguments, launch_command
 
     parser = argparse.ArgumentParser()
     add_arguments(parser)
@@ -577,3 +577,12 @@ def test_the_main_job_can_serve_itself_to_foxglove() -> None:
     assert "foxglove_bridge.port:=8765" in cmd
     cmd = launch_command(parser.parse_args(["--foxglove", "9001"]), Path("bag"), 7)
     assert "foxglove_bridge.port:=9001" in cmd
+    # a port taken stops the main job before it starts, saying what to do
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        with pytest.raises(MainJobError, match=f"--foxglove {port}: the port is in use"):
+            launch_command(parser.parse_args(["--foxglove", str(port)]), Path("bag"), 7)

@@ -102,13 +102,17 @@ def _echo_beside(env: dict[str, str], *args: str) -> subprocess.Popen:
 
 def test_pub_once_reaches_an_echo_with_the_fields_given(ros_env) -> None:
     echo = _echo_beside(ros_env, "/velocity_controller/commands", "--once", "--timeout", "30")
-    # pub waits for the echo's subscription (which waits for pub's publisher) and then
-    # for the reliable message's acknowledgement
-    out = _topofold(ros_env, "topic", "pub", "/velocity_controller/commands",
-                    "std_msgs/msg/Float64MultiArray", "{data: [0, 0, 0.1, 0, 0, 0, 0]}", "-1")
-    assert out.returncode == 0, out.stderr
-    assert "publishing #1" in out.stdout
-    text, err = echo.communicate(timeout=30)
+    try:
+        # pub waits for the echo's subscription (which waits for pub's publisher) and then
+        # for the reliable message's acknowledgement
+        out = _topofold(ros_env, "topic", "pub", "/velocity_controller/commands",
+                        "std_msgs/msg/Float64MultiArray", "{data: [0, 0, 0.1, 0, 0, 0, 0]}",
+                        "-1", "--timeout", "30")
+        assert out.returncode == 0, out.stderr
+        assert "publishing #1" in out.stdout
+        text, err = echo.communicate(timeout=30)
+    finally:
+        echo.kill()
     assert echo.returncode == 0, err
     assert "data: [0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 0.0]" in text
 
@@ -120,10 +124,13 @@ def test_pub_file_sends_a_validated_topofold_message(ros_env, tmp_path) -> None:
     graph.write_text(encode(flat_jacket_graph()))
     echo = _echo_beside(ros_env, "/topofold/graph/observed", "--once", "--summary",
                         "--timeout", "30")
-    out = _topofold(ros_env, "topic", "pub", "/topofold/graph/observed", "--file", str(graph),
-                    "--once")
-    assert out.returncode == 0, out.stderr
-    text, err = echo.communicate(timeout=30)
+    try:
+        out = _topofold(ros_env, "topic", "pub", "/topofold/graph/observed", "--file",
+                        str(graph), "--once", "--timeout", "30")
+        assert out.returncode == 0, out.stderr
+        text, err = echo.communicate(timeout=30)
+    finally:
+        echo.kill()
     assert echo.returncode == 0, err
     assert "nodes=12 (vertex=6 crease=0 sleeve=6)" in text
 

@@ -58,7 +58,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     module = _load(COMMANDS[args.command][0])
     try:
-        return int(module.run(args))
+        code = int(module.run(args))
+        sys.stdout.flush()  # a closed pipe shows here, not at exit after main returned
+        return code
     except TopofoldError as err:
         print(f"topofold {args.command}: error: {err}", file=sys.stderr)
         return 1

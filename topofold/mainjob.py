@@ -104,6 +104,7 @@ def launch_command(args: argparse.Namespace, bag: Path, domain: int) -> list[str
         cmd += ["-p", "controller.open_loop:=true"]
     port = getattr(args, "foxglove", None)
     if port is not None:
+        _check_port_free(port)
         cmd += ["--with", "foxglove", "-p", f"foxglove_bridge.port:={port}"]
     if args.garment:
         cmd += ["-p", f"sim.garment:={json.dumps(args.garment)}"]
@@ -120,6 +121,23 @@ def launch_command(args: argparse.Namespace, bag: Path, domain: int) -> list[str
         _check_dynamics_weights(dynamics)
         cmd += ["-p", f"dynamics.weights_dir:={Path(dynamics).resolve()}"]
     return cmd
+
+
+def _check_port_free(port: int) -> None:
+    """MainJobError before the run when --foxglove's port cannot be served here (taken, or
+    not a port): the bridge would die at its start and take the launch with it."""
+    import socket
+
+    if not 0 < port <= 65535:
+        raise MainJobError(f"--foxglove {port}: not a TCP port (1..65535)")
+    with socket.socket() as sock:
+        # a port left in TIME_WAIT by a bridge that has gone is free to serve again
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind(("127.0.0.1", port))
+        except OSError as err:
+            raise MainJobError(f"--foxglove {port}: the port is in use ({err.strerror}); "
+                               f"another bridge? choose another port: --foxglove N") from err
 
 
 def _check_dynamics_weights(folder: str) -> None:

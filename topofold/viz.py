@@ -13,6 +13,11 @@ import re
 from dataclasses import dataclass
 
 from msgs_json import DecodeError, bundled_schema, decode
+from topofold.errors import TopofoldError
+
+
+class VizError(TopofoldError):
+    """The Foxglove server cannot start; the message says why and what to do."""
 
 
 @dataclass(frozen=True)
@@ -75,9 +80,14 @@ class FoxgloveSink:
         import foxglove
 
         self._fg = foxglove
-        self.server = foxglove.start_server(
-            name=name, host=host, port=port,
-            capabilities=[foxglove.Capability.Time, foxglove.Capability.ConnectionGraph])
+        try:
+            self.server = foxglove.start_server(
+                name=name, host=host, port=port,
+                capabilities=[foxglove.Capability.Time, foxglove.Capability.ConnectionGraph])
+        except RuntimeError as err:  # the port is taken, or the host is not this machine's
+            raise VizError(f"cannot serve Foxglove on {host}:{port}: {err} (another bridge "
+                           f"on that port? choose another: -p foxglove_bridge.port:=N, or "
+                           f"fold --foxglove N)") from err
         self.channels: dict[str, object] = {}
 
     @property

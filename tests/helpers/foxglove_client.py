@@ -25,8 +25,8 @@ async def _connect(port: int, timeout_s: float):
             await asyncio.sleep(0.1)
 
 
-async def _collect(port: int, topics: list[str], per_topic: int, timeout_s: float
-                   ) -> tuple[dict, dict, list[int]]:
+async def _collect(port: int, topics: list[str], per_topic: int, timeout_s: float,
+                   graph_shows: str = "") -> tuple[dict, dict, list[int], dict]:
     ws = await _connect(port, timeout_s)
     async with ws:
         deadline = time.monotonic() + timeout_s
@@ -46,17 +46,29 @@ async def _collect(port: int, topics: list[str], per_topic: int, timeout_s: floa
         await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
             {"id": i, "channelId": by_topic[t]["id"]} for i, t in subs.items()]}))
         got: dict[str, list[tuple[int, bytes]]] = {t: [] for t in topics}
-        while min(len(v) for v in got.values()) < per_topic:
+        if graph_shows:
+            await ws.send(json.dumps({"op": "subscribeConnectionGraph"}))
+        published: set[str] = set()
+        while (min(len(v) for v in got.values()) < per_topic
+               or (graph_shows and graph_shows not in published)):
             m = await asyncio.wait_for(ws.recv(), deadline - time.monotonic())
-            if isinstance(m, bytes) and m[0] == 1:  # messageData: sub id, log time, payload
+            if isinstance(m, str):
+                body = json.loads(m)
+                if body.get("op") == "connectionGraphUpdate":
+                    published |= {t["name"] for t in body.get("publishedTopics", [])}
+                elif body.get("op") == "advertise":
+                    channels.update({c["id"]: c for c in body["channels"]})
+            elif m[0] == 1:  # messageData: sub id, log time, payload
                 sid, log_time = struct.unpack_from("<IQ", m, 1)
                 got[subs[sid]].append((log_time, m[13:]))
-            elif isinstance(m, bytes) and m[0] == 2:  # time
+            elif m[0] == 2:  # time
                 times.append(struct.unpack_from("<Q", m, 1)[0])
-        return by_topic, got, times
+        return by_topic, got, times, {c["topic"]: c for c in channels.values()}
 
 
-def collect(port: int, topics: list[str], per_topic: int = 2, timeout_s: float = 30.0
-            ) -> tuple[dict, dict, list[int]]:
-    """(channel advertisement by topic, [(log time, payload)] by topic, server times)."""
-    return asyncio.run(_collect(port, topics, per_topic, timeout_s))
+def collect(port: int, topics: list[str], per_topic: int = 2, timeout_s: float = 30.0,
+            graph_shows: str = "") -> tuple[dict, dict, list[int], dict]:
+    """(channel advertisement by topic, [(log time, payload)] by topic, server times, every
+    channel advertised by the end, by topic); with ``graph_shows``, also until the server's
+    connection graph lists that topic as published."""
+    return asyncio.run(_collect(port, topics, per_topic, timeout_s, graph_shows))

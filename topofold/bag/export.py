@@ -74,12 +74,18 @@ def plain(value: Any) -> Any:
 def image_array(msg: Any) -> np.ndarray:
     """A sensor_msgs/Image as an array cv2.imwrite takes (BGR, gray or 16-bit depth in mm);
     BagError for an encoding it does not know."""
-    h, w, enc = int(msg.height), int(msg.width), str(msg.encoding)
+    h, w, enc, step = int(msg.height), int(msg.width), str(msg.encoding), int(msg.step)
     data = np.asarray(msg.data, dtype=np.uint8)
+    if h <= 0 or w <= 0 or data.size < h * step:
+        raise BagError(f"image {w}x{h} (step {step}) holds {data.size} bytes, fewer than its "
+                       f"size says")
+    data = data[:h * step]
     channels = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8UC1": 1}
     if enc in channels:
         c = channels[enc]
-        rows = data.reshape(h, int(msg.step))[:, :w * c]
+        if step < w * c:
+            raise BagError(f"image row step {step} is shorter than {w} pixels of {enc}")
+        rows = data.reshape(h, step)[:, :w * c]
         img = rows.reshape(h, w, c) if c > 1 else rows.reshape(h, w)
         if enc.startswith("rgb"):
             return np.ascontiguousarray(img[..., [2, 1, 0]])
@@ -87,7 +93,9 @@ def image_array(msg: Any) -> np.ndarray:
     if enc in ("32FC1", "16UC1", "mono16"):
         dtype = np.dtype(np.float32 if enc == "32FC1" else np.uint16)
         dtype = dtype.newbyteorder(">" if msg.is_bigendian else "<")
-        rows = data.reshape(h, int(msg.step))[:, :w * dtype.itemsize]
+        if step < w * dtype.itemsize:
+            raise BagError(f"image row step {step} is shorter than {w} pixels of {enc}")
+        rows = data.reshape(h, step)[:, :w * dtype.itemsize]
         img = np.frombuffer(rows.tobytes(), dtype=dtype).reshape(h, w)
         if enc == "32FC1":  # metres -> millimetres; no return (inf, nan) -> 0
             mm = np.where(np.isfinite(img), img * 1000.0, 0.0)
@@ -208,13 +216,22 @@ def export(bag: Path, out: Path, cfg: ExportConfig | None = None,
     out.mkdir(parents=True)
     writers = {t.name: _Topic(out, t.name, t.type, cfg) for t in chosen}
     total = sum(t.message_count for t in chosen)
-    with tqdm(total=total, desc=f"export {bag.name}", unit="msg", disable=not progress) as bar:
-        for m in reader.messages(list(writers), start_ns=start_ns):
-            bar.update()
-            if end_ns is not None and m.log_time_ns > end_ns:
-                continue
-            writers[m.topic].add(store, m.log_time_ns, m.data)
-    report = {name: w.close() for name, w in writers.items()}
+    try:
+        with tqdm(total=total, desc=f"export {bag.name}", unit="msg",
+                  disable=not progress) as bar:
+            for m in reader.messages(list(writers), start_ns=start_ns):
+                bar.update()
+                if end_ns is not None and m.log_time_ns > end_ns:
+                    continue
+                try:
+                    writers[m.topic].add(store, m.log_time_ns, m.data)
+                except (ValueError, TypeError, KeyError, IndexError) as err:
+                    raise BagError(f"{m.topic}: a message at {m.log_time_ns} ns does not "
+                                   f"deserialise as {writers[m.topic].type} ({err}); the "
+                                   f"export so far is in {out}: remove it to try again") \
+                        from err
+    finally:
+        report = {name: w.close() for name, w in writers.items()}
     if unknown:
         report.update({name: {"type": known[name].type, "kind": "none", "written": 0,
                               "skipped": {"no message definition in the type store": 1}}

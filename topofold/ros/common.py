@@ -78,42 +78,54 @@ def is_hidden(qualified: str) -> bool:
     return qualified.rsplit("/", 1)[-1].startswith(HIDDEN_PREFIX)
 
 
-def endpoints_known(node: Node) -> bool:
-    """Whether discovery has brought at least one endpoint of every node ``node`` knows: a
-    node's name comes before its publishers and subscriptions (every rclpy node has some,
-    /rosout at least), and a listing made in between would miss them."""
+# A node seen this long without any endpoint is taken to have none (a bag recorder before its
+# first subscription: no /rosout, no parameter services)
+ENDPOINT_GRACE_S = 2.0
+
+
+def nodes_without_endpoints(node: Node) -> set[tuple[str, str]]:
+    """The (name, namespace) of the nodes ``node`` knows but none of whose publishers and
+    subscriptions discovery has brought yet: a node's name comes before its endpoints (every
+    rclpy node has some, /rosout at least, unless it turns them off), and a listing made in
+    between would miss them."""
     me = (node.get_name(), node.get_namespace())
+    waiting = set()
     for name, ns in node.get_node_names_and_namespaces():
         if (name, ns) == me:
             continue
         try:
             if not (node.get_publisher_names_and_types_by_node(name, ns)
                     or node.get_subscriber_names_and_types_by_node(name, ns)):
-                return False
+                waiting.add((name, ns))
         except Exception:  # gone between the two queries
-            return False
-    return True
+            waiting.add((name, ns))
+    return waiting
 
 
 def settle(node: Node, wait_s: float, snapshot: Callable[[], Any],
            ready: Callable[[Any], bool] = lambda _: True) -> Any:
     """Spin ``node`` until ``snapshot()`` has been unchanged for DISCOVERY_SETTLE_S, at least
-    DISCOVERY_MIN_S (at most ``wait_s``) passed, another node is known, the endpoints of
-    every node known have come (:func:`endpoints_known`) and ``ready`` holds for it; what it
-    last returned (also when ``wait_s`` runs out)."""
+    DISCOVERY_MIN_S (at most ``wait_s``) passed, another node is known, every node known has
+    shown an endpoint or been seen without one for ENDPOINT_GRACE_S
+    (:func:`nodes_without_endpoints`), and ``ready`` holds for it; what it last returned
+    (also when ``wait_s`` runs out)."""
     start = time.monotonic()
     deadline = start + max(wait_s, 0.0)
     earliest = start + min(DISCOVERY_MIN_S, wait_s)
     last = snapshot()
     stable_since = start
+    bare_since: dict[tuple[str, str], float] = {}
     while time.monotonic() < deadline:
         rclpy.spin_once(node, timeout_sec=0.05)
         now = snapshot()
         t = time.monotonic()
+        bare = nodes_without_endpoints(node)
+        bare_since = {n: bare_since.get(n, t) for n in bare}
         if now != last:
             last, stable_since = now, t
         elif (t >= earliest and t - stable_since >= DISCOVERY_SETTLE_S
-              and len(node.get_node_names()) > 1 and ready(now) and endpoints_known(node)):
+              and len(node.get_node_names()) > 1 and ready(now)
+              and all(t - since >= ENDPOINT_GRACE_S for since in bare_since.values())):
             break
     return last
 

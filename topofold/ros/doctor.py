@@ -143,17 +143,24 @@ def check_dds(timeout_s: float = DDS_TIMEOUT_S) -> Check:
     topic = f"/topofold_doctor_{os.getpid()}"
     child = subprocess.Popen([sys.executable, "-c", _TALKER, topic, str(timeout_s + 2)],
                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    from rclpy.executors import SingleThreadedExecutor
+
     heard: list[float] = []
     start = time.monotonic()
-    rclpy.init()
+    context = rclpy.Context()  # its own: the process may have another one running
     try:
-        node = rclpy.create_node("_topofold_doctor", start_parameter_services=False)
+        rclpy.init(context=context)
+        node = rclpy.create_node("_topofold_doctor", context=context,
+                                 start_parameter_services=False)
         node.create_subscription(String, topic, lambda _m: heard.append(time.monotonic()), 10)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
         while not heard and time.monotonic() - start < timeout_s and child.poll() is None:
-            rclpy.spin_once(node, timeout_sec=0.05)
+            executor.spin_once(timeout_sec=0.05)
+        executor.shutdown()
         node.destroy_node()
     finally:
-        rclpy.try_shutdown()
+        rclpy.try_shutdown(context=context)
         died = child.poll()  # before it was told to stop: the publisher itself failed
         child.terminate()
         try:
@@ -296,7 +303,12 @@ def run(args: argparse.Namespace) -> int:
 
         raise TopofoldError(f"no check called {', '.join(unknown)} (checks: "
                             f"{', '.join(CHECKS)})")
-    checks = run_checks([n for n in CHECKS if n not in args.skip])
+    names = [n for n in CHECKS if n not in args.skip]
+    if not names:
+        from topofold.errors import TopofoldError
+
+        raise TopofoldError("every check is skipped: nothing to say")
+    checks = run_checks(names)
     failed = any(c.status == FAIL for c in checks)
     if args.json:
         print(json.dumps({"ok": not failed, "checks": [asdict(c) for c in checks]}, indent=2))

@@ -20,6 +20,7 @@ Counts go to ``/diagnostics`` every second.
 
 from __future__ import annotations
 
+import sys
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -35,7 +36,7 @@ from topofold.ros.common import (
     resolve_msg_type,
     run_node,
 )
-from topofold.viz import FoxgloveBridgeConfig, FoxgloveSink, RateGate, payload_schema
+from topofold.viz import FoxgloveBridgeConfig, FoxgloveSink, RateGate, VizError, payload_schema
 
 NODE_NAME = "foxglove_bridge"
 JSON_TYPE = "std_msgs/msg/String"
@@ -58,6 +59,7 @@ class FoxgloveBridge(Node):
         self._counts = {"forwarded": 0, "dropped_invalid": 0, "dropped_rate": 0,
                         "dropped_before_clock": 0, "topics": 0}
         self._last_reason = ""
+        self._noted: set[str] = set()
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_timer(cfg.discovery_period_s, self._discover)
         self.create_timer(1.0, self._publish_diagnostics)
@@ -155,8 +157,11 @@ class FoxgloveBridge(Node):
     # --- reporting -----------------------------------------------------------------------
 
     def _note(self, reason: str) -> None:
+        """Log each distinct reason once (the counts go on in /diagnostics)."""
         self._last_reason = reason
-        self.get_logger().warning(reason, throttle_duration_sec=5.0)
+        if reason not in self._noted:
+            self._noted.add(reason)
+            self.get_logger().warning(reason)
 
     def _publish_diagnostics(self) -> None:
         status = DiagnosticStatus(name=NODE_NAME, hardware_id="topofold",
@@ -175,7 +180,11 @@ class FoxgloveBridge(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    run_node(FoxgloveBridge, args)
+    try:
+        run_node(FoxgloveBridge, args)
+    except (VizError, ValueError) as err:  # a port taken, a bad parameter: one line, exit 1
+        print(f"[foxglove_bridge] error: {err}", file=sys.stderr, flush=True)
+        sys.exit(1)
 
 
 if __name__ == "__main__":

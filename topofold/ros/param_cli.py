@@ -111,12 +111,11 @@ class ParameterClient:
         """The values of ``names``; RosToolError for a name the node does not have."""
         values = list(self.call(GetParameters, "get_parameters",
                                 GetParameters.Request(names=names)).values)
-        if len(values) == len(names):
-            missing = [n for n, v in zip(names, values, strict=True)
-                       if v.type == ParameterType.PARAMETER_NOT_SET]
-        else:  # rclpy answers a request with an undeclared name with no values at all
-            known = set(self.names())
-            missing = [n for n in names if n not in known]
+        # rclpy answers a request with an undeclared name with no values at all; a declared
+        # parameter may hold no value (NOT_SET), which is no reason to refuse it
+        known = set(self.names()) if len(values) != len(names) or any(
+            v.type == ParameterType.PARAMETER_NOT_SET for v in values) else set(names)
+        missing = [n for n in names if n not in known]
         if missing:
             raise RosToolError(f"{self.target} has no parameter {', '.join(missing)} "
                                f"(see `topofold param list {self.target}`)")
@@ -135,6 +134,8 @@ class ParameterClient:
 
 def value_text(value: ParameterValue) -> str:
     """``ros2 param get``'s line for a value."""
+    if value.type == ParameterType.PARAMETER_NOT_SET:
+        return "Parameter not set."
     words = TYPE_WORDS.get(value.type, ("Value is",))[0]
     return f"{words}: {parameter_value_to_python(value)}"
 
@@ -151,9 +152,21 @@ def parameter_value(text: str, declared: int) -> ParameterValue:
     if declared == ParameterType.PARAMETER_DOUBLE and isinstance(value, number) \
             and not isinstance(value, bool):
         return ParameterValue(type=declared, double_value=float(value))
-    if isinstance(value, list) and declared == ParameterType.PARAMETER_DOUBLE_ARRAY and all(
-            isinstance(v, number) and not isinstance(v, bool) for v in value):
-        return ParameterValue(type=declared, double_array_value=[float(v) for v in value])
+    if declared == ParameterType.PARAMETER_STRING and not isinstance(value, list | dict):
+        # a string parameter takes the text as given ("5", "true" and "" included)
+        return ParameterValue(type=declared, string_value=value if isinstance(value, str)
+                              else text)
+    arrays = {ParameterType.PARAMETER_BOOL_ARRAY: ("bool_array_value", bool),
+              ParameterType.PARAMETER_INTEGER_ARRAY: ("integer_array_value", int),
+              ParameterType.PARAMETER_DOUBLE_ARRAY: ("double_array_value", float),
+              ParameterType.PARAMETER_STRING_ARRAY: ("string_array_value", str)}
+    if isinstance(value, list) and declared in arrays:
+        field, kind = arrays[declared]
+        if kind is float and all(isinstance(v, number) and not isinstance(v, bool)
+                                 for v in value):
+            return ParameterValue(type=declared, double_array_value=[float(v) for v in value])
+        if all(type(v) is kind for v in value):  # an empty list included
+            return ParameterValue(type=declared, **{field: value})
     return _python_value(value, text)
 
 

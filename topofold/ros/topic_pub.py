@@ -62,7 +62,7 @@ def checked(msg_class: type) -> Any:
     a number nobody sent."""
     try:
         return msg_class(check_fields=True)
-    except TypeError:  # a class generated before the option
+    except (TypeError, AssertionError):  # a class generated before the option
         return msg_class()
 
 
@@ -125,10 +125,12 @@ def build_message(args: argparse.Namespace) -> tuple[type, Any, str]:
 
 
 def run_pub(node: Node, args: argparse.Namespace) -> int:
-    msg_class, msg, what = build_message(args)
-    times = 1 if args.once else args.times
+    if args.times < 0:
+        raise RosToolError(f"--times must be >= 0 (0: until Ctrl-C), got {args.times}")
     if not args.rate > 0:
         raise RosToolError(f"--rate must be > 0, got {args.rate:g}")
+    msg_class, msg, what = build_message(args)
+    times = 1 if args.once else args.times
     qos = QoSProfile(
         history=HistoryPolicy.KEEP_LAST, depth=args.qos_depth,
         reliability=ReliabilityPolicy[args.qos_reliability.upper()],
@@ -158,6 +160,8 @@ def run_pub(node: Node, args: argparse.Namespace) -> int:
         while time.monotonic() < next_t:
             rclpy.spin_once(node, timeout_sec=max(0.0, next_t - time.monotonic()))
     # a reliable message is delivered before the publisher goes
-    if qos.reliability == ReliabilityPolicy.RELIABLE:
-        pub.wait_for_all_acked(rclpy.duration.Duration(seconds=args.timeout))
+    if qos.reliability == ReliabilityPolicy.RELIABLE and pub.get_subscription_count() and \
+            not pub.wait_for_all_acked(rclpy.duration.Duration(seconds=args.timeout)):
+        raise RosToolError(f"the subscriptions of {args.topic} did not acknowledge every "
+                           f"message within {args.timeout:g} s; some may be lost")
     return 0
