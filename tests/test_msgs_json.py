@@ -311,3 +311,18 @@ def test_a_bundled_schema_stands_alone_and_judges_as_the_schemas_do(name: str) -
     assert not alone.is_valid({**body, "stamp_ns": -1})
     with pytest.raises(DecodeError, match="unknown schema"):
         bundled_schema("topofold/Nothing")
+
+
+@pytest.mark.parametrize("name", sorted(EXAMPLES))
+def test_check_judges_the_schema_as_decode_does_without_building(name: str) -> None:
+    from msgs_json import check
+
+    msg = EXAMPLES[name]
+    text = encode(msg)
+    assert check(text) is type(msg)
+    body = to_dict(msg)
+    for bad in ({**body, "version": 99}, {**body, "stamp_ns": -1}, {**body, "schema": "x"}):
+        with pytest.raises(DecodeError):
+            check(json.dumps(bad))
+    with pytest.raises(DecodeError, match="not valid JSON"):
+        check("{")

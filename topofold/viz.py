@@ -12,7 +12,7 @@ import json
 import re
 from dataclasses import dataclass
 
-from msgs_json import DecodeError, bundled_schema, decode
+from msgs_json import DecodeError, bundled_schema, check
 from topofold.errors import TopofoldError
 
 
@@ -51,9 +51,10 @@ class FoxgloveBridgeConfig:
 
 
 def payload_schema(text: str) -> str | None:
-    """The msgs_json schema ``text`` validates as (``topofold/TopoGraph``), else None."""
+    """The msgs_json schema ``text`` validates against (``topofold/TopoGraph``), else None.
+    The bridge forwards payloads, so they are checked, not built (``msgs_json.check``)."""
     try:
-        return decode(text).SCHEMA
+        return check(text).SCHEMA
     except DecodeError:
         return None
 

@@ -9,8 +9,9 @@ Foxglove, "Open connection", ``ws://localhost:8765``.
   Foxglove's Image, 3D and Plot panels.
 - A ``std_msgs/String`` topic whose first message is a msgs_json payload becomes a JSON
   channel of that message's schema, so its fields can be plotted
-  (``/topofold/graph.nodes[0].p[0]``); a later payload that does not validate as that schema
-  is dropped and counted, never forwarded as what it is not.
+  (``/topofold/graph.nodes[0].p[0]``); a later payload that does not pass that schema
+  (``msgs_json.check``: checked, not built) is dropped and counted, never forwarded as what
+  it is not.
 - ``/clock`` is the server's time; messages are stamped with the node's clock (sim time
   under ``use_sim_time``, and then nothing is forwarded before the first ``/clock``).
 - Which node publishes and subscribes what goes to Foxglove's Topic Graph panel.
@@ -30,6 +31,7 @@ from std_msgs.msg import String
 
 from topofold.bag.msgdefs import message_definition
 from topofold.ros.common import (
+    JSON_TYPE,
     declare_config,
     matching_qos,
     qualified_name,
@@ -39,7 +41,6 @@ from topofold.ros.common import (
 from topofold.viz import FoxgloveBridgeConfig, FoxgloveSink, RateGate, VizError, payload_schema
 
 NODE_NAME = "foxglove_bridge"
-JSON_TYPE = "std_msgs/msg/String"
 CLOCK_TOPIC = "/clock"
 
 

@@ -18,7 +18,7 @@ import yaml
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import DescribeParameters, GetParameters, ListParameters, SetParameters
 from rclpy.node import Node
-from rclpy.parameter import parameter_value_to_python
+from rclpy.parameter import get_parameter_value, parameter_value_to_python
 
 from topofold.ros.common import (
     DISCOVERY_MAX_S,
@@ -167,27 +167,9 @@ def parameter_value(text: str, declared: int) -> ParameterValue:
             return ParameterValue(type=declared, double_array_value=[float(v) for v in value])
         if all(type(v) is kind for v in value):  # an empty list included
             return ParameterValue(type=declared, **{field: value})
-    return _python_value(value, text)
-
-
-def _python_value(value: Any, text: str) -> ParameterValue:
-    """A ParameterValue of the type a YAML value has (ros2 param's rule)."""
-    if isinstance(value, bool):
-        return ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=value)
-    if isinstance(value, int):
-        return ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=value)
-    if isinstance(value, float):
-        return ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
-    if isinstance(value, list) and value:
-        for kind, field, check in (
-                (ParameterType.PARAMETER_BOOL_ARRAY, "bool_array_value", bool),
-                (ParameterType.PARAMETER_INTEGER_ARRAY, "integer_array_value", int),
-                (ParameterType.PARAMETER_DOUBLE_ARRAY, "double_array_value", float),
-                (ParameterType.PARAMETER_STRING_ARRAY, "string_array_value", str)):
-            if all(type(v) is check for v in value):
-                return ParameterValue(type=kind, **{field: value})
-    return ParameterValue(type=ParameterType.PARAMETER_STRING,
-                          string_value=value if isinstance(value, str) else text)
+    if isinstance(value, dict):  # no parameter type holds a mapping: the node refuses it
+        return ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=text)
+    return get_parameter_value(text)  # the type YAML gives it, as ros2 param does
 
 
 def _list(client: ParameterClient, args: argparse.Namespace) -> int:
