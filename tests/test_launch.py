@@ -309,8 +309,17 @@ def test_overrides_parse_yaml_and_replace_parameters() -> None:
     assert dict(profile.node("listener").parameters) == {"exit_after": 3}
 
 
+def test_a_star_override_sets_the_parameter_on_every_node_that_names_it() -> None:
+    profile = with_overrides(load_profile("perception", ROS_WS),
+                             ["*.calibration:=cam.yaml", "extractor.calibration:=other.yaml"])
+    calibrations = {spec.name: spec.parameters.get("calibration") for spec in profile.nodes}
+    assert calibrations == {"camera_bridge": "cam.yaml", "extractor": "other.yaml",
+                            "tracker": "cam.yaml", "dynamics": None}
+
+
 @pytest.mark.parametrize(("override", "expected"), [
     ("nobody.rate_hz:=1", "node 'nobody' is not in profile talk_listen"),
+    ("*.calibration:=x.yaml", "no node of profile talk_listen names the parameter"),
     ("talker.rate_hz=1", "expected NODE.PARAM:=VALUE"),
     ("rate_hz:=1", "expected NODE.PARAM:=VALUE"),
     ("talker.x:={a: 1}", "a parameter is a bool, int, float, string or a list"),

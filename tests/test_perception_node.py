@@ -52,7 +52,7 @@ def test_bridge_extractor_tracker_flow(ros_env, sim_frame, tmp_path) -> None:
     calib.write_text(calibration_yaml(CameraModel.from_sim(CameraConfig())))
     launch = subprocess.Popen(
         [sys.executable, "-m", "topofold.cli", "launch", "perception",
-         "-p", f"camera_bridge.source:={folder}", "-p", f"camera_bridge.calibration:={calib}",
+         "-p", f"camera_bridge.source:={folder}", "-p", f"*.calibration:={calib}",
          "-p", "camera_bridge.loop:=true", "-p", "camera_bridge.rate_hz:=15.0",
          "-p", "extractor.perception:=truth"], env=ros_env, start_new_session=True)
     rclpy.init()

@@ -15,7 +15,7 @@ optional ``table_pose`` that the graph's 3D needs: ``R_cam_table`` (9 numbers, r
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -45,6 +45,27 @@ class Calibration:
     P: np.ndarray  # [3, 4]
     R_cam_table: np.ndarray | None = None
     t_cam_table: np.ndarray | None = None
+    name: str = "camera"
+
+    def to_yaml(self) -> str:
+        """This calibration as the YAML ``load_calibration`` reads (see the module docstring)."""
+        def matrix(a: np.ndarray) -> dict:
+            a = np.atleast_2d(np.asarray(a, dtype=float))
+            return {"rows": a.shape[0], "cols": a.shape[1], "data": a.ravel().tolist()}
+
+        doc = {
+            "image_width": self.width, "image_height": self.height, "camera_name": self.name,
+            "camera_matrix": matrix(self.K),
+            "distortion_model": self.distortion_model,
+            "distortion_coefficients": matrix(self.D),
+            "rectification_matrix": matrix(self.R),
+            "projection_matrix": matrix(self.P),
+        }
+        if self.R_cam_table is not None and self.t_cam_table is not None:
+            doc["table_pose"] = {
+                "R_cam_table": np.asarray(self.R_cam_table, float).ravel().tolist(),
+                "t_cam_table": np.asarray(self.t_cam_table, float).ravel().tolist()}
+        return yaml.safe_dump(doc, sort_keys=False)
 
     def camera_model(self) -> CameraModel:
         """The CameraModel of this calibration (needs the YAML's ``table_pose``)."""
@@ -93,24 +114,41 @@ def load_calibration(path: str | Path) -> Calibration:
         R_t = _matrix(pose, "R_cam_table", (3, 3), path)
         t_t = _matrix(pose, "t_cam_table", (3,), path)
     return Calibration(width, height, K, str(doc.get("distortion_model", "plumb_bob")), D, R,
-                       P, R_t, t_t)
+                       P, R_t, t_t, str(doc.get("camera_name", "camera")))
+
+
+def table_pose_setting(calibration: str, R_cam_table: Sequence[float],
+                       t_cam_table: Sequence[float],
+                       defaults: tuple[Sequence[float], Sequence[float]]
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """The table pose (R [3, 3], t [3]) a node runs with: the ``table_pose`` of the calibration
+    YAML ``calibration`` when one is named, else ``R_cam_table`` (9 numbers, row-major) and
+    ``t_cam_table`` (3). Naming both a calibration and a pose other than ``defaults`` is an
+    error: one of them would be ignored."""
+    R = np.asarray(R_cam_table, float)
+    t = np.asarray(t_cam_table, float)
+    if R.size != 9 or t.size != 3:
+        raise BridgeError(f"R_cam_table needs 9 numbers and t_cam_table 3, got {R.size} and "
+                          f"{t.size}")
+    if not calibration:
+        return R.reshape(3, 3), t
+    if not (np.array_equal(R.ravel(), np.asarray(defaults[0], float).ravel())
+            and np.array_equal(t, np.asarray(defaults[1], float))):
+        raise BridgeError(f"both calibration ({calibration}) and R_cam_table/t_cam_table are "
+                          f"set: give the table pose once")
+    calib = load_calibration(calibration)
+    if calib.R_cam_table is None or calib.t_cam_table is None:
+        raise BridgeError(f"{calibration} has no table_pose: run topofold calibrate table "
+                          f"with the board lying on the table")
+    return calib.R_cam_table, calib.t_cam_table
 
 
 def calibration_yaml(camera: CameraModel, name: str = "camera") -> str:
     """The calibration YAML of a CameraModel (e.g. the sim's camera), distortion-free."""
     K = np.asarray(camera.K, dtype=float)
-    doc = {
-        "image_width": camera.width, "image_height": camera.height, "camera_name": name,
-        "camera_matrix": {"rows": 3, "cols": 3, "data": K.ravel().tolist()},
-        "distortion_model": "plumb_bob",
-        "distortion_coefficients": {"rows": 1, "cols": 5, "data": [0.0] * 5},
-        "rectification_matrix": {"rows": 3, "cols": 3, "data": np.eye(3).ravel().tolist()},
-        "projection_matrix": {"rows": 3, "cols": 4,
-                              "data": np.c_[K, np.zeros(3)].ravel().tolist()},
-        "table_pose": {"R_cam_table": np.asarray(camera.R_cam_table).ravel().tolist(),
-                       "t_cam_table": np.asarray(camera.t_cam_table).ravel().tolist()},
-    }
-    return yaml.safe_dump(doc, sort_keys=False)
+    return Calibration(camera.width, camera.height, K, "plumb_bob", np.zeros(5), np.eye(3),
+                       np.c_[K, np.zeros(3)], np.asarray(camera.R_cam_table, float),
+                       np.asarray(camera.t_cam_table, float), name).to_yaml()
 
 
 class FrameSource:

@@ -60,7 +60,9 @@ from topofold_perception.bridge import (
     decode_image,
     fit_to_calibration,
     load_calibration,
+    table_pose_setting,
 )
+from topofold_perception.calibrate import Rectifier, has_distortion
 from topofold_perception.schedule import ExtractionSchedule, InExtractorOrder
 from topofold_perception.tracker import NodeTracker, TrackerConfig
 from topofold_perception.types import CameraModel, PerceptionOutput
@@ -142,12 +144,14 @@ class _PerceptionNode(Node):
         self.get_logger().warning(reason, throttle_duration_sec=1.0)
 
     def _table_pose(self, cfg) -> tuple[np.ndarray, np.ndarray]:
-        R = np.asarray(cfg.R_cam_table, float)
-        t = np.asarray(cfg.t_cam_table, float)
-        if R.size != 9 or t.size != 3:
-            raise ValueError(f"R_cam_table needs 9 numbers and t_cam_table 3, got {R.size} "
-                             f"and {t.size}")
-        return R.reshape(3, 3), t
+        try:
+            R, t = table_pose_setting(cfg.calibration, cfg.R_cam_table, cfg.t_cam_table,
+                                      (SIM_R_CAM_TABLE, SIM_T_CAM_TABLE))
+        except BridgeError as err:
+            raise ValueError(str(err)) from err
+        if cfg.calibration:
+            self.get_logger().info(f"table pose from {cfg.calibration}")
+        return R, t
 
     def _on_info(self, msg: CameraInfo) -> None:
         K = np.asarray(msg.k, float).reshape(3, 3)
@@ -230,6 +234,9 @@ class ExtractorNodeConfig:
     # is what `bench fold` and the in-process run use (0 = torch's default)
     threads: int = 1
     publish_debug: bool = True
+    # the table pose: a calibration YAML's table_pose (topofold calibrate table), or else
+    # R_cam_table and t_cam_table (p_cam = R p_table + t; the defaults are the sim's camera)
+    calibration: str = ""
     R_cam_table: tuple[float, ...] = SIM_R_CAM_TABLE
     t_cam_table: tuple[float, ...] = SIM_T_CAM_TABLE
     fabric_thickness_m: float = AssemblyConfig.fabric_thickness_m
@@ -514,6 +521,9 @@ class TrackerNodeConfig:
     # frame. Off, a graph seeds the tracker whenever it arrives.
     wait_for_extractor: bool = False
     extractor_wait_s: float = 5.0
+    # the table pose: a calibration YAML's table_pose (topofold calibrate table), or else
+    # R_cam_table and t_cam_table (p_cam = R p_table + t; the defaults are the sim's camera)
+    calibration: str = ""
     R_cam_table: tuple[float, ...] = SIM_R_CAM_TABLE
     t_cam_table: tuple[float, ...] = SIM_T_CAM_TABLE
 
@@ -646,6 +656,12 @@ class BridgeNodeConfig:
     calibration: str = ""  # a camera_calibration YAML (see bridge.py)
     rate_hz: float = 30.0  # publishing rate (a video's own rate when 0)
     loop: bool = False  # start the folder or video over at its end
+    # a calibration with lens distortion: publish each frame remapped to an ideal pinhole
+    # (calibrate.Rectifier, as image_proc rectifies) and camera_info without distortion, since
+    # the network and the graph's 3D take the image as a pinhole's. Off: the raw frames and
+    # the YAML's camera_info as they are (a warning then says the distortion is not undone)
+    rectify: bool = True
+    rectify_alpha: float = 0.0  # 0: only pixels that see the scene (no black borders); 1: all
 
 
 class CameraBridgeNode(_PerceptionNode):
@@ -658,6 +674,16 @@ class CameraBridgeNode(_PerceptionNode):
             raise ValueError("camera_bridge needs -p source:=FOLDER|VIDEO|/dev/videoN and "
                              "-p calibration:=CAMERA.yaml")
         self._calib = load_calibration(cfg.calibration)
+        self._rectifier = None
+        if has_distortion(self._calib):
+            if cfg.rectify:
+                self._rectifier = Rectifier(self._calib, float(cfg.rectify_alpha))
+                self._calib = self._rectifier.rectified
+                self.get_logger().info(f"rectifying the frames (fx {self._calib.K[0, 0]:.1f} "
+                                       f"px after)")
+            else:
+                self.get_logger().warning("the calibration has lens distortion and rectify is "
+                                          "off: the extractor takes the frames as a pinhole's")
         self._source = FrameSource.open(cfg.source, loop=bool(cfg.loop))
         rate = float(cfg.rate_hz) or (self._source.rate_hz or 30.0)
         reliable = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
@@ -674,6 +700,8 @@ class CameraBridgeNode(_PerceptionNode):
             frame = self._source.read()
             if frame is not None:
                 frame = fit_to_calibration(frame, self._calib)
+                if self._rectifier is not None:
+                    frame = self._rectifier(frame)
         except BridgeError as err:
             self._drop("dropped_images", f"skipped a frame: {err}")
             return

@@ -46,7 +46,7 @@ DEFAULT_RESPAWN_DELAY_S = 1.0
 _NODE_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _MODULE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*$")
 _PARAM_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*$")
-_OVERRIDE = re.compile(r"^(?P<node>[A-Za-z_][A-Za-z0-9_]*)\.(?P<param>[^:=]+):=(?P<value>.*)$")
+_OVERRIDE = re.compile(r"^(?P<node>[A-Za-z_][A-Za-z0-9_]*|\*)\.(?P<param>[^:=]+):=(?P<value>.*)$")
 _ENV_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
 _PROFILE_KEYS = frozenset({"description", "nodes", "replay"})
@@ -377,10 +377,21 @@ def parse_override(text: str) -> tuple[str, str, ParamValue]:
 
 
 def with_overrides(profile: LaunchProfile, overrides: Sequence[str]) -> LaunchProfile:
-    """A copy of ``profile`` with ``NODE.PARAM:=VALUE`` overrides set (later ones win)."""
+    """A copy of ``profile`` with ``NODE.PARAM:=VALUE`` overrides set (later ones win).
+    ``*.PARAM:=VALUE`` sets PARAM on every node whose profile entry names it (e.g. one
+    camera calibration for the bridge, the extractor and the tracker)."""
     nodes = {spec.name: spec for spec in profile.nodes}
     for text in overrides:
         node_name, param, value = parse_override(text)
+        if node_name == "*":
+            named = [name for name, spec in nodes.items() if param in spec.parameters]
+            if not named:
+                raise LaunchError(f"-p {text}: no node of profile {profile.name} names the "
+                                  f"parameter {param!r}; give NODE.{param}:=VALUE instead")
+            for name in named:
+                nodes[name] = replace(nodes[name], parameters=_frozen(
+                    {**nodes[name].parameters, param: value}))
+            continue
         spec = nodes.get(node_name)
         if spec is None:
             raise LaunchError(f"-p {text}: node {node_name!r} is not in profile {profile.name} "

@@ -1,0 +1,377 @@
+"""Camera calibration (topofold_perception.calibrate, ``topofold calibrate``) on synthetic views
+whose truth is known: a lens and a mounted camera are chosen, the board is rendered through
+them (tests/helpers/board_views.py), and the calibration must give them back."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from tests.helpers.board_views import random_views, render_view, rotation
+from topofold.cli import main
+from topofold_perception.bridge import (
+    BridgeError,
+    Calibration,
+    load_calibration,
+    table_pose_setting,
+)
+from topofold_perception.calibrate import (
+    BoardConfig,
+    BoardPlacement,
+    CalibrationError,
+    Rectifier,
+    board_corners_on_table,
+    calibrate_intrinsics,
+    detect_board,
+    project_table_points,
+    table_pose,
+    with_table_pose,
+)
+from topofold_perception.types import CameraModel
+
+SIZE = (480, 360)
+K_TRUE = np.array([[400.0, 0.0, 243.0], [0.0, 396.0, 178.5], [0.0, 0.0, 1.0]])
+D_TRUE = np.array([-0.27, 0.085, 0.0007, -0.0005, 0.0])
+BOARD = BoardConfig()  # 7x5 squares of 40 mm, 30 mm markers
+TABLE_BOARD = BoardConfig(7, 5, 0.06, 0.045)  # the larger print laid on the table
+# The mounted camera: 1.0 m over the table point (0.05, -0.1), tilted 8 degrees about the
+# table's x, seeing the table as the sim's camera does (image x along +x, image y along -y).
+R_CAM_TABLE = rotation(np.array([1.0, 0.0, 0.0]), math.radians(8.0)) @ np.diag([1.0, -1, -1])
+T_CAM_TABLE = -R_CAM_TABLE @ np.array([0.05, -0.1, 1.0])
+PLACEMENT = BoardPlacement((-0.14, 0.10), math.radians(5.0), 0.003)
+
+
+def _truth_calibration() -> Calibration:
+    return Calibration(SIZE[0], SIZE[1], K_TRUE, "plumb_bob", D_TRUE, np.eye(3),
+                       np.c_[K_TRUE, np.zeros(3)], R_CAM_TABLE, T_CAM_TABLE)
+
+
+def _table_image(placement: BoardPlacement = PLACEMENT, board: BoardConfig = TABLE_BOARD,
+                 seed: int = 1) -> np.ndarray:
+    R_tb, t_tb = placement.board_to_table()
+    return render_view(board, K_TRUE, D_TRUE, R_CAM_TABLE @ R_tb,
+                       R_CAM_TABLE @ t_tb + T_CAM_TABLE, SIZE, noise_sigma=2.0,
+                       rng=np.random.default_rng(seed), background=170)
+
+
+@pytest.fixture(scope="module")
+def view_images() -> list[np.ndarray]:
+    rng = np.random.default_rng(0)
+    return [render_view(BOARD, K_TRUE, D_TRUE, R, t, SIZE, noise_sigma=2.0, rng=rng)
+            for R, t in random_views(BOARD, K_TRUE, SIZE, 14, rng, depth_m=(0.4, 0.7))]
+
+
+@pytest.fixture(scope="module")
+def fit(view_images):
+    views = [detect_board(image, BOARD, f"view {i}") for i, image in enumerate(view_images)]
+    assert all(v is not None for v in views)
+    return calibrate_intrinsics(views)
+
+
+def _table_errors_mm(calibration: Calibration) -> np.ndarray:
+    """Where the calibration puts table points seen by the true camera: pixels of the raw
+    image over the table, undistorted by the calibration's lens and cast onto the table by its
+    pose, against the true points (the error a graph node's 3D gets)."""
+    truth = _truth_calibration()
+    gx, gy = np.meshgrid(np.linspace(-0.3, 0.4, 15), np.linspace(-0.4, 0.2, 13))
+    points = np.c_[gx.ravel(), gy.ravel(), np.zeros(gx.size)]
+    uv = project_table_points(truth, points)
+    inside = ((uv >= 0) & (uv < np.array(SIZE))).all(axis=1)
+    ideal = cv2.undistortPoints(uv[inside].reshape(-1, 1, 2), calibration.K, calibration.D,
+                                P=calibration.K).reshape(-1, 2)
+    camera = CameraModel(SIZE[0], SIZE[1], calibration.K, calibration.R_cam_table,
+                         calibration.t_cam_table)
+    return 1000 * np.linalg.norm(camera.pixel_to_table(ideal) - points[inside], axis=1)
+
+
+def test_the_corners_are_numbered_as_the_board_lays_them_out():
+    for board in (BOARD, BoardConfig(marker_m=0.0)):
+        image = board.image(px_per_square=60, margin_px=30)
+        view = detect_board(image, board)
+        assert view is not None and len(view.ids) == board.corner_count
+        # the print is the board at 1500 px/m from its outer corner (pixel centres at .5)
+        expected = view.object_points[:, :2] * 60 / board.square_m + 30 - 0.5
+        np.testing.assert_allclose(view.image_points, expected, atol=0.6)
+
+
+def test_intrinsics_and_lens_come_back_from_views_of_the_board(fit):
+    assert fit.rms_px < 0.3
+    assert fit.dropped == ()
+    assert fit.coverage > 0.6
+    # every fitted intrinsic within 4 of its own standard deviations of the truth (fx fy cx
+    # cy k1 k2 p1 p2), and the deviations small
+    fitted = np.r_[fit.K[0, 0], fit.K[1, 1], fit.K[0, 2], fit.K[1, 2], fit.D[:4]]
+    true = np.r_[K_TRUE[0, 0], K_TRUE[1, 1], K_TRUE[0, 2], K_TRUE[1, 2], D_TRUE[:4]]
+    std = fit.std_intrinsics[:8]
+    assert np.all(np.abs(fitted - true) < 4 * std), (fitted, true, std)
+    assert std[0] < 0.01 * fit.K[0, 0] and std[4] < 0.02
+
+
+def test_the_table_pose_puts_table_points_within_millimetres(fit):
+    calibration = fit.calibration()
+    view = detect_board(_table_image(), TABLE_BOARD, "table")
+    pose = table_pose([view], calibration, [PLACEMENT], TABLE_BOARD)
+    assert pose.rms_px < 0.3 and pose.warnings == ()
+    assert pose.view_rms_px == (pytest.approx(pose.rms_px),)
+    centre = -pose.R_cam_table.T @ pose.t_cam_table
+    np.testing.assert_allclose(centre, [0.05, -0.1, 1.0], atol=0.03)
+    assert pose.tilt_deg == pytest.approx(8.0, abs=1.5)
+    assert pose.mm_per_px == pytest.approx(1000 * 1.0 / math.cos(math.radians(8)) / 400,
+                                           rel=0.03)
+    errors = _table_errors_mm(with_table_pose(calibration, pose))
+    assert len(errors) > 60
+    assert np.median(errors) < 1.5 and np.percentile(errors, 95) < 4.0
+    # a second placement of the board, elsewhere on the table, fixes the tilt better: with
+    # the true lens the pose is then exact to a fraction of a millimetre
+    other = BoardPlacement((0.02, -0.3), math.radians(-10), 0.003)
+    views = [view, detect_board(_table_image(other, seed=2), TABLE_BOARD, "table 2")]
+    exact = table_pose(views, _truth_calibration(), [PLACEMENT, other], TABLE_BOARD)
+    assert len(exact.view_rms_px) == 2
+    np.testing.assert_allclose(-exact.R_cam_table.T @ exact.t_cam_table, [0.05, -0.1, 1.0],
+                               atol=3e-3)
+    assert np.percentile(_table_errors_mm(with_table_pose(_truth_calibration(), exact)),
+                         95) < 0.5
+
+
+def test_the_placement_of_the_board_moves_the_table_frame():
+    """The same image read with the board said to lie 10 cm further along x and turned: the
+    table frame moves so that the board's corners land where the placement says."""
+    view = detect_board(_table_image(), TABLE_BOARD)
+    truth = _truth_calibration()
+    moved = BoardPlacement((PLACEMENT.origin_xy_m[0] + 0.1, PLACEMENT.origin_xy_m[1]),
+                           PLACEMENT.yaw_rad + math.radians(30), PLACEMENT.thickness_m)
+    for placement in (PLACEMENT, moved):
+        pose = table_pose([view], truth, [placement], TABLE_BOARD)
+        calibrated = with_table_pose(truth, pose)
+        expected = project_table_points(calibrated, board_corners_on_table(view, placement))
+        assert np.abs(expected - view.image_points).max() < 1.0
+    # the camera, seen from the moved frame: p_T2 = Rz(30 deg) (p_T1 - t_1) + t_2
+    pose = table_pose([view], truth, [moved], TABLE_BOARD)
+    centre_before = -R_CAM_TABLE.T @ T_CAM_TABLE
+    centre_after = -pose.R_cam_table.T @ pose.t_cam_table
+    turn = rotation(np.array([0.0, 0.0, 1.0]), math.radians(30))
+    t_1, t_2 = PLACEMENT.board_to_table()[1], moved.board_to_table()[1]
+    np.testing.assert_allclose(centre_after, turn @ (centre_before - t_1) + t_2, atol=0.03)
+    pose_before = table_pose([view], truth, [PLACEMENT], TABLE_BOARD)
+    centre_read = -pose_before.R_cam_table.T @ pose_before.t_cam_table
+    np.testing.assert_allclose(centre_after, turn @ (centre_read - t_1) + t_2, atol=1e-6)
+
+
+def test_a_chessboard_is_refused_for_the_table_and_too_few_views_for_intrinsics(fit):
+    chess = BoardConfig(7, 5, 0.06, 0.0)
+    image = render_view(chess, K_TRUE, D_TRUE, *_placement_pose(), SIZE)
+    view = detect_board(image, chess)
+    assert view is not None
+    with pytest.raises(CalibrationError, match="half turn"):
+        table_pose([view], fit.calibration(), [PLACEMENT], chess)
+    with pytest.raises(CalibrationError, match="6 needed"):
+        calibrate_intrinsics([view] * 3)
+    assert detect_board(np.full((240, 320), 128, np.uint8), BOARD) is None
+
+
+def _placement_pose() -> tuple[np.ndarray, np.ndarray]:
+    R_tb, t_tb = PLACEMENT.board_to_table()
+    return R_CAM_TABLE @ R_tb, R_CAM_TABLE @ t_tb + T_CAM_TABLE
+
+
+def test_a_view_far_worse_than_the_others_is_dropped(view_images):
+    views = [detect_board(image, BOARD, f"view {i}") for i, image in enumerate(view_images)]
+    bad = views[3]
+    corrupted = bad.image_points.copy()
+    corrupted[::2] += 4.0  # half its corners 4 px off: a mis-detection
+    views[3] = type(bad)(corrupted, bad.object_points, bad.ids, bad.image_size, "bad view")
+    fit = calibrate_intrinsics(views)
+    assert fit.dropped == ("bad view",)
+    assert "bad view" not in fit.sources and fit.rms_px < 0.3
+
+
+def test_rectified_frames_are_a_pinhole_view():
+    """The rectifier's output, read as an ideal pinhole of its K, has the board's corners
+    where that pinhole projects them."""
+    truth = _truth_calibration()
+    rectifier = Rectifier(truth)
+    assert not np.any(rectifier.rectified.D)
+    np.testing.assert_array_equal(rectifier.rectified.R_cam_table, R_CAM_TABLE)
+    raw = _table_image()
+    rectified = rectifier(np.dstack([raw] * 3))
+    assert rectified.shape == (*raw.shape, 3)
+    view = detect_board(rectified, TABLE_BOARD)
+    pinhole = CameraModel(SIZE[0], SIZE[1], rectifier.rectified.K, R_CAM_TABLE, T_CAM_TABLE)
+    expected = pinhole.project(board_corners_on_table(view, PLACEMENT))
+    assert np.abs(expected - view.image_points).max() < 0.6
+    # and the raw image, taken as a pinhole, is off by pixels: what rectifying undoes
+    raw_view = detect_board(raw, TABLE_BOARD)
+    raw_pinhole = CameraModel(SIZE[0], SIZE[1], K_TRUE, R_CAM_TABLE, T_CAM_TABLE)
+    off = raw_pinhole.project(board_corners_on_table(raw_view, PLACEMENT))
+    assert np.abs(off - raw_view.image_points).max() > 3.0
+
+
+def test_a_calibration_yaml_round_trips_and_gives_the_nodes_their_table_pose(tmp_path):
+    truth = _truth_calibration()
+    path = tmp_path / "camera.yaml"
+    path.write_text(truth.to_yaml())
+    back = load_calibration(path)
+    for name in ("K", "D", "R", "P", "R_cam_table", "t_cam_table"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(truth, name))
+    sim = ((1.0, 0, 0, 0, -1, 0, 0, 0, -1), (0.0, 0.0, 1.1))
+    R, t = table_pose_setting(str(path), *sim, sim)
+    np.testing.assert_array_equal(R, R_CAM_TABLE)
+    R, t = table_pose_setting("", *sim, sim)
+    np.testing.assert_array_equal(t, sim[1])
+    with pytest.raises(BridgeError, match="once"):
+        table_pose_setting(str(path), sim[0], (0.0, 0.0, 2.0), sim)
+    no_pose = tmp_path / "no_pose.yaml"
+    no_pose.write_text(Calibration(SIZE[0], SIZE[1], K_TRUE, "plumb_bob", D_TRUE, np.eye(3),
+                                   np.c_[K_TRUE, np.zeros(3)]).to_yaml())
+    with pytest.raises(BridgeError, match="calibrate table"):
+        table_pose_setting(str(no_pose), *sim, sim)
+
+
+def test_the_commands_write_a_calibration_the_bridge_loads(tmp_path, view_images, capsys):
+    views = tmp_path / "views"
+    views.mkdir()
+    for i, image in enumerate(view_images):
+        cv2.imwrite(str(views / f"v{i:02d}.png"), image)
+    table_png = tmp_path / "table.png"
+    cv2.imwrite(str(table_png), _table_image())
+    board_png = tmp_path / "board.png"
+    yaml_path = tmp_path / "camera.yaml"
+    assert main(["calibrate", "board", "--out", str(board_png), "--px-per-square", "80"]) == 0
+    assert detect_board(cv2.imread(str(board_png)), BOARD) is not None
+    assert main(["calibrate", "camera", str(views), "--out", str(yaml_path)]) == 0
+    out = capsys.readouterr().out
+    assert "14 views of 14 frames" in out and "reprojection rms" in out
+    assert main(["calibrate", "table", str(table_png), "--calibration", str(yaml_path),
+                 "--out", str(yaml_path), "--origin=-0.14,0.10", "--yaw-deg", "5",
+                 "--thickness-mm", "3", "--squares", "7x5", "--square-mm", "60",
+                 "--marker-mm", "45", "--overlay", str(tmp_path / "table_check.png")]) == 0
+    calibration = load_calibration(yaml_path)
+    assert calibration.camera_model() is not None
+    errors = _table_errors_mm(calibration)
+    assert np.median(errors) < 2.0
+    overlay = cv2.imread(str(tmp_path / "table_check.png"))
+    assert overlay.shape[:2] == (SIZE[1], SIZE[0])
+    assert main(["calibrate", "check", str(table_png), "--calibration", str(yaml_path),
+                 "--overlay", str(tmp_path / "check.png")]) == 0
+    # wrong board settings: one line saying what to check, exit 1
+    code = main(["calibrate", "table", str(table_png), "--calibration", str(yaml_path),
+                 "--out", str(tmp_path / "x.yaml"), "--dictionary", "DICT_5X5_50"])
+    assert code == 1
+    assert "the board is not found" in capsys.readouterr().err
+
+
+def _seen_through(rgb: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
+    """A pinhole image (K) as a camera with the lens D and the same K would have taken it."""
+    h, w = rgb.shape[:2]
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 60, 1e-12)
+    ideal = cv2.undistortPoints(np.c_[u.ravel(), v.ravel()].reshape(-1, 1, 2), K, D, P=K,
+                                criteria=criteria).reshape(h, w, 2).astype(np.float32)
+    return cv2.remap(rgb, ideal[..., 0], ideal[..., 1], cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE)
+
+
+@pytest.fixture(scope="module")
+def sim_observation():
+    from topofold_sim.session import SimSession
+
+    session = SimSession()
+    session.reset(0)
+    obs = session.observe()
+    session.close()
+    return obs
+
+
+SIM_LENS = np.array([-0.25, 0.06, 0.0, 0.0, 0.0])  # a webcam's barrel distortion
+
+
+def test_the_committed_perception_reads_a_distorted_camera_once_rectified(sim_observation):
+    """The sim's frame through a barrel lens: rectified, the committed network and assembly
+    give the graph they give on the sim's own frame, with node positions as close to the
+    truth; taken as a pinhole's, the nodes near the image's edges land centimetres off."""
+    from topofold_perception.assembly import assemble_output
+    from topofold_perception.infer import Perceiver
+    from topofold_sim.camera import CameraConfig
+
+    camera = CameraModel.from_sim(CameraConfig())
+    rgb = sim_observation.frame.rgb
+    h, w = rgb.shape[:2]
+    distorted = _seen_through(rgb, camera.K, SIM_LENS)
+    lens = Calibration(w, h, camera.K, "plumb_bob", SIM_LENS, np.eye(3),
+                       np.c_[camera.K, np.zeros(3)], camera.R_cam_table, camera.t_cam_table)
+    rectifier = Rectifier(lens)
+    perceiver = Perceiver.load("topofold_perception/weights")
+    truth = np.array([n.p for n in sim_observation.truth.nodes])
+
+    def node_errors_mm(image: np.ndarray, K: np.ndarray) -> tuple[dict, np.ndarray]:
+        extraction = assemble_output(perceiver.run(image), CameraModel(
+            w, h, K, camera.R_cam_table, camera.t_cam_table))
+        assert extraction.ok, extraction.failure
+        p = np.array([n.p for n in extraction.graph.nodes])
+        nearest = np.linalg.norm(p[:, None, :2] - truth[None, :, :2], axis=2).min(axis=1)
+        return extraction.graph.count_by_type(), 1000 * nearest
+
+    counts, sim_errors = node_errors_mm(rgb, camera.K)
+    rect_counts, rect_errors = node_errors_mm(rectifier(distorted), rectifier.rectified.K)
+    assert rect_counts == counts
+    assert rect_errors.max() < sim_errors.max() + 4.0
+    assert np.median(rect_errors) < np.median(sim_errors) + 2.0
+    _, pinhole_errors = node_errors_mm(distorted, camera.K)
+    assert pinhole_errors.max() > rect_errors.max() + 4.0
+
+
+@pytest.mark.ros
+def test_the_camera_bridge_publishes_rectified_frames_and_their_camera_info(
+        ros_env, tmp_path, sim_observation):
+    import subprocess
+    import sys
+
+    import rclpy
+    from rclpy.node import Node
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import CameraInfo, Image
+
+    from tests.helpers.ros_wait import spin_until
+    from topofold.ros.common import stop_process_group
+    from topofold_perception.bridge import decode_image
+    from topofold_sim.camera import CameraConfig
+
+    camera = CameraModel.from_sim(CameraConfig())
+    frame = _seen_through(sim_observation.frame.rgb, camera.K, SIM_LENS)
+    h, w = frame.shape[:2]
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    cv2.imwrite(str(folder / "000.png"), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+    lens = Calibration(w, h, camera.K, "plumb_bob", SIM_LENS, np.eye(3),
+                       np.c_[camera.K, np.zeros(3)], camera.R_cam_table, camera.t_cam_table)
+    path = tmp_path / "camera.yaml"
+    path.write_text(lens.to_yaml())
+    rectifier = Rectifier(lens)
+    bridge = subprocess.Popen(
+        [sys.executable, "-m", "topofold_perception.node", "--ros-args", "-r",
+         "__node:=camera_bridge", "-p", "role:=camera_bridge", "-p", f"source:={folder}",
+         "-p", f"calibration:={path}", "-p", "loop:=true", "-p", "rate_hz:=10.0"],
+        env=ros_env, start_new_session=True)
+    rclpy.init()
+    node = Node("calibrate_bridge_test")
+    reliable = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
+    infos: list[CameraInfo] = []
+    images: list[Image] = []
+    node.create_subscription(CameraInfo, "/camera/color/camera_info", infos.append, reliable)
+    node.create_subscription(Image, "/camera/color/image_raw", images.append, reliable)
+    try:
+        assert spin_until(node, lambda: infos and images, 60), "the bridge published nothing"
+        info, image = infos[-1], images[-1]
+        assert not np.any(info.d)
+        np.testing.assert_allclose(np.reshape(info.k, (3, 3)), rectifier.rectified.K)
+        np.testing.assert_allclose(np.reshape(info.p, (3, 4))[:, :3], rectifier.rectified.K)
+        rgb = decode_image(image.encoding, image.height, image.width, image.step,
+                           bytes(image.data))
+        np.testing.assert_array_equal(rgb, rectifier(frame))
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        stop_process_group(bridge)

@@ -1,0 +1,513 @@
+"""Calibrating a real camera for the camera bridge: its intrinsics from views of a board, where
+the table is from one view of the board lying on it, and rectified frames (no ROS here; the
+commands are ``topofold calibrate``, ``calibrate_cli.py``).
+
+The sim's camera is an ideal pinhole whose pose is known; a real one has a lens that bends
+straight lines and stands wherever it was mounted. The graph's 3D positions come from the
+table pose and K, and the network saw only undistorted frames, so both matter:
+
+1. ``calibrate_intrinsics``: K and the distortion (OpenCV's plumb_bob model, k1 k2 p1 p2 k3)
+   from 10-40 views of a board held at varied positions, distances and tilts
+   (``cv2.calibrateCameraExtended``), with the residual per view and the standard deviation of
+   every intrinsic; a view far worse than the others is dropped and the fit redone once.
+2. ``table_pose``: ``R_cam_table``, ``t_cam_table`` (p_cam = R p_table + t) from one view of a
+   ChArUco board lying flat on the table at a measured place (``BoardPlacement``), by
+   ``cv2.solvePnP`` (IPPE, the planar solver, refined by Levenberg-Marquardt).
+3. ``Rectifier``: each frame remapped to the ideal pinhole of ``getOptimalNewCameraMatrix``
+   (alpha 0: every pixel of the result sees the scene), and the calibration it then has
+   (no distortion, the new K), as ROS's ``image_proc`` rectifies.
+
+Board frame (OpenCV's): the origin at the printed board's top-left outer corner, x along its
+first row of squares, y down the printed page, z into the board. The table frame (DESIGN.md
+section 3): z up, metres. ``BoardPlacement`` says where the board's origin lies on the table
+and how it is turned: with yaw 0 the board's x runs along the table's +x and the printed top
+edge faces the table's +y.
+
+A ChArUco board (a chessboard with ArUco markers in its white squares) names every corner, so a
+partly seen or half-turned board still gives each corner its place; a plain chessboard reads
+the same under a half turn, which is harmless for intrinsics but would turn the table frame,
+so ``table_pose`` refuses one.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import cv2
+import numpy as np
+
+from topofold.errors import TopofoldError
+from topofold_perception.bridge import Calibration
+
+# Fewer detected corners than this on a view and it is not used (a pose from a few corners of
+# one square is unstable, and OpenCV needs 4 for a homography).
+MIN_CORNERS_PER_VIEW = 8
+# Views needed for intrinsics: 4 parameters of K and up to 5 of distortion, each view adds 6
+# pose unknowns; ROS's camera_calibration also asks for a spread of views, checked below.
+MIN_VIEWS = 6
+# A view whose residual exceeds this multiple of the median view's (and 1 px) is dropped and
+# the fit redone once: a motion-blurred or mis-detected frame, not the lens.
+OUTLIER_VIEW_FACTOR = 3.0
+OUTLIER_VIEW_FLOOR_PX = 1.0
+# The spread of the views: the image is cut into COVERAGE_CELLS x COVERAGE_CELLS cells and a
+# cell counts when a detected corner lies in it. Below the warning share the border distortion
+# is extrapolated, not measured.
+COVERAGE_CELLS = 4
+COVERAGE_WARN = 0.6
+# A residual past this (px) on the table view means the board was not flat, or the intrinsics
+# belong to another camera or focus.
+TABLE_RMS_WARN_PX = 1.0
+SUBPIXEL_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-4)
+
+
+class CalibrationError(TopofoldError):
+    """Views or a board that cannot give a calibration (the message says what to change)."""
+
+
+@dataclass(frozen=True)
+class BoardConfig:
+    """The printed board. ``marker_m`` > 0: a ChArUco board (markers of that side in the white
+    squares, from ``dictionary``); 0: a plain chessboard. Sizes are of the print as measured."""
+
+    squares_x: int = 7  # squares along the board's x (its first row)
+    squares_y: int = 5  # squares along its y
+    square_m: float = 0.04  # side of one square
+    marker_m: float = 0.03  # side of one ArUco marker; 0 = a plain chessboard
+    dictionary: str = "DICT_4X4_50"  # cv2.aruco's predefined dictionary
+
+    def __post_init__(self) -> None:
+        if self.squares_x < 3 or self.squares_y < 3:
+            raise CalibrationError(f"a board needs at least 3x3 squares, got "
+                                   f"{self.squares_x}x{self.squares_y}")
+        if not (self.square_m > 0 and math.isfinite(self.square_m)):
+            raise CalibrationError(f"square_m must be a positive length, got {self.square_m}")
+        if self.marker_m < 0 or (self.marker_m > 0 and self.marker_m >= self.square_m):
+            raise CalibrationError(f"marker_m must be 0 (a chessboard) or smaller than the "
+                                   f"square ({self.square_m} m), got {self.marker_m}")
+        if self.marker_m > 0:
+            if not hasattr(cv2.aruco, self.dictionary):
+                raise CalibrationError(f"{self.dictionary!r} is not one of cv2.aruco's "
+                                       f"dictionaries (e.g. DICT_4X4_50, DICT_5X5_100)")
+            markers = (self.squares_x * self.squares_y) // 2
+            size = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
+            if markers > size.bytesList.shape[0]:
+                raise CalibrationError(f"a {self.squares_x}x{self.squares_y} ChArUco board "
+                                       f"needs {markers} markers and {self.dictionary} has "
+                                       f"{size.bytesList.shape[0]}: take a larger dictionary")
+
+    @property
+    def charuco(self) -> bool:
+        return self.marker_m > 0
+
+    @property
+    def inner_corners(self) -> tuple[int, int]:
+        """(columns, rows) of the corners where four squares meet."""
+        return self.squares_x - 1, self.squares_y - 1
+
+    @property
+    def corner_count(self) -> int:
+        cols, rows = self.inner_corners
+        return cols * rows
+
+    def object_points(self) -> np.ndarray:
+        """[N, 3] the inner corners in the board frame (m), row by row from the origin side:
+        corner i is at ((i % cols + 1) s, (i // cols + 1) s, 0), as ChArUco numbers them."""
+        cols, rows = self.inner_corners
+        ix, iy = np.meshgrid(np.arange(cols), np.arange(rows))
+        xy = (np.c_[ix.ravel(), iy.ravel()] + 1.0) * self.square_m
+        return np.c_[xy, np.zeros(len(xy))]
+
+    def charuco_board(self) -> cv2.aruco.CharucoBoard:
+        if not self.charuco:
+            raise CalibrationError("a plain chessboard has no ChArUco board")
+        dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
+        return cv2.aruco.CharucoBoard((self.squares_x, self.squares_y), self.square_m,
+                                      self.marker_m, dictionary)
+
+    def image(self, px_per_square: int = 200, margin_px: int | None = None) -> np.ndarray:
+        """[H, W] uint8: the board to print (a white margin of half a square by default)."""
+        if px_per_square < 20:
+            raise CalibrationError(f"px_per_square {px_per_square} is too coarse to print "
+                                   f"(markers need >= 20 px a square)")
+        margin = px_per_square // 2 if margin_px is None else int(margin_px)
+        size = (self.squares_x * px_per_square + 2 * margin,
+                self.squares_y * px_per_square + 2 * margin)
+        if self.charuco:
+            return self.charuco_board().generateImage(size, marginSize=margin, borderBits=1)
+        iy, ix = np.mgrid[0:self.squares_y, 0:self.squares_x]
+        squares = np.where((ix + iy) % 2 == 0, 0, 255).astype(np.uint8)
+        board = np.kron(squares, np.ones((px_per_square, px_per_square), np.uint8))
+        return cv2.copyMakeBorder(board, margin, margin, margin, margin, cv2.BORDER_CONSTANT,
+                                  value=255)
+
+
+@dataclass(frozen=True)
+class BoardView:
+    """The board's corners found in one image: ``image_points`` [N, 2] px, ``object_points``
+    [N, 3] m in the board frame, ``ids`` [N] the corners' numbers (see object_points)."""
+
+    image_points: np.ndarray
+    object_points: np.ndarray
+    ids: np.ndarray
+    image_size: tuple[int, int]  # (width, height)
+    source: str = ""
+
+
+def _gray(image: np.ndarray) -> np.ndarray:
+    if image.ndim == 2:
+        return image
+    if image.ndim == 3 and image.shape[2] == 3:
+        return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    raise CalibrationError(f"an image is [H, W] or [H, W, 3], got shape {image.shape}")
+
+
+def detect_board(image: np.ndarray, board: BoardConfig, source: str = "") -> BoardView | None:
+    """The board's corners in an RGB or gray image, or None where fewer than
+    ``MIN_CORNERS_PER_VIEW`` are found (a ChArUco board may be partly in view)."""
+    gray = _gray(image)
+    size = (gray.shape[1], gray.shape[0])
+    if board.charuco:
+        detector = cv2.aruco.CharucoDetector(board.charuco_board())
+        corners, ids, _, _ = detector.detectBoard(gray)
+        if ids is None or len(ids) < MIN_CORNERS_PER_VIEW:
+            return None
+        ids = ids.ravel().astype(int)
+        uv = corners.reshape(-1, 2).astype(np.float64)
+    else:
+        found, corners = cv2.findChessboardCornersSB(
+            gray, board.inner_corners, flags=cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY)
+        if not found:
+            return None
+        ids = np.arange(board.corner_count)
+        uv = corners.reshape(-1, 2).astype(np.float64)
+    return BoardView(uv, board.object_points()[ids], ids, size, source)
+
+
+@dataclass(frozen=True)
+class IntrinsicsFit:
+    """What ``calibrate_intrinsics`` found: ``K`` [3, 3], ``D`` [5] (k1 k2 p1 p2 k3), the
+    overall residual ``rms_px``, one per view used, the standard deviation of fx fy cx cy k1
+    k2 p1 p2 k3, the image share the corners covered, the views used and those dropped (by
+    source), and what to improve (``warnings``)."""
+
+    width: int
+    height: int
+    K: np.ndarray
+    D: np.ndarray
+    rms_px: float
+    view_rms_px: np.ndarray
+    std_intrinsics: np.ndarray
+    coverage: float
+    sources: tuple[str, ...]
+    dropped: tuple[str, ...] = ()
+    outlier_bound_px: float = 0.0  # views over this residual in the first fit were dropped
+    warnings: tuple[str, ...] = ()
+
+    def calibration(self, name: str = "camera") -> Calibration:
+        """As the bridge's Calibration (no table pose yet; ``table_pose`` adds it)."""
+        P = np.c_[self.K, np.zeros(3)]
+        return Calibration(self.width, self.height, self.K.copy(), "plumb_bob", self.D.copy(),
+                           np.eye(3), P, name=name)
+
+
+def coverage(views: Sequence[BoardView], size: tuple[int, int],
+             cells: int = COVERAGE_CELLS) -> float:
+    """The share of ``cells`` x ``cells`` image cells holding at least one detected corner."""
+    width, height = size
+    hit = np.zeros((cells, cells), bool)
+    for view in views:
+        cx = np.clip((view.image_points[:, 0] / width * cells).astype(int), 0, cells - 1)
+        cy = np.clip((view.image_points[:, 1] / height * cells).astype(int), 0, cells - 1)
+        hit[cy, cx] = True
+    return float(hit.mean())
+
+
+def _flags(k_coefficients: int) -> int:
+    if k_coefficients not in (1, 2, 3):
+        raise CalibrationError(f"k_coefficients is 1, 2 or 3 radial terms, got "
+                               f"{k_coefficients}")
+    flags = 0
+    if k_coefficients < 3:
+        flags |= cv2.CALIB_FIX_K3
+    if k_coefficients < 2:
+        flags |= cv2.CALIB_FIX_K2
+    return flags
+
+
+def _fit(views: Sequence[BoardView], size: tuple[int, int], flags: int):
+    obj = [v.object_points.astype(np.float32).reshape(-1, 1, 3) for v in views]
+    img = [v.image_points.astype(np.float32).reshape(-1, 1, 2) for v in views]
+    try:
+        rms, K, D, _, _, std_in, _, per_view = cv2.calibrateCameraExtended(
+            obj, img, size, None, None, flags=flags)
+    except cv2.error as err:
+        raise CalibrationError(f"OpenCV could not fit the intrinsics ({err.msg.strip()}): "
+                               f"take views with the board tilted in different directions") \
+            from err
+    return float(rms), K, D.ravel()[:5], std_in.ravel()[:9], per_view.ravel()
+
+
+def calibrate_intrinsics(views: Sequence[BoardView], k_coefficients: int = 2
+                         ) -> IntrinsicsFit:
+    """K and the distortion from views of one board (all of one image size).
+
+    ``k_coefficients``: the radial terms fitted (2: k1 k2, as ROS's camera_calibration does by
+    default; 3 adds k3, for wide lenses with many views). Raises CalibrationError when there are
+    too few views or sizes differ; weak spreads come back as ``warnings``.
+    """
+    views = [v for v in views if v is not None]
+    if len(views) < MIN_VIEWS:
+        raise CalibrationError(f"{len(views)} views with the board found, {MIN_VIEWS} needed: "
+                               f"take more, with the board at different places, distances "
+                               f"and tilts")
+    sizes = {v.image_size for v in views}
+    if len(sizes) > 1:
+        raise CalibrationError(f"the views have different sizes {sorted(sizes)}: calibrate "
+                               f"one resolution at a time")
+    size = sizes.pop()
+    flags = _flags(k_coefficients)
+    rms, K, D, std_in, per_view = _fit(views, size, flags)
+    bound = max(OUTLIER_VIEW_FACTOR * float(np.median(per_view)), OUTLIER_VIEW_FLOOR_PX)
+    keep = per_view <= bound
+    dropped = tuple(v.source for v, k in zip(views, keep, strict=True) if not k)
+    if dropped and keep.sum() >= MIN_VIEWS:
+        views = [v for v, k in zip(views, keep, strict=True) if k]
+        rms, K, D, std_in, per_view = _fit(views, size, flags)
+    else:
+        dropped = ()
+    cover = coverage(views, size)
+    warnings = []
+    if cover < COVERAGE_WARN:
+        warnings.append(f"the corners cover {cover:.0%} of the image: the distortion at the "
+                        f"uncovered borders is extrapolated; add views with the board near "
+                        f"the edges and corners")
+    focal_std = float(max(std_in[0] / K[0, 0], std_in[1] / K[1, 1]))
+    if focal_std > 0.01:
+        warnings.append(f"the focal length is uncertain by {focal_std:.1%}: add views with "
+                        f"the board tilted (30-45 degrees) in different directions")
+    return IntrinsicsFit(size[0], size[1], K, D, rms, per_view, std_in, cover,
+                         tuple(v.source for v in views), dropped, bound, tuple(warnings))
+
+
+@dataclass(frozen=True)
+class BoardPlacement:
+    """Where the board lies on the table: its origin (the printed top-left outer corner) at
+    ``origin_xy_m`` in the table frame, its x axis turned ``yaw_rad`` from the table's x
+    (counter-clockwise seen from above), its printed face ``thickness_m`` above the table."""
+
+    origin_xy_m: tuple[float, float] = (0.0, 0.0)
+    yaw_rad: float = 0.0
+    thickness_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        values = (*self.origin_xy_m, self.yaw_rad, self.thickness_m)
+        if len(self.origin_xy_m) != 2 or not all(math.isfinite(v) for v in values):
+            raise CalibrationError(f"a board placement needs a finite origin (x, y), yaw and "
+                                   f"thickness, got {self}")
+        if self.thickness_m < 0:
+            raise CalibrationError(f"thickness_m must be >= 0, got {self.thickness_m}")
+
+    def board_to_table(self) -> tuple[np.ndarray, np.ndarray]:
+        """(R, t): p_table = R p_board + t. The board's z points into it, so down."""
+        c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
+        yaw = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        flip = np.diag([1.0, -1.0, -1.0])  # printed y down the page -> table -y, z up
+        t = np.array([self.origin_xy_m[0], self.origin_xy_m[1], self.thickness_m])
+        return yaw @ flip, t
+
+
+@dataclass(frozen=True)
+class TablePose:
+    """``R_cam_table`` [3, 3], ``t_cam_table`` [3] (p_cam = R p_table + t), the residual over
+    all views and per view, the camera's height over the table, its tilt from looking
+    straight down, and how far one pixel reaches on the table under the image centre."""
+
+    R_cam_table: np.ndarray
+    t_cam_table: np.ndarray
+    rms_px: float
+    view_rms_px: tuple[float, ...]
+    camera_height_m: float
+    tilt_deg: float
+    mm_per_px: float
+    warnings: tuple[str, ...] = ()
+
+
+def board_corners_on_table(view: BoardView, placement: BoardPlacement) -> np.ndarray:
+    """[N, 3] the view's corners in the table frame, by the placement alone."""
+    R_tb, t_tb = placement.board_to_table()
+    return view.object_points @ R_tb.T + t_tb
+
+
+def _rms(residual: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum(residual ** 2, axis=1))))
+
+
+def table_pose(views: Sequence[BoardView], calibration: Calibration,
+               placements: Sequence[BoardPlacement], board: BoardConfig) -> TablePose:
+    """The table's pose in the camera from views of the board lying on the table, each at
+    its measured placement (one view: the board's own pose; more, at places spread over the
+    table: one pose through all their corners, which a small board's tilt alone does not fix
+    as well). The camera must not move between the views."""
+    if not board.charuco:
+        raise CalibrationError("a plain chessboard reads the same under a half turn, so the "
+                               "table frame could come out turned: lay a ChArUco board "
+                               "(topofold calibrate board) on the table")
+    if not views or len(views) != len(placements):
+        raise CalibrationError(f"one placement per view: {len(views)} views, "
+                               f"{len(placements)} placements")
+    for view in views:
+        if view.image_size != (calibration.width, calibration.height):
+            raise CalibrationError(
+                f"{view.source or 'the table view'} is {view.image_size[0]}x"
+                f"{view.image_size[1]} and the calibration {calibration.width}x"
+                f"{calibration.height}: take the views at the calibrated size")
+        if len(view.ids) < MIN_CORNERS_PER_VIEW:
+            raise CalibrationError(f"{len(view.ids)} corners of the board found in "
+                                   f"{view.source or 'a view'}, {MIN_CORNERS_PER_VIEW} needed")
+    K, D = calibration.K, calibration.D
+    # a first pose from the view with the most corners, by the planar solver in its board's
+    # frame, taken to the table frame; then every corner of every view refines it
+    first = max(range(len(views)), key=lambda i: len(views[i].ids))
+    ok, rvec, tvec = cv2.solvePnP(views[first].object_points, views[first].image_points, K, D,
+                                  flags=cv2.SOLVEPNP_IPPE)
+    if not ok:
+        raise CalibrationError("OpenCV found no pose of the board (is it flat in view?)")
+    R_tb, t_tb = placements[first].board_to_table()
+    R_ct = cv2.Rodrigues(rvec)[0] @ R_tb.T
+    t_ct = tvec.ravel() - R_ct @ t_tb
+    table_points = np.concatenate([board_corners_on_table(v, p)
+                                   for v, p in zip(views, placements, strict=True)])
+    image_points = np.concatenate([v.image_points for v in views])
+    rvec, tvec = cv2.solvePnPRefineLM(table_points, image_points, K, D,
+                                      cv2.Rodrigues(R_ct)[0], t_ct.reshape(3, 1))
+    R_ct, t_ct = cv2.Rodrigues(rvec)[0], tvec.ravel()
+    projected, _ = cv2.projectPoints(table_points, rvec, tvec, K, D)
+    residual = projected.reshape(-1, 2) - image_points
+    bounds = np.cumsum([0] + [len(v.ids) for v in views])
+    view_rms = tuple(_rms(residual[a:b]) for a, b in zip(bounds[:-1], bounds[1:], strict=True))
+    centre = -R_ct.T @ t_ct  # the camera in the table frame
+    if centre[2] <= 0:
+        raise CalibrationError(f"the camera comes out {centre[2]:.3f} m under the table: the "
+                               f"board was seen from below, or its sizes are wrong")
+    axis = R_ct.T @ np.array([0.0, 0.0, 1.0])  # where it looks, in the table frame
+    tilt = float(np.degrees(np.arccos(np.clip(-axis[2], -1.0, 1.0))))
+    warnings = [f"{view.source or 'a view'}'s corners are {rms:.2f} px off the fitted pose: "
+                f"is the board flat and its placement right, and are the intrinsics of this "
+                f"camera at this focus?"
+                for view, rms in zip(views, view_rms, strict=True) if rms > TABLE_RMS_WARN_PX]
+    # a pixel at the image centre, on the table: the distance along the ray over the focal
+    along = float(centre[2] / max(-axis[2], 1e-6))
+    mm_per_px = 1000.0 * along / float(K[0, 0])
+    return TablePose(R_ct, t_ct, _rms(residual), view_rms, float(centre[2]), tilt, mm_per_px,
+                     tuple(warnings))
+
+
+def with_table_pose(calibration: Calibration, pose: TablePose) -> Calibration:
+    return replace(calibration, R_cam_table=np.asarray(pose.R_cam_table, float),
+                   t_cam_table=np.asarray(pose.t_cam_table, float))
+
+
+class Rectifier:
+    """Frames of a distorted camera remapped to an ideal pinhole of the same size.
+
+    ``alpha`` as in ``cv2.getOptimalNewCameraMatrix``: 0 keeps only pixels that see the scene
+    (no black borders, which the network never saw), 1 keeps every source pixel.
+    ``rectified`` is the calibration of the output frames: the new K, no distortion, and the
+    same table pose (the rectification does not turn the camera).
+    """
+
+    def __init__(self, calibration: Calibration, alpha: float = 0.0) -> None:
+        if not 0.0 <= alpha <= 1.0:
+            raise CalibrationError(f"alpha is between 0 and 1, got {alpha}")
+        size = (calibration.width, calibration.height)
+        K_new, _ = cv2.getOptimalNewCameraMatrix(calibration.K, calibration.D, size, alpha,
+                                                 size)
+        self._maps = cv2.initUndistortRectifyMap(calibration.K, calibration.D, np.eye(3),
+                                                 K_new, size, cv2.CV_16SC2)
+        self.rectified = replace(calibration, K=K_new, D=np.zeros(5), R=np.eye(3),
+                                 P=np.c_[K_new, np.zeros(3)])
+
+    def __call__(self, frame: np.ndarray) -> np.ndarray:
+        """[H, W, 3] uint8 distorted -> rectified, same size."""
+        return cv2.remap(frame, self._maps[0], self._maps[1], cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT)
+
+
+def has_distortion(calibration: Calibration) -> bool:
+    return bool(np.any(np.abs(calibration.D) > 0))
+
+
+# --- pictures to check by eye --------------------------------------------------------------
+
+def draw_view(image: np.ndarray, view: BoardView | None, label: str = "") -> np.ndarray:
+    """The image with the found corners (green) and the corner 0 (red), and a label."""
+    out = cv2.cvtColor(image, cv2.COLOR_GRAY2RGB) if image.ndim == 2 else image.copy()
+    scale = max(1, round(max(out.shape[:2]) / 400))
+    if view is not None:
+        for (u, v), i in zip(view.image_points, view.ids, strict=True):
+            color = (255, 0, 0) if i == 0 else (0, 200, 0)
+            cv2.circle(out, (round(u), round(v)), 2 * scale, color, -1, cv2.LINE_AA)
+    text = label or ("no board" if view is None else f"{len(view.ids)} corners")
+    cv2.putText(out, text, (6, 16 * scale), cv2.FONT_HERSHEY_SIMPLEX, 0.45 * scale,
+                (255, 255, 0), max(1, scale // 2), cv2.LINE_AA)
+    return out
+
+
+def project_table_points(calibration: Calibration, p_table: np.ndarray) -> np.ndarray:
+    """[N, 3] table points -> [N, 2] pixels of the raw (distorted) image."""
+    if calibration.R_cam_table is None or calibration.t_cam_table is None:
+        raise CalibrationError("the calibration has no table_pose: run topofold calibrate "
+                               "table first")
+    rvec = cv2.Rodrigues(np.asarray(calibration.R_cam_table, float))[0]
+    uv, _ = cv2.projectPoints(np.asarray(p_table, float).reshape(-1, 1, 3), rvec,
+                              np.asarray(calibration.t_cam_table, float), calibration.K,
+                              calibration.D)
+    return uv.reshape(-1, 2)
+
+
+def draw_table_check(image: np.ndarray, calibration: Calibration,
+                     marks: dict[str, tuple[float, float, float]] | None = None,
+                     grid_m: float = 0.1, extent_m: float = 1.0,
+                     found_px: np.ndarray | None = None,
+                     expected_px: np.ndarray | None = None) -> np.ndarray:
+    """The image with the table plane's grid every ``grid_m`` (grey), its x (red) and y
+    (green) axes from the origin, named table points ``marks`` (e.g. the robot's base), and
+    board corners where they were found (``found_px``, yellow rings) and where the calibration
+    puts them (``expected_px``, blue dots)."""
+    out = cv2.cvtColor(image, cv2.COLOR_GRAY2RGB) if image.ndim == 2 else image.copy()
+    h, w = out.shape[:2]
+    scale = max(1, round(max(h, w) / 400))
+    ticks = np.arange(-extent_m, extent_m + 1e-9, grid_m)
+    line = np.linspace(-extent_m, extent_m, 80)
+
+    def polyline(points: np.ndarray, color: tuple[int, int, int], width: int) -> None:
+        cam = (np.asarray(calibration.R_cam_table) @ points.T).T + calibration.t_cam_table
+        uv = project_table_points(calibration, points)
+        # points behind the camera or far outside the frame (where the lens model no longer
+        # holds) are not drawn
+        inside = (cam[:, 2] > 1e-3) & (np.abs(uv) < 2 * max(h, w)).all(axis=1)
+        for a, b, ok in zip(uv[:-1], uv[1:], inside[:-1] & inside[1:], strict=True):
+            if ok:
+                cv2.line(out, (round(a[0]), round(a[1])), (round(b[0]), round(b[1])), color,
+                         width, cv2.LINE_AA)
+
+    for tick in ticks:
+        polyline(np.c_[np.full_like(line, tick), line, np.zeros_like(line)], (150, 150, 150), 1)
+        polyline(np.c_[line, np.full_like(line, tick), np.zeros_like(line)], (150, 150, 150), 1)
+    axis = np.linspace(0.0, max(grid_m, 0.1), 20)
+    polyline(np.c_[axis, 0 * axis, 0 * axis], (255, 0, 0), 2 * scale)
+    polyline(np.c_[0 * axis, axis, 0 * axis], (0, 200, 0), 2 * scale)
+    for name, point in (marks or {}).items():
+        u, v = project_table_points(calibration, np.array([point]))[0]
+        if abs(u) < 2 * w and abs(v) < 2 * h:
+            cv2.drawMarker(out, (round(u), round(v)), (255, 0, 255), cv2.MARKER_CROSS,
+                           12 * scale, 2)
+            cv2.putText(out, name, (round(u) + 6, round(v) - 6), cv2.FONT_HERSHEY_SIMPLEX,
+                        0.4 * scale, (255, 0, 255), 1, cv2.LINE_AA)
+    for u, v in ([] if found_px is None else found_px):
+        cv2.circle(out, (round(u), round(v)), 3 * scale, (255, 255, 0), 1, cv2.LINE_AA)
+    for u, v in ([] if expected_px is None else expected_px):
+        cv2.circle(out, (round(u), round(v)), scale, (0, 80, 255), -1, cv2.LINE_AA)
+    return out

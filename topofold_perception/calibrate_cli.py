@@ -1,0 +1,321 @@
+"""``topofold calibrate``: a real camera's calibration YAML for the camera bridge, from views of
+a printed board (the method is in ``calibrate.py``).
+
+    topofold calibrate board --out board.png                  # print it; measure a square
+    topofold calibrate camera runs/calib/ --out camera.yaml   # 10-40 views, board moved about
+    topofold calibrate table runs/table.png --calibration camera.yaml --out camera.yaml \\
+        --origin=-0.14,0.1                                    # the board flat on the table
+    topofold calibrate check runs/frame.png --calibration camera.yaml --overlay check.png
+    topofold launch perception -p camera_bridge.source:=/dev/video0 \\
+        -p '*.calibration:=camera.yaml'
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from topofold_perception.bridge import (
+    IMAGE_SUFFIXES,
+    BridgeError,
+    FrameSource,
+    load_calibration,
+)
+from topofold_perception.calibrate import (
+    MIN_CORNERS_PER_VIEW,
+    BoardConfig,
+    BoardPlacement,
+    BoardView,
+    CalibrationError,
+    board_corners_on_table,
+    calibrate_intrinsics,
+    detect_board,
+    draw_table_check,
+    draw_view,
+    project_table_points,
+    table_pose,
+    with_table_pose,
+)
+
+DEFAULT_MAX_VIEWS = 40  # calibrateCamera's cost grows with the views; 40 spread ones suffice
+
+
+def _board_arguments(p: argparse.ArgumentParser) -> None:
+    d = BoardConfig()
+    g = p.add_argument_group("the board (as printed and measured)")
+    g.add_argument("--squares", default=f"{d.squares_x}x{d.squares_y}",
+                   help="squares along x and y, e.g. 7x5 (default %(default)s)")
+    g.add_argument("--square-mm", type=float, default=d.square_m * 1000,
+                   help="a square's side as measured on the print (default %(default)g)")
+    g.add_argument("--marker-mm", type=float, default=d.marker_m * 1000,
+                   help="an ArUco marker's side (default %(default)g)")
+    g.add_argument("--dictionary", default=d.dictionary, help="default %(default)s")
+    g.add_argument("--chessboard", action="store_true",
+                   help="a plain chessboard (no markers): intrinsics only")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    verbs = parser.add_subparsers(dest="verb", metavar="VERB", required=True)
+
+    p = verbs.add_parser("board", help="write the ChArUco board to print")
+    p.add_argument("--out", type=Path, required=True, help="PNG to write")
+    p.add_argument("--px-per-square", type=int, default=200)
+    _board_arguments(p)
+
+    p = verbs.add_parser("camera", help="intrinsics and distortion from views of the board")
+    p.add_argument("sources", nargs="+",
+                   help="image files, image folders, videos or a V4L2 device")
+    p.add_argument("--out", type=Path, required=True, help="calibration YAML to write")
+    p.add_argument("--every", type=int, default=1,
+                   help="take every Nth frame of a folder, video or device (default 1)")
+    p.add_argument("--max-views", type=int, default=DEFAULT_MAX_VIEWS,
+                   help="use at most this many views, evenly spread (default %(default)s)")
+    p.add_argument("--k-coefficients", type=int, choices=(1, 2, 3), default=2,
+                   help="radial distortion terms (default 2, as ROS's camera_calibration)")
+    p.add_argument("--name", default="camera", help="camera_name in the YAML")
+    p.add_argument("--overlays", type=Path, default=None,
+                   help="folder for each view with its corners drawn")
+    _board_arguments(p)
+
+    p = verbs.add_parser("table", help="where the table is, from the board lying on it")
+    p.add_argument("images", type=Path, nargs="+",
+                   help="images of the board flat on the table, the camera fixed; several, "
+                        "with the board moved between them (one --origin each), fix the "
+                        "table's tilt better than one")
+    p.add_argument("--calibration", type=Path, required=True,
+                   help="the camera's calibration YAML (topofold calibrate camera)")
+    p.add_argument("--out", type=Path, required=True,
+                   help="YAML to write: the calibration with its table_pose (may be the same "
+                        "file)")
+    p.add_argument("--origin", action="append", default=None,
+                   help="X,Y (m): where the board's printed top-left outer corner lies in the "
+                        "table frame, once per image (default 0,0; negative: "
+                        "--origin=-0.1,0.2)")
+    p.add_argument("--yaw-deg", type=float, action="append", default=None,
+                   help="the board's x axis from the table's x, counter-clockwise from above: "
+                        "once for all images or once per image (default 0)")
+    p.add_argument("--thickness-mm", type=float, default=0.0,
+                   help="the board's printed face above the table (default 0)")
+    p.add_argument("--overlay", type=Path, default=None,
+                   help="PNG: the table grid, axes and robot base drawn on the first image, "
+                        "every view's corners found and expected")
+    _board_arguments(p)
+
+    p = verbs.add_parser("check", help="draw a calibration's table grid on an image")
+    p.add_argument("image", type=Path)
+    p.add_argument("--calibration", type=Path, required=True)
+    p.add_argument("--overlay", type=Path, required=True, help="PNG to write")
+    p.add_argument("--grid-mm", type=float, default=100.0)
+
+
+def _board(args: argparse.Namespace) -> BoardConfig:
+    try:
+        sx, sy = (int(n) for n in args.squares.lower().split("x"))
+    except ValueError as err:
+        raise CalibrationError(f"--squares {args.squares!r}: expected COLSxROWS, e.g. 7x5") \
+            from err
+    marker = 0.0 if args.chessboard else args.marker_mm / 1000
+    return BoardConfig(sx, sy, args.square_mm / 1000, marker, args.dictionary)
+
+
+def _read_image(path: Path) -> np.ndarray:
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise CalibrationError(f"{path}: not a readable image (PNG, JPEG, ...)")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def _frames(sources: list[str], every: int):
+    """(label, rgb) of every source: image files as given, folders/videos/devices by
+    FrameSource, every ``every``th frame."""
+    if every < 1:
+        raise CalibrationError(f"--every must be >= 1, got {every}")
+    for source in sources:
+        path = Path(source)
+        if path.is_file() and path.suffix.lower() in IMAGE_SUFFIXES:
+            yield str(path), _read_image(path)
+            continue
+        try:
+            frames = FrameSource.open(source)
+        except BridgeError as err:
+            raise CalibrationError(str(err)) from err
+        try:
+            index = 0
+            while (frame := frames.read()) is not None:
+                if index % every == 0:
+                    yield f"{source}#{index}", frame
+                index += 1
+        except BridgeError as err:
+            raise CalibrationError(str(err)) from err
+        finally:
+            frames.close()
+
+
+def _spread(views: list[BoardView], count: int) -> list[BoardView]:
+    if len(views) <= count:
+        return views
+    keep = np.unique(np.linspace(0, len(views) - 1, count).round().astype(int))
+    return [views[i] for i in keep]
+
+
+def _write_png(path: Path, rgb: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+        raise CalibrationError(f"cannot write {path}")
+
+
+def _write_yaml(path: Path, text: str) -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+    except OSError as err:
+        raise CalibrationError(f"cannot write {path}: {err}") from err
+
+
+def _load(path: Path):
+    try:
+        return load_calibration(path)
+    except BridgeError as err:
+        raise CalibrationError(str(err)) from err
+
+
+def _robot_marks() -> dict[str, tuple[float, float, float]]:
+    from topofold_sim import panda
+
+    return {"robot base": tuple(float(v) for v in panda.BASE_XYZ_M)}
+
+
+def run_board(args: argparse.Namespace) -> int:
+    board = _board(args)
+    image = board.image(args.px_per_square)
+    _write_png(args.out, cv2.cvtColor(image, cv2.COLOR_GRAY2RGB))
+    kind = "ChArUco" if board.charuco else "chessboard"
+    print(f"{kind} board {board.squares_x}x{board.squares_y} -> {args.out} "
+          f"({image.shape[1]}x{image.shape[0]} px). Print it flat, without scaling to fit, "
+          f"and measure a square: pass its side as --square-mm "
+          f"({board.square_m * 1000:g} now) to calibrate camera and table.")
+    return 0
+
+
+def run_camera(args: argparse.Namespace) -> int:
+    board = _board(args)
+    views: list[BoardView] = []
+    seen = 0
+    for label, rgb in _frames(args.sources, args.every):
+        seen += 1
+        view = detect_board(rgb, board, label)
+        if args.overlays is not None:
+            name = f"view_{seen - 1:04d}.png"
+            _write_png(args.overlays / name, draw_view(rgb, view, label))
+        if view is not None:
+            views.append(view)
+        print(f"\r{seen} frames, the board in {len(views)}", end="", file=sys.stderr,
+              flush=True)
+    print(file=sys.stderr)
+    if seen == 0:
+        raise CalibrationError("the sources gave no frames")
+    used = _spread(views, args.max_views)
+    fit = calibrate_intrinsics(used, args.k_coefficients)
+    calibration = fit.calibration(args.name)
+    _write_yaml(args.out, calibration.to_yaml())
+    K, D, std = fit.K, fit.D, fit.std_intrinsics
+    print(f"{len(fit.sources)} views of {seen} frames ({len(views)} with the board), "
+          f"{fit.width}x{fit.height}: reprojection rms {fit.rms_px:.3f} px, views "
+          f"{fit.view_rms_px.min():.3f}-{fit.view_rms_px.max():.3f} px, corners over "
+          f"{fit.coverage:.0%} of the image")
+    print(f"  fx {K[0, 0]:.2f} ± {std[0]:.2f}  fy {K[1, 1]:.2f} ± {std[1]:.2f}  "
+          f"cx {K[0, 2]:.2f} ± {std[2]:.2f}  cy {K[1, 2]:.2f} ± {std[3]:.2f} px")
+    print("  k1 k2 p1 p2 k3 " + " ".join(f"{d:+.5f}" for d in D))
+    for source in fit.dropped:
+        print(f"  dropped {source}: its residual was over {fit.outlier_bound_px:.2f} px")
+    for warning in fit.warnings:
+        print(f"  warning: {warning}")
+    print(f"-> {args.out}. Next: lay the board flat on the table and run topofold calibrate "
+          f"table IMAGE --calibration {args.out} --out {args.out} --origin X,Y")
+    return 0
+
+
+def _placements(args: argparse.Namespace, count: int) -> list[BoardPlacement]:
+    origins = args.origin or ["0,0"]
+    yaws = args.yaw_deg or [0.0]
+    if len(origins) != count:
+        raise CalibrationError(f"{count} images and {len(origins)} --origin: give each "
+                               f"image's board origin, in the images' order")
+    if len(yaws) not in (1, count):
+        raise CalibrationError(f"{count} images and {len(yaws)} --yaw-deg: give one for all "
+                               f"or one per image")
+    placements = []
+    for i, text in enumerate(origins):
+        try:
+            x, y = (float(v) for v in text.split(","))
+        except ValueError as err:
+            raise CalibrationError(f"--origin {text!r}: expected X,Y in metres") from err
+        yaw = yaws[i if len(yaws) == count else 0]
+        placements.append(BoardPlacement((x, y), math.radians(yaw), args.thickness_mm / 1000))
+    return placements
+
+
+def run_table(args: argparse.Namespace) -> int:
+    board = _board(args)
+    calibration = _load(args.calibration)
+    placements = _placements(args, len(args.images))
+    images, views = [], []
+    for path in args.images:
+        rgb = _read_image(path)
+        view = detect_board(rgb, board, str(path))
+        if view is None:
+            raise CalibrationError(f"{path}: the board is not found (at least "
+                                   f"{MIN_CORNERS_PER_VIEW} corners): check --squares and "
+                                   f"--dictionary, the light and the focus")
+        images.append(rgb)
+        views.append(view)
+    pose = table_pose(views, calibration, placements, board)
+    calibrated = with_table_pose(calibration, pose)
+    _write_yaml(args.out, calibrated.to_yaml())
+    centre = -pose.R_cam_table.T @ pose.t_cam_table
+    per_view = ", ".join(f"{r:.3f}" for r in pose.view_rms_px)
+    print(f"{sum(len(v.ids) for v in views)} corners in {len(views)} views: reprojection rms "
+          f"{pose.rms_px:.3f} px (per view {per_view})")
+    print(f"  camera at ({centre[0]:+.3f}, {centre[1]:+.3f}, {centre[2]:.3f}) m in the table "
+          f"frame, {pose.tilt_deg:.1f} deg from looking straight down; a pixel at the image "
+          f"centre spans {pose.mm_per_px:.2f} mm of the table")
+    for warning in pose.warnings:
+        print(f"  warning: {warning}")
+    if args.overlay is not None:
+        expected = np.concatenate([
+            project_table_points(calibrated, board_corners_on_table(v, p))
+            for v, p in zip(views, placements, strict=True)])
+        found = np.concatenate([v.image_points for v in views])
+        _write_png(args.overlay, draw_table_check(images[0], calibrated, _robot_marks(),
+                                                  found_px=found, expected_px=expected))
+        print(f"  overlay -> {args.overlay}: the found corners (yellow rings) hold the "
+              f"expected ones (blue), the axes (x red, y green) start at the table origin")
+    print(f"-> {args.out}. Run: topofold launch perception -p camera_bridge.source:=SOURCE "
+          f"-p '*.calibration:={args.out}'")
+    return 0
+
+
+def run_check(args: argparse.Namespace) -> int:
+    calibration = _load(args.calibration)
+    rgb = _read_image(args.image)
+    h, w = rgb.shape[:2]
+    if (w, h) != (calibration.width, calibration.height):
+        raise CalibrationError(f"{args.image} is {w}x{h} and {args.calibration} is for "
+                               f"{calibration.width}x{calibration.height}")
+    _write_png(args.overlay, draw_table_check(rgb, calibration, _robot_marks(),
+                                              grid_m=args.grid_mm / 1000))
+    print(f"-> {args.overlay}: a {args.grid_mm:g} mm grid on the table plane, the axes (x red, "
+          f"y green) from the table origin, the robot base marked")
+    return 0
+
+
+VERBS = {"board": run_board, "camera": run_camera, "table": run_table, "check": run_check}
+
+
+def run(args: argparse.Namespace) -> int:
+    return VERBS[args.verb](args)
