@@ -375,3 +375,31 @@ def test_the_camera_bridge_publishes_rectified_frames_and_their_camera_info(
         node.destroy_node()
         rclpy.try_shutdown()
         stop_process_group(bridge)
+
+
+@pytest.mark.parametrize("size_px", [256, 512])
+def test_the_sims_own_renderer_gives_back_its_camera_pose(size_px):
+    """The board as PyBullet's TinyRenderer draws it on the sim's table (a renderer that is
+    not ours): ``table_pose`` with the sim camera's K finds the sim camera's pose. What is
+    left is TinyRenderer's own offset from K, about a pixel down the image (measured with the
+    same corners), so the bound is that pixel on the table."""
+    from tests.helpers.board_views import pybullet_board_image
+    from topofold_sim.camera import CameraConfig
+
+    camera = CameraConfig(width_px=size_px, height_px=size_px)
+    truth = CameraModel.from_sim(camera)
+    board = BoardConfig(7, 5, 0.08, 0.06)
+    placement = BoardPlacement((-0.25, 0.18), 0.0, 0.002)
+    view = detect_board(pybullet_board_image(board, placement, camera), board)
+    assert view is not None and len(view.ids) == board.corner_count
+    K = truth.K
+    calibration = Calibration(size_px, size_px, K, "plumb_bob", np.zeros(5), np.eye(3),
+                              np.c_[K, np.zeros(3)])
+    pose = table_pose([view], calibration, [placement], board)
+    np.testing.assert_allclose(pose.R_cam_table, truth.R_cam_table, atol=0.01)
+    np.testing.assert_allclose(pose.t_cam_table, truth.t_cam_table, atol=0.01)
+    found = CameraModel(size_px, size_px, K, pose.R_cam_table, pose.t_cam_table)
+    u, v = np.meshgrid(np.linspace(0, size_px - 1, 12), np.linspace(0, size_px - 1, 12))
+    pixels = np.c_[u.ravel(), v.ravel()]
+    errors = np.linalg.norm(found.pixel_to_table(pixels) - truth.pixel_to_table(pixels), axis=1)
+    assert errors.max() < 2.0 * pose.mm_per_px / 1000

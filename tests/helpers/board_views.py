@@ -77,3 +77,51 @@ def random_views(board: BoardConfig, K: np.ndarray, size: tuple[int, int], count
             rotation(np.array([0, 0, 1.0]), np.radians(rng.uniform(-20, 20)))
         poses.append((R, centre - R @ centre_board))
     return poses
+
+
+def pybullet_board_image(board: BoardConfig, placement, camera) -> np.ndarray:
+    """[H, W, 3] uint8: PyBullet's TinyRenderer (the sim's renderer of the table and the arm)
+    drawing the board as a textured quad lying at ``placement`` on a grey table, seen by the
+    sim's ``camera`` (a topofold_sim.camera.CameraConfig)."""
+    import tempfile
+    from pathlib import Path
+
+    import pybullet as p
+    import pybullet_data
+
+    width_m = board.squares_x * board.square_m
+    height_m = board.squares_y * board.square_m
+    R_tb, t_tb = placement.board_to_table()
+    client = p.connect(p.DIRECT)
+    try:
+        with tempfile.TemporaryDirectory() as folder:
+            texture = Path(folder) / "board.png"
+            cv2.imwrite(str(texture), cv2.cvtColor(board.image(PX_PER_SQUARE, 0),
+                                                   cv2.COLOR_GRAY2BGR))
+            plane = p.loadURDF(str(Path(pybullet_data.getDataPath()) / "plane.urdf"),
+                               physicsClientId=client)
+            p.changeVisualShape(plane, -1, rgbaColor=[0.45, 0.5, 0.55, 1.0],
+                                textureUniqueId=-1, physicsClientId=client)
+            # a quad in the board's frame, turned onto the table; PyBullet's texture v = 0 is
+            # the image's last row (OpenGL's), the print's bottom edge at board y = height
+            corners = np.array([[0, 0, 0], [width_m, 0, 0], [width_m, height_m, 0],
+                                [0, height_m, 0]], float)
+            visual = p.createVisualShape(
+                p.GEOM_MESH, vertices=(corners @ R_tb.T).tolist(), indices=[0, 2, 1, 0, 3, 2],
+                uvs=[[0, 1], [1, 1], [1, 0], [0, 0]], normals=[[0, 0, 1]] * 4,
+                physicsClientId=client)
+            body = p.createMultiBody(baseVisualShapeIndex=visual, basePosition=t_tb.tolist(),
+                                     physicsClientId=client)
+            p.changeVisualShape(body, -1, rgbaColor=[1, 1, 1, 1],
+                                textureUniqueId=p.loadTexture(str(texture),
+                                                              physicsClientId=client),
+                                physicsClientId=client)
+        view, projection = camera.pybullet_matrices()
+        _, _, rgba, _, _ = p.getCameraImage(camera.width_px, camera.height_px, view,
+                                            projection, shadow=0,
+                                            renderer=p.ER_TINY_RENDERER,
+                                            physicsClientId=client)
+    finally:
+        p.disconnect(client)
+    rgba = np.reshape(np.asarray(rgba, np.uint8), (camera.height_px, camera.width_px, 4))
+    return np.ascontiguousarray(rgba[..., :3])
