@@ -381,7 +381,7 @@ def test_the_camera_bridge_publishes_rectified_frames_and_their_camera_info(
 def test_the_sims_own_renderer_gives_back_its_camera_pose(size_px):
     """The board as PyBullet's TinyRenderer draws it on the sim's table (a renderer that is
     not ours): ``table_pose`` with the sim camera's K finds the sim camera's pose. What is
-    left is TinyRenderer's own offset from K, about a pixel down the image (measured with the
+    left is TinyRenderer's own offset from K, about a pixel up the image (measured with the
     same corners), so the bound is that pixel on the table."""
     from tests.helpers.board_views import pybullet_board_image
     from topofold_sim.camera import CameraConfig
