@@ -17,7 +17,9 @@ bridge, thin shells over ``assembly``, ``tracker`` and ``bridge``.
   ``wait_for_extractor`` it takes the images in the extractor's order
   (``schedule.InExtractorOrder``): an extracted image seeds it, any other is tracked.
 - **camera_bridge** publishes the camera topics from a video file, an image folder or a V4L2
-  device with a calibration YAML (``bridge.py``).
+  device with a calibration YAML (``bridge.py``; ``topofold calibrate`` makes one). A lens with
+  distortion is undone: each frame is rectified to an ideal pinhole and camera_info says so
+  (``calibrate.Rectifier``, ``rectify``).
 
 Every node publishes ``/diagnostics`` once a second; a malformed input is dropped with a logged
 (throttled) reason and counted. One module, three nodes: ``role:=extractor|tracker|
@@ -25,7 +27,8 @@ camera_bridge`` picks one (``python -m topofold_perception.node --ros-args -p ro
 the colcon executables ``extractor``, ``tracker`` and ``camera_bridge`` do the same.
 
 The table pose (``R_cam_table``, ``t_cam_table``: p_cam = R p_table + t) is a parameter of the
-extractor and tracker (CameraInfo has none); the defaults are the sim's overhead camera.
+extractor and tracker (CameraInfo has none); the defaults are the sim's overhead camera, and
+``calibration:=FILE`` takes it from a calibration YAML's ``table_pose`` instead.
 """
 
 from __future__ import annotations
