@@ -235,6 +235,7 @@ def test_the_commands_write_a_calibration_the_bridge_loads(tmp_path, view_images
     views.mkdir()
     for i, image in enumerate(view_images):
         cv2.imwrite(str(views / f"v{i:02d}.png"), image)
+    cv2.imwrite(str(views / "v00b.png"), view_images[0])  # the board held still: skipped
     table_png = tmp_path / "table.png"
     cv2.imwrite(str(table_png), _table_image())
     board_png = tmp_path / "board.png"
@@ -242,8 +243,9 @@ def test_the_commands_write_a_calibration_the_bridge_loads(tmp_path, view_images
     assert main(["calibrate", "board", "--out", str(board_png), "--px-per-square", "80"]) == 0
     assert detect_board(cv2.imread(str(board_png)), BOARD) is not None
     assert main(["calibrate", "camera", str(views), "--out", str(yaml_path)]) == 0
-    out = capsys.readouterr().out
-    assert "14 views of 14 frames" in out and "reprojection rms" in out
+    captured = capsys.readouterr()
+    assert "14 views of 15 frames" in captured.out and "reprojection rms" in captured.out
+    assert "(1 more held still)" in captured.err
     assert main(["calibrate", "table", str(table_png), "--calibration", str(yaml_path),
                  "--out", str(yaml_path), "--origin=-0.14,0.10", "--yaw-deg", "5",
                  "--thickness-mm", "3", "--squares", "7x5", "--square-mm", "60",

@@ -212,6 +212,20 @@ class IntrinsicsFit:
                            np.eye(3), P, name=name)
 
 
+def board_moved(view: BoardView, previous: BoardView | None, min_px: float) -> bool:
+    """Whether the board's corners moved by ``min_px`` or more on average since ``previous``
+    (the corners both found): consecutive video frames of a board held still add no
+    information to a calibration, only weight on one pose (ROS's camera_calibration skips
+    them too)."""
+    if previous is None:
+        return True
+    common, here, there = np.intersect1d(view.ids, previous.ids, return_indices=True)
+    if len(common) < MIN_CORNERS_PER_VIEW:
+        return True
+    moved = np.linalg.norm(view.image_points[here] - previous.image_points[there], axis=1)
+    return bool(moved.mean() >= min_px)
+
+
 def coverage(views: Sequence[BoardView], size: tuple[int, int],
              cells: int = COVERAGE_CELLS) -> float:
     """The share of ``cells`` x ``cells`` image cells holding at least one detected corner."""

@@ -33,6 +33,7 @@ from topofold_perception.calibrate import (
     BoardView,
     CalibrationError,
     board_corners_on_table,
+    board_moved,
     calibrate_intrinsics,
     detect_board,
     draw_table_check,
@@ -43,6 +44,7 @@ from topofold_perception.calibrate import (
 )
 
 DEFAULT_MAX_VIEWS = 40  # calibrateCamera's cost grows with the views; 40 spread ones suffice
+DEFAULT_MIN_MOVE_PX = 5.0
 
 
 def _board_arguments(p: argparse.ArgumentParser) -> None:
@@ -73,6 +75,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, required=True, help="calibration YAML to write")
     p.add_argument("--every", type=int, default=1,
                    help="take every Nth frame of a folder, video or device (default 1)")
+    p.add_argument("--max-frames", type=int, default=0,
+                   help="stop reading after this many frames (0: to the end; a device runs "
+                        "until Ctrl-C, which calibrates with the views so far)")
+    p.add_argument("--min-move-px", type=float, default=DEFAULT_MIN_MOVE_PX,
+                   help="skip a view whose corners moved less than this on average since the "
+                        "last view kept: the board held still (default %(default)g)")
     p.add_argument("--max-views", type=int, default=DEFAULT_MAX_VIEWS,
                    help="use at most this many views, evenly spread (default %(default)s)")
     p.add_argument("--k-coefficients", type=int, choices=(1, 2, 3), default=2,
@@ -140,6 +148,14 @@ def _frames(sources: list[str], every: int):
         if path.is_file() and path.suffix.lower() in IMAGE_SUFFIXES:
             yield str(path), _read_image(path)
             continue
+        if path.is_dir():
+            files = sorted(f for f in path.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES)
+            if not files:
+                raise CalibrationError(f"{source}: the folder holds no images "
+                                       f"({', '.join(IMAGE_SUFFIXES)})")
+            for file in files[::every]:
+                yield str(file), _read_image(file)
+            continue
         try:
             frames = FrameSource.open(source)
         except BridgeError as err:
@@ -205,17 +221,30 @@ def run_board(args: argparse.Namespace) -> int:
 def run_camera(args: argparse.Namespace) -> int:
     board = _board(args)
     views: list[BoardView] = []
-    seen = 0
-    for label, rgb in _frames(args.sources, args.every):
-        seen += 1
-        view = detect_board(rgb, board, label)
-        if args.overlays is not None:
-            name = f"view_{seen - 1:04d}.png"
-            _write_png(args.overlays / name, draw_view(rgb, view, label))
-        if view is not None:
-            views.append(view)
-        print(f"\r{seen} frames, the board in {len(views)}", end="", file=sys.stderr,
-              flush=True)
+    seen = still = 0
+    frames = _frames(args.sources, args.every)
+    try:
+        for label, rgb in frames:
+            seen += 1
+            view = detect_board(rgb, board, label)
+            if view is not None and not board_moved(view, views[-1] if views else None,
+                                                    args.min_move_px):
+                still += 1
+                view = None
+            if args.overlays is not None:
+                _write_png(args.overlays / f"view_{seen - 1:04d}.png",
+                           draw_view(rgb, view, label))
+            if view is not None:
+                views.append(view)
+            print(f"\r{seen} frames, the board in {len(views)}"
+                  + (f" ({still} more held still)" if still else ""), end="",
+                  file=sys.stderr, flush=True)
+            if args.max_frames and seen >= args.max_frames:
+                break
+    except KeyboardInterrupt:
+        print("\nstopped: calibrating with the views so far", end="", file=sys.stderr)
+    finally:
+        frames.close()
     print(file=sys.stderr)
     if seen == 0:
         raise CalibrationError("the sources gave no frames")
