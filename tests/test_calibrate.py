@@ -405,3 +405,27 @@ def test_the_sims_own_renderer_gives_back_its_camera_pose(size_px):
     pixels = np.c_[u.ravel(), v.ravel()]
     errors = np.linalg.norm(found.pixel_to_table(pixels) - truth.pixel_to_table(pixels), axis=1)
     assert errors.max() < 2.0 * pose.mm_per_px / 1000
+
+
+def test_ctrl_c_while_reading_a_device_calibrates_with_the_views_so_far(
+        tmp_path, view_images, monkeypatch, capsys):
+    from topofold_perception import calibrate_cli
+
+    released = []
+
+    def device(sources, every):
+        """A camera that shows the views, then the user presses Ctrl-C."""
+        try:
+            for i, image in enumerate(view_images):
+                yield f"/dev/video0#{i}", image
+            raise KeyboardInterrupt
+        finally:
+            released.append(True)
+
+    monkeypatch.setattr(calibrate_cli, "_frames", device)
+    out = tmp_path / "camera.yaml"
+    assert main(["calibrate", "camera", "/dev/video0", "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert "stopped: calibrating with the views so far" in captured.err
+    assert f"{len(view_images)} views of {len(view_images)} frames" in captured.out
+    assert released and load_calibration(out).width == SIZE[0]
