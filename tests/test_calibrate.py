@@ -12,12 +12,7 @@ import pytest
 
 from tests.helpers.board_views import random_views, render_view, rotation
 from topofold.cli import main
-from topofold_perception.bridge import (
-    BridgeError,
-    Calibration,
-    load_calibration,
-    table_pose_setting,
-)
+from topofold_perception.bridge import BridgeError, Calibration, load_calibration
 from topofold_perception.calibrate import (
     BoardConfig,
     BoardPlacement,
@@ -28,6 +23,7 @@ from topofold_perception.calibrate import (
     detect_board,
     project_table_points,
     table_pose,
+    table_pose_setting,
     with_table_pose,
 )
 from topofold_perception.types import CameraModel
@@ -326,8 +322,9 @@ def test_the_committed_perception_reads_a_distorted_camera_once_rectified(sim_ob
 
 
 @pytest.mark.ros
+@pytest.mark.parametrize("view", ["rectified", "overhead"])
 def test_the_camera_bridge_publishes_rectified_frames_and_their_camera_info(
-        ros_env, tmp_path, sim_observation):
+        ros_env, tmp_path, sim_observation, view):
     import subprocess
     import sys
 
@@ -338,17 +335,25 @@ def test_the_camera_bridge_publishes_rectified_frames_and_their_camera_info(
 
     from tests.helpers.ros_wait import spin_until
     from topofold.ros.common import stop_process_group
-    from topofold_perception.bridge import decode_image
+    from topofold_perception.bridge import OverheadView, decode_image
     from topofold_sim.camera import CameraConfig
 
     camera = CameraModel.from_sim(CameraConfig())
-    frame = _seen_through(sim_observation.frame.rgb, camera.K, SIM_LENS)
-    h, w = frame.shape[:2]
+    if view == "rectified":  # the sim's camera with a lens
+        frame = _seen_through(sim_observation.frame.rgb, camera.K, SIM_LENS)
+        h, w = frame.shape[:2]
+        lens = Calibration(w, h, camera.K, "plumb_bob", SIM_LENS, np.eye(3),
+                           np.c_[camera.K, np.zeros(3)], camera.R_cam_table,
+                           camera.t_cam_table)
+    else:  # a tilted 480x360 camera, published as the sim camera's overhead view
+        lens = Calibration(*SIZE, K_TRUE, "plumb_bob", D_TRUE, np.eye(3),
+                           np.c_[K_TRUE, np.zeros(3)], R_CAM_TABLE,
+                           -R_CAM_TABLE @ np.array([0.0, 0.15, 1.3]), "webcam",
+                           OverheadView())
+        frame = _real_camera_view(sim_observation.frame.rgb, camera, lens)
     folder = tmp_path / "frames"
     folder.mkdir()
     cv2.imwrite(str(folder / "000.png"), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
-    lens = Calibration(w, h, camera.K, "plumb_bob", SIM_LENS, np.eye(3),
-                       np.c_[camera.K, np.zeros(3)], camera.R_cam_table, camera.t_cam_table)
     path = tmp_path / "camera.yaml"
     path.write_text(lens.to_yaml())
     rectifier = Rectifier(lens)
@@ -373,6 +378,11 @@ def test_the_camera_bridge_publishes_rectified_frames_and_their_camera_info(
         rgb = decode_image(image.encoding, image.height, image.width, image.step,
                            bytes(image.data))
         np.testing.assert_array_equal(rgb, rectifier(frame))
+        assert (info.width, info.height) == (rectifier.rectified.width,
+                                             rectifier.rectified.height)
+        if view == "overhead":
+            assert rgb.shape == sim_observation.frame.rgb.shape
+            assert np.median(np.abs(rgb.astype(int) - sim_observation.frame.rgb)) <= 2
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
@@ -429,3 +439,64 @@ def test_ctrl_c_while_reading_a_device_calibrates_with_the_views_so_far(
     assert "stopped: calibrating with the views so far" in captured.err
     assert f"{len(view_images)} views of {len(view_images)} frames" in captured.out
     assert released and load_calibration(out).width == SIZE[0]
+
+
+def _real_camera_view(sim_rgb: np.ndarray, sim: CameraModel, real: Calibration) -> np.ndarray:
+    """What the tilted lens camera ``real`` sees of the sim's frame laid flat on the table:
+    each of its pixels' rays meets the table, and the sim camera's pixel there is taken."""
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 60, 1e-12)
+    u, v = np.meshgrid(np.arange(real.width, dtype=np.float64),
+                       np.arange(real.height, dtype=np.float64))
+    ideal = cv2.undistortPoints(np.c_[u.ravel(), v.ravel()].reshape(-1, 1, 2), real.K, real.D,
+                                P=real.K, criteria=criteria).reshape(-1, 2)
+    pinhole = CameraModel(real.width, real.height, real.K, real.R_cam_table, real.t_cam_table)
+    uv = sim.project(pinhole.pixel_to_table(ideal)).astype(np.float32)
+    return cv2.remap(sim_rgb, uv[:, 0].reshape(real.height, real.width),
+                     uv[:, 1].reshape(real.height, real.width), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE)
+
+
+def test_a_tilted_lens_camera_published_as_the_overhead_view_reads_as_the_sims(
+        sim_observation, tmp_path):
+    """A 640x480 camera with a barrel lens, 1.2 m up and tilted 8 degrees towards the table's
+    middle, sees the sim's frame laid on the table. Its calibration asks for the overhead
+    view at the sim camera's scale: the bridge's frame is then the sim's frame again, and the
+    committed network reads the same graph from it at the same places on the table."""
+    from topofold_perception.assembly import assemble_output
+    from topofold_perception.bridge import SIM_PX_PER_M, OverheadView
+    from topofold_perception.calibrate import published_calibration
+    from topofold_perception.infer import Perceiver
+    from topofold_sim.camera import CameraConfig
+
+    sim_config = CameraConfig()
+    assert SIM_PX_PER_M == pytest.approx(sim_config.fy_px / sim_config.height_m, rel=1e-12)
+    sim = CameraModel.from_sim(sim_config)
+    real = Calibration(640, 480, np.array([[520.0, 0, 322], [0, 515, 238], [0, 0, 1]]),
+                       "plumb_bob", np.array([-0.28, 0.09, 0.0008, -0.0006, 0.0]), np.eye(3),
+                       np.zeros((3, 4)), R_CAM_TABLE, -R_CAM_TABLE @ np.array([0.0, 0.15, 1.2]),
+                       "webcam", OverheadView())
+    raw = _real_camera_view(sim_observation.frame.rgb, sim, real)
+    rectifier = Rectifier(real)
+    published = rectifier(raw)
+    assert published.shape == sim_observation.frame.rgb.shape and rectifier.outside == 0.0
+    difference = np.abs(published.astype(int) - sim_observation.frame.rgb.astype(int))
+    assert np.median(difference) <= 2 and np.percentile(difference, 99) < 60
+    # the nodes downstream take the overhead camera's pose from the same YAML
+    path = tmp_path / "webcam.yaml"
+    path.write_text(real.to_yaml())
+    sim_pose = (tuple(sim.R_cam_table.ravel()), tuple(sim.t_cam_table))
+    R, t = table_pose_setting(str(path), *sim_pose, sim_pose)
+    view = published_calibration(load_calibration(path))
+    np.testing.assert_allclose(R, view.R_cam_table)
+    camera = CameraModel(view.width, view.height, view.K, R, t)
+    # a table point lands where the sim's camera puts it (the view's scale and centre)
+    points = np.array([[0.0, 0.0, 0.0], [0.2, -0.1, 0.0], [-0.3, 0.25, 0.0]])
+    np.testing.assert_allclose(camera.project(points), sim.project(points), atol=1e-6)
+    perceiver = Perceiver.load("topofold_perception/weights")
+    graphs = [assemble_output(perceiver.run(image), cam) for image, cam in
+              ((sim_observation.frame.rgb, sim), (published, camera))]
+    assert all(g.ok for g in graphs)
+    assert graphs[1].graph.count_by_type() == graphs[0].graph.count_by_type()
+    ours, theirs = (np.array([n.p for n in g.graph.nodes]) for g in graphs)
+    nearest = np.linalg.norm(ours[:, None] - theirs[None], axis=2).min(axis=1)
+    assert np.median(nearest) < 0.004 and nearest.max() < 0.015

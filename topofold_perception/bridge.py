@@ -15,7 +15,7 @@ optional ``table_pose`` that the graph's 3D needs: ``R_cam_table`` (9 numbers, r
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,10 +26,37 @@ import yaml
 from topofold_perception.types import CameraModel
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+# The sim camera's scale on the table (topofold_sim.camera.CameraConfig: fy 309.0 px at 1.1
+# m): the scale the network learned the garment at.
+SIM_PX_PER_M = 309.01933598375615 / 1.1
 
 
 class BridgeError(Exception):
     """A frame source or a calibration that cannot be used (the message says why)."""
+
+
+@dataclass(frozen=True)
+class OverheadView:
+    """How the camera bridge publishes a tilted real camera: as a virtual camera at the same
+    place looking straight down (image x along the table's +x, image y along -y, as the sim's),
+    ``width`` x ``height`` px, at ``px_per_m`` on the table, the table point ``centre_xy_m``
+    at the image centre. The network then sees the garment as it saw the sim's: from above,
+    at the sim's scale (``SIM_PX_PER_M``)."""
+
+    width: int = 256
+    height: int = 256
+    px_per_m: float = SIM_PX_PER_M
+    centre_xy_m: tuple[float, float] = (0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        if not (16 <= self.width <= 4096 and 16 <= self.height <= 4096):
+            raise BridgeError(f"overhead_view size {self.width}x{self.height} is outside "
+                              f"16..4096")
+        if not (self.px_per_m > 0 and np.isfinite(self.px_per_m)):
+            raise BridgeError(f"overhead_view px_per_m must be positive, got {self.px_per_m}")
+        if len(self.centre_xy_m) != 2 or not np.all(np.isfinite(self.centre_xy_m)):
+            raise BridgeError(f"overhead_view centre_xy_m must be two numbers (m), got "
+                              f"{self.centre_xy_m}")
 
 
 @dataclass(frozen=True)
@@ -46,6 +73,7 @@ class Calibration:
     R_cam_table: np.ndarray | None = None
     t_cam_table: np.ndarray | None = None
     name: str = "camera"
+    overhead: OverheadView | None = None  # publish as a virtual overhead camera (see above)
 
     def to_yaml(self) -> str:
         """This calibration as the YAML ``load_calibration`` reads (see the module docstring)."""
@@ -65,6 +93,11 @@ class Calibration:
             doc["table_pose"] = {
                 "R_cam_table": np.asarray(self.R_cam_table, float).ravel().tolist(),
                 "t_cam_table": np.asarray(self.t_cam_table, float).ravel().tolist()}
+        if self.overhead is not None:
+            o = self.overhead
+            doc["overhead_view"] = {"width": o.width, "height": o.height,
+                                    "px_per_m": float(o.px_per_m),
+                                    "centre_xy_m": [float(v) for v in o.centre_xy_m]}
         return yaml.safe_dump(doc, sort_keys=False)
 
     def camera_model(self) -> CameraModel:
@@ -113,34 +146,21 @@ def load_calibration(path: str | Path) -> Calibration:
     if pose is not None:
         R_t = _matrix(pose, "R_cam_table", (3, 3), path)
         t_t = _matrix(pose, "t_cam_table", (3,), path)
+    overhead = None
+    view = doc.get("overhead_view")
+    if view is not None:
+        if R_t is None:
+            raise BridgeError(f"{path}: overhead_view needs the table_pose (topofold "
+                              f"calibrate table)")
+        try:
+            overhead = OverheadView(int(view["width"]), int(view["height"]),
+                                    float(view["px_per_m"]),
+                                    tuple(float(v) for v in view.get("centre_xy_m", (0, 0))))
+        except (KeyError, TypeError, ValueError) as err:
+            raise BridgeError(f"{path}: overhead_view needs width, height, px_per_m and "
+                              f"optionally centre_xy_m [x, y], got {view!r}") from err
     return Calibration(width, height, K, str(doc.get("distortion_model", "plumb_bob")), D, R,
-                       P, R_t, t_t, str(doc.get("camera_name", "camera")))
-
-
-def table_pose_setting(calibration: str, R_cam_table: Sequence[float],
-                       t_cam_table: Sequence[float],
-                       defaults: tuple[Sequence[float], Sequence[float]]
-                       ) -> tuple[np.ndarray, np.ndarray]:
-    """The table pose (R [3, 3], t [3]) a node runs with: the ``table_pose`` of the calibration
-    YAML ``calibration`` when one is named, else ``R_cam_table`` (9 numbers, row-major) and
-    ``t_cam_table`` (3). Naming both a calibration and a pose other than ``defaults`` is an
-    error: one of them would be ignored."""
-    R = np.asarray(R_cam_table, float)
-    t = np.asarray(t_cam_table, float)
-    if R.size != 9 or t.size != 3:
-        raise BridgeError(f"R_cam_table needs 9 numbers and t_cam_table 3, got {R.size} and "
-                          f"{t.size}")
-    if not calibration:
-        return R.reshape(3, 3), t
-    if not (np.array_equal(R.ravel(), np.asarray(defaults[0], float).ravel())
-            and np.array_equal(t, np.asarray(defaults[1], float))):
-        raise BridgeError(f"both calibration ({calibration}) and R_cam_table/t_cam_table are "
-                          f"set: give the table pose once")
-    calib = load_calibration(calibration)
-    if calib.R_cam_table is None or calib.t_cam_table is None:
-        raise BridgeError(f"{calibration} has no table_pose: run topofold calibrate table "
-                          f"with the board lying on the table")
-    return calib.R_cam_table, calib.t_cam_table
+                       P, R_t, t_t, str(doc.get("camera_name", "camera")), overhead)
 
 
 def calibration_yaml(camera: CameraModel, name: str = "camera") -> str:

@@ -39,7 +39,7 @@ import cv2
 import numpy as np
 
 from topofold.errors import TopofoldError
-from topofold_perception.bridge import Calibration
+from topofold_perception.bridge import BridgeError, Calibration, load_calibration
 
 # Fewer detected corners than this on a view and it is not used (a pose from a few corners of
 # one square is unstable, and OpenCV needs 4 for a homography).
@@ -423,28 +423,113 @@ def with_table_pose(calibration: Calibration, pose: TablePose) -> Calibration:
                    t_cam_table=np.asarray(pose.t_cam_table, float))
 
 
-class Rectifier:
-    """Frames of a distorted camera remapped to an ideal pinhole of the same size.
+# The camera's own scale over the overhead view's past this ratio: the frame is blurred first
+# so that resampling it down does not alias the fabric's texture.
+ALIAS_RATIO = 1.25
 
-    ``alpha`` as in ``cv2.getOptimalNewCameraMatrix``: 0 keeps only pixels that see the scene
-    (no black borders, which the network never saw), 1 keeps every source pixel.
-    ``rectified`` is the calibration of the output frames: the new K, no distortion, and the
-    same table pose (the rectification does not turn the camera).
+
+def overhead_camera(calibration: Calibration) -> Calibration:
+    """The virtual camera of ``calibration.overhead``: at the real camera's centre, looking
+    straight down, no distortion; its K puts the view's centre point at the image centre at
+    the view's scale."""
+    view = calibration.overhead
+    if view is None or calibration.R_cam_table is None or calibration.t_cam_table is None:
+        raise CalibrationError("an overhead view needs the calibration's overhead_view and "
+                               "table_pose")
+    R = np.asarray(calibration.R_cam_table, float)
+    centre = -R.T @ np.asarray(calibration.t_cam_table, float)  # the camera, table frame
+    if centre[2] <= 0:
+        raise CalibrationError("the calibration's camera is not above the table")
+    f = view.px_per_m * centre[2]
+    cx = view.width / 2 + view.px_per_m * (centre[0] - view.centre_xy_m[0])
+    cy = view.height / 2 - view.px_per_m * (centre[1] - view.centre_xy_m[1])
+    K = np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
+    R_down = np.diag([1.0, -1.0, -1.0])  # the sim camera's: image x = +x, image y = -y
+    return Calibration(view.width, view.height, K, "plumb_bob", np.zeros(5), np.eye(3),
+                       np.c_[K, np.zeros(3)], R_down, -R_down @ centre,
+                       f"{calibration.name}_overhead")
+
+
+def published_calibration(calibration: Calibration) -> Calibration:
+    """What the camera bridge's frames are a view of, as far as the table pose goes: the
+    overhead camera when the YAML asks for one, else the camera itself (rectifying a lens in
+    place does not turn it)."""
+    return overhead_camera(calibration) if calibration.overhead is not None else calibration
+
+
+def table_pose_setting(calibration: str, R_cam_table: Sequence[float],
+                       t_cam_table: Sequence[float],
+                       defaults: tuple[Sequence[float], Sequence[float]]
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """The table pose (R [3, 3], t [3]) a node downstream of the bridge runs with: that of
+    the calibration YAML ``calibration`` as the bridge publishes it (see
+    ``published_calibration``) when one is named, else ``R_cam_table`` (9 numbers, row-major)
+    and ``t_cam_table`` (3). Naming both a calibration and a pose other than ``defaults`` is
+    an error: one of them would be ignored."""
+    R = np.asarray(R_cam_table, float)
+    t = np.asarray(t_cam_table, float)
+    if R.size != 9 or t.size != 3:
+        raise BridgeError(f"R_cam_table needs 9 numbers and t_cam_table 3, got {R.size} and "
+                          f"{t.size}")
+    if not calibration:
+        return R.reshape(3, 3), t
+    if not (np.array_equal(R.ravel(), np.asarray(defaults[0], float).ravel())
+            and np.array_equal(t, np.asarray(defaults[1], float))):
+        raise BridgeError(f"both calibration ({calibration}) and R_cam_table/t_cam_table are "
+                          f"set: give the table pose once")
+    published = published_calibration(load_calibration(calibration))
+    if published.R_cam_table is None or published.t_cam_table is None:
+        raise BridgeError(f"{calibration} has no table_pose: run topofold calibrate table "
+                          f"with the board lying on the table")
+    return published.R_cam_table, published.t_cam_table
+
+
+class Rectifier:
+    """Frames of a real camera remapped to an ideal pinhole.
+
+    Without an overhead view: the same size, the lens undone; ``alpha`` as in
+    ``cv2.getOptimalNewCameraMatrix``: 0 keeps only pixels that see the scene (no black
+    borders, which the network never saw), 1 keeps every source pixel. ``rectified`` is then
+    the calibration of the output frames: the new K, no distortion, the same table pose.
+
+    With ``calibration.overhead``: the frames of the overhead camera (``overhead_camera``),
+    the lens undone and the view turned to look straight down (``initUndistortRectifyMap``'s
+    rotation). Where it sees past the camera's image it is black; ``outside`` is that share.
     """
 
     def __init__(self, calibration: Calibration, alpha: float = 0.0) -> None:
         if not 0.0 <= alpha <= 1.0:
             raise CalibrationError(f"alpha is between 0 and 1, got {alpha}")
         size = (calibration.width, calibration.height)
-        K_new, _ = cv2.getOptimalNewCameraMatrix(calibration.K, calibration.D, size, alpha,
-                                                 size)
-        self._maps = cv2.initUndistortRectifyMap(calibration.K, calibration.D, np.eye(3),
-                                                 K_new, size, cv2.CV_16SC2)
-        self.rectified = replace(calibration, K=K_new, D=np.zeros(5), R=np.eye(3),
-                                 P=np.c_[K_new, np.zeros(3)])
+        self._blur_sigma = 0.0
+        self.outside = 0.0
+        if calibration.overhead is None:
+            K_new, _ = cv2.getOptimalNewCameraMatrix(calibration.K, calibration.D, size,
+                                                     alpha, size)
+            self._maps = cv2.initUndistortRectifyMap(calibration.K, calibration.D,
+                                                     np.eye(3), K_new, size, cv2.CV_16SC2)
+            self.rectified = replace(calibration, K=K_new, D=np.zeros(5), R=np.eye(3),
+                                     P=np.c_[K_new, np.zeros(3)])
+            return
+        view = overhead_camera(calibration)
+        # a rotation from the real camera's frame to the overhead one's
+        R_rect = view.R_cam_table @ np.asarray(calibration.R_cam_table, float).T
+        out = (view.width, view.height)
+        self._maps = cv2.initUndistortRectifyMap(calibration.K, calibration.D, R_rect, view.K,
+                                                 out, cv2.CV_32FC1)
+        map_x, map_y = self._maps
+        self.outside = float(np.mean((map_x < 0) | (map_y < 0) | (map_x > size[0] - 1)
+                                     | (map_y > size[1] - 1)))
+        height_m = float(view.K[0, 0] / calibration.overhead.px_per_m)
+        ratio = float(calibration.K[0, 0]) / height_m / calibration.overhead.px_per_m
+        if ratio > ALIAS_RATIO:
+            self._blur_sigma = 0.5 * math.sqrt(ratio ** 2 - 1.0)
+        self.rectified = view
 
     def __call__(self, frame: np.ndarray) -> np.ndarray:
-        """[H, W, 3] uint8 distorted -> rectified, same size."""
+        """[H, W, 3] uint8 of the camera -> the published frame."""
+        if self._blur_sigma > 0:
+            frame = cv2.GaussianBlur(frame, (0, 0), self._blur_sigma)
         return cv2.remap(frame, self._maps[0], self._maps[1], cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_CONSTANT)
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -22,8 +23,10 @@ import numpy as np
 
 from topofold_perception.bridge import (
     IMAGE_SUFFIXES,
+    SIM_PX_PER_M,
     BridgeError,
     FrameSource,
+    OverheadView,
     load_calibration,
 )
 from topofold_perception.calibrate import (
@@ -32,6 +35,7 @@ from topofold_perception.calibrate import (
     BoardPlacement,
     BoardView,
     CalibrationError,
+    Rectifier,
     board_corners_on_table,
     board_moved,
     calibrate_intrinsics,
@@ -111,7 +115,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="the board's printed face above the table (default 0)")
     p.add_argument("--overlay", type=Path, default=None,
                    help="PNG: the table grid, axes and robot base drawn on the first image, "
-                        "every view's corners found and expected")
+                        "every view's corners found and expected (and, with --overhead, "
+                        "NAME_overhead.png: the first image as the bridge will publish it)")
+    g = p.add_argument_group("an overhead view: the bridge publishes a tilted camera as if it "
+                             "looked straight down at the sim camera's scale, the view the "
+                             "network was trained on")
+    g.add_argument("--overhead", action="store_true", help="write an overhead_view")
+    g.add_argument("--overhead-size", default="256x256", help="WxH px (default %(default)s)")
+    g.add_argument("--overhead-px-per-m", type=float, default=SIM_PX_PER_M,
+                   help="px per metre of table (default %(default).1f, the sim camera's)")
+    g.add_argument("--overhead-centre", default="0,0",
+                   help="X,Y (m): the table point at the view's centre (default 0,0)")
     _board_arguments(p)
 
     p = verbs.add_parser("check", help="draw a calibration's table grid on an image")
@@ -119,6 +133,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--calibration", type=Path, required=True)
     p.add_argument("--overlay", type=Path, required=True, help="PNG to write")
     p.add_argument("--grid-mm", type=float, default=100.0)
+    p.add_argument("--published", type=Path, default=None,
+                   help="PNG: the image as the camera bridge publishes it (rectified, or the "
+                        "overhead view), the grid drawn on it")
 
 
 def _board(args: argparse.Namespace) -> BoardConfig:
@@ -289,6 +306,23 @@ def _placements(args: argparse.Namespace, count: int) -> list[BoardPlacement]:
     return placements
 
 
+def _pair(text: str, what: str, kind=float) -> tuple:
+    try:
+        a, b = (kind(v) for v in text.replace("x", ",").split(","))
+    except ValueError as err:
+        raise CalibrationError(f"{what} {text!r}: expected two numbers") from err
+    return a, b
+
+
+def _overhead_view(args: argparse.Namespace) -> OverheadView:
+    width, height = _pair(args.overhead_size, "--overhead-size", int)
+    try:
+        return OverheadView(width, height, args.overhead_px_per_m,
+                            _pair(args.overhead_centre, "--overhead-centre"))
+    except BridgeError as err:
+        raise CalibrationError(str(err)) from err
+
+
 def run_table(args: argparse.Namespace) -> int:
     board = _board(args)
     calibration = _load(args.calibration)
@@ -305,6 +339,8 @@ def run_table(args: argparse.Namespace) -> int:
         views.append(view)
     pose = table_pose(views, calibration, placements, board)
     calibrated = with_table_pose(calibration, pose)
+    if args.overhead:
+        calibrated = replace(calibrated, overhead=_overhead_view(args))
     _write_yaml(args.out, calibrated.to_yaml())
     centre = -pose.R_cam_table.T @ pose.t_cam_table
     per_view = ", ".join(f"{r:.3f}" for r in pose.view_rms_px)
@@ -324,6 +360,17 @@ def run_table(args: argparse.Namespace) -> int:
                                                   found_px=found, expected_px=expected))
         print(f"  overlay -> {args.overlay}: the found corners (yellow rings) hold the "
               f"expected ones (blue), the axes (x red, y green) start at the table origin")
+    if args.overhead:
+        rectifier = Rectifier(calibrated)
+        o = calibrated.overhead
+        print(f"  overhead view {o.width}x{o.height} px at {o.px_per_m:.1f} px/m around "
+              f"({o.centre_xy_m[0]:g}, {o.centre_xy_m[1]:g}) m: {rectifier.outside:.0%} of it "
+              f"lies outside the camera's image")
+        if args.overlay is not None:
+            path = args.overlay.with_name(f"{args.overlay.stem}_overhead.png")
+            _write_png(path, draw_table_check(rectifier(images[0]), rectifier.rectified,
+                                              _robot_marks()))
+            print(f"  overhead view -> {path}")
     print(f"-> {args.out}. Run: topofold launch perception -p camera_bridge.source:=SOURCE "
           f"-p '*.calibration:={args.out}'")
     return 0
@@ -340,6 +387,12 @@ def run_check(args: argparse.Namespace) -> int:
                                               grid_m=args.grid_mm / 1000))
     print(f"-> {args.overlay}: a {args.grid_mm:g} mm grid on the table plane, the axes (x red, "
           f"y green) from the table origin, the robot base marked")
+    if args.published is not None:
+        rectifier = Rectifier(calibration)
+        _write_png(args.published, draw_table_check(rectifier(rgb), rectifier.rectified,
+                                                    _robot_marks(),
+                                                    grid_m=args.grid_mm / 1000))
+        print(f"-> {args.published}: as the bridge publishes it")
     return 0
 
 

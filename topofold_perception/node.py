@@ -63,9 +63,8 @@ from topofold_perception.bridge import (
     decode_image,
     fit_to_calibration,
     load_calibration,
-    table_pose_setting,
 )
-from topofold_perception.calibrate import Rectifier, has_distortion
+from topofold_perception.calibrate import Rectifier, has_distortion, table_pose_setting
 from topofold_perception.schedule import ExtractionSchedule, InExtractorOrder
 from topofold_perception.tracker import NodeTracker, TrackerConfig
 from topofold_perception.types import CameraModel, PerceptionOutput
@@ -663,7 +662,7 @@ class BridgeNodeConfig:
     # (calibrate.Rectifier, as image_proc rectifies) and camera_info without distortion, since
     # the network and the graph's 3D take the image as a pinhole's. Off: the raw frames and
     # the YAML's camera_info as they are (a warning then says the distortion is not undone)
-    rectify: bool = True
+    rectify: bool = True  # (a calibration with an overhead_view needs it on)
     rectify_alpha: float = 0.0  # 0: only pixels that see the scene (no black borders); 1: all
 
 
@@ -676,17 +675,27 @@ class CameraBridgeNode(_PerceptionNode):
         if not cfg.source or not cfg.calibration:
             raise ValueError("camera_bridge needs -p source:=FOLDER|VIDEO|/dev/videoN and "
                              "-p calibration:=CAMERA.yaml")
-        self._calib = load_calibration(cfg.calibration)
+        self._raw_calib = raw = load_calibration(cfg.calibration)
         self._rectifier = None
-        if has_distortion(self._calib):
+        if raw.overhead is not None:
+            if not cfg.rectify:
+                raise ValueError(f"{cfg.calibration} asks for an overhead view, which needs "
+                                 f"rectify:=true")
+            self._rectifier = Rectifier(raw, float(cfg.rectify_alpha))
+            o = raw.overhead
+            self.get_logger().info(
+                f"publishing the overhead view: {o.width}x{o.height} px at {o.px_per_m:g} "
+                f"px/m around ({o.centre_xy_m[0]:g}, {o.centre_xy_m[1]:g}) m, "
+                f"{self._rectifier.outside:.0%} of it outside the camera's image")
+        elif has_distortion(raw):
             if cfg.rectify:
-                self._rectifier = Rectifier(self._calib, float(cfg.rectify_alpha))
-                self._calib = self._rectifier.rectified
-                self.get_logger().info(f"rectifying the frames (fx {self._calib.K[0, 0]:.1f} "
-                                       f"px after)")
+                self._rectifier = Rectifier(raw, float(cfg.rectify_alpha))
+                self.get_logger().info(f"rectifying the frames (fx "
+                                       f"{self._rectifier.rectified.K[0, 0]:.1f} px after)")
             else:
                 self.get_logger().warning("the calibration has lens distortion and rectify is "
                                           "off: the extractor takes the frames as a pinhole's")
+        self._calib = self._rectifier.rectified if self._rectifier is not None else raw
         self._source = FrameSource.open(cfg.source, loop=bool(cfg.loop))
         rate = float(cfg.rate_hz) or (self._source.rate_hz or 30.0)
         reliable = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
@@ -702,7 +711,7 @@ class CameraBridgeNode(_PerceptionNode):
         try:
             frame = self._source.read()
             if frame is not None:
-                frame = fit_to_calibration(frame, self._calib)
+                frame = fit_to_calibration(frame, self._raw_calib)
                 if self._rectifier is not None:
                     frame = self._rectifier(frame)
         except BridgeError as err:
