@@ -49,6 +49,7 @@ from topofold_perception.calibrate import (
 
 DEFAULT_MAX_VIEWS = 40  # calibrateCamera's cost grows with the views; 40 spread ones suffice
 DEFAULT_MIN_MOVE_PX = 5.0
+OUTSIDE_WARN = 0.05  # an overhead view this much outside the camera's image is worth a word
 
 
 def _board_arguments(p: argparse.ArgumentParser) -> None:
@@ -365,7 +366,9 @@ def run_table(args: argparse.Namespace) -> int:
         o = calibrated.overhead
         print(f"  overhead view {o.width}x{o.height} px at {o.px_per_m:.1f} px/m around "
               f"({o.centre_xy_m[0]:g}, {o.centre_xy_m[1]:g}) m: {rectifier.outside:.0%} of it "
-              f"lies outside the camera's image")
+              f"lies outside the camera's image"
+              + (" (black there: move --overhead-centre, or the camera)"
+                 if rectifier.outside > OUTSIDE_WARN else ""))
         if args.overlay is not None:
             path = args.overlay.with_name(f"{args.overlay.stem}_overhead.png")
             _write_png(path, draw_table_check(rectifier(images[0]), rectifier.rectified,
