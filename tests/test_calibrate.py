@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from tests.helpers.board_views import random_views, render_view, rotation
+from tests.helpers.board_views import random_views, render_view, rotation, undistort_exact
 from topofold.cli import main
 from topofold_perception.bridge import BridgeError, Calibration, load_calibration
 from topofold_perception.calibrate import (
@@ -265,9 +265,8 @@ def _seen_through(rgb: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
     """A pinhole image (K) as a camera with the lens D and the same K would have taken it."""
     h, w = rgb.shape[:2]
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 60, 1e-12)
-    ideal = cv2.undistortPoints(np.c_[u.ravel(), v.ravel()].reshape(-1, 1, 2), K, D, P=K,
-                                criteria=criteria).reshape(h, w, 2).astype(np.float32)
+    ideal = undistort_exact(np.c_[u.ravel(), v.ravel()], K, D, K).reshape(h, w, 2) \
+        .astype(np.float32)
     return cv2.remap(rgb, ideal[..., 0], ideal[..., 1], cv2.INTER_LINEAR,
                      borderMode=cv2.BORDER_REPLICATE)
 
@@ -408,8 +407,8 @@ def test_the_sims_own_renderer_gives_back_its_camera_pose(size_px):
     calibration = Calibration(size_px, size_px, K, "plumb_bob", np.zeros(5), np.eye(3),
                               np.c_[K, np.zeros(3)])
     pose = table_pose([view], calibration, [placement], board)
-    np.testing.assert_allclose(pose.R_cam_table, truth.R_cam_table, atol=0.01)
-    np.testing.assert_allclose(pose.t_cam_table, truth.t_cam_table, atol=0.01)
+    np.testing.assert_allclose(pose.R_cam_table, truth.R_cam_table, atol=0.005)
+    np.testing.assert_allclose(pose.t_cam_table, truth.t_cam_table, atol=0.006)
     found = CameraModel(size_px, size_px, K, pose.R_cam_table, pose.t_cam_table)
     u, v = np.meshgrid(np.linspace(0, size_px - 1, 12), np.linspace(0, size_px - 1, 12))
     pixels = np.c_[u.ravel(), v.ravel()]
@@ -419,36 +418,47 @@ def test_the_sims_own_renderer_gives_back_its_camera_pose(size_px):
 
 def test_ctrl_c_while_reading_a_device_calibrates_with_the_views_so_far(
         tmp_path, view_images, monkeypatch, capsys):
+    """The user presses Ctrl-C while a device's frame is being read for the board: the views
+    found so far are calibrated, and the device is released."""
     from topofold_perception import calibrate_cli
 
-    released = []
+    class Device:
+        released = False
 
-    def device(sources, every):
-        """A camera that shows the views, then the user presses Ctrl-C."""
-        try:
-            for i, image in enumerate(view_images):
-                yield f"/dev/video0#{i}", image
+        def __init__(self) -> None:
+            self.frames = iter(view_images)
+
+        def read(self):
+            return next(self.frames, None)
+
+        def close(self) -> None:
+            Device.released = True
+
+    calls = []
+
+    def detect(image, board, source=""):
+        calls.append(source)
+        if len(calls) == len(view_images):
             raise KeyboardInterrupt
-        finally:
-            released.append(True)
+        return detect_board(image, board, source)
 
-    monkeypatch.setattr(calibrate_cli, "_frames", device)
+    monkeypatch.setattr(calibrate_cli.FrameSource, "open", staticmethod(lambda s: Device()))
+    monkeypatch.setattr(calibrate_cli, "detect_board", detect)
     out = tmp_path / "camera.yaml"
     assert main(["calibrate", "camera", "/dev/video0", "--out", str(out)]) == 0
     captured = capsys.readouterr()
     assert "stopped: calibrating with the views so far" in captured.err
-    assert f"{len(view_images)} views of {len(view_images)} frames" in captured.out
-    assert released and load_calibration(out).width == SIZE[0]
+    n = len(view_images)  # the last frame was read, and interrupted in the board's search
+    assert f"{n - 1} views of {n} frames" in captured.out
+    assert Device.released and load_calibration(out).width == SIZE[0]
 
 
 def _real_camera_view(sim_rgb: np.ndarray, sim: CameraModel, real: Calibration) -> np.ndarray:
     """What the tilted lens camera ``real`` sees of the sim's frame laid flat on the table:
     each of its pixels' rays meets the table, and the sim camera's pixel there is taken."""
-    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 60, 1e-12)
     u, v = np.meshgrid(np.arange(real.width, dtype=np.float64),
                        np.arange(real.height, dtype=np.float64))
-    ideal = cv2.undistortPoints(np.c_[u.ravel(), v.ravel()].reshape(-1, 1, 2), real.K, real.D,
-                                P=real.K, criteria=criteria).reshape(-1, 2)
+    ideal = undistort_exact(np.c_[u.ravel(), v.ravel()], real.K, real.D, real.K)
     pinhole = CameraModel(real.width, real.height, real.K, real.R_cam_table, real.t_cam_table)
     uv = sim.project(pinhole.pixel_to_table(ideal)).astype(np.float32)
     return cv2.remap(sim_rgb, uv[:, 0].reshape(real.height, real.width),
@@ -480,7 +490,7 @@ def test_a_tilted_lens_camera_published_as_the_overhead_view_reads_as_the_sims(
     published = rectifier(raw)
     assert published.shape == sim_observation.frame.rgb.shape and rectifier.outside == 0.0
     difference = np.abs(published.astype(int) - sim_observation.frame.rgb.astype(int))
-    assert np.median(difference) <= 2 and np.percentile(difference, 99) < 60
+    assert np.median(difference) <= 2 and np.percentile(difference, 99) < 20
     # the nodes downstream take the overhead camera's pose from the same YAML
     path = tmp_path / "webcam.yaml"
     path.write_text(real.to_yaml())
@@ -500,3 +510,84 @@ def test_a_tilted_lens_camera_published_as_the_overhead_view_reads_as_the_sims(
     ours, theirs = (np.array([n.p for n in g.graph.nodes]) for g in graphs)
     nearest = np.linalg.norm(ours[:, None] - theirs[None], axis=2).min(axis=1)
     assert np.median(nearest) < 0.004 and nearest.max() < 0.015
+
+
+def test_the_board_lies_on_the_table_as_the_placement_says():
+    """Yaw 0: the board's x along the table's x, its printed top edge (board -y) facing the
+    table's +y, its face up; yaw 90 degrees turns x onto the table's +y."""
+    R, t = BoardPlacement((0.1, -0.2), 0.0, 0.004).board_to_table()
+    np.testing.assert_allclose(R @ [1, 0, 0], [1, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(R @ [0, -1, 0], [0, 1, 0], atol=1e-12)
+    np.testing.assert_allclose(R @ [0, 0, -1], [0, 0, 1], atol=1e-12)  # out of the board: up
+    np.testing.assert_allclose(t, [0.1, -0.2, 0.004])
+    R, _ = BoardPlacement(yaw_rad=math.pi / 2).board_to_table()
+    np.testing.assert_allclose(R @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+    assert np.linalg.det(R) == pytest.approx(1.0)
+
+
+def test_a_bad_view_is_kept_with_a_warning_when_too_few_would_remain(view_images):
+    views = [detect_board(image, BOARD, f"view {i}") for i, image in enumerate(view_images)]
+    bad = views[2]
+    corrupted = bad.image_points.copy()
+    corrupted[::2] += 4.0
+    views = views[:5] + [type(bad)(corrupted, bad.object_points, bad.ids, bad.image_size,
+                                   "bad view")]
+    fit = calibrate_intrinsics(views)  # 6 views: dropping one leaves 5
+    assert fit.dropped == () and "bad view" in fit.sources
+    assert any("bad view" in w and "kept" in w for w in fit.warnings)
+
+
+def test_camera_info_that_is_not_the_calibrations_published_camera_is_named():
+    from topofold_perception.bridge import OverheadView
+    from topofold_perception.calibrate import camera_info_mismatch, overhead_camera
+
+    lens = _truth_calibration()
+    assert camera_info_mismatch(lens, *SIZE, Rectifier(lens).rectified.K) is None
+    assert "camera_info is 256x256" in camera_info_mismatch(lens, 256, 256, K_TRUE)
+    overhead = Calibration(*SIZE, K_TRUE, "plumb_bob", D_TRUE, np.eye(3),
+                           np.c_[K_TRUE, np.zeros(3)], R_CAM_TABLE, T_CAM_TABLE,
+                           overhead=OverheadView())
+    view = overhead_camera(overhead)
+    assert camera_info_mismatch(overhead, 256, 256, view.K) is None
+    assert "fx" in camera_info_mismatch(overhead, 256, 256, view.K * [[1.1], [1.1], [1]])
+    pinhole = Calibration(*SIZE, K_TRUE, "plumb_bob", np.zeros(5), np.eye(3),
+                          np.c_[K_TRUE, np.zeros(3)], R_CAM_TABLE, T_CAM_TABLE)
+    assert camera_info_mismatch(pinhole, *SIZE, K_TRUE) is None
+
+
+def test_table_with_two_placements_and_an_overhead_view_through_the_commands(
+        tmp_path, fit, capsys):
+    yaml_in = tmp_path / "camera.yaml"
+    yaml_in.write_text(fit.calibration().to_yaml())
+    other = BoardPlacement((0.02, -0.3), math.radians(-10), 0.003)
+    images = []
+    for k, placement in enumerate((PLACEMENT, other)):
+        images.append(tmp_path / f"table_{k}.png")
+        cv2.imwrite(str(images[-1]), _table_image(placement, seed=k + 1))
+    board = ["--squares", "7x5", "--square-mm", "60", "--marker-mm", "45"]
+    out = tmp_path / "table.yaml"
+    overlay = tmp_path / "table.png"
+    assert main(["calibrate", "table", *map(str, images), "--calibration", str(yaml_in),
+                 "--out", str(out), "--origin=-0.14,0.10", "--origin=0.02,-0.3",
+                 "--yaw-deg", "5", "--yaw-deg", "-10", "--thickness-mm", "3", *board,
+                 "--overlay", str(overlay), "--overhead", "--overhead-centre=0.05,-0.1"]) == 0
+    printed = capsys.readouterr().out
+    assert "in 2 views" in printed and "overhead view 256x256" in printed
+    calibration = load_calibration(out)
+    assert calibration.overhead.centre_xy_m == (0.05, -0.1)
+    assert np.percentile(_table_errors_mm(calibration), 95) < 1.5
+    assert cv2.imread(str(tmp_path / "table_overhead.png")).shape == (256, 256, 3)
+    published = tmp_path / "published.png"
+    assert main(["calibrate", "check", str(images[0]), "--calibration", str(out),
+                 "--overlay", str(tmp_path / "check.png"), "--published",
+                 str(published)]) == 0
+    assert cv2.imread(str(published)).shape == (256, 256, 3)
+    # one --origin for two images, a picture that is not a PNG, a zero grid: one line each
+    for argv, message in (
+            (["table", *map(str, images), "--calibration", str(yaml_in), "--out",
+              str(out), *board], "2 images and 1 --origin"),
+            (["board", "--out", str(tmp_path / "board.pdf")], "written as PNG"),
+            (["check", str(images[0]), "--calibration", str(out), "--overlay",
+              str(tmp_path / "c.png"), "--grid-mm", "0"], "grid step must be positive")):
+        assert main(["calibrate", *argv]) == 1
+        assert message in capsys.readouterr().err

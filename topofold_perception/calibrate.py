@@ -7,7 +7,7 @@ straight lines and stands wherever it was mounted. The graph's 3D positions come
 table pose and K, and the network saw only undistorted frames, so both matter:
 
 1. ``calibrate_intrinsics``: K and the distortion (OpenCV's plumb_bob model, k1 k2 p1 p2 k3)
-   from 10-40 views of a board held at varied positions, distances and tilts
+   from 15-40 views of a board held at varied positions, distances and tilts
    (``cv2.calibrateCameraExtended``), with the residual per view and the standard deviation of
    every intrinsic; a view far worse than the others is dropped and the fit redone once.
 2. ``table_pose``: ``R_cam_table``, ``t_cam_table`` (p_cam = R p_table + t) from one view of a
@@ -59,7 +59,6 @@ COVERAGE_WARN = 0.6
 # A residual past this (px) on the table view means the board was not flat, or the intrinsics
 # belong to another camera or focus.
 TABLE_RMS_WARN_PX = 1.0
-SUBPIXEL_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-4)
 
 
 class CalibrationError(TopofoldError):
@@ -83,7 +82,8 @@ class BoardConfig:
                                    f"{self.squares_x}x{self.squares_y}")
         if not (self.square_m > 0 and math.isfinite(self.square_m)):
             raise CalibrationError(f"square_m must be a positive length, got {self.square_m}")
-        if self.marker_m < 0 or (self.marker_m > 0 and self.marker_m >= self.square_m):
+        if not math.isfinite(self.marker_m) or self.marker_m < 0 \
+                or (self.marker_m > 0 and self.marker_m >= self.square_m):
             raise CalibrationError(f"marker_m must be 0 (a chessboard) or smaller than the "
                                    f"square ({self.square_m} m), got {self.marker_m}")
         if self.marker_m > 0:
@@ -286,13 +286,16 @@ def calibrate_intrinsics(views: Sequence[BoardView], k_coefficients: int = 2
     bound = max(OUTLIER_VIEW_FACTOR * float(np.median(per_view)), OUTLIER_VIEW_FLOOR_PX)
     keep = per_view <= bound
     dropped = tuple(v.source for v, k in zip(views, keep, strict=True) if not k)
+    warnings = []
     if dropped and keep.sum() >= MIN_VIEWS:
         views = [v for v, k in zip(views, keep, strict=True) if k]
         rms, K, D, std_in, per_view = _fit(views, size, flags)
-    else:
+    elif dropped:
+        warnings.append(f"{', '.join(dropped)}: over {bound:.2f} px, and kept because only "
+                        f"{int(keep.sum())} views would remain ({MIN_VIEWS} needed): take "
+                        f"more views")
         dropped = ()
     cover = coverage(views, size)
-    warnings = []
     if cover < COVERAGE_WARN:
         warnings.append(f"the corners cover {cover:.0%} of the image: the distortion at the "
                         f"uncovered borders is extrapolated; add views with the board near "
@@ -336,7 +339,8 @@ class BoardPlacement:
 class TablePose:
     """``R_cam_table`` [3, 3], ``t_cam_table`` [3] (p_cam = R p_table + t), the residual over
     all views and per view, the camera's height over the table, its tilt from looking
-    straight down, and how far one pixel reaches on the table under the image centre."""
+    straight down, and how far one pixel at the principal point reaches on the table (across
+    the tilt; along it, 1/cos(tilt) farther)."""
 
     R_cam_table: np.ndarray
     t_cam_table: np.ndarray
@@ -384,18 +388,23 @@ def table_pose(views: Sequence[BoardView], calibration: Calibration,
     # a first pose from the view with the most corners, by the planar solver in its board's
     # frame, taken to the table frame; then every corner of every view refines it
     first = max(range(len(views)), key=lambda i: len(views[i].ids))
-    ok, rvec, tvec = cv2.solvePnP(views[first].object_points, views[first].image_points, K, D,
-                                  flags=cv2.SOLVEPNP_IPPE)
-    if not ok:
-        raise CalibrationError("OpenCV found no pose of the board (is it flat in view?)")
-    R_tb, t_tb = placements[first].board_to_table()
-    R_ct = cv2.Rodrigues(rvec)[0] @ R_tb.T
-    t_ct = tvec.ravel() - R_ct @ t_tb
     table_points = np.concatenate([board_corners_on_table(v, p)
                                    for v, p in zip(views, placements, strict=True)])
     image_points = np.concatenate([v.image_points for v in views])
-    rvec, tvec = cv2.solvePnPRefineLM(table_points, image_points, K, D,
-                                      cv2.Rodrigues(R_ct)[0], t_ct.reshape(3, 1))
+    try:
+        ok, rvec, tvec = cv2.solvePnP(views[first].object_points, views[first].image_points,
+                                      K, D, flags=cv2.SOLVEPNP_IPPE)
+        if not ok:
+            raise CalibrationError("OpenCV found no pose of the board (is it flat in view?)")
+        R_tb, t_tb = placements[first].board_to_table()
+        R_ct = cv2.Rodrigues(rvec)[0] @ R_tb.T
+        t_ct = tvec.ravel() - R_ct @ t_tb
+        rvec, tvec = cv2.solvePnPRefineLM(table_points, image_points, K, D,
+                                          cv2.Rodrigues(R_ct)[0], t_ct.reshape(3, 1))
+    except cv2.error as err:
+        raise CalibrationError(f"OpenCV could not fit the board's pose ({err.msg.strip()}): "
+                               f"the corners found may lie on one line; show more of the "
+                               f"board") from err
     R_ct, t_ct = cv2.Rodrigues(rvec)[0], tvec.ravel()
     projected, _ = cv2.projectPoints(table_points, rvec, tvec, K, D)
     residual = projected.reshape(-1, 2) - image_points
@@ -411,7 +420,8 @@ def table_pose(views: Sequence[BoardView], calibration: Calibration,
                 f"is the board flat and its placement right, and are the intrinsics of this "
                 f"camera at this focus?"
                 for view, rms in zip(views, view_rms, strict=True) if rms > TABLE_RMS_WARN_PX]
-    # a pixel at the image centre, on the table: the distance along the ray over the focal
+    # a pixel at the principal point, on the table, across the tilt: the distance along the
+    # ray over the focal length (along the tilt it is 1/cos(tilt) longer)
     along = float(centre[2] / max(-axis[2], 1e-6))
     mm_per_px = 1000.0 * along / float(K[0, 0])
     return TablePose(R_ct, t_ct, _rms(residual), view_rms, float(centre[2]), tilt, mm_per_px,
@@ -457,6 +467,23 @@ def published_calibration(calibration: Calibration) -> Calibration:
     return overhead_camera(calibration) if calibration.overhead is not None else calibration
 
 
+def camera_info_mismatch(calibration: Calibration, width: int, height: int,
+                         K: np.ndarray) -> str | None:
+    """Why a camera_info (size, K) is not what the camera bridge publishes with this
+    calibration YAML, or None: the overhead camera, the camera itself, or for a rectified
+    lens its size (the rectified K depends on the bridge's ``rectify_alpha``)."""
+    expected = overhead_camera(calibration) if calibration.overhead is not None \
+        else calibration
+    if (width, height) != (expected.width, expected.height):
+        return (f"camera_info is {width}x{height} and the calibration's published camera "
+                f"{expected.width}x{expected.height}")
+    K_known = calibration.overhead is not None or not has_distortion(calibration)
+    if K_known and not np.allclose(np.asarray(K, float), expected.K, rtol=1e-6, atol=1e-6):
+        return (f"camera_info's fx {float(np.asarray(K)[0, 0]):.2f} px is not the "
+                f"calibration's {float(expected.K[0, 0]):.2f}")
+    return None
+
+
 def table_pose_setting(calibration: str, R_cam_table: Sequence[float],
                        t_cam_table: Sequence[float],
                        defaults: tuple[Sequence[float], Sequence[float]]
@@ -494,7 +521,8 @@ class Rectifier:
 
     With ``calibration.overhead``: the frames of the overhead camera (``overhead_camera``),
     the lens undone and the view turned to look straight down (``initUndistortRectifyMap``'s
-    rotation). Where it sees past the camera's image it is black; ``outside`` is that share.
+    rotation); ``alpha`` does not apply (the view's size and scale are its own). Where it
+    sees past the camera's image it is black; ``outside`` is that share.
     """
 
     def __init__(self, calibration: Calibration, alpha: float = 0.0) -> None:
@@ -520,8 +548,11 @@ class Rectifier:
         map_x, map_y = self._maps
         self.outside = float(np.mean((map_x < 0) | (map_y < 0) | (map_x > size[0] - 1)
                                      | (map_y > size[1] - 1)))
-        height_m = float(view.K[0, 0] / calibration.overhead.px_per_m)
-        ratio = float(calibration.K[0, 0]) / height_m / calibration.overhead.px_per_m
+        # the camera's own scale at the view's centre point: its focal over the distance
+        camera_centre = -view.R_cam_table.T @ view.t_cam_table
+        target = np.array([*calibration.overhead.centre_xy_m, 0.0])
+        distance_m = float(np.linalg.norm(camera_centre - target))
+        ratio = float(calibration.K[0, 0]) / distance_m / calibration.overhead.px_per_m
         if ratio > ALIAS_RATIO:
             self._blur_sigma = 0.5 * math.sqrt(ratio ** 2 - 1.0)
         self.rectified = view
@@ -578,6 +609,8 @@ def draw_table_check(image: np.ndarray, calibration: Calibration,
     out = cv2.cvtColor(image, cv2.COLOR_GRAY2RGB) if image.ndim == 2 else image.copy()
     h, w = out.shape[:2]
     scale = max(1, round(max(h, w) / 400))
+    if not grid_m > 0:
+        raise CalibrationError(f"the grid step must be positive, got {grid_m} m")
     ticks = np.arange(-extent_m, extent_m + 1e-9, grid_m)
     line = np.linspace(-extent_m, extent_m, 80)
 

@@ -126,7 +126,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--overhead-px-per-m", type=float, default=SIM_PX_PER_M,
                    help="px per metre of table (default %(default).1f, the sim camera's)")
     g.add_argument("--overhead-centre", default="0,0",
-                   help="X,Y (m): the table point at the view's centre (default 0,0)")
+                   help="X,Y (m): the table point at the view's centre (default 0,0; "
+                        "negative: --overhead-centre=-0.1,0.2)")
     _board_arguments(p)
 
     p = verbs.add_parser("check", help="draw a calibration's table grid on an image")
@@ -198,8 +199,14 @@ def _spread(views: list[BoardView], count: int) -> list[BoardView]:
 
 
 def _write_png(path: Path, rgb: np.ndarray) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+    if path.suffix.lower() != ".png":
+        raise CalibrationError(f"{path}: pictures are written as PNG; name it NAME.png")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        written = cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    except (OSError, cv2.error) as err:
+        raise CalibrationError(f"cannot write {path}: {err}") from err
+    if not written:
         raise CalibrationError(f"cannot write {path}")
 
 
@@ -348,8 +355,8 @@ def run_table(args: argparse.Namespace) -> int:
     print(f"{sum(len(v.ids) for v in views)} corners in {len(views)} views: reprojection rms "
           f"{pose.rms_px:.3f} px (per view {per_view})")
     print(f"  camera at ({centre[0]:+.3f}, {centre[1]:+.3f}, {centre[2]:.3f}) m in the table "
-          f"frame, {pose.tilt_deg:.1f} deg from looking straight down; a pixel at the image "
-          f"centre spans {pose.mm_per_px:.2f} mm of the table")
+          f"frame, {pose.tilt_deg:.1f} deg from looking straight down; a pixel at the image's "
+          f"principal point spans {pose.mm_per_px:.2f} mm of the table")
     for warning in pose.warnings:
         print(f"  warning: {warning}")
     if args.overlay is not None:

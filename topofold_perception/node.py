@@ -59,12 +59,19 @@ from topofold.ros.common import BoundedWait, declare_config, run_node
 from topofold_perception.assembly import AssemblyConfig, assemble, draw_graph
 from topofold_perception.bridge import (
     BridgeError,
+    Calibration,
     FrameSource,
     decode_image,
     fit_to_calibration,
     load_calibration,
 )
-from topofold_perception.calibrate import Rectifier, has_distortion, table_pose_setting
+from topofold_perception.calibrate import (
+    CalibrationError,
+    Rectifier,
+    camera_info_mismatch,
+    has_distortion,
+    table_pose_setting,
+)
 from topofold_perception.schedule import ExtractionSchedule, InExtractorOrder
 from topofold_perception.tracker import NodeTracker, TrackerConfig
 from topofold_perception.types import CameraModel, PerceptionOutput
@@ -117,6 +124,7 @@ class _PerceptionNode(Node):
         self._counts = dict.fromkeys(("images", "dropped_images", *counters), 0)
         self._last_reason = ""
         self._camera: CameraModel | None = None
+        self._calibration: Calibration | None = None  # a `calibration` YAML, when named
         self._diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_timer(1.0, self._publish_diagnostics)
         self._poll_timer = None
@@ -149,10 +157,11 @@ class _PerceptionNode(Node):
         try:
             R, t = table_pose_setting(cfg.calibration, cfg.R_cam_table, cfg.t_cam_table,
                                       (SIM_R_CAM_TABLE, SIM_T_CAM_TABLE))
-        except BridgeError as err:
+        except (BridgeError, CalibrationError) as err:
             raise ValueError(str(err)) from err
         if cfg.calibration:
             self.get_logger().info(f"table pose from {cfg.calibration}")
+            self._calibration = load_calibration(cfg.calibration)
         return R, t
 
     def _on_info(self, msg: CameraInfo) -> None:
@@ -163,6 +172,12 @@ class _PerceptionNode(Node):
             return
         R, t = self._pose
         first = self._camera is None
+        if first and self._calibration is not None:
+            reason = camera_info_mismatch(self._calibration, int(msg.width), int(msg.height), K)
+            if reason:
+                self.get_logger().warning(
+                    f"{reason}: is the camera bridge running with the same calibration "
+                    f"(-p '*.calibration:=FILE')? The graph's 3D would be off")
         self._camera = CameraModel(int(msg.width), int(msg.height), K, R, t)
         held, self._held_image = self._held_image, None
         if first and held is not None and hasattr(self, "_on_image"):
@@ -675,27 +690,12 @@ class CameraBridgeNode(_PerceptionNode):
         if not cfg.source or not cfg.calibration:
             raise ValueError("camera_bridge needs -p source:=FOLDER|VIDEO|/dev/videoN and "
                              "-p calibration:=CAMERA.yaml")
-        self._raw_calib = raw = load_calibration(cfg.calibration)
-        self._rectifier = None
-        if raw.overhead is not None:
-            if not cfg.rectify:
-                raise ValueError(f"{cfg.calibration} asks for an overhead view, which needs "
-                                 f"rectify:=true")
-            self._rectifier = Rectifier(raw, float(cfg.rectify_alpha))
-            o = raw.overhead
-            self.get_logger().info(
-                f"publishing the overhead view: {o.width}x{o.height} px at {o.px_per_m:g} "
-                f"px/m around ({o.centre_xy_m[0]:g}, {o.centre_xy_m[1]:g}) m, "
-                f"{self._rectifier.outside:.0%} of it outside the camera's image")
-        elif has_distortion(raw):
-            if cfg.rectify:
-                self._rectifier = Rectifier(raw, float(cfg.rectify_alpha))
-                self.get_logger().info(f"rectifying the frames (fx "
-                                       f"{self._rectifier.rectified.K[0, 0]:.1f} px after)")
-            else:
-                self.get_logger().warning("the calibration has lens distortion and rectify is "
-                                          "off: the extractor takes the frames as a pinhole's")
-        self._calib = self._rectifier.rectified if self._rectifier is not None else raw
+        try:
+            self._raw_calib, self._rectifier = self._camera_setup(cfg)
+        except (BridgeError, CalibrationError) as err:
+            raise ValueError(f"camera_bridge: {err}") from err
+        self._calib = self._rectifier.rectified if self._rectifier is not None \
+            else self._raw_calib
         self._source = FrameSource.open(cfg.source, loop=bool(cfg.loop))
         rate = float(cfg.rate_hz) or (self._source.rate_hz or 30.0)
         reliable = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
@@ -704,6 +704,32 @@ class CameraBridgeNode(_PerceptionNode):
         self._ended = False
         self.create_timer(1.0 / rate, self._publish_frame)
         self.get_logger().info(f"publishing {self._source.description} at {rate:g} Hz")
+
+    def _camera_setup(self, cfg: BridgeNodeConfig) -> tuple[Calibration, Rectifier | None]:
+        """The calibration of the source's frames and, where they are remapped before they
+        are published, the Rectifier that does it."""
+        raw = load_calibration(cfg.calibration)
+        if raw.overhead is not None:
+            if not cfg.rectify:
+                raise CalibrationError(f"{cfg.calibration} asks for an overhead view, which "
+                                       f"needs rectify:=true")
+            rectifier = Rectifier(raw, float(cfg.rectify_alpha))
+            o = raw.overhead
+            self.get_logger().info(
+                f"publishing the overhead view: {o.width}x{o.height} px at {o.px_per_m:g} "
+                f"px/m around ({o.centre_xy_m[0]:g}, {o.centre_xy_m[1]:g}) m, "
+                f"{rectifier.outside:.0%} of it outside the camera's image")
+            return raw, rectifier
+        if not has_distortion(raw):
+            return raw, None
+        if not cfg.rectify:
+            self.get_logger().warning("the calibration has lens distortion and rectify is "
+                                      "off: the extractor takes the frames as a pinhole's")
+            return raw, None
+        rectifier = Rectifier(raw, float(cfg.rectify_alpha))
+        self.get_logger().info(f"rectifying the frames (fx {rectifier.rectified.K[0, 0]:.1f} "
+                               f"px after)")
+        return raw, rectifier
 
     def _publish_frame(self) -> None:
         if self._ended:

@@ -14,13 +14,20 @@ PX_PER_SQUARE = 120
 _ITERATE = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 60, 1e-12)
 
 
-def _normalised(uv: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
-    pts = uv.reshape(-1, 1, 2).astype(np.float64)
-    try:
-        n = cv2.undistortPoints(pts, K, D, criteria=_ITERATE)
-    except TypeError:  # OpenCV 4.x names the iterative variant apart
-        n = cv2.undistortPointsIter(pts, K, D, None, None, _ITERATE)
+def undistort_exact(uv: np.ndarray, K: np.ndarray, D: np.ndarray,
+                    P: np.ndarray | None = None) -> np.ndarray:
+    """[N, 2] distorted pixels -> [N, 2] ideal ones (through P; normalised without), the
+    lens model inverted to 1e-12 (cv2.undistortPoints' default 5 iterations leave 0.03 px)."""
+    pts = np.asarray(uv, np.float64).reshape(-1, 1, 2)
+    if hasattr(cv2, "undistortPointsIter"):  # OpenCV 4.x names the iterative variant apart
+        n = cv2.undistortPointsIter(pts, K, D, None, P, _ITERATE)
+    else:
+        n = cv2.undistortPoints(pts, K, D, P=P, criteria=_ITERATE)
     return n.reshape(-1, 2)
+
+
+def _normalised(uv: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
+    return undistort_exact(uv, K, D)
 
 
 def render_view(board: BoardConfig, K: np.ndarray, D: np.ndarray, R_cam_board: np.ndarray,
