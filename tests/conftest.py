@@ -64,3 +64,15 @@ def ros_env(monkeypatch: pytest.MonkeyPatch) -> Iterator[dict[str, str]]:
     finally:
         if claim is not None:
             os.close(claim)  # closing the fd releases the flock
+
+
+@pytest.fixture(scope="session")
+def sim_observation():
+    """The sim's first observation of seed 0 (a flung jacket, its truth graph and labels)."""
+    from topofold_sim.session import SimSession
+
+    session = SimSession()
+    session.reset(0)
+    obs = session.observe()
+    session.close()
+    return obs

@@ -271,17 +271,6 @@ def _seen_through(rgb: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
                      borderMode=cv2.BORDER_REPLICATE)
 
 
-@pytest.fixture(scope="module")
-def sim_observation():
-    from topofold_sim.session import SimSession
-
-    session = SimSession()
-    session.reset(0)
-    obs = session.observe()
-    session.close()
-    return obs
-
-
 SIM_LENS = np.array([-0.25, 0.06, 0.0, 0.0, 0.0])  # a webcam's barrel distortion
 
 

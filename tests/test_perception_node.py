@@ -17,18 +17,7 @@ from tests.helpers.ros_wait import spin_until
 pytestmark = pytest.mark.ros
 
 
-@pytest.fixture(scope="module")
-def sim_frame():
-    from topofold_sim.session import SimSession
-
-    session = SimSession()
-    session.reset(0)
-    obs = session.observe()
-    session.close()
-    return obs
-
-
-def test_bridge_extractor_tracker_flow(ros_env, sim_frame, tmp_path) -> None:
+def test_bridge_extractor_tracker_flow(ros_env, sim_observation, tmp_path) -> None:
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.node import Node
@@ -46,7 +35,7 @@ def test_bridge_extractor_tracker_flow(ros_env, sim_frame, tmp_path) -> None:
     folder = tmp_path / "frames"
     folder.mkdir()
     for k in range(3):  # the same still frame: every node is trackable, none moves
-        cv2.imwrite(str(folder / f"{k:03d}.png"), cv2.cvtColor(sim_frame.frame.rgb,
+        cv2.imwrite(str(folder / f"{k:03d}.png"), cv2.cvtColor(sim_observation.frame.rgb,
                                                                cv2.COLOR_RGB2BGR))
     calib = tmp_path / "camera.yaml"
     calib.write_text(calibration_yaml(CameraModel.from_sim(CameraConfig())))
@@ -84,8 +73,8 @@ def test_bridge_extractor_tracker_flow(ros_env, sim_frame, tmp_path) -> None:
     layers_pub = node.create_publisher(Image, "/sim/layers", reliable)
     image_pub = node.create_publisher(Image, "/camera/color/image_raw", reliable)
     graph_pub = node.create_publisher(String, "/topofold/graph/observed", reliable)
-    truth = String(data=encode(sim_frame.truth))
-    layers = image_msg(sim_frame.labels.layers, sim_frame.stamp_ns, "mono8")
+    truth = String(data=encode(sim_observation.truth))
+    layers = image_msg(sim_observation.labels.layers, sim_observation.stamp_ns, "mono8")
 
     def feeding(done) -> bool:
         truth_pub.publish(truth)  # the extractor keeps the latest of each
