@@ -242,6 +242,7 @@ def test_the_commands_write_a_calibration_the_bridge_loads(tmp_path, view_images
     captured = capsys.readouterr()
     assert "14 views of 15 frames" in captured.out and "reprojection rms" in captured.out
     assert "(1 more held still)" in captured.err
+    assert cv2.imread(str(tmp_path / "camera_report.png")) is not None
     assert main(["calibrate", "table", str(table_png), "--calibration", str(yaml_path),
                  "--out", str(yaml_path), "--origin=-0.14,0.10", "--yaw-deg", "5",
                  "--thickness-mm", "3", "--squares", "7x5", "--square-mm", "60",

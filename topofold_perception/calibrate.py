@@ -643,3 +643,61 @@ def draw_table_check(image: np.ndarray, calibration: Calibration,
     for u, v in ([] if expected_px is None else expected_px):
         cv2.circle(out, (round(u), round(v)), scale, (0, 80, 255), -1, cv2.LINE_AA)
     return out
+
+
+def draw_intrinsics_report(fit: IntrinsicsFit, views: Sequence[BoardView], path) -> None:
+    """A PNG of an intrinsics fit, to judge it by eye: every view's corners over the image
+    (cells without a corner shaded: the lens is extrapolated there), the residual of each view
+    (dropped ones red, against the bound), and how far the lens moves each pixel."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    w, h = fit.width, fit.height
+    used = set(fit.sources)
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4.2))
+    ax = axes[0]
+    cells = COVERAGE_CELLS
+    hit = np.zeros((cells, cells), bool)
+    for k, view in enumerate(views):
+        colour = plt.cm.tab20(k % 20) if view.source in used else (0.6, 0.6, 0.6, 1.0)
+        ax.scatter(view.image_points[:, 0], view.image_points[:, 1], s=4, color=colour)
+        if view.source in used:
+            cx = np.clip((view.image_points[:, 0] / w * cells).astype(int), 0, cells - 1)
+            cy = np.clip((view.image_points[:, 1] / h * cells).astype(int), 0, cells - 1)
+            hit[cy, cx] = True
+    for iy, ix in zip(*np.nonzero(~hit), strict=True):
+        ax.add_patch(plt.Rectangle((ix * w / cells, iy * h / cells), w / cells, h / cells,
+                                   color="tab:red", alpha=0.15))
+    ax.set_xlim(0, w)
+    ax.set_ylim(h, 0)
+    ax.set_aspect("equal")
+    ax.set_title(f"corners of {len(used)} views: {fit.coverage:.0%} of the cells "
+                 f"(red: none)", fontsize=9)
+    ax = axes[1]
+    sources = [v.source for v in views]
+    rms = {s: r for s, r in zip(fit.sources, fit.view_rms_px, strict=True)}
+    heights = [rms.get(s, np.nan) for s in sources]
+    colours = ["tab:blue" if s in used else "tab:red" for s in sources]
+    ax.bar(range(len(sources)), np.nan_to_num(heights, nan=fit.outlier_bound_px), color=colours)
+    ax.axhline(fit.outlier_bound_px, color="tab:red", ls="--", lw=0.8,
+               label=f"drop bound {fit.outlier_bound_px:.2f} px")
+    ax.axhline(fit.rms_px, color="k", lw=0.8, label=f"overall {fit.rms_px:.3f} px")
+    ax.set_xlabel("view")
+    ax.set_ylabel("reprojection rms (px)")
+    ax.set_title(f"residual per view ({len(fit.dropped)} dropped, red)", fontsize=9)
+    ax.legend(fontsize=8)
+    ax = axes[2]
+    u, v = np.meshgrid(np.linspace(0, w - 1, 64), np.linspace(0, h - 1, 48))
+    pixels = np.c_[u.ravel(), v.ravel()].reshape(-1, 1, 2)
+    ideal = cv2.undistortPoints(pixels, fit.K, fit.D, P=fit.K).reshape(-1, 2)
+    shift = np.linalg.norm(ideal - pixels.reshape(-1, 2), axis=1).reshape(u.shape)
+    image = ax.imshow(shift, extent=(0, w, h, 0), cmap="magma")
+    fig.colorbar(image, ax=ax, label="px the lens moves the pixel")
+    ax.set_title(f"the lens: fx {fit.K[0, 0]:.1f}, k1 {fit.D[0]:+.3f}, k2 {fit.D[1]:+.3f}",
+                 fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+

@@ -40,6 +40,7 @@ from topofold_perception.calibrate import (
     board_moved,
     calibrate_intrinsics,
     detect_board,
+    draw_intrinsics_report,
     draw_table_check,
     draw_view,
     project_table_points,
@@ -93,6 +94,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--name", default="camera", help="camera_name in the YAML")
     p.add_argument("--overlays", type=Path, default=None,
                    help="folder for each view with its corners drawn")
+    p.add_argument("--report", type=Path, default=None,
+                   help="PNG of the fit: the views' corners over the image, the residual per "
+                        "view, the lens (default: OUT's name with _report.png)")
     _board_arguments(p)
 
     p = verbs.add_parser("table", help="where the table is, from the board lying on it")
@@ -289,6 +293,11 @@ def run_camera(args: argparse.Namespace) -> int:
         print(f"  dropped {source}: its residual was over {fit.outlier_bound_px:.2f} px")
     for warning in fit.warnings:
         print(f"  warning: {warning}")
+    report = args.report or args.out.with_name(f"{args.out.stem}_report.png")
+    if report.suffix.lower() != ".png":
+        raise CalibrationError(f"{report}: the report is a PNG; name it NAME.png")
+    draw_intrinsics_report(fit, used, report)
+    print(f"  report -> {report}")
     print(f"-> {args.out}. Next: lay the board flat on the table and run topofold calibrate "
           f"table IMAGE --calibration {args.out} --out {args.out} --origin X,Y")
     return 0
