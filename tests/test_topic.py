@@ -170,3 +170,18 @@ def test_a_byte_field_reads_as_a_number_and_a_byte_array_as_a_list() -> None:
 
     assert message_to_plain(DiagnosticStatus(level=b"\x02"))["level"] == 2
     assert message_to_plain(Image(data=[1, 2, 3]))["data"] == [1, 2, 3]
+
+
+def test_sigterm_stops_an_echo_quietly(ros_env, publisher) -> None:
+    """`timeout 10 topofold topic echo ...` or a supervisor's SIGTERM: rclpy shuts the context
+    down, and the command ends with 143 and no ExternalShutdownException traceback."""
+    publisher("/topofold/graph", 20, "graph")
+    proc = subprocess.Popen([*TOPOFOLD, "topic", "echo", "/topofold/graph", "--summary"],
+                            env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    first = proc.stdout.readline()  # echoing: the subscription is live
+    assert first.startswith("TopoGraph"), first
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=20)
+    assert proc.returncode == 143, err
+    assert "Traceback" not in err

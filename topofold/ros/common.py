@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import signal
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -17,6 +18,7 @@ import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
 from topofold.errors import TopofoldError
@@ -153,16 +155,32 @@ def find_node(node: Node, target: str, timeout_s: float) -> tuple[str, str]:
         rclpy.spin_once(node, timeout_sec=0.05)
 
 
+# The exit status of a tool stopped by SIGTERM (`timeout`, a supervisor): 128 + 15, as a
+# process killed by it would report.
+SIGTERM_EXIT = 143
+
+
+def _exit_on_sigterm(signum: int, frame: Any) -> None:
+    raise SystemExit(SIGTERM_EXIT)
+
+
 @contextmanager
 def ros_node(name: str, args: list[str] | None = None) -> Iterator[Node]:
-    """An initialised context and one node, shut down on exit (Jazzy idiom)."""
-    rclpy.init(args=args)
+    """An initialised context and one node, shut down on exit (Jazzy idiom).
+
+    rclpy handles SIGINT (KeyboardInterrupt, as Ctrl-C). SIGTERM is ours: rclpy's handler
+    would shut the context down under the command's feet, and wherever that lands (a spin, a
+    timer being made) it raised ExternalShutdownException or RCLError tracebacks. Ours raises
+    SystemExit(SIGTERM_EXIT) in the command, which unwinds through this ``finally``."""
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.SIGINT)
+    previous = signal.signal(signal.SIGTERM, _exit_on_sigterm)
     node = Node(name, start_parameter_services=False)
     try:
         yield node
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
+        signal.signal(signal.SIGTERM, previous)
 
 
 def wait_for_topic_type(node: Node, topic: str, timeout_s: float) -> str:
