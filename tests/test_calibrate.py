@@ -432,7 +432,8 @@ def test_ctrl_c_while_reading_a_device_calibrates_with_the_views_so_far(
             raise KeyboardInterrupt
         return detect_board(image, board, source)
 
-    monkeypatch.setattr(calibrate_cli.FrameSource, "open", staticmethod(lambda s: Device()))
+    monkeypatch.setattr(calibrate_cli.FrameSource, "open",
+                        staticmethod(lambda source, **kw: Device()))
     monkeypatch.setattr(calibrate_cli, "detect_board", detect)
     out = tmp_path / "camera.yaml"
     assert main(["calibrate", "camera", "/dev/video0", "--out", str(out)]) == 0
@@ -572,6 +573,10 @@ def test_table_with_two_placements_and_an_overhead_view_through_the_commands(
                  "--overlay", str(tmp_path / "check.png"), "--published",
                  str(published)]) == 0
     assert cv2.imread(str(published)).shape == (256, 256, 3)
+    assert main(["calibrate", "check", "--calibration", str(out)]) == 0
+    summary = capsys.readouterr().out
+    assert "the bridge publishes the overhead view: 256x256" in summary
+    assert "% of it outside the camera" in summary and "lens: k1 -0.2" in summary
     # one --origin for two images, a picture that is not a PNG, a zero grid: one line each
     for argv, message in (
             (["table", *map(str, images), "--calibration", str(yaml_in), "--out",
@@ -581,3 +586,39 @@ def test_table_with_two_placements_and_an_overhead_view_through_the_commands(
               str(tmp_path / "c.png"), "--grid-mm", "0"], "grid step must be positive")):
         assert main(["calibrate", *argv]) == 1
         assert message in capsys.readouterr().err
+
+
+def test_a_device_is_asked_for_the_calibrated_size(monkeypatch):
+    """A V4L2 device starts at its own default size; the bridge asks it for the
+    calibration's, and one that will not give it is a clear error, not a stream of skipped
+    frames."""
+    from topofold_perception import bridge
+
+    class Capture:
+        """A webcam that offers 640x480 and 1280x720."""
+
+        def __init__(self, index, api=None):
+            self.size = [640, 480]
+
+        def isOpened(self):
+            return True
+
+        def set(self, prop, value):
+            index = {cv2.CAP_PROP_FRAME_WIDTH: 0, cv2.CAP_PROP_FRAME_HEIGHT: 1}[prop]
+            self.size[index] = int(value)
+
+        def get(self, prop):
+            width, height = self.size if tuple(self.size) in {(640, 480), (1280, 720)} \
+                else (640, 480)
+            return {cv2.CAP_PROP_FRAME_WIDTH: width, cv2.CAP_PROP_FRAME_HEIGHT: height,
+                    cv2.CAP_PROP_FPS: 30.0}[prop]
+
+        def release(self):
+            pass
+
+    monkeypatch.setattr(bridge.cv2, "VideoCapture", Capture)
+    source = bridge.FrameSource.open("/dev/video0", device_size=(1280, 720))
+    assert source._capture.size == [1280, 720]
+    with pytest.raises(BridgeError, match="gives 640x480 frames, not the asked 800x600"):
+        bridge.FrameSource.open("/dev/video0", device_size=(800, 600))
+

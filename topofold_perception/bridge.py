@@ -183,8 +183,12 @@ class FrameSource:
         self._index = 0
 
     @staticmethod
-    def open(source: str, loop: bool = False) -> FrameSource:
-        """An image folder, a video file, ``/dev/videoN`` or a device number ``N``."""
+    def open(source: str, loop: bool = False,
+             device_size: tuple[int, int] | None = None) -> FrameSource:
+        """An image folder, a video file, ``/dev/videoN`` or a device number ``N``.
+        ``device_size`` (width, height) asks a device for that resolution (a webcam starts at
+        its default, often 640x480, whatever it was calibrated at); BridgeError when the
+        device will not give it. Files keep their own size."""
         path = Path(source)
         if path.is_dir():
             files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
@@ -205,6 +209,16 @@ class FrameSource:
         if not cap.isOpened():
             raise BridgeError(f"{source}: OpenCV cannot open this {kind} (codec, permissions "
                               f"or the device in use?)")
+        if kind == "device" and device_size is not None:
+            width, height = device_size
+            cap.set(cv2.CAP_PROP_FRAME_WIDTH, width)
+            cap.set(cv2.CAP_PROP_FRAME_HEIGHT, height)
+            got = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+            if got != (width, height):
+                cap.release()
+                raise BridgeError(f"{source} gives {got[0]}x{got[1]} frames, not the asked "
+                                  f"{width}x{height}: calibrate at a size it offers "
+                                  f"(v4l2-ctl --list-formats-ext)")
         return FrameSource(f"{kind} {source}", capture=cap, loop=loop)
 
     @property

@@ -43,6 +43,7 @@ from topofold_perception.calibrate import (
     draw_intrinsics_report,
     draw_table_check,
     draw_view,
+    has_distortion,
     project_table_points,
     table_pose,
     with_table_pose,
@@ -79,6 +80,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("sources", nargs="+",
                    help="image files, image folders, videos or a V4L2 device")
     p.add_argument("--out", type=Path, required=True, help="calibration YAML to write")
+    p.add_argument("--size", default=None,
+                   help="WxH: the resolution to ask a V4L2 device for (the one the bridge "
+                        "will run it at; default the device's own)")
     p.add_argument("--every", type=int, default=1,
                    help="take every Nth frame of a folder, video or device (default 1)")
     p.add_argument("--max-frames", type=int, default=0,
@@ -134,10 +138,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "negative: --overhead-centre=-0.1,0.2)")
     _board_arguments(p)
 
-    p = verbs.add_parser("check", help="draw a calibration's table grid on an image")
-    p.add_argument("image", type=Path)
+    p = verbs.add_parser("check", help="say what a calibration holds and what the bridge "
+                                       "will publish; draw its table grid on an image")
+    p.add_argument("image", type=Path, nargs="?", default=None,
+                   help="an image of this camera to draw the table grid on")
     p.add_argument("--calibration", type=Path, required=True)
-    p.add_argument("--overlay", type=Path, required=True, help="PNG to write")
+    p.add_argument("--overlay", type=Path, default=None,
+                   help="PNG to write (default: IMAGE's name with _check.png)")
     p.add_argument("--grid-mm", type=float, default=100.0)
     p.add_argument("--published", type=Path, default=None,
                    help="PNG: the image as the camera bridge publishes it (rectified, or the "
@@ -161,9 +168,9 @@ def _read_image(path: Path) -> np.ndarray:
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
-def _frames(sources: list[str], every: int):
+def _frames(sources: list[str], every: int, device_size: tuple[int, int] | None = None):
     """(label, rgb) of every source: image files as given, folders/videos/devices by
-    FrameSource, every ``every``th frame."""
+    FrameSource (a device at ``device_size``), every ``every``th frame."""
     if every < 1:
         raise CalibrationError(f"--every must be >= 1, got {every}")
     for source in sources:
@@ -180,7 +187,7 @@ def _frames(sources: list[str], every: int):
                 yield str(file), _read_image(file)
             continue
         try:
-            frames = FrameSource.open(source)
+            frames = FrameSource.open(source, device_size=device_size)
         except BridgeError as err:
             raise CalibrationError(str(err)) from err
         try:
@@ -251,7 +258,8 @@ def run_camera(args: argparse.Namespace) -> int:
     board = _board(args)
     views: list[BoardView] = []
     seen = still = 0
-    frames = _frames(args.sources, args.every)
+    size = _pair(args.size, "--size", int) if args.size else None
+    frames = _frames(args.sources, args.every, size)
     try:
         for label, rgb in frames:
             seen += 1
@@ -395,8 +403,52 @@ def run_table(args: argparse.Namespace) -> int:
     return 0
 
 
+def describe(calibration) -> list[str]:
+    """What a calibration holds and what the camera bridge will publish with it, in lines."""
+    K, D = calibration.K, calibration.D
+    lines = [f"{calibration.name}: {calibration.width}x{calibration.height}, fx {K[0, 0]:.2f} "
+             f"fy {K[1, 1]:.2f} cx {K[0, 2]:.2f} cy {K[1, 2]:.2f} px"]
+    if has_distortion(calibration):
+        w, h = calibration.width, calibration.height
+        corners = np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1]], float)
+        ideal = cv2.undistortPoints(corners.reshape(-1, 1, 2), K, D, P=K).reshape(-1, 2)
+        lines.append(f"  lens: k1 {D[0]:+.4f} k2 {D[1]:+.4f}; it moves the image corners by "
+                     f"up to {np.linalg.norm(ideal - corners, axis=1).max():.1f} px")
+    else:
+        lines.append("  lens: no distortion (an ideal pinhole)")
+    if calibration.R_cam_table is None:
+        lines.append("  table pose: none; the extractor and tracker need one (topofold "
+                     "calibrate table)")
+    else:
+        R, t = np.asarray(calibration.R_cam_table), np.asarray(calibration.t_cam_table)
+        centre = -R.T @ t
+        tilt = np.degrees(np.arccos(np.clip(-(R.T @ [0, 0, 1.0])[2], -1, 1)))
+        lines.append(f"  table pose: the camera at ({centre[0]:+.3f}, {centre[1]:+.3f}, "
+                     f"{centre[2]:.3f}) m, {tilt:.1f} deg from looking straight down")
+    if calibration.overhead is not None:
+        rectifier = Rectifier(calibration)
+        o, view = calibration.overhead, rectifier.rectified
+        lines.append(f"  the bridge publishes the overhead view: {o.width}x{o.height} px at "
+                     f"{o.px_per_m:.1f} px/m around ({o.centre_xy_m[0]:g}, "
+                     f"{o.centre_xy_m[1]:g}) m, fx {view.K[0, 0]:.1f}; "
+                     f"{rectifier.outside:.0%} of it outside the camera's image")
+    elif has_distortion(calibration):
+        rectified = Rectifier(calibration).rectified
+        lines.append(f"  the bridge publishes the frames rectified (rectify_alpha 0): fx "
+                     f"{rectified.K[0, 0]:.1f} px, no distortion")
+    else:
+        lines.append("  the bridge publishes the frames as they come")
+    return lines
+
+
 def run_check(args: argparse.Namespace) -> int:
     calibration = _load(args.calibration)
+    print("\n".join(describe(calibration)))
+    if args.image is None:
+        if args.overlay is not None or args.published is not None:
+            raise CalibrationError("--overlay and --published draw on an IMAGE: give one")
+        return 0
+    args.overlay = args.overlay or args.image.with_name(f"{args.image.stem}_check.png")
     rgb = _read_image(args.image)
     h, w = rgb.shape[:2]
     if (w, h) != (calibration.width, calibration.height):

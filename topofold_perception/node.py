@@ -696,7 +696,10 @@ class CameraBridgeNode(_PerceptionNode):
             raise ValueError(f"camera_bridge: {err}") from err
         self._calib = self._rectifier.rectified if self._rectifier is not None \
             else self._raw_calib
-        self._source = FrameSource.open(cfg.source, loop=bool(cfg.loop))
+        # a device is asked for the calibrated size (a file keeps its own, checked per frame)
+        self._source = FrameSource.open(cfg.source, loop=bool(cfg.loop),
+                                        device_size=(self._raw_calib.width,
+                                                     self._raw_calib.height))
         rate = float(cfg.rate_hz) or (self._source.rate_hz or 30.0)
         reliable = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
         self._image_pub = self.create_publisher(Image, IMAGE_TOPIC, reliable)
