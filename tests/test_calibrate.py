@@ -181,6 +181,7 @@ def test_a_view_far_worse_than_the_others_is_dropped(view_images):
     views[3] = type(bad)(corrupted, bad.object_points, bad.ids, bad.image_size, "bad view")
     fit = calibrate_intrinsics(views)
     assert fit.dropped == ("bad view",)
+    assert fit.dropped_rms_px[0] > fit.outlier_bound_px
     assert "bad view" not in fit.sources and fit.rms_px < 0.3
 
 
@@ -406,10 +407,10 @@ def test_the_sims_own_renderer_gives_back_its_camera_pose(size_px):
     assert errors.max() < 2.0 * pose.mm_per_px / 1000
 
 
-def test_ctrl_c_while_reading_a_device_calibrates_with_the_views_so_far(
+def test_ctrl_c_while_calibrating_from_a_device_calibrates_with_the_views_so_far(
         tmp_path, view_images, monkeypatch, capsys):
-    """The user presses Ctrl-C while a device's frame is being read for the board: the views
-    found so far are calibrated, and the device is released."""
+    """The user presses Ctrl-C while the board is searched for in a device's frame: the
+    views found so far are calibrated, and the device is released."""
     from topofold_perception import calibrate_cli
 
     class Device:
@@ -594,22 +595,33 @@ def test_a_device_is_asked_for_the_calibrated_size(monkeypatch):
     frames."""
     from topofold_perception import bridge
 
+    mjpg = cv2.VideoWriter_fourcc(*"MJPG")
+
     class Capture:
-        """A webcam that offers 640x480 and 1280x720."""
+        """A webcam offering 640x480 in YUYV, and 1280x720 only in MJPG; asked for a size it
+        lacks, it gives the nearest it has (as V4L2 drivers do)."""
 
         def __init__(self, index, api=None):
-            self.size = [640, 480]
+            self.asked = [640, 480]
+            self.fourcc = 0
 
         def isOpened(self):
             return True
 
         def set(self, prop, value):
-            index = {cv2.CAP_PROP_FRAME_WIDTH: 0, cv2.CAP_PROP_FRAME_HEIGHT: 1}[prop]
-            self.size[index] = int(value)
+            if prop == cv2.CAP_PROP_FOURCC:
+                self.fourcc = int(value)
+            else:
+                self.asked[{cv2.CAP_PROP_FRAME_WIDTH: 0, cv2.CAP_PROP_FRAME_HEIGHT: 1}[prop]] \
+                    = int(value)
+
+        def size(self):
+            offered = [(640, 480)] + ([(1280, 720)] if self.fourcc == mjpg else [])
+            return min(offered, key=lambda s: abs(s[0] - self.asked[0]) + abs(s[1] -
+                                                                              self.asked[1]))
 
         def get(self, prop):
-            width, height = self.size if tuple(self.size) in {(640, 480), (1280, 720)} \
-                else (640, 480)
+            width, height = self.size()
             return {cv2.CAP_PROP_FRAME_WIDTH: width, cv2.CAP_PROP_FRAME_HEIGHT: height,
                     cv2.CAP_PROP_FPS: 30.0}[prop]
 
@@ -618,7 +630,8 @@ def test_a_device_is_asked_for_the_calibrated_size(monkeypatch):
 
     monkeypatch.setattr(bridge.cv2, "VideoCapture", Capture)
     source = bridge.FrameSource.open("/dev/video0", device_size=(1280, 720))
-    assert source._capture.size == [1280, 720]
+    assert source._capture.size() == (1280, 720) and source._capture.fourcc == mjpg
+    assert bridge.FrameSource.open("/dev/video0", device_size=(640, 480))._capture.fourcc == 0
     with pytest.raises(BridgeError, match="gives 640x480 frames, not the asked 800x600"):
         bridge.FrameSource.open("/dev/video0", device_size=(800, 600))
 

@@ -171,6 +171,22 @@ def calibration_yaml(camera: CameraModel, name: str = "camera") -> str:
                        np.asarray(camera.t_cam_table, float), name).to_yaml()
 
 
+def _ask_size(cap: cv2.VideoCapture, size: tuple[int, int]) -> tuple[int, int]:
+    """Ask a device for ``size`` and return the size it then gives. Many UVC webcams offer
+    their larger sizes only as MJPG, while OpenCV's V4L2 backend starts in YUYV: MJPG is
+    asked for when the first answer falls short."""
+    def ask() -> tuple[int, int]:
+        cap.set(cv2.CAP_PROP_FRAME_WIDTH, size[0])
+        cap.set(cv2.CAP_PROP_FRAME_HEIGHT, size[1])
+        return int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+
+    got = ask()
+    if got != tuple(size):
+        cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*"MJPG"))
+        got = ask()
+    return got
+
+
 class FrameSource:
     """RGB frames ([H, W, 3] uint8) from an image folder, a video file or a V4L2 device."""
 
@@ -210,15 +226,13 @@ class FrameSource:
             raise BridgeError(f"{source}: OpenCV cannot open this {kind} (codec, permissions "
                               f"or the device in use?)")
         if kind == "device" and device_size is not None:
-            width, height = device_size
-            cap.set(cv2.CAP_PROP_FRAME_WIDTH, width)
-            cap.set(cv2.CAP_PROP_FRAME_HEIGHT, height)
-            got = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
-            if got != (width, height):
+            got = _ask_size(cap, device_size)
+            if got != tuple(device_size):
                 cap.release()
                 raise BridgeError(f"{source} gives {got[0]}x{got[1]} frames, not the asked "
-                                  f"{width}x{height}: calibrate at a size it offers "
-                                  f"(v4l2-ctl --list-formats-ext)")
+                                  f"{device_size[0]}x{device_size[1]}, in YUYV or MJPG: "
+                                  f"calibrate at a size it offers (v4l2-ctl "
+                                  f"--list-formats-ext)")
         return FrameSource(f"{kind} {source}", capture=cap, loop=loop)
 
     @property

@@ -34,6 +34,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -202,6 +203,7 @@ class IntrinsicsFit:
     coverage: float
     sources: tuple[str, ...]
     dropped: tuple[str, ...] = ()
+    dropped_rms_px: tuple[float, ...] = ()  # their residuals in the first fit
     outlier_bound_px: float = 0.0  # views over this residual in the first fit were dropped
     warnings: tuple[str, ...] = ()
 
@@ -286,6 +288,7 @@ def calibrate_intrinsics(views: Sequence[BoardView], k_coefficients: int = 2
     bound = max(OUTLIER_VIEW_FACTOR * float(np.median(per_view)), OUTLIER_VIEW_FLOOR_PX)
     keep = per_view <= bound
     dropped = tuple(v.source for v, k in zip(views, keep, strict=True) if not k)
+    dropped_rms = tuple(float(r) for r, k in zip(per_view, keep, strict=True) if not k)
     warnings = []
     if dropped and keep.sum() >= MIN_VIEWS:
         views = [v for v, k in zip(views, keep, strict=True) if k]
@@ -294,7 +297,7 @@ def calibrate_intrinsics(views: Sequence[BoardView], k_coefficients: int = 2
         warnings.append(f"{', '.join(dropped)}: over {bound:.2f} px, and kept because only "
                         f"{int(keep.sum())} views would remain ({MIN_VIEWS} needed): take "
                         f"more views")
-        dropped = ()
+        dropped, dropped_rms = (), ()
     cover = coverage(views, size)
     if cover < COVERAGE_WARN:
         warnings.append(f"the corners cover {cover:.0%} of the image: the distortion at the "
@@ -305,7 +308,8 @@ def calibrate_intrinsics(views: Sequence[BoardView], k_coefficients: int = 2
         warnings.append(f"the focal length is uncertain by {focal_std:.1%}: add views with "
                         f"the board tilted (30-45 degrees) in different directions")
     return IntrinsicsFit(size[0], size[1], K, D, rms, per_view, std_in, cover,
-                         tuple(v.source for v in views), dropped, bound, tuple(warnings))
+                         tuple(v.source for v in views), dropped, dropped_rms, bound,
+                         tuple(warnings))
 
 
 @dataclass(frozen=True)
@@ -677,10 +681,10 @@ def draw_intrinsics_report(fit: IntrinsicsFit, views: Sequence[BoardView], path)
                  f"(red: none)", fontsize=9)
     ax = axes[1]
     sources = [v.source for v in views]
-    rms = {s: r for s, r in zip(fit.sources, fit.view_rms_px, strict=True)}
-    heights = [rms.get(s, np.nan) for s in sources]
+    rms = {**dict(zip(fit.dropped, fit.dropped_rms_px, strict=True)),
+           **dict(zip(fit.sources, fit.view_rms_px, strict=True))}
     colours = ["tab:blue" if s in used else "tab:red" for s in sources]
-    ax.bar(range(len(sources)), np.nan_to_num(heights, nan=fit.outlier_bound_px), color=colours)
+    ax.bar(range(len(sources)), [rms.get(s, 0.0) for s in sources], color=colours)
     ax.axhline(fit.outlier_bound_px, color="tab:red", ls="--", lw=0.8,
                label=f"drop bound {fit.outlier_bound_px:.2f} px")
     ax.axhline(fit.rms_px, color="k", lw=0.8, label=f"overall {fit.rms_px:.3f} px")
@@ -698,6 +702,11 @@ def draw_intrinsics_report(fit: IntrinsicsFit, views: Sequence[BoardView], path)
     ax.set_title(f"the lens: fx {fit.K[0, 0]:.1f}, k1 {fit.D[0]:+.3f}, k2 {fit.D[1]:+.3f}",
                  fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
+    try:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=80)
+    except OSError as err:
+        raise CalibrationError(f"cannot write {path}: {err}") from err
+    finally:
+        plt.close(fig)
 

@@ -82,7 +82,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, required=True, help="calibration YAML to write")
     p.add_argument("--size", default=None,
                    help="WxH: the resolution to ask a V4L2 device for (the one the bridge "
-                        "will run it at; default the device's own)")
+                        "will run it at; default the device's own; files keep theirs)")
     p.add_argument("--every", type=int, default=1,
                    help="take every Nth frame of a folder, video or device (default 1)")
     p.add_argument("--max-frames", type=int, default=0,
@@ -256,6 +256,9 @@ def run_board(args: argparse.Namespace) -> int:
 
 def run_camera(args: argparse.Namespace) -> int:
     board = _board(args)
+    report = args.report or args.out.with_name(f"{args.out.stem}_report.png")
+    if report.suffix.lower() != ".png":  # before the capture, not after it
+        raise CalibrationError(f"{report}: the report is a PNG; name it NAME.png")
     views: list[BoardView] = []
     seen = still = 0
     size = _pair(args.size, "--size", int) if args.size else None
@@ -301,9 +304,6 @@ def run_camera(args: argparse.Namespace) -> int:
         print(f"  dropped {source}: its residual was over {fit.outlier_bound_px:.2f} px")
     for warning in fit.warnings:
         print(f"  warning: {warning}")
-    report = args.report or args.out.with_name(f"{args.out.stem}_report.png")
-    if report.suffix.lower() != ".png":
-        raise CalibrationError(f"{report}: the report is a PNG; name it NAME.png")
     draw_intrinsics_report(fit, used, report)
     print(f"  report -> {report}")
     print(f"-> {args.out}. Next: lay the board flat on the table and run topofold calibrate "
@@ -434,8 +434,8 @@ def describe(calibration) -> list[str]:
                      f"{rectifier.outside:.0%} of it outside the camera's image")
     elif has_distortion(calibration):
         rectified = Rectifier(calibration).rectified
-        lines.append(f"  the bridge publishes the frames rectified (rectify_alpha 0): fx "
-                     f"{rectified.K[0, 0]:.1f} px, no distortion")
+        lines.append(f"  the bridge publishes the frames rectified: fx {rectified.K[0, 0]:.1f} "
+                     f"px, no distortion (with its defaults rectify:=true, rectify_alpha:=0)")
     else:
         lines.append("  the bridge publishes the frames as they come")
     return lines

@@ -692,14 +692,15 @@ class CameraBridgeNode(_PerceptionNode):
                              "-p calibration:=CAMERA.yaml")
         try:
             self._raw_calib, self._rectifier = self._camera_setup(cfg)
+            # a device is asked for the calibrated size (a file keeps its own, checked per
+            # frame)
+            self._source = FrameSource.open(cfg.source, loop=bool(cfg.loop),
+                                            device_size=(self._raw_calib.width,
+                                                         self._raw_calib.height))
         except (BridgeError, CalibrationError) as err:
             raise ValueError(f"camera_bridge: {err}") from err
         self._calib = self._rectifier.rectified if self._rectifier is not None \
             else self._raw_calib
-        # a device is asked for the calibrated size (a file keeps its own, checked per frame)
-        self._source = FrameSource.open(cfg.source, loop=bool(cfg.loop),
-                                        device_size=(self._raw_calib.width,
-                                                     self._raw_calib.height))
         rate = float(cfg.rate_hz) or (self._source.rate_hz or 30.0)
         reliable = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
         self._image_pub = self.create_publisher(Image, IMAGE_TOPIC, reliable)

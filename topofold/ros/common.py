@@ -18,7 +18,6 @@ import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
 from topofold.errors import TopofoldError
@@ -160,26 +159,39 @@ def find_node(node: Node, target: str, timeout_s: float) -> tuple[str, str]:
 SIGTERM_EXIT = 143
 
 
-def _exit_on_sigterm(signum: int, frame: Any) -> None:
-    raise SystemExit(SIGTERM_EXIT)
-
-
 @contextmanager
 def ros_node(name: str, args: list[str] | None = None) -> Iterator[Node]:
     """An initialised context and one node, shut down on exit (Jazzy idiom).
 
-    rclpy handles SIGINT (KeyboardInterrupt, as Ctrl-C). SIGTERM is ours: rclpy's handler
-    would shut the context down under the command's feet, and wherever that lands (a spin, a
-    timer being made) it raised ExternalShutdownException or RCLError tracebacks. Ours raises
-    SystemExit(SIGTERM_EXIT) in the command, which unwinds through this ``finally``."""
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.SIGINT)
-    previous = signal.signal(signal.SIGTERM, _exit_on_sigterm)
-    node = Node(name, start_parameter_services=False)
+    A signal stops the command quietly. rclpy's handlers shut the context down at once (which
+    wakes its waits) and chain to the handler installed before: ours for SIGTERM, which only
+    notes it. Whatever the shutdown then raises where the command was (a spin's
+    ExternalShutdownException, an RCLError making a timer, pybind's TypeError around a
+    callback) ends the command with ``SIGTERM_EXIT`` after SIGTERM, and as Ctrl-C
+    (KeyboardInterrupt) after SIGINT; a command whose loop saw the context end returns, and
+    after SIGTERM exits with ``SIGTERM_EXIT`` too."""
+    terminated: list[int] = []
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: terminated.append(signum))
     try:
-        yield node
+        rclpy.init(args=args)
+        sys.unraisablehook = _quiet_half_built_futures
+        node = None
+        try:
+            node = Node(name, start_parameter_services=False)
+            yield node
+            if terminated:
+                raise SystemExit(SIGTERM_EXIT)
+        except Exception:
+            if terminated:
+                raise SystemExit(SIGTERM_EXIT) from None
+            if not rclpy.ok():  # SIGINT's shutdown
+                raise KeyboardInterrupt from None
+            raise
+        finally:
+            if node is not None:
+                node.destroy_node()
+            rclpy.try_shutdown()
     finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
         signal.signal(signal.SIGTERM, previous)
 
 
