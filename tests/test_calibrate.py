@@ -635,3 +635,46 @@ def test_a_device_is_asked_for_the_calibrated_size(monkeypatch):
     with pytest.raises(BridgeError, match="gives 640x480 frames, not the asked 800x600"):
         bridge.FrameSource.open("/dev/video0", device_size=(800, 600))
 
+
+
+def test_a_live_camera_hands_out_its_newest_frame_not_its_queue():
+    """A device read slower than it runs gives frames from its driver's queue, each older than
+    the last; LiveFrames reads it as it runs and hands out only the newest, with its age."""
+    import threading
+    import time
+
+    from topofold_perception.bridge import LiveFrames
+
+    class Camera:
+        """200 frames a second, numbered; frame k's pixels hold k."""
+
+        description = "device fake"
+
+        def __init__(self) -> None:
+            self.count = 0
+            self.done = threading.Event()
+
+        def read(self):
+            time.sleep(0.005)
+            self.count += 1
+            if self.count > 400:
+                self.done.set()
+                return None
+            return np.full((4, 4, 3), self.count % 256, np.uint8)
+
+    camera = Camera()
+    live = LiveFrames(camera)
+    try:
+        time.sleep(0.1)
+        frame, age = live.latest()
+        assert camera.count - 2 <= int(frame[0, 0, 0]) <= camera.count  # the newest, not #1
+        assert 0.0 <= age < 0.05
+        assert live.latest() is None  # nothing new since
+        time.sleep(0.03)
+        newer, _ = live.latest()
+        assert int(newer[0, 0, 0]) > int(frame[0, 0, 0])
+        assert camera.done.wait(5.0)
+        time.sleep(0.05)
+        assert live.ended and "gave no more frames" in live.reason
+    finally:
+        live.close()

@@ -15,7 +15,9 @@ optional ``table_pose`` that the graph's 3D needs: ``R_cam_table`` (9 numbers, r
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import threading
+import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -236,6 +238,11 @@ class FrameSource:
         return FrameSource(f"{kind} {source}", capture=cap, loop=loop)
 
     @property
+    def is_device(self) -> bool:
+        """A live camera (its frames come at its own pace), not a folder or a file."""
+        return self.description.startswith("device ")
+
+    @property
     def rate_hz(self) -> float | None:
         """The video's frame rate when it has one."""
         if self._capture is None:
@@ -270,6 +277,53 @@ class FrameSource:
     def close(self) -> None:
         if self._capture is not None:
             self._capture.release()
+
+
+class LiveFrames:
+    """A live camera's frames, read in a thread as fast as it gives them, only the newest kept.
+
+    Read at a lower rate than it runs, a V4L2 device hands out frames from its driver's queue
+    (about four), each older than the last, and every image then reaches the controller that
+    much later. ``latest()`` gives the newest frame not handed out yet with its age (s), or
+    None; ``ended`` says the device stopped giving frames (``reason`` says why)."""
+
+    def __init__(self, source: FrameSource, clock: Callable[[], float] = time.monotonic
+                 ) -> None:
+        self._source = source
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._newest: tuple[np.ndarray, float] | None = None
+        self._stop = threading.Event()
+        self.ended = False
+        self.reason = ""
+        self._thread = threading.Thread(target=self._run, name="live-frames", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                frame = self._source.read()
+                if frame is None:
+                    self.reason = f"{self._source.description} gave no more frames"
+                    break
+                with self._lock:
+                    self._newest = (frame, self._clock())
+        except (BridgeError, cv2.error) as err:
+            self.reason = f"{self._source.description}: {err}"
+        finally:
+            self.ended = True
+
+    def latest(self) -> tuple[np.ndarray, float] | None:
+        with self._lock:
+            newest, self._newest = self._newest, None
+        if newest is None:
+            return None
+        frame, taken = newest
+        return frame, self._clock() - taken
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        self._stop.set()
+        self._thread.join(timeout_s)
 
 
 def fit_to_calibration(frame: np.ndarray, calib: Calibration) -> np.ndarray:

@@ -61,6 +61,7 @@ from topofold_perception.bridge import (
     BridgeError,
     Calibration,
     FrameSource,
+    LiveFrames,
     decode_image,
     fit_to_calibration,
     load_calibration,
@@ -701,6 +702,8 @@ class CameraBridgeNode(_PerceptionNode):
             raise ValueError(f"camera_bridge: {err}") from err
         self._calib = self._rectifier.rectified if self._rectifier is not None \
             else self._raw_calib
+        # a live camera is read as it runs and the newest frame published, stamped when taken
+        self._live = LiveFrames(self._source) if self._source.is_device else None
         rate = float(cfg.rate_hz) or (self._source.rate_hz or 30.0)
         reliable = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
         self._image_pub = self.create_publisher(Image, IMAGE_TOPIC, reliable)
@@ -735,11 +738,23 @@ class CameraBridgeNode(_PerceptionNode):
                                f"px after)")
         return raw, rectifier
 
+    def _next_frame(self) -> tuple[np.ndarray | None, float]:
+        """(frame or None at the end, its age in s); a live camera with no new frame since
+        the last tick gives (None, -1)."""
+        if self._live is None:
+            return self._source.read(), 0.0
+        got = self._live.latest()
+        if got is not None:
+            return got
+        return (None, 0.0) if self._live.ended else (None, -1.0)
+
     def _publish_frame(self) -> None:
         if self._ended:
             return
         try:
-            frame = self._source.read()
+            frame, age_s = self._next_frame()
+            if frame is None and age_s < 0:
+                return  # the camera has no new frame yet
             if frame is not None:
                 frame = fit_to_calibration(frame, self._raw_calib)
                 if self._rectifier is not None:
@@ -749,10 +764,11 @@ class CameraBridgeNode(_PerceptionNode):
             return
         if frame is None:
             self._ended = True
-            self._last_reason = f"end of {self._source.description}"
+            self._last_reason = self._live.reason if self._live is not None and \
+                self._live.reason else f"end of {self._source.description}"
             self.get_logger().info(self._last_reason)
             return
-        stamp = self.get_clock().now().nanoseconds
+        stamp = self.get_clock().now().nanoseconds - int(age_s * 1e9)
         c = self._calib
         self._info_pub.publish(camera_info_msg(c.width, c.height, c.K, c.D, c.R, c.P,
                                                c.distortion_model, stamp))
@@ -760,6 +776,8 @@ class CameraBridgeNode(_PerceptionNode):
         self._counts["published"] += 1
 
     def destroy_node(self) -> None:
+        if self._live is not None:
+            self._live.close()
         self._source.close()
         super().destroy_node()
 
