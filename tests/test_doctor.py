@@ -49,3 +49,44 @@ def test_doctor_finds_this_machine_ready(ros_env) -> None:
     out = subprocess.run([sys.executable, "-m", "topofold.cli", "doctor", "--skip", "nope"],
                          env=ros_env, capture_output=True, text=True, timeout=60)
     assert out.returncode == 1 and "no check called nope" in out.stderr
+
+
+def test_a_real_cameras_calibration_and_frames_are_checked(tmp_path, capsys) -> None:
+    import cv2
+    import numpy as np
+
+    from topofold.cli import main
+    from topofold_perception.bridge import Calibration
+
+    K = np.array([[400.0, 0, 160], [0, 400, 120], [0, 0, 1]])
+    R = np.diag([1.0, -1, -1])
+    calibrated = tmp_path / "camera.yaml"
+    calibrated.write_text(Calibration(320, 240, K, "plumb_bob", np.zeros(5), np.eye(3),
+                                      np.c_[K, np.zeros(3)], R,
+                                      -R @ np.array([0, 0, 1.0])).to_yaml())
+    no_pose = tmp_path / "no_pose.yaml"
+    no_pose.write_text(Calibration(320, 240, K, "plumb_bob", np.zeros(5), np.eye(3),
+                                   np.c_[K, np.zeros(3)]).to_yaml())
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    cv2.imwrite(str(frames / "0.png"), np.zeros((240, 320, 3), np.uint8))
+    small = tmp_path / "small"
+    small.mkdir()
+    cv2.imwrite(str(small / "0.png"), np.zeros((120, 160, 3), np.uint8))
+
+    assert doctor.check_calibration(calibrated).status == doctor.OK
+    check = doctor.check_calibration(no_pose)
+    assert check.status == doctor.FAIL and "calibrate table" in check.fix
+    assert doctor.check_calibration(tmp_path / "missing.yaml").status == doctor.FAIL
+    assert doctor.check_camera(str(frames), calibrated).status == doctor.OK
+    check = doctor.check_camera(str(small), calibrated)
+    assert check.status == doctor.FAIL and "not the calibrated 320x240" in check.detail
+    check = doctor.check_camera(str(tmp_path / "nothing"), None)
+    assert check.status == doctor.FAIL and "no such image folder" in check.detail
+
+    every = list(doctor.CHECKS)
+    assert main(["doctor", "--skip", *every, "--calibration", str(calibrated),
+                 "--camera", str(frames)]) == 0
+    out = capsys.readouterr().out
+    assert "calibration" in out and "a 320x240 frame" in out and "ready" in out
+    assert main(["doctor", "--skip", *every, "--calibration", str(no_pose)]) == 1

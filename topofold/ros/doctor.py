@@ -10,7 +10,10 @@ Each check runs on its own and says ok, warn (runs, but not as TopoFold measured
 - torch (a CPU build, its threads), pybullet's deformable world, pinocchio with the Panda
   URDF the sim loads, numba's compiler and its cache;
 - the committed weights, loaded as the nodes load them (``torch.load(weights_only=True)``);
-- free disk for run folders.
+- free disk for run folders;
+- with ``--calibration FILE``: a real camera's calibration YAML (``topofold calibrate``): its
+  table pose, what the bridge will publish with it; with ``--camera SOURCE`` too: a frame
+  from the camera (a device at the calibrated size) within a few seconds, of that size.
 
 Exit 1 when any check FAILs. ``--json`` prints the same as one JSON object.
 """
@@ -46,6 +49,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="one JSON object")
     parser.add_argument("--skip", nargs="+", default=[], metavar="CHECK",
                         help=f"leave out these checks ({', '.join(CHECKS)})")
+    parser.add_argument("--calibration", type=Path, default=None,
+                        help="also check a real camera's calibration YAML (topofold calibrate)")
+    parser.add_argument("--camera", default=None, metavar="SOURCE",
+                        help="also read a frame from this camera: /dev/videoN, a video or an "
+                             "image folder (with --calibration: at its size)")
 
 
 def pin_problems(requirements: list[str], installed: Callable[[str], str | None]
@@ -276,6 +284,75 @@ def check_disk() -> Check:
     return Check("disk", OK, detail)
 
 
+CAMERA_TIMEOUT_S = 5.0  # a webcam's first frame can take a second or two
+
+
+def check_calibration(path: Path) -> Check:
+    """The calibration loads, has a table pose with the camera above the table, and its
+    overhead view (if any) lies within the camera's image."""
+    from topofold_perception.bridge import BridgeError, load_calibration
+    from topofold_perception.calibrate import CalibrationError, Rectifier
+    from topofold_perception.calibrate_cli import describe
+
+    try:
+        calibration = load_calibration(path)
+        lines = describe(calibration)
+    except (BridgeError, CalibrationError) as err:
+        return Check("calibration", FAIL, str(err), "make one with topofold calibrate camera "
+                                                    "and topofold calibrate table")
+    detail = "; ".join(line.strip() for line in lines)
+    if calibration.R_cam_table is None:
+        return Check("calibration", FAIL, detail, f"topofold calibrate table IMAGE "
+                                                  f"--calibration {path} --out {path}")
+    if calibration.overhead is not None and Rectifier(calibration).outside > 0.05:
+        return Check("calibration", WARN, detail, "the overhead view sees past the camera's "
+                                                  "image (black there): move its centre "
+                                                  "(calibrate table --overhead-centre) or "
+                                                  "the camera")
+    return Check("calibration", OK, detail)
+
+
+def check_camera(source: str, calibration_path: Path | None,
+                 timeout_s: float = CAMERA_TIMEOUT_S) -> Check:
+    """A frame from ``source`` within ``timeout_s``, of the calibration's size if given."""
+    from topofold_perception.bridge import BridgeError, FrameSource, LiveFrames, load_calibration
+
+    size = None
+    if calibration_path is not None:
+        try:
+            calibration = load_calibration(calibration_path)
+            size = (calibration.width, calibration.height)
+        except BridgeError as err:
+            return Check("camera", FAIL, f"no size to ask for: {err}", "fix the calibration")
+    try:
+        frames = FrameSource.open(source, device_size=size)
+    except BridgeError as err:
+        return Check("camera", FAIL, str(err), "check the device (v4l2-ctl --list-devices), "
+                                               "its permissions (the video group) and that "
+                                               "nothing else holds it")
+    start = time.monotonic()
+    live = LiveFrames(frames)
+    try:
+        while (got := live.latest()) is None and not live.ended \
+                and time.monotonic() - start < timeout_s:
+            time.sleep(0.02)
+    finally:
+        live.close()
+        frames.close()
+    if got is None:
+        return Check("camera", FAIL, f"no frame from {frames.description} in "
+                                     f"{time.monotonic() - start:.1f} s"
+                                     + (f" ({live.reason})" if live.reason else ""),
+                     "check the device's cable and that it streams (e.g. with "
+                     "ffplay or cheese)")
+    h, w = got[0].shape[:2]
+    detail = f"a {w}x{h} frame from {frames.description} in {time.monotonic() - start:.1f} s"
+    if size is not None and (w, h) != size:
+        return Check("camera", FAIL, detail + f", not the calibrated {size[0]}x{size[1]}",
+                     "calibrate at this size, or give the source at the calibrated one")
+    return Check("camera", OK, detail)
+
+
 CHECKS: dict[str, Callable[[], Check]] = {
     "python": check_python, "dependencies": check_dependencies, "ros": check_ros,
     "dds": check_dds, "blas": check_blas, "torch": check_torch, "pybullet": check_pybullet,
@@ -284,12 +361,15 @@ CHECKS: dict[str, Callable[[], Check]] = {
 }
 
 
-def run_checks(names: list[str]) -> list[Check]:
-    """Each named check; one that raises is a FAIL naming the error."""
+def run_checks(names: list[str], extra: dict[str, Callable[[], Check]] | None = None
+               ) -> list[Check]:
+    """Each named check, then the ``extra`` ones; one that raises is a FAIL naming the
+    error."""
     out = []
-    for name in names:
+    checks = {**{name: CHECKS[name] for name in names}, **(extra or {})}
+    for name, check in checks.items():
         try:
-            out.append(CHECKS[name]())
+            out.append(check())
         except Exception as err:  # a check must report, never stop the others
             out.append(Check(name, FAIL, f"{type(err).__name__}: {err}",
                              "see the error; ./run reinstalls the environment"))
@@ -304,11 +384,16 @@ def run(args: argparse.Namespace) -> int:
         raise TopofoldError(f"no check called {', '.join(unknown)} (checks: "
                             f"{', '.join(CHECKS)})")
     names = [n for n in CHECKS if n not in args.skip]
-    if not names:
+    extra: dict[str, Callable[[], Check]] = {}
+    if args.calibration is not None:
+        extra["calibration"] = lambda: check_calibration(args.calibration)
+    if args.camera is not None:
+        extra["camera"] = lambda: check_camera(args.camera, args.calibration)
+    if not names and not extra:
         from topofold.errors import TopofoldError
 
         raise TopofoldError("every check is skipped: nothing to say")
-    checks = run_checks(names)
+    checks = run_checks(names, extra)
     failed = any(c.status == FAIL for c in checks)
     if args.json:
         print(json.dumps({"ok": not failed, "checks": [asdict(c) for c in checks]}, indent=2))
