@@ -1,6 +1,7 @@
 """Calibrating a real camera for the camera bridge: its intrinsics from views of a board, where
-the table is from one view of the board lying on it, and rectified frames (no ROS here; the
-commands are ``topofold calibrate``, ``calibrate_cli.py``).
+the table is from views of the board lying on it, and the frames the bridge publishes, rectified
+or as an overhead view (no ROS here; the commands are ``topofold calibrate``,
+``calibrate_cli.py``).
 
 The sim's camera is an ideal pinhole whose pose is known; a real one has a lens that bends
 straight lines and stands wherever it was mounted. The graph's 3D positions come from the
@@ -10,12 +11,15 @@ table pose and K, and the network saw only undistorted frames, so both matter:
    from 15-40 views of a board held at varied positions, distances and tilts
    (``cv2.calibrateCameraExtended``), with the residual per view and the standard deviation of
    every intrinsic; a view far worse than the others is dropped and the fit redone once.
-2. ``table_pose``: ``R_cam_table``, ``t_cam_table`` (p_cam = R p_table + t) from one view of a
-   ChArUco board lying flat on the table at a measured place (``BoardPlacement``), by
-   ``cv2.solvePnP`` (IPPE, the planar solver, refined by Levenberg-Marquardt).
+2. ``table_pose``: ``R_cam_table``, ``t_cam_table`` (p_cam = R p_table + t) from views of a
+   ChArUco board lying flat on the table, each at a measured place (``BoardPlacement``), by
+   ``cv2.solvePnP`` (IPPE, the planar solver, on one view, then Levenberg-Marquardt over the
+   corners of all).
 3. ``Rectifier``: each frame remapped to the ideal pinhole of ``getOptimalNewCameraMatrix``
    (alpha 0: every pixel of the result sees the scene), and the calibration it then has
-   (no distortion, the new K), as ROS's ``image_proc`` rectifies.
+   (no distortion, the new K), as ROS's ``image_proc`` rectifies; or, with the YAML's
+   ``overhead_view``, to a virtual camera looking straight down at the sim camera's scale
+   (``overhead_camera``).
 
 Board frame (OpenCV's): the origin at the printed board's top-left outer corner, x along its
 first row of squares, y down the printed page, z into the board. The table frame (DESIGN.md
