@@ -360,6 +360,16 @@ class TablePose:
     warnings: tuple[str, ...] = ()
 
 
+def camera_in_table(R_cam_table: np.ndarray, t_cam_table: np.ndarray
+                    ) -> tuple[np.ndarray, float]:
+    """The camera's centre [3] in the table frame (m) and its tilt from looking straight
+    down (degrees), from p_cam = R p_table + t."""
+    R = np.asarray(R_cam_table, float)
+    centre = -R.T @ np.asarray(t_cam_table, float)
+    axis = R.T @ np.array([0.0, 0.0, 1.0])  # where it looks, in the table frame
+    return centre, float(np.degrees(np.arccos(np.clip(-axis[2], -1.0, 1.0))))
+
+
 def board_corners_on_table(view: BoardView, placement: BoardPlacement) -> np.ndarray:
     """[N, 3] the view's corners in the table frame, by the placement alone."""
     R_tb, t_tb = placement.board_to_table()
@@ -418,19 +428,17 @@ def table_pose(views: Sequence[BoardView], calibration: Calibration,
     residual = projected.reshape(-1, 2) - image_points
     bounds = np.cumsum([0] + [len(v.ids) for v in views])
     view_rms = tuple(_rms(residual[a:b]) for a, b in zip(bounds[:-1], bounds[1:], strict=True))
-    centre = -R_ct.T @ t_ct  # the camera in the table frame
+    centre, tilt = camera_in_table(R_ct, t_ct)
     if centre[2] <= 0:
         raise CalibrationError(f"the camera comes out {centre[2]:.3f} m under the table: the "
                                f"board was seen from below, or its sizes are wrong")
-    axis = R_ct.T @ np.array([0.0, 0.0, 1.0])  # where it looks, in the table frame
-    tilt = float(np.degrees(np.arccos(np.clip(-axis[2], -1.0, 1.0))))
     warnings = [f"{view.source or 'a view'}'s corners are {rms:.2f} px off the fitted pose: "
                 f"is the board flat and its placement right, and are the intrinsics of this "
                 f"camera at this focus?"
                 for view, rms in zip(views, view_rms, strict=True) if rms > TABLE_RMS_WARN_PX]
     # a pixel at the principal point, on the table, across the tilt: the distance along the
     # ray over the focal length (along the tilt it is 1/cos(tilt) longer)
-    along = float(centre[2] / max(-axis[2], 1e-6))
+    along = float(centre[2] / max(math.cos(math.radians(tilt)), 1e-6))
     mm_per_px = 1000.0 * along / float(K[0, 0])
     return TablePose(R_ct, t_ct, _rms(residual), view_rms, float(centre[2]), tilt, mm_per_px,
                      tuple(warnings))
@@ -454,8 +462,7 @@ def overhead_camera(calibration: Calibration) -> Calibration:
     if view is None or calibration.R_cam_table is None or calibration.t_cam_table is None:
         raise CalibrationError("an overhead view needs the calibration's overhead_view and "
                                "table_pose")
-    R = np.asarray(calibration.R_cam_table, float)
-    centre = -R.T @ np.asarray(calibration.t_cam_table, float)  # the camera, table frame
+    centre, _ = camera_in_table(calibration.R_cam_table, calibration.t_cam_table)
     if centre[2] <= 0:
         raise CalibrationError("the calibration's camera is not above the table")
     f = view.px_per_m * centre[2]
@@ -557,7 +564,7 @@ class Rectifier:
         self.outside = float(np.mean((map_x < 0) | (map_y < 0) | (map_x > size[0] - 1)
                                      | (map_y > size[1] - 1)))
         # the camera's own scale at the view's centre point: its focal over the distance
-        camera_centre = -view.R_cam_table.T @ view.t_cam_table
+        camera_centre, _ = camera_in_table(view.R_cam_table, view.t_cam_table)
         target = np.array([*calibration.overhead.centre_xy_m, 0.0])
         distance_m = float(np.linalg.norm(camera_centre - target))
         ratio = float(calibration.K[0, 0]) / distance_m / calibration.overhead.px_per_m
@@ -575,6 +582,42 @@ class Rectifier:
 
 def has_distortion(calibration: Calibration) -> bool:
     return bool(np.any(np.abs(calibration.D) > 0))
+
+
+def describe_calibration(calibration: Calibration) -> list[str]:
+    """What a calibration holds and what the camera bridge will publish with it, in lines."""
+    K, D = calibration.K, calibration.D
+    lines = [f"{calibration.name}: {calibration.width}x{calibration.height}, fx {K[0, 0]:.2f} "
+             f"fy {K[1, 1]:.2f} cx {K[0, 2]:.2f} cy {K[1, 2]:.2f} px"]
+    if has_distortion(calibration):
+        w, h = calibration.width, calibration.height
+        corners = np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1]], float)
+        ideal = cv2.undistortPoints(corners.reshape(-1, 1, 2), K, D, P=K).reshape(-1, 2)
+        lines.append(f"  lens: k1 {D[0]:+.4f} k2 {D[1]:+.4f}; it moves the image corners by "
+                     f"up to {np.linalg.norm(ideal - corners, axis=1).max():.1f} px")
+    else:
+        lines.append("  lens: no distortion (an ideal pinhole)")
+    if calibration.R_cam_table is None:
+        lines.append("  table pose: none; the extractor and tracker need one (topofold "
+                     "calibrate table)")
+    else:
+        centre, tilt = camera_in_table(calibration.R_cam_table, calibration.t_cam_table)
+        lines.append(f"  table pose: the camera at ({centre[0]:+.3f}, {centre[1]:+.3f}, "
+                     f"{centre[2]:.3f}) m, {tilt:.1f} deg from looking straight down")
+    if calibration.overhead is not None:
+        rectifier = Rectifier(calibration)
+        o, view = calibration.overhead, rectifier.rectified
+        lines.append(f"  the bridge publishes the overhead view: {o.width}x{o.height} px at "
+                     f"{o.px_per_m:.1f} px/m around ({o.centre_xy_m[0]:g}, "
+                     f"{o.centre_xy_m[1]:g}) m, fx {view.K[0, 0]:.1f}; "
+                     f"{rectifier.outside:.0%} of it outside the camera's image")
+    elif has_distortion(calibration):
+        rectified = Rectifier(calibration).rectified
+        lines.append(f"  the bridge publishes the frames rectified: fx {rectified.K[0, 0]:.1f} "
+                     f"px, no distortion (with its defaults rectify:=true, rectify_alpha:=0)")
+    else:
+        lines.append("  the bridge publishes the frames as they come")
+    return lines
 
 
 # --- pictures to check by eye --------------------------------------------------------------

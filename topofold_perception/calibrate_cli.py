@@ -39,11 +39,12 @@ from topofold_perception.calibrate import (
     board_corners_on_table,
     board_moved,
     calibrate_intrinsics,
+    camera_in_table,
+    describe_calibration,
     detect_board,
     draw_intrinsics_report,
     draw_table_check,
     draw_view,
-    has_distortion,
     project_table_points,
     table_pose,
     with_table_pose,
@@ -322,10 +323,7 @@ def _placements(args: argparse.Namespace, count: int) -> list[BoardPlacement]:
                                f"or one per image")
     placements = []
     for i, text in enumerate(origins):
-        try:
-            x, y = (float(v) for v in text.split(","))
-        except ValueError as err:
-            raise CalibrationError(f"--origin {text!r}: expected X,Y in metres") from err
+        x, y = _pair(text, "--origin")
         yaw = yaws[i if len(yaws) == count else 0]
         placements.append(BoardPlacement((x, y), math.radians(yaw), args.thickness_mm / 1000))
     return placements
@@ -367,7 +365,7 @@ def run_table(args: argparse.Namespace) -> int:
     if args.overhead:
         calibrated = replace(calibrated, overhead=_overhead_view(args))
     _write_yaml(args.out, calibrated.to_yaml())
-    centre = -pose.R_cam_table.T @ pose.t_cam_table
+    centre, _ = camera_in_table(pose.R_cam_table, pose.t_cam_table)
     per_view = ", ".join(f"{r:.3f}" for r in pose.view_rms_px)
     print(f"{sum(len(v.ids) for v in views)} corners in {len(views)} views: reprojection rms "
           f"{pose.rms_px:.3f} px (per view {per_view})")
@@ -403,47 +401,9 @@ def run_table(args: argparse.Namespace) -> int:
     return 0
 
 
-def describe(calibration) -> list[str]:
-    """What a calibration holds and what the camera bridge will publish with it, in lines."""
-    K, D = calibration.K, calibration.D
-    lines = [f"{calibration.name}: {calibration.width}x{calibration.height}, fx {K[0, 0]:.2f} "
-             f"fy {K[1, 1]:.2f} cx {K[0, 2]:.2f} cy {K[1, 2]:.2f} px"]
-    if has_distortion(calibration):
-        w, h = calibration.width, calibration.height
-        corners = np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1]], float)
-        ideal = cv2.undistortPoints(corners.reshape(-1, 1, 2), K, D, P=K).reshape(-1, 2)
-        lines.append(f"  lens: k1 {D[0]:+.4f} k2 {D[1]:+.4f}; it moves the image corners by "
-                     f"up to {np.linalg.norm(ideal - corners, axis=1).max():.1f} px")
-    else:
-        lines.append("  lens: no distortion (an ideal pinhole)")
-    if calibration.R_cam_table is None:
-        lines.append("  table pose: none; the extractor and tracker need one (topofold "
-                     "calibrate table)")
-    else:
-        R, t = np.asarray(calibration.R_cam_table), np.asarray(calibration.t_cam_table)
-        centre = -R.T @ t
-        tilt = np.degrees(np.arccos(np.clip(-(R.T @ [0, 0, 1.0])[2], -1, 1)))
-        lines.append(f"  table pose: the camera at ({centre[0]:+.3f}, {centre[1]:+.3f}, "
-                     f"{centre[2]:.3f}) m, {tilt:.1f} deg from looking straight down")
-    if calibration.overhead is not None:
-        rectifier = Rectifier(calibration)
-        o, view = calibration.overhead, rectifier.rectified
-        lines.append(f"  the bridge publishes the overhead view: {o.width}x{o.height} px at "
-                     f"{o.px_per_m:.1f} px/m around ({o.centre_xy_m[0]:g}, "
-                     f"{o.centre_xy_m[1]:g}) m, fx {view.K[0, 0]:.1f}; "
-                     f"{rectifier.outside:.0%} of it outside the camera's image")
-    elif has_distortion(calibration):
-        rectified = Rectifier(calibration).rectified
-        lines.append(f"  the bridge publishes the frames rectified: fx {rectified.K[0, 0]:.1f} "
-                     f"px, no distortion (with its defaults rectify:=true, rectify_alpha:=0)")
-    else:
-        lines.append("  the bridge publishes the frames as they come")
-    return lines
-
-
 def run_check(args: argparse.Namespace) -> int:
     calibration = _load(args.calibration)
-    print("\n".join(describe(calibration)))
+    print("\n".join(describe_calibration(calibration)))
     if args.image is None:
         if args.overlay is not None or args.published is not None:
             raise CalibrationError("--overlay and --published draw on an IMAGE: give one")

@@ -291,12 +291,11 @@ def check_calibration(path: Path) -> Check:
     """The calibration loads, has a table pose with the camera above the table, and its
     overhead view (if any) lies within the camera's image."""
     from topofold_perception.bridge import BridgeError, load_calibration
-    from topofold_perception.calibrate import CalibrationError, Rectifier
-    from topofold_perception.calibrate_cli import describe
+    from topofold_perception.calibrate import CalibrationError, Rectifier, describe_calibration
 
     try:
         calibration = load_calibration(path)
-        lines = describe(calibration)
+        lines = describe_calibration(calibration)
     except (BridgeError, CalibrationError) as err:
         return Check("calibration", FAIL, str(err), "make one with topofold calibrate camera "
                                                     "and topofold calibrate table")
