@@ -48,17 +48,35 @@ def truth() -> Calibration:
                        R_CT, T_CT)
 
 
-def table_errors_mm(calibration: Calibration, pinhole: bool = False) -> np.ndarray:
+def grid_pixels() -> tuple[np.ndarray, np.ndarray]:
+    """The 5 cm table grid's points the camera sees ([N, 3] m) and their raw pixels [N, 2]."""
     gx, gy = np.meshgrid(np.arange(-0.45, 0.55, 0.05), np.arange(-0.45, 0.3, 0.05))
     points = np.c_[gx.ravel(), gy.ravel(), np.zeros(gx.size)]
     uv = project_table_points(truth(), points)
     inside = ((uv >= 0) & (uv < np.array(SIZE))).all(axis=1)
-    uv = uv[inside]
+    return points[inside], uv[inside]
+
+
+def table_errors_mm(calibration: Calibration, pinhole: bool = False) -> np.ndarray:
+    points, uv = grid_pixels()
     if not pinhole:
         uv = cv2.undistortPoints(uv.reshape(-1, 1, 2), calibration.K, calibration.D,
                                  P=calibration.K).reshape(-1, 2)
     camera = CameraModel(*SIZE, calibration.K, calibration.R_cam_table, calibration.t_cam_table)
-    return 1000 * np.linalg.norm(camera.pixel_to_table(uv) - points[inside], axis=1)
+    return 1000 * np.linalg.norm(camera.pixel_to_table(uv) - points, axis=1)
+
+
+def _where(errors: np.ndarray, views) -> str:
+    """Where the largest error lies: its pixel, its distance to the image's edge and to the
+    nearest board corner any intrinsics view saw (and that distance's median over the grid)."""
+    _, uv = grid_pixels()
+    seen = np.concatenate([v.image_points for v in views])
+    nearest = np.linalg.norm(uv[:, None] - seen[None], axis=2).min(axis=1)
+    k = int(np.argmax(errors))
+    edge = min(uv[k, 0], SIZE[0] - 1 - uv[k, 0], uv[k, 1], SIZE[1] - 1 - uv[k, 1])
+    return (f"2 placements' max {errors[k]:.2f} mm at px ({uv[k, 0]:.0f}, {uv[k, 1]:.0f}), "
+            f"{edge:.0f} px from the edge, {nearest[k]:.0f} px from a seen corner (grid "
+            f"median {np.median(nearest):.0f})")
 
 
 def main() -> None:
@@ -88,11 +106,13 @@ def main() -> None:
                 errors = table_errors_mm(with_table_pose(lens, pose))
                 rows.setdefault(f"{lens_name}, {n} placement{'s' if n > 1 else ''}",
                                 []).append(errors)
+                if lens_name == "fitted lens" and n == 2:
+                    worst = _where(errors, [v for v in views if v is not None])
         rows.setdefault("raw image taken as a pinhole (true K, pose)", []).append(
             table_errors_mm(truth(), pinhole=True))
         print(f"seed {seed}: rms {fit.rms_px:.3f} px, fx {fit.K[0, 0]:.2f}, "
-              f"cx {fit.K[0, 2]:.2f}, cy {fit.K[1, 2]:.2f}, coverage {fit.coverage:.0%}",
-              flush=True)
+              f"cx {fit.K[0, 2]:.2f}, cy {fit.K[1, 2]:.2f}, coverage {fit.coverage:.0%}; "
+              f"{worst}", flush=True)
     fx = np.array([f.K[0, 0] for f in fits])
     own_std = np.mean([f.std_intrinsics[0] for f in fits])
     print(f"\nfx over {len(fits)} seeds: {fx.mean():.2f} ± {fx.std():.2f} (true "
