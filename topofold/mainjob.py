@@ -61,6 +61,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a folder with forward.pt (and feedback.pt, else the committed "
                              "one) for the dynamics node, e.g. topofold_dynamics/weights_pin "
                              "(default: the committed weights)")
+    parser.add_argument("--robot-base", default="", metavar="YAML",
+                        help="where the arm stands on the table (topofold calibrate robot): "
+                             "the controller plans with it and the sim stands its arm there "
+                             "(default: the bench's base)")
+    parser.add_argument("--sim-robot-base", default="", metavar="YAML",
+                        help="stand the sim's arm here instead of at --robot-base: the "
+                             "controller then works with a base that is off, as with a wrong "
+                             "calibration")
     parser.add_argument("--runs-dir", type=Path, default=Path("runs"),
                         help="where run folders are written (default %(default)s)")
     parser.add_argument("--no-gif", action="store_true", help="skip the animation")
@@ -92,6 +100,20 @@ def _check_garment(text: str) -> None:
         raise MainJobError(f"--garment: {err}") from err
 
 
+def _robot_base_file(text: str, option: str) -> str:
+    """The resolved path of a robot_base YAML, checked now rather than in a node."""
+    if not text:
+        return ""
+    from topofold_sim.errors import SimError
+    from topofold_sim.panda import load_base_pose
+
+    try:
+        load_base_pose(text)
+    except SimError as err:
+        raise MainJobError(f"{option}: {err}") from err
+    return str(Path(text).resolve())
+
+
 def launch_command(args: argparse.Namespace, bag: Path, domain: int) -> list[str]:
     profile, open_loop = MODES[args.mode]
     cmd = [sys.executable, "-m", "topofold.cli", "launch", profile, "--record", str(bag),
@@ -116,6 +138,12 @@ def launch_command(args: argparse.Namespace, bag: Path, domain: int) -> list[str
             raise MainJobError(f"--perception-weights needs a mode with perception (full or "
                                f"open_loop); mode {args.mode} uses the sim's graph")
         cmd += ["-p", f"extractor.weights:={Path(weights).resolve()}"]
+    robot = _robot_base_file(getattr(args, "robot_base", ""), "--robot-base")
+    sim_robot = _robot_base_file(getattr(args, "sim_robot_base", ""), "--sim-robot-base")
+    if robot:
+        cmd += ["-p", f"controller.robot_base:={robot}"]
+    if sim_robot or robot:
+        cmd += ["-p", f"sim.robot_base:={sim_robot or robot}"]
     dynamics = getattr(args, "dynamics_weights", "")
     if dynamics:
         _check_dynamics_weights(dynamics)
@@ -181,6 +209,8 @@ def run(args: argparse.Namespace) -> int:
               "render_cues": bool(args.render_cues),
               "perception_weights": args.perception_weights or None,
               "dynamics_weights": args.dynamics_weights or None,
+              "robot_base": args.robot_base or None,
+              "sim_robot_base": args.sim_robot_base or None,
               "max_folds": args.max_folds, "ros_domain_id": domain,
               **write_run_folder(run_dir, gif=not args.no_gif), "launch_wall_s": wall_s}
     (run_dir / "report.json").write_text(json.dumps(report, indent=2) + "\n")

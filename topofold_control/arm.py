@@ -1,9 +1,10 @@
 """The Panda for the controller: pinocchio kinematics of the sim's URDF, differential IK of the
 grasp point, and the guards that keep every joint command inside the real arm's limits.
 
-Frames: the table frame of DESIGN.md (z up, metres); the arm's base stands at
-``topofold_sim.panda.BASE_XYZ_M`` turned by ``BASE_YAW_RAD``. The controlled point is the URDF's
-``panda_grasptarget`` (between the fingertips).
+Frames: the table frame of DESIGN.md (z up, metres); the arm's base stands at a
+``topofold_sim.panda.BasePose`` (by default the bench's: ``BASE_XYZ_M`` turned by
+``BASE_YAW_RAD``; a real cell's from ``topofold calibrate robot``). The controlled point is the
+URDF's ``panda_grasptarget`` (between the fingertips).
 
 | call | in | out |
 | --- | --- | --- |
@@ -74,14 +75,14 @@ class IKCommand:
 
 
 class PandaModel:
-    """pinocchio model of the URDF the sim loads, placed at the sim's base pose."""
+    """pinocchio model of the URDF the sim loads, its base at ``base`` in the table frame."""
 
-    def __init__(self) -> None:
+    def __init__(self, base: panda.BasePose | None = None) -> None:
         self.model = pin.buildModelFromUrdf(str(panda.urdf_path()))
         self.data = self.model.createData()
         self.frame = self.model.getFrameId(GRASP_FRAME)
-        self.base = pin.SE3(pin.utils.rpyToMatrix(0.0, 0.0, panda.BASE_YAW_RAD),
-                            np.array(panda.BASE_XYZ_M, dtype=float))
+        self.base_pose = base or panda.BasePose()
+        self.base = pin.SE3(self.base_pose.rotation(), self.base_pose.translation)
         self._fingers = np.full(self.model.nq - panda.NUM_JOINTS, panda.FINGER_OPEN_M)
 
     def _q(self, q7: np.ndarray) -> np.ndarray:

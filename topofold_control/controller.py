@@ -28,7 +28,7 @@ import numpy as np
 
 from msgs_json import DeformationJacobian, FoldStatus, RobotAction, TopoGraph
 from msgs_json.types import ControlMode, FoldKind, FoldStage
-from topofold_control.arm import POSTURE_Q_RAD, DiffIK
+from topofold_control.arm import POSTURE_Q_RAD, DiffIK, PandaModel
 from topofold_control.law import LawConfig, jacobian_velocity
 from topofold_control.planner import (
     LONG_SLEEVE_FIRST_HALF,
@@ -121,6 +121,9 @@ class ControllerConfig:
     open_loop: bool = False  # plan from the first graph only; no feedback (module docstring)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     law: LawConfig = field(default_factory=LawConfig)
+    # where the arm stands on the table (a cell's own: topofold calibrate robot); the IK's
+    # kinematics and the planner's reach follow it
+    robot_base: panda.BasePose = field(default_factory=panda.BasePose)
 
     def __post_init__(self) -> None:
         if self.place_path not in PLACE_PATHS:
@@ -181,9 +184,9 @@ class FoldController:
 
     def __init__(self, cfg: ControllerConfig | None = None, ik: DiffIK | None = None) -> None:
         self.cfg = cfg or ControllerConfig()
-        self.ik = ik or DiffIK()
+        self.ik = ik or DiffIK(PandaModel(self.cfg.robot_base))
         self.dt = 1.0 / self.cfg.rate_hz
-        self.base_xy = np.array(panda.BASE_XYZ_M[:2])
+        self.base_xy = self.ik.model.base.translation[:2].copy()  # the planner's reach
         self.home = np.asarray(panda.HOME_Q_RAD, dtype=float)
         self.stage: FoldStage = "extract"
         self.plan: FoldPlan | None = None

@@ -82,6 +82,9 @@ class ControllerNodeConfig:
     # lockstep the sim waits for that first command, so the whole run waits with it.
     wait_for_subscriber: str = ""
     subscriber_wait_s: float = 30.0
+    # where the arm stands on the table: a robot_base YAML (topofold calibrate robot); empty:
+    # the bench's default (topofold_sim.panda.BasePose)
+    robot_base: str = ""
 
 
 class ControllerNode(Node):
@@ -92,7 +95,8 @@ class ControllerNode(Node):
         self.cfg = cfg = declare_config(self, ControllerNodeConfig)
         self.core = FoldController(ControllerConfig(
             rate_hz=float(cfg.rate_hz), max_input_age_s=float(cfg.max_input_age_s),
-            open_loop=bool(cfg.open_loop), planner=PlannerConfig(max_folds=int(cfg.max_folds))))
+            open_loop=bool(cfg.open_loop), planner=PlannerConfig(max_folds=int(cfg.max_folds)),
+            robot_base=panda.base_pose_setting(str(cfg.robot_base))))
         self.finished = Future()
         self._done_at_s: float | None = None
         self._holding_node = False  # the last action held a node: a Jacobian is due

@@ -38,6 +38,7 @@ from topofold_sim import panda
 from topofold_sim.errors import SimError
 from topofold_sim.garment import JacketParams, garment_params
 from topofold_sim.scenarios import FlingConfig
+from topofold_sim.scene import SimConfig
 from topofold_sim.session import EXPLODED_KEY, Observation, SessionConfig, SimSession
 
 CAMERA_FRAME = "camera_color_optical"
@@ -64,6 +65,9 @@ class SimNodeConfig:
     # the render cues in the jacket's look (FlingConfig.render_cues): for perception weights
     # trained on them (topofold_perception/weights_cues)
     render_cues: bool = False
+    # where the arm stands on the table: a robot_base YAML (topofold calibrate robot); empty:
+    # the bench's default (topofold_sim.panda.BasePose)
+    robot_base: str = ""
 
     def __post_init__(self) -> None:
         if self.lockstep_timeout_s <= 0:
@@ -79,7 +83,8 @@ class SimNode(Node):
         fling = FlingConfig(render_cues=self.config.render_cues)
         if not self.config.arrange:
             fling = replace(fling, max_drags=0, sleeve_across_probability=0.0)
-        self.session = SimSession(SessionConfig(fling=fling))
+        base = panda.base_pose_setting(self.config.robot_base)
+        self.session = SimSession(SessionConfig(sim=SimConfig(robot_base=base), fling=fling))
         self._qd = np.zeros(panda.NUM_JOINTS)
         self._close = False
         self._command_fresh = False

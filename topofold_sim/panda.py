@@ -8,9 +8,13 @@ within them.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import yaml
+
+from topofold_sim.errors import SimError
 
 NUM_JOINTS = 7
 JOINT_NAMES: tuple[str, ...] = tuple(f"panda_joint{i}" for i in range(1, 8))
@@ -27,6 +31,76 @@ QDD_MAX_RAD_S2 = np.array([15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0])
 # Where the arm stands in the table frame (m, rad): at the near edge of the table, facing +y.
 BASE_XYZ_M = (0.0, -0.53, 0.0)
 BASE_YAW_RAD = math.pi / 2
+ROBOT_BASE_KEY = "robot_base"  # the YAML's key (topofold calibrate robot writes it)
+
+
+@dataclass(frozen=True)
+class BasePose:
+    """Where the arm's base (``panda_link0``) stands in the table frame: ``xyz_m`` and
+    ``rpy_rad`` (roll, pitch, yaw about the table's fixed x, y, z axes, applied in that order:
+    R = Rz(yaw) Ry(pitch) Rx(roll), as pinocchio's rpyToMatrix and PyBullet's
+    getQuaternionFromEuler). The default is the bench's, :data:`BASE_XYZ_M` turned by
+    :data:`BASE_YAW_RAD`; a real cell measures its own with ``topofold calibrate robot``."""
+
+    xyz_m: tuple[float, float, float] = BASE_XYZ_M
+    rpy_rad: tuple[float, float, float] = (0.0, 0.0, BASE_YAW_RAD)
+
+    def __post_init__(self) -> None:
+        values = (*self.xyz_m, *self.rpy_rad)
+        if len(self.xyz_m) != 3 or len(self.rpy_rad) != 3 \
+                or not all(math.isfinite(float(v)) for v in values):
+            raise SimError(f"a robot base pose needs three finite xyz_m and three finite "
+                           f"rpy_rad, got {self}")
+
+    def rotation(self) -> np.ndarray:
+        """[3, 3] the base's axes in the table frame."""
+        roll, pitch, yaw = (float(v) for v in self.rpy_rad)
+        cr, sr, cp, sp, cy, sy = (math.cos(roll), math.sin(roll), math.cos(pitch),
+                                  math.sin(pitch), math.cos(yaw), math.sin(yaw))
+        return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                         [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                         [-sp, cp * sr, cp * cr]])
+
+    @property
+    def translation(self) -> np.ndarray:
+        return np.asarray(self.xyz_m, dtype=float)
+
+    @property
+    def is_nominal(self) -> bool:
+        return self == BasePose()
+
+    def to_yaml_doc(self, **extra) -> dict:
+        """``{robot_base: {xyz_m, rpy_rad, ...extra}}``: what :func:`load_base_pose` reads."""
+        return {ROBOT_BASE_KEY: {"xyz_m": [float(v) for v in self.xyz_m],
+                                 "rpy_rad": [float(v) for v in self.rpy_rad], **extra}}
+
+
+def load_base_pose(path: str | Path) -> BasePose:
+    """The ``robot_base`` of a YAML file (``topofold calibrate robot --out``); other keys are
+    ignored, so it may live in the camera's calibration file too."""
+    path = Path(path)
+    try:
+        doc = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as err:
+        raise SimError(f"cannot read the robot base file {path}: {err}") from err
+    entry = doc.get(ROBOT_BASE_KEY) if isinstance(doc, dict) else None
+    if not isinstance(entry, dict):
+        raise SimError(f"{path}: no {ROBOT_BASE_KEY!r} mapping (with xyz_m and rpy_rad); "
+                       f"make one with topofold calibrate robot")
+    try:
+        xyz = tuple(float(v) for v in entry["xyz_m"])
+        rpy = tuple(float(v) for v in entry.get("rpy_rad", (0.0, 0.0, BASE_YAW_RAD)))
+    except (KeyError, TypeError, ValueError) as err:
+        raise SimError(f"{path}: {ROBOT_BASE_KEY}.xyz_m must be three numbers (m) and "
+                       f"rpy_rad three numbers (rad), got {entry!r}") from err
+    return BasePose(xyz, rpy)  # type: ignore[arg-type]
+
+
+def base_pose_setting(path: str) -> BasePose:
+    """A node's or command's ``robot_base`` setting: a file, or "" for the bench's default."""
+    return load_base_pose(path) if path else BasePose()
+
+
 # Home pose: retracted over the base, out of the overhead camera's view.
 HOME_Q_RAD = (0.0, -1.7, 0.0, -2.7, 0.0, 1.5, math.pi / 4)
 

@@ -63,6 +63,8 @@ class SimConfig:
     grasp: GraspConfig = field(default_factory=GraspConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
     max_vertex_speed_m_s: float = 3.0  # above this the cloth is declared exploded
+    # where the arm stands on the table (a cell's own: topofold calibrate robot)
+    robot_base: panda.BasePose = field(default_factory=panda.BasePose)
 
     def __post_init__(self) -> None:
         steps = 1.0 / (self.control_hz * self.physics_dt_s)
@@ -86,10 +88,12 @@ class LimitReport:
 class Arm:
     """The Panda, moved kinematically: q <- clamp(q + clamp(qd) dt) every physics step."""
 
-    def __init__(self, client: int, urdf: Path | None = None) -> None:
+    def __init__(self, client: int, urdf: Path | None = None,
+                 base: panda.BasePose | None = None) -> None:
         self._client = client
-        self.body = p.loadURDF(str(urdf or panda.urdf_path()), list(panda.BASE_XYZ_M),
-                               p.getQuaternionFromEuler([0, 0, panda.BASE_YAW_RAD]),
+        self.base = base or panda.BasePose()
+        self.body = p.loadURDF(str(urdf or panda.urdf_path()), list(self.base.xyz_m),
+                               p.getQuaternionFromEuler(list(self.base.rpy_rad)),
                                useFixedBase=True, physicsClientId=client)
         self.q = np.array(panda.HOME_Q_RAD, dtype=float)
         self.qd = np.zeros(panda.NUM_JOINTS)
@@ -239,7 +243,8 @@ class Bench:
         # PyBullet simulates nothing here (the arm is kinematic, the cloth is ours): it holds
         # the arm's kinematics and draws the table and the arm.
         p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=self._client)
-        self.arm = Arm(self._client, panda.drawing_urdf(Path(self._workdir.name)))
+        self.arm = Arm(self._client, panda.drawing_urdf(Path(self._workdir.name)),
+                       self.cfg.robot_base)
         for link in range(-1, p.getNumJoints(self.arm.body, physicsClientId=self._client)):
             grey = 0.25 if link >= panda.HAND_LINK else 0.92  # Franka white, dark hand
             p.changeVisualShape(self.arm.body, link, rgbaColor=[grey, grey, grey, 1.0],

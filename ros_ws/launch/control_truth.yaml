@@ -6,7 +6,7 @@ description: sim (lockstep) + fold controller on /sim/garment_truth, no percepti
 nodes:
   - name: sim
     module: topofold_sim.node
-    parameters: {seed: 0, lockstep: true}
+    parameters: {seed: 0, lockstep: true, robot_base: ""}
   - name: controller
     module: topofold_control.node
-    parameters: {use_sim_time: true, graph_topic: /sim/garment_truth}
+    parameters: {use_sim_time: true, robot_base: "", graph_topic: /sim/garment_truth}

@@ -7,10 +7,10 @@ description: sim (lockstep) + dynamics (on /sim/garment_truth) + controller, no 
 nodes:
   - name: sim
     module: topofold_sim.node
-    parameters: {seed: 0, lockstep: true}
+    parameters: {seed: 0, lockstep: true, robot_base: ""}
   - name: dynamics
     module: topofold_dynamics.node
     parameters: {use_sim_time: true, observed_topic: /sim/garment_truth}
   - name: controller
     module: topofold_control.node
-    parameters: {use_sim_time: true, graph_topic: /topofold/graph}
+    parameters: {use_sim_time: true, robot_base: "", graph_topic: /topofold/graph}

@@ -5,4 +5,4 @@ description: PyBullet bench (jacket, Panda, overhead camera) free-running, arm h
 nodes:
   - name: sim
     module: topofold_sim.node
-    parameters: {seed: 0, lockstep: false}
+    parameters: {seed: 0, lockstep: false, robot_base: ""}

@@ -328,7 +328,8 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None,
              finished: Callable[[Node], Future] | None = None) -> None:
     """The Jazzy ``main()`` idiom, once: init, build the node, spin (until ``finished(node)``
     completes when given), stop quietly on Ctrl-C or an external shutdown, destroy the node
-    and ``rclpy.try_shutdown()``."""
+    and ``rclpy.try_shutdown()``. A TopofoldError (a parameter the node cannot take) exits 2
+    with its message."""
     rclpy.init(args=args)
     sys.unraisablehook = _quiet_half_built_futures
     node = None
@@ -340,6 +341,10 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None,
             rclpy.spin_until_future_complete(node, finished(node))
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except TopofoldError as err:  # a setting the node cannot take: said, without a traceback
+        print(f"{getattr(make_node, '__name__', 'node')}: error: {err}", file=sys.stderr,
+              flush=True)
+        raise SystemExit(2) from None
     finally:
         if node is not None:
             node.destroy_node()
