@@ -26,7 +26,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("topofold.modelcli:train", "train the learned models (seeded, progress, curves)"),
     "eval": ("topofold.modelcli:eval", "evaluate the learned models against baselines"),
     "calibrate": ("topofold_perception.calibrate_cli",
-                  "calibrate a real camera: lens, intrinsics and where the table is"),
+                  "calibrate a real cell: the camera's lens, where the table is, where the "
+                  "arm stands"),
     "control": ("topofold_control.cli", "the fold controller in the sim, in one process"),
     "bench": ("topofold.benchcli", "measured benchmarks (--json for one JSON object)"),
     "doctor": ("topofold.ros.doctor", "check this machine can run TopoFold; say what to fix"),

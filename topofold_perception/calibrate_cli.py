@@ -8,6 +8,10 @@ a printed board (the method is in ``calibrate.py``).
     topofold calibrate check runs/frame.png --calibration camera.yaml --overlay check.png
     topofold launch perception -p camera_bridge.source:=/dev/video0 \\
         -p '*.calibration:=camera.yaml'
+    topofold calibrate touch --out touches.yaml --corners 0,5,18,23 --origin=-0.14,0.1
+                                                              # the arm's tool on each corner
+    topofold calibrate robot touches.yaml --out robot.yaml    # where the arm stands
+    topofold fold --robot-base robot.yaml
 """
 
 from __future__ import annotations
@@ -15,12 +19,28 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
 import cv2
 import numpy as np
+import yaml
 
+from topofold_control.arm import Workspace
+from topofold_control.base_calibration import (
+    STILL_RAD,
+    BaseCalibrationError,
+    BaseFit,
+    Touch,
+    describe_fit,
+    fit_base,
+    load_touches,
+    panda_joint_angles,
+    still_reading,
+    tool_points_in_base,
+    touches_to_yaml,
+)
 from topofold_perception.bridge import (
     IMAGE_SUFFIXES,
     SIM_PX_PER_M,
@@ -49,6 +69,8 @@ from topofold_perception.calibrate import (
     table_pose,
     with_table_pose,
 )
+from topofold_sim import panda
+from topofold_sim.errors import SimError
 
 DEFAULT_MAX_VIEWS = 40  # calibrateCamera's cost grows with the views; 40 spread ones suffice
 DEFAULT_MIN_MOVE_PX = 5.0
@@ -127,6 +149,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="PNG: the table grid, axes and robot base drawn on the first image, "
                         "every view's corners found and expected (and, with --overhead, "
                         "NAME_overhead.png: the first image as the bridge will publish it)")
+    _robot_base_argument(p)
     g = p.add_argument_group("an overhead view: the bridge publishes a tilted camera as if it "
                              "looked straight down at the sim camera's scale, the view the "
                              "network was trained on")
@@ -150,6 +173,53 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--published", type=Path, default=None,
                    help="PNG: the image as the camera bridge publishes it (rectified, or the "
                         "overhead view), the grid drawn on it")
+    _robot_base_argument(p)
+
+    p = verbs.add_parser("touch", help="record the arm's joint angles with its tool point on "
+                                       "known table points (for calibrate robot)")
+    p.add_argument("--out", type=Path, required=True, help="touches YAML to write")
+    p.add_argument("--corners", default="",
+                   help="board corners to touch, e.g. 0,5,18,23 (numbered row by row from the "
+                        "board's origin, as ChArUco numbers them), the board lying at --origin "
+                        "as for calibrate table")
+    p.add_argument("--point", action="append", default=[],
+                   help="X,Y or X,Y,Z (m): a table point to touch (repeat; after the corners)")
+    p.add_argument("--origin", default="0,0",
+                   help="X,Y (m): the board's printed top-left outer corner in the table frame "
+                        "(default 0,0; negative: --origin=-0.1,0.2)")
+    p.add_argument("--yaw-deg", type=float, default=0.0,
+                   help="the board's x axis from the table's x (default 0)")
+    p.add_argument("--thickness-mm", type=float, default=0.0,
+                   help="the board's printed face above the table (default 0)")
+    p.add_argument("--joint-states", default="/joint_states",
+                   help="the arm's JointState topic (default %(default)s)")
+    p.add_argument("--samples", type=int, default=5,
+                   help="joint states averaged per touch, read after Enter (default "
+                        "%(default)s)")
+    p.add_argument("--timeout-s", type=float, default=5.0,
+                   help="how long to wait for the joint states (default %(default)g)")
+    _board_arguments(p)
+
+    p = verbs.add_parser("robot", help="where the arm stands on the table, from touches")
+    p.add_argument("touches", type=Path, help="touches YAML (topofold calibrate touch)")
+    p.add_argument("--out", type=Path, required=True,
+                   help="YAML to write with the robot_base (for --robot-base, and the sim's "
+                        "and controller's robot_base parameter)")
+    p.add_argument("--dof", type=int, choices=(4, 6), default=4,
+                   help="4: an upright arm (x, y, z, yaw; default); 6: any rotation")
+    p.add_argument("--tip-offset-mm", type=float, default=None,
+                   help="the touching point's distance beyond panda_grasptarget (the point "
+                        "between the finger pads the controller steers) along the gripper's "
+                        "axis (default: the touches file's, else 0)")
+    p.add_argument("--picture", type=Path, default=None,
+                   help="PNG: the touches, their residuals and the base from above (default: "
+                        "OUT's name with _touches.png)")
+
+
+def _robot_base_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--robot-base", default="", metavar="YAML",
+                   help="where the arm stands (topofold calibrate robot), for the robot base "
+                        "drawn in the overlays (default: the bench's)")
 
 
 def _board(args: argparse.Namespace) -> BoardConfig:
@@ -237,10 +307,15 @@ def _load(path: Path):
         raise CalibrationError(str(err)) from err
 
 
-def _robot_marks() -> dict[str, tuple[float, float, float]]:
-    from topofold_sim import panda
+def _robot_base(args: argparse.Namespace) -> panda.BasePose:
+    try:
+        return panda.base_pose_setting(str(getattr(args, "robot_base", "") or ""))
+    except SimError as err:
+        raise CalibrationError(str(err)) from err
 
-    return {"robot base": tuple(float(v) for v in panda.BASE_XYZ_M)}
+
+def _robot_marks(args: argparse.Namespace) -> dict[str, tuple[float, float, float]]:
+    return {"robot base": tuple(float(v) for v in _robot_base(args).xyz_m)}
 
 
 def run_board(args: argparse.Namespace) -> int:
@@ -379,7 +454,7 @@ def run_table(args: argparse.Namespace) -> int:
             project_table_points(calibrated, board_corners_on_table(v, p))
             for v, p in zip(views, placements, strict=True)])
         found = np.concatenate([v.image_points for v in views])
-        _write_png(args.overlay, draw_table_check(images[0], calibrated, _robot_marks(),
+        _write_png(args.overlay, draw_table_check(images[0], calibrated, _robot_marks(args),
                                                   found_px=found, expected_px=expected))
         print(f"  overlay -> {args.overlay}: the found corners (yellow rings) hold the "
               f"expected ones (blue), the axes (x red, y green) start at the table origin")
@@ -394,7 +469,7 @@ def run_table(args: argparse.Namespace) -> int:
         if args.overlay is not None:
             path = args.overlay.with_name(f"{args.overlay.stem}_overhead.png")
             _write_png(path, draw_table_check(rectifier(images[0]), rectifier.rectified,
-                                              _robot_marks()))
+                                              _robot_marks(args)))
             print(f"  overhead view -> {path}")
     print(f"-> {args.out}. Run: topofold launch perception -p camera_bridge.source:=SOURCE "
           f"-p '*.calibration:={args.out}'")
@@ -414,20 +489,182 @@ def run_check(args: argparse.Namespace) -> int:
     if (w, h) != (calibration.width, calibration.height):
         raise CalibrationError(f"{args.image} is {w}x{h} and {args.calibration} is for "
                                f"{calibration.width}x{calibration.height}")
-    _write_png(args.overlay, draw_table_check(rgb, calibration, _robot_marks(),
+    _write_png(args.overlay, draw_table_check(rgb, calibration, _robot_marks(args),
                                               grid_m=args.grid_mm / 1000))
     print(f"-> {args.overlay}: a {args.grid_mm:g} mm grid on the table plane, the axes (x red, "
           f"y green) from the table origin, the robot base marked")
     if args.published is not None:
         rectifier = Rectifier(calibration)
         _write_png(args.published, draw_table_check(rectifier(rgb), rectifier.rectified,
-                                                    _robot_marks(),
+                                                    _robot_marks(args),
                                                     grid_m=args.grid_mm / 1000))
         print(f"-> {args.published}: as the bridge publishes it")
     return 0
 
 
-VERBS = {"board": run_board, "camera": run_camera, "table": run_table, "check": run_check}
+def _touch_points(args: argparse.Namespace) -> list[tuple[str, np.ndarray]]:
+    """(label, table point) of every point to touch: the corners, then the --point ones."""
+    points = []
+    if args.corners:
+        board = _board(args)
+        try:
+            ids = [int(v) for v in args.corners.split(",")]
+        except ValueError as err:
+            raise CalibrationError(f"--corners {args.corners!r}: expected corner numbers, "
+                                   f"e.g. 0,5,18,23") from err
+        bad = [i for i in ids if not 0 <= i < board.corner_count]
+        if bad:
+            raise CalibrationError(f"--corners: {bad} not on a {board.squares_x}x"
+                                   f"{board.squares_y} board (corners 0.."
+                                   f"{board.corner_count - 1})")
+        x, y = _pair(args.origin, "--origin")
+        placement = BoardPlacement((x, y), math.radians(args.yaw_deg), args.thickness_mm / 1000)
+        R_tb, t_tb = placement.board_to_table()
+        for i in ids:
+            points.append((f"corner {i}", board.object_points()[i] @ R_tb.T + t_tb))
+    for text in args.point:
+        try:
+            values = [float(v) for v in text.split(",")]
+        except ValueError as err:
+            raise CalibrationError(f"--point {text!r}: expected X,Y or X,Y,Z (m)") from err
+        if len(values) not in (2, 3):
+            raise CalibrationError(f"--point {text!r}: expected X,Y or X,Y,Z (m)")
+        points.append((f"point ({text})", np.array([*values, 0.0][:3])))
+    if not points:
+        raise CalibrationError("nothing to touch: give --corners and/or --point")
+    return points
+
+
+def _read_joints(node, topic: str, samples: int, timeout_s: float) -> tuple[np.ndarray, float]:
+    """The mean of the next ``samples`` joint states of ``topic`` and the joints' range."""
+    import rclpy
+    from sensor_msgs.msg import JointState
+
+    got: list[np.ndarray] = []
+    errors: list[str] = []
+
+    def on_state(msg: JointState) -> None:
+        try:
+            got.append(panda_joint_angles(list(msg.name), list(msg.position)))
+        except BaseCalibrationError as err:
+            errors.append(str(err))
+
+    sub = node.create_subscription(JointState, topic, on_state, 10)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while len(got) < samples and time.monotonic() < deadline and rclpy.ok():
+            rclpy.spin_once(node, timeout_sec=0.05)
+    finally:
+        node.destroy_subscription(sub)
+    if len(got) < samples:
+        why = f" ({errors[-1]})" if errors else ""
+        raise CalibrationError(f"{len(got)} of {samples} joint states on {topic} in "
+                               f"{timeout_s:g} s{why}: is the arm's driver (or topofold launch "
+                               f"sim) running, on this ROS_DOMAIN_ID?")
+    return still_reading(got)
+
+
+def run_touch(args: argparse.Namespace) -> int:
+    from topofold.ros.common import ros_node
+
+    points = _touch_points(args)
+    if args.samples < 1:
+        raise CalibrationError(f"--samples must be >= 1, got {args.samples}")
+    touches: list[Touch] = []
+    meta = {"made_by": "topofold calibrate touch", "joint_states": args.joint_states,
+            "tip_offset_mm": 0.0}
+    print(f"{len(points)} points to touch. For each: bring the tool point (between the finger "
+          f"pads: panda_grasptarget) onto it, hold the arm still and press Enter; s Enter "
+          f"skips it, q Enter stops. Each touch is written to {args.out} at once.")
+    with ros_node("topofold_calibrate_touch") as node:
+        for i, (label, point) in enumerate(points):
+            print(f"[{i + 1}/{len(points)}] {label} at ({point[0]:+.4f}, {point[1]:+.4f}, "
+                  f"{point[2]:+.4f}) m: ", end="", flush=True)
+            answer = sys.stdin.readline()
+            if answer == "" or answer.strip().lower() == "q":
+                print("stopped")
+                break
+            if answer.strip().lower() == "s":
+                print("skipped")
+                continue
+            q, moved = _read_joints(node, args.joint_states, args.samples, args.timeout_s)
+            if moved > STILL_RAD:
+                print(f"the arm moved {moved * 1e3:.1f} mrad while it was read: hold it still "
+                      f"and touch {label} again (not kept)")
+                continue
+            touches.append(Touch(q, point, label))
+            _write_yaml(args.out, touches_to_yaml(touches, **meta))
+            print(f"kept (joints {np.round(q, 4).tolist()})")
+    print(f"{len(touches)} touches -> {args.out}. Next: topofold calibrate robot {args.out} "
+          f"--out robot.yaml")
+    return 0 if touches else 1
+
+
+def draw_touches(fit: BaseFit, touches: list[Touch], tip_offset_m: float,
+                 nominal: panda.BasePose) -> np.ndarray:
+    """RGB picture from above: the table points (rings), where the fit puts each touch's tool
+    point (dots, the error magnified), the fitted base and the bench's default."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rot, trans = fit.base.rotation(), fit.base.translation
+    tool = tool_points_in_base(touches, tip_offset_m) @ rot.T + trans
+    table = np.array([t.point_m for t in touches])
+    fig, ax = plt.subplots(figsize=(6.4, 6.4), dpi=100)
+    ws = Workspace()
+    ax.add_patch(plt.Rectangle(ws.lo[:2], ws.hi[0] - ws.lo[0], ws.hi[1] - ws.lo[1], fill=False,
+                               ls="--", color="0.6", label="controller's workspace"))
+    # the errors drawn magnified, the largest as about 5 cm of table
+    gain = float(np.clip(0.05 / max(float(np.max(fit.residual_mm)) / 1e3, 1e-6), 1.0, 100.0))
+    ax.scatter(table[:, 0], table[:, 1], s=90, facecolors="none", edgecolors="tab:blue",
+               label="touched table points")
+    shown = table + gain * (tool - table)
+    ax.scatter(shown[:, 0], shown[:, 1], s=14, color="tab:red",
+               label=f"the fit's tool points (error x{gain:.0f})")
+    for a, b, label in zip(table, shown, fit.labels, strict=True):
+        ax.plot([a[0], b[0]], [a[1], b[1]], color="tab:red", lw=1)
+        ax.annotate(label, a[:2], textcoords="offset points", xytext=(6, 6), fontsize=7)
+    for base, colour, name in ((nominal, "0.5", "bench default"),
+                               (fit.base, "black", "fitted base")):
+        o, r = base.translation, base.rotation()
+        ax.arrow(o[0], o[1], 0.1 * r[0, 0], 0.1 * r[1, 0], width=0.004, color=colour)
+        ax.plot(o[0], o[1], "s", color=colour, label=f"{name} (arrow: its x axis)")
+    ax.set_aspect("equal")
+    ax.set_xlabel("table x (m)")
+    ax.set_ylabel("table y (m)")
+    ax.set_title(f"robot base, {fit.dof}-DoF fit of {len(touches)} touches: residual rms "
+                 f"{fit.rms_mm:.2f} mm", fontsize=9)
+    ax.legend(fontsize=7, loc="best")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.canvas.draw()
+    rgb = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    plt.close(fig)
+    return rgb
+
+
+def run_robot(args: argparse.Namespace) -> int:
+    touches, meta = load_touches(args.touches)
+    tip_mm = args.tip_offset_mm if args.tip_offset_mm is not None \
+        else float(meta.get("tip_offset_mm", 0.0) or 0.0)
+    fit = fit_base(touches, dof=args.dof, tip_offset_m=tip_mm / 1000)
+    nominal = panda.BasePose()
+    print("\n".join(describe_fit(fit, nominal)))
+    fit_info = {"dof": fit.dof, "touches": len(touches), "rms_mm": round(fit.rms_mm, 3),
+                "tilt_deg": round(fit.tilt_deg, 3), "tip_offset_mm": tip_mm,
+                "from": str(args.touches)}
+    _write_yaml(args.out, yaml.safe_dump(fit.base.to_yaml_doc(fit=fit_info), sort_keys=False))
+    picture = args.picture or args.out.with_name(f"{args.out.stem}_touches.png")
+    _write_png(picture, draw_touches(fit, touches, tip_mm / 1000, nominal))
+    print(f"-> {args.out} (picture {picture}). Run: topofold fold --robot-base {args.out}, or "
+          f"-p '*.robot_base:={args.out}' on topofold launch")
+    return 0
+
+
+VERBS = {"board": run_board, "camera": run_camera, "table": run_table, "check": run_check,
+         "touch": run_touch, "robot": run_robot}
 
 
 def run(args: argparse.Namespace) -> int:
