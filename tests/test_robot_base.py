@@ -256,3 +256,35 @@ def test_calibrate_touch_without_an_arm_says_what_to_start(ros_env, tmp_path: Pa
     assert run.returncode == 1
     assert "0 of 5 joint states on /joint_states in 1 s" in run.stderr
     assert "topofold launch sim" in run.stderr
+
+
+def test_doctor_checks_a_robot_base(tmp_path: Path, capsys) -> None:
+    from topofold.ros import doctor
+
+    touches = tmp_path / "touches.yaml"
+    touches.write_text(touches_to_yaml(_sim_touches(MOVED, 6)))
+    good = tmp_path / "robot.yaml"
+    assert topofold_main(["calibrate", "robot", str(touches), "--out", str(good)]) == 0
+    check = doctor.check_robot_base(good)
+    assert check.status == doctor.OK and "fitted (4-DoF) from 6 touches" in check.detail
+    bare = tmp_path / "bare.yaml"
+    bare.write_text(yaml.safe_dump(MOVED.to_yaml_doc()))
+    assert doctor.check_robot_base(bare).status == doctor.WARN
+    rough = tmp_path / "rough.yaml"
+    rough.write_text(yaml.safe_dump(MOVED.to_yaml_doc(fit={"dof": 4, "touches": 5,
+                                                           "rms_mm": 6.0})))
+    check = doctor.check_robot_base(rough)
+    assert check.status == doctor.WARN and "touch again" in check.fix
+    assert doctor.check_robot_base(tmp_path / "missing.yaml").status == doctor.FAIL
+    capsys.readouterr()
+    assert topofold_main(["doctor", "--skip", *doctor.CHECKS, "--robot-base", str(good)]) == 0
+    assert "robot_base" in capsys.readouterr().out
+
+
+@pytest.mark.ros
+def test_a_node_given_a_base_file_it_cannot_read_says_so(ros_env, tmp_path: Path) -> None:
+    run = subprocess.run([sys.executable, "-m", "topofold_control.node", "--ros-args", "-p",
+                          f"robot_base:={tmp_path / 'none.yaml'}"],
+                         env=ros_env, capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2
+    assert "cannot read the robot base file" in run.stderr and "Traceback" not in run.stderr

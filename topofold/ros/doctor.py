@@ -13,7 +13,9 @@ Each check runs on its own and says ok, warn (runs, but not as TopoFold measured
 - free disk for run folders;
 - with ``--calibration FILE``: a real camera's calibration YAML (``topofold calibrate``): its
   table pose, what the bridge will publish with it; with ``--camera SOURCE`` too: a frame
-  from the camera (a device at the calibrated size) within a few seconds, of that size.
+  from the camera (a device at the calibrated size) within a few seconds, of that size;
+- with ``--robot-base FILE``: where the arm stands (``topofold calibrate robot``): it loads,
+  and the touches it was fitted from agreed (residual rms, tilt).
 
 Exit 1 when any check FAILs. ``--json`` prints the same as one JSON object.
 """
@@ -51,6 +53,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"leave out these checks ({', '.join(CHECKS)})")
     parser.add_argument("--calibration", type=Path, default=None,
                         help="also check a real camera's calibration YAML (topofold calibrate)")
+    parser.add_argument("--robot-base", type=Path, default=None, metavar="FILE",
+                        help="also check a robot_base YAML (topofold calibrate robot)")
     parser.add_argument("--camera", default=None, metavar="SOURCE",
                         help="also read a frame from this camera: /dev/videoN, a video or an "
                              "image folder (with --calibration: at its size)")
@@ -311,6 +315,40 @@ def check_calibration(path: Path) -> Check:
     return Check("calibration", OK, detail)
 
 
+ROBOT_RMS_WARN_MM = 3.0  # calibrate robot's residual bound (base_calibration.RESIDUAL_WARN_MM)
+
+
+def check_robot_base(path: Path) -> Check:
+    """The robot_base loads; the fit it came from (if recorded) agreed with its touches."""
+    import math
+
+    import numpy as np
+    import yaml
+
+    from topofold_sim import panda
+    from topofold_sim.errors import SimError
+
+    try:
+        base = panda.load_base_pose(path)
+        fit = (yaml.safe_load(path.read_text()) or {})[panda.ROBOT_BASE_KEY].get("fit") or {}
+    except (SimError, OSError, AttributeError, yaml.YAMLError) as err:
+        return Check("robot_base", FAIL, str(err), "make one with topofold calibrate touch "
+                                                   "and topofold calibrate robot")
+    shift = float(np.linalg.norm(base.translation - panda.BasePose().translation)) * 1e3
+    detail = (f"xyz ({', '.join(f'{v:+.4f}' for v in base.xyz_m)}) m, yaw "
+              f"{math.degrees(base.rpy_rad[2]):.2f} deg, {shift:.0f} mm from the bench's base")
+    if not fit:
+        return Check("robot_base", WARN, detail + "; no fit recorded",
+                     "fit it from touches: topofold calibrate robot TOUCHES --out FILE")
+    detail += (f"; fitted ({fit.get('dof')}-DoF) from {fit.get('touches')} touches, residual "
+               f"rms {float(fit.get('rms_mm', math.nan)):.2f} mm, tilt "
+               f"{float(fit.get('tilt_deg', math.nan)):.2f} deg")
+    if not float(fit.get("rms_mm", math.inf)) <= ROBOT_RMS_WARN_MM:
+        return Check("robot_base", WARN, detail, "the touches disagree: touch again (calibrate "
+                                                 "robot names the worst) and refit")
+    return Check("robot_base", OK, detail)
+
+
 def check_camera(source: str, calibration_path: Path | None,
                  timeout_s: float = CAMERA_TIMEOUT_S) -> Check:
     """A frame from ``source`` within ``timeout_s``, of the calibration's size if given."""
@@ -388,6 +426,8 @@ def run(args: argparse.Namespace) -> int:
         extra["calibration"] = lambda: check_calibration(args.calibration)
     if args.camera is not None:
         extra["camera"] = lambda: check_camera(args.camera, args.calibration)
+    if getattr(args, "robot_base", None) is not None:
+        extra["robot_base"] = lambda: check_robot_base(args.robot_base)
     if not names and not extra:
         from topofold.errors import TopofoldError
 
