@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -535,37 +534,25 @@ def _touch_points(args: argparse.Namespace) -> list[tuple[str, np.ndarray]]:
     return points
 
 
-def _read_joints(node, topic: str, samples: int, timeout_s: float) -> tuple[np.ndarray, float]:
-    """The mean of the next ``samples`` joint states of ``topic`` and the joints' range."""
-    import rclpy
-    from sensor_msgs.msg import JointState
-
-    got: list[np.ndarray] = []
-    errors: list[str] = []
-
-    def on_state(msg: JointState) -> None:
+def _read_joints(reader, samples: int, timeout_s: float) -> tuple[np.ndarray, float]:
+    """The mean of the next ``samples`` joint states and the joints' range over them."""
+    states = reader.read(samples, timeout_s)
+    angles, errors = [], []
+    for names, positions in states:
         try:
-            got.append(panda_joint_angles(list(msg.name), list(msg.position)))
+            angles.append(panda_joint_angles(names, positions))
         except BaseCalibrationError as err:
             errors.append(str(err))
-
-    sub = node.create_subscription(JointState, topic, on_state, 10)
-    try:
-        deadline = time.monotonic() + timeout_s
-        while len(got) < samples and time.monotonic() < deadline and rclpy.ok():
-            rclpy.spin_once(node, timeout_sec=0.05)
-    finally:
-        node.destroy_subscription(sub)
-    if len(got) < samples:
+    if len(angles) < samples:
         why = f" ({errors[-1]})" if errors else ""
-        raise CalibrationError(f"{len(got)} of {samples} joint states on {topic} in "
+        raise CalibrationError(f"{len(angles)} of {samples} joint states on {reader.topic} in "
                                f"{timeout_s:g} s{why}: is the arm's driver (or topofold launch "
                                f"sim) running, on this ROS_DOMAIN_ID?")
-    return still_reading(got)
+    return still_reading(angles)
 
 
 def run_touch(args: argparse.Namespace) -> int:
-    from topofold.ros.common import ros_node
+    from topofold.ros.joint_states import joint_state_reader
 
     points = _touch_points(args)
     if args.samples < 1:
@@ -576,7 +563,7 @@ def run_touch(args: argparse.Namespace) -> int:
     print(f"{len(points)} points to touch. For each: bring the tool point (between the finger "
           f"pads: panda_grasptarget) onto it, hold the arm still and press Enter; s Enter "
           f"skips it, q Enter stops. Each touch is written to {args.out} at once.")
-    with ros_node("topofold_calibrate_touch") as node:
+    with joint_state_reader(args.joint_states, "topofold_calibrate_touch") as reader:
         for i, (label, point) in enumerate(points):
             print(f"[{i + 1}/{len(points)}] {label} at ({point[0]:+.4f}, {point[1]:+.4f}, "
                   f"{point[2]:+.4f}) m: ", end="", flush=True)
@@ -587,7 +574,7 @@ def run_touch(args: argparse.Namespace) -> int:
             if answer.strip().lower() == "s":
                 print("skipped")
                 continue
-            q, moved = _read_joints(node, args.joint_states, args.samples, args.timeout_s)
+            q, moved = _read_joints(reader, args.samples, args.timeout_s)
             if moved > STILL_RAD:
                 print(f"the arm moved {moved * 1e3:.1f} mrad while it was read: hold it still "
                       f"and touch {label} again (not kept)")
