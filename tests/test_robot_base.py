@@ -86,13 +86,21 @@ def test_a_tilted_base_needs_the_full_fit_and_the_upright_one_says_so() -> None:
 def test_placing_errors_of_a_millimetre_keep_the_work_area_within_a_few() -> None:
     rng = np.random.default_rng(3)
     touches = _sim_touches(MOVED, 6, seed=1)
-    worst = 0.0
+    worst, ratios = 0.0, []
+    area = np.array([(x, y, 0.0) for x in (-0.55, 0.0, 0.55) for y in (-0.35, 0.05, 0.45)])
     for _ in range(20):
         noisy = [Touch(t.q_rad, t.point_m + rng.normal(0.0, 1e-3, 3), t.label) for t in touches]
         fit = fit_base(noisy, 4)
         assert 0.3 < fit.rms_mm < 3.0
         worst = max(worst, _pose_error(fit.base, MOVED)[0])
+        # where a commanded work-area point lands with the fitted base, against the truth
+        landed = ((area - fit.base.translation) @ fit.base.rotation()) @ MOVED.rotation().T \
+            + MOVED.translation
+        ratios.append(np.max(np.linalg.norm(landed - area, axis=1)) * 1e3
+                      / fit.expected_area_mm)
     assert worst < 5e-3
+    # the error the fit expects from its residuals is the size of the error it makes
+    assert 0.4 < float(np.median(ratios)) < 2.5
 
 
 def test_a_bad_touch_stands_out() -> None:

@@ -86,6 +86,9 @@ class BaseFit:
     tilt_deg: float  # the full (6-DoF) fit's tilt from upright
     labels: tuple[str, ...]
     warnings: tuple[str, ...] = field(default_factory=tuple)
+    # the rms error the fit itself expects over the work area (the largest over its points):
+    # the residuals' variance carried through the least squares (nan without redundancy)
+    expected_area_mm: float = float("nan")
 
     def moved_from(self, other: panda.BasePose) -> tuple[float, float]:
         """(mm, deg): how far this base stands from ``other``, and its turn about z."""
@@ -150,6 +153,33 @@ def _work_area(workspace: Workspace) -> np.ndarray:
     return np.array([(x, y, 0.0) for x in xs for y in ys])
 
 
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def expected_error_mm(p: np.ndarray, t: np.ndarray, rot: np.ndarray, trans: np.ndarray,
+                      dof: int, area: np.ndarray) -> float:
+    """The largest rms error over ``area`` that the fit expects from its own residuals: with
+    the parameters (translation; a small turn about the table's z, or about all three axes)
+    linearised at the fit, their covariance is s^2 (J^T J)^-1, s^2 the residuals' sum of
+    squares over 3N - k, and a work-area point moves by [I | -[a - x]_x] in them."""
+    k = 4 if dof == 4 else 6
+    resid = p @ rot.T + trans - t
+    redundancy = 3 * len(p) - k
+    if redundancy <= 0:
+        return float("nan")
+    s2 = float(np.sum(resid ** 2)) / redundancy
+    turn_axes = slice(2, 3) if dof == 4 else slice(0, 3)
+    rows = [np.hstack([np.eye(3), -_skew(rot @ pi)[:, turn_axes]]) for pi in p]
+    jac = np.vstack(rows)
+    cov = s2 * np.linalg.pinv(jac.T @ jac)
+    worst = 0.0
+    for a in area:
+        ja = np.hstack([np.eye(3), -_skew(a - trans)[:, turn_axes]])
+        worst = max(worst, float(np.trace(ja @ cov @ ja.T)))
+    return float(np.sqrt(worst)) * 1e3
+
+
 def check_spread(points: np.ndarray, dof: int) -> None:
     """Refuse touches that do not fix the pose: too few, or all near one point or one line."""
     need = 2 if dof == 4 else 3
@@ -206,7 +236,7 @@ def fit_base(touches: Sequence[Touch], dof: int = 4, tip_offset_m: float = 0.0,
                         f"the points' heights, or fit with --dof 6")
     base = panda.BasePose(tuple(float(v) for v in trans), _rpy_of(rot))  # type: ignore[arg-type]
     return BaseFit(base, dof, residual, float(np.sqrt(np.mean(residual ** 2))), spread, tilt,
-                   labels, tuple(warnings))
+                   labels, tuple(warnings), expected_error_mm(p, t, rot, trans, dof, area))
 
 
 def describe_fit(fit: BaseFit, nominal: panda.BasePose | None = None) -> list[str]:
@@ -218,6 +248,9 @@ def describe_fit(fit: BaseFit, nominal: panda.BasePose | None = None) -> list[st
              f"({roll:+.2f}, {pitch:+.2f}, {yaw:+.2f}) deg",
              f"  residual rms {fit.rms_mm:.2f} mm, largest {float(np.max(fit.residual_mm)):.2f}"
              f" mm; the full fit's tilt {fit.tilt_deg:.2f} deg"]
+    if math.isfinite(fit.expected_area_mm):
+        lines.append(f"  expected error over the work area (from the residuals): "
+                     f"{fit.expected_area_mm:.2f} mm rms at its worst point")
     if np.all(np.isfinite(fit.leave_one_out_mm)):
         worst = int(np.argmax(fit.leave_one_out_mm))
         lines.append(f"  leaving one touch out moves the work area by at most "

@@ -609,7 +609,7 @@ def draw_touches(fit: BaseFit, touches: list[Touch], tip_offset_m: float,
                label="touched table points")
     shown = table + gain * (tool - table)
     ax.scatter(shown[:, 0], shown[:, 1], s=14, color="tab:red",
-               label=f"the fit's tool points (error x{gain:.0f})")
+               label=f"the fit's tool points (xy error x{gain:.0f})")
     for a, b, label in zip(table, shown, fit.labels, strict=True):
         ax.plot([a[0], b[0]], [a[1], b[1]], color="tab:red", lw=1)
         ax.annotate(label, a[:2], textcoords="offset points", xytext=(6, 6), fontsize=7)
@@ -622,7 +622,8 @@ def draw_touches(fit: BaseFit, touches: list[Touch], tip_offset_m: float,
     ax.set_xlabel("table x (m)")
     ax.set_ylabel("table y (m)")
     ax.set_title(f"robot base, {fit.dof}-DoF fit of {len(touches)} touches: residual rms "
-                 f"{fit.rms_mm:.2f} mm", fontsize=9)
+                 f"{fit.rms_mm:.2f} mm;\nexpected error over the work area "
+                 f"{fit.expected_area_mm:.2f} mm rms at worst", fontsize=9)
     ax.legend(fontsize=7, loc="best")
     ax.grid(alpha=0.3)
     fig.tight_layout()

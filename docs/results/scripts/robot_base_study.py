@@ -3,17 +3,26 @@
     PYTHONPATH=. .venv/bin/python docs/results/scripts/robot_base_study.py accuracy
     PYTHONPATH=. .venv/bin/python docs/results/scripts/robot_base_study.py fold --seeds 0..4 \\
         --out runs/robot_base
+    PYTHONPATH=. .venv/bin/python docs/results/scripts/robot_base_study.py touches \\
+        --out runs/robot_base/touches.yaml     # then: ./run calibrate robot THAT --out ...
 
 accuracy: the sim's own arm (PyBullet, its base moved off the bench's default) is driven onto
 board corners by the controller's IK; the joint angles are read back from PyBullet, the touched
 table points perturbed by a hand's placing error (sigma per axis in xy, and in z), and the base
 fitted with the bench's nominal kinematics. Printed: the base's error and the largest error it
 makes over the work area (the controller's workspace box on the table), median and p95 over
-seeded trials, for several touch sets and placing errors.
+seeded trials, for several touch sets and placing errors; and the error the fit expects from
+its own residuals (``BaseFit.expected_area_mm``, rms at the work area's worst point), with the
+share of trials whose largest error is within twice it.
 
 fold: the in-process fold (ground-truth graph, the sim's finite-difference Jacobian) of each
 seed with the sim's arm moved, the controller told (a) the bench's default base, (b) the base
 calibrated from 6 touches with 1 mm placing error, (c) the true base.
+
+touches: the touches file of (b), as ``topofold calibrate touch`` writes it, for ``topofold
+calibrate robot``. Printed per run and per
+base: folded (the bench's trial success), area, and each grasp's miss: how far (horizontally)
+the fingers closed from where the controller sent them.
 """
 
 from __future__ import annotations
@@ -105,7 +114,8 @@ def run_accuracy(args: argparse.Namespace) -> None:
     print(f"  nominal kinematics without calibrating: the work area is off by up to "
           f"{work_area_error_mm(panda.BasePose(), MOVED):.1f} mm")
     print(f"{'touch set':<30} {'sigma xy/z mm':>13} {'dof':>3} {'base mm p50/p95':>16} "
-          f"{'yaw deg p95':>11} {'work area mm p50/p95':>21} {'rms mm p50':>10}")
+          f"{'yaw deg p95':>11} {'work area mm p50/p95':>21} {'rms mm p50':>10} "
+          f"{'expected mm p50':>15} {'within 2x expected':>18}")
     for name, points in BOARD_CORNERS.items():
         touches, worst = sim_touches(MOVED, points)
         exact = fit_base(touches, 4)
@@ -114,17 +124,20 @@ def run_accuracy(args: argparse.Namespace) -> None:
         for sigma_xy, sigma_z in ((0.5e-3, 0.5e-3), (1e-3, 1e-3), (2e-3, 1e-3)):
             for dof in (4, 6):
                 rng = np.random.default_rng(0)
-                base_mm, yaw_deg, area_mm, rms = [], [], [], []
+                base_mm, yaw_deg, area_mm, rms, expected = [], [], [], [], []
                 for _ in range(args.trials):
                     fit = fit_base(perturbed(touches, rng, sigma_xy, sigma_z), dof)
                     base_mm.append(np.linalg.norm(fit.base.translation - MOVED.translation) * 1e3)
                     yaw_deg.append(abs(math.degrees(fit.base.rpy_rad[2] - MOVED.rpy_rad[2])))
                     area_mm.append(work_area_error_mm(fit.base, MOVED))
                     rms.append(fit.rms_mm)
+                    expected.append(fit.expected_area_mm)
                 q = lambda a, pct: float(np.percentile(a, pct))  # noqa: E731
                 print(f"{'':<30} {sigma_xy * 1e3:>6.1f}/{sigma_z * 1e3:<6.1f} {dof:>3} "
                       f"{q(base_mm, 50):>7.2f}/{q(base_mm, 95):<8.2f} {q(yaw_deg, 95):>11.3f} "
-                      f"{q(area_mm, 50):>10.2f}/{q(area_mm, 95):<10.2f} {q(rms, 50):>10.2f}")
+                      f"{q(area_mm, 50):>10.2f}/{q(area_mm, 95):<10.2f} {q(rms, 50):>10.2f} "
+                      f"{q(expected, 50):>15.2f} "
+                      f"{np.mean(np.array(area_mm) <= 2 * np.array(expected)):>18.0%}")
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -141,8 +154,7 @@ def run_fold_study(args: argparse.Namespace) -> None:
     from topofold_sim.scene import SimConfig
     from topofold_sim.session import SessionConfig
 
-    touches, _ = sim_touches(MOVED, BOARD_CORNERS["6 corners, two board places"])
-    calibrated = fit_base(perturbed(touches, np.random.default_rng(1), 1e-3, 1e-3), 4).base
+    calibrated = fit_base(calibration_touches(), 4).base
     print(f"calibrated from 6 touches (1 mm): {calibrated}; work area off by "
           f"{work_area_error_mm(calibrated, MOVED):.2f} mm (uncalibrated "
           f"{work_area_error_mm(panda.BasePose(), MOVED):.1f} mm)", flush=True)
@@ -154,8 +166,23 @@ def run_fold_study(args: argparse.Namespace) -> None:
     for seed in parse_seeds(args.seeds):
         for name, base in bases.items():
             t0 = time.monotonic()
+            misses: list[float] = []
+            last = ["extract"]
+
+            def on_tick(session, ctrl, misses=misses, last=last) -> None:
+                # the grasp closed: where the fingers are (the sim's truth) against where the
+                # controller sent them (its goal, in the table frame by its base)
+                if ctrl.stage == "lift" and last[0] == "approach":
+                    arm = session.bench.arm
+                    at = p.getLinkState(arm.body, panda.GRASP_LINK,
+                                        computeForwardKinematics=True,
+                                        physicsClientId=arm.client)[4]
+                    goal = ctrl._waypoints[-1]
+                    misses.append(float(np.linalg.norm(np.asarray(at)[:2] - goal[:2])))
+                last[0] = ctrl.stage
+
             r = run_fold(seed, "sim_fd", session_cfg=session_cfg,
-                         controller_cfg=ControllerConfig(robot_base=base))
+                         controller_cfg=ControllerConfig(robot_base=base), on_tick=on_tick)
             errors = [f.truth_error_m for f in r.folds if math.isfinite(f.truth_error_m)]
             row = {"seed": seed, "controller_base": name,
                    "success": trial_success(r.done, r.area_ratio, r.folds_used, r.on_table),
@@ -163,19 +190,39 @@ def run_fold_study(args: argparse.Namespace) -> None:
                    "area_ratio": r.area_ratio, "folds": len(r.folds),
                    "released": sum(f.released for f in r.folds),
                    "truth_error_m_median": float(np.median(errors)) if errors else None,
+                   "grasp_miss_m": misses,
                    "wall_s": time.monotonic() - t0, "message": r.message}
             rows.append(row)
             print(json.dumps(row), flush=True)
             (args.out / "rows.json").write_text(json.dumps(rows, indent=1))
     print(f"{'controller base':<32} {'folded':>7} {'area mean':>9} {'released/folds':>14} "
-          f"{'truth error median mm':>21}")
+          f"{'truth error median mm':>21} {'grasp miss mm p50/max':>21}")
     for name in bases:
         mine = [r for r in rows if r["controller_base"] == name]
         errs = [r["truth_error_m_median"] for r in mine if r["truth_error_m_median"] is not None]
+        miss = [m for r in mine for m in r["grasp_miss_m"]] or [float("nan")]
         print(f"{name:<32} {sum(bool(r['success']) for r in mine):>4}/{len(mine):<2} "
               f"{np.mean([r['area_ratio'] for r in mine]):>9.3f} "
               f"{sum(r['released'] for r in mine):>7}/{sum(r['folds'] for r in mine):<6} "
-              f"{np.median(errs) * 1e3 if errs else float('nan'):>21.1f}")
+              f"{np.median(errs) * 1e3 if errs else float('nan'):>21.1f} "
+              f"{np.median(miss) * 1e3:>10.1f}/{np.max(miss) * 1e3:<10.1f}")
+
+
+def calibration_touches() -> list[Touch]:
+    """The 6 touches of the fold study's calibration: two board places, 1 mm placing error."""
+    touches, _ = sim_touches(MOVED, BOARD_CORNERS["6 corners, two board places"])
+    return perturbed(touches, np.random.default_rng(1), 1e-3, 1e-3)
+
+
+def run_touches(args: argparse.Namespace) -> None:
+    from topofold_control.base_calibration import touches_to_yaml
+
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(touches_to_yaml(calibration_touches(),
+                                        made_by="docs/results/scripts/robot_base_study.py",
+                                        true_base={"xyz_m": list(MOVED.xyz_m),
+                                                   "rpy_rad": list(MOVED.rpy_rad)}))
+    print(f"-> {args.out}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -186,8 +233,10 @@ def main(argv: list[str] | None = None) -> int:
     f = sub.add_parser("fold")
     f.add_argument("--seeds", default="0..4")
     f.add_argument("--out", type=Path, default=Path("runs/robot_base"))
+    t = sub.add_parser("touches")
+    t.add_argument("--out", type=Path, default=Path("runs/robot_base/touches.yaml"))
     args = parser.parse_args(argv)
-    run_accuracy(args) if args.what == "accuracy" else run_fold_study(args)
+    {"accuracy": run_accuracy, "fold": run_fold_study, "touches": run_touches}[args.what](args)
     return 0
 
 
