@@ -97,6 +97,9 @@ class ControllerNode(Node):
             rate_hz=float(cfg.rate_hz), max_input_age_s=float(cfg.max_input_age_s),
             open_loop=bool(cfg.open_loop), planner=PlannerConfig(max_folds=int(cfg.max_folds)),
             robot_base=panda.base_pose_setting(str(cfg.robot_base))))
+        if cfg.robot_base:
+            self.get_logger().info(f"the arm's base at {self.core.cfg.robot_base.describe()} "
+                                   f"({cfg.robot_base})")
         self.finished = Future()
         self._done_at_s: float | None = None
         self._holding_node = False  # the last action held a node: a Jacobian is due

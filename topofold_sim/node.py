@@ -85,6 +85,9 @@ class SimNode(Node):
             fling = replace(fling, max_drags=0, sleeve_across_probability=0.0)
         base = panda.base_pose_setting(self.config.robot_base)
         self.session = SimSession(SessionConfig(sim=SimConfig(robot_base=base), fling=fling))
+        if self.config.robot_base:
+            self.get_logger().info(f"the arm stands at {base.describe()} "
+                                   f"({self.config.robot_base})")
         self._qd = np.zeros(panda.NUM_JOINTS)
         self._close = False
         self._command_fresh = False

@@ -69,6 +69,12 @@ class BasePose:
     def is_nominal(self) -> bool:
         return self == BasePose()
 
+    def describe(self) -> str:
+        x, y, z = self.xyz_m
+        roll, pitch, yaw = (math.degrees(v) for v in self.rpy_rad)
+        tilt = f", roll {roll:+.2f} pitch {pitch:+.2f}" if roll or pitch else ""
+        return f"({x:+.4f}, {y:+.4f}, {z:+.4f}) m, yaw {yaw:.2f} deg{tilt}"
+
     def to_yaml_doc(self, **extra) -> dict:
         """``{robot_base: {xyz_m, rpy_rad, ...extra}}``: what :func:`load_base_pose` reads."""
         return {ROBOT_BASE_KEY: {"xyz_m": [float(v) for v in self.xyz_m],

@@ -335,8 +335,7 @@ def check_robot_base(path: Path) -> Check:
         return Check("robot_base", FAIL, str(err), "make one with topofold calibrate touch "
                                                    "and topofold calibrate robot")
     shift = float(np.linalg.norm(base.translation - panda.BasePose().translation)) * 1e3
-    detail = (f"xyz ({', '.join(f'{v:+.4f}' for v in base.xyz_m)}) m, yaw "
-              f"{math.degrees(base.rpy_rad[2]):.2f} deg, {shift:.0f} mm from the bench's base")
+    detail = f"{base.describe()}, {shift:.0f} mm from the bench's base"
     if not fit:
         return Check("robot_base", WARN, detail + "; no fit recorded",
                      "fit it from touches: topofold calibrate robot TOUCHES --out FILE")
