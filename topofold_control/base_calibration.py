@@ -130,13 +130,13 @@ def _fit_upright(p: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _fit_full(p: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The rigid map by Umeyama's method (OpenCV, scale held at 1)."""
+    """The rigid map by Umeyama's method (OpenCV's), without its scale: the rotation is the
+    nearest orthonormal matrix to OpenCV's, the translation refitted for it."""
     out, _scale = cv2.estimateAffine3D(p.astype(np.float64), t.astype(np.float64),
                                        force_rotation=True)
     if out is None:
         raise BaseCalibrationError("the full (6-DoF) fit failed: the touches are degenerate")
     rot = np.asarray(out[:, :3], dtype=float)
-    # estimateAffine3D's scale is not 1 in general; refit the translation for the rotation
     u, _, vt = np.linalg.svd(rot)
     rot = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
     return rot, t.mean(axis=0) - rot @ p.mean(axis=0)
@@ -147,7 +147,8 @@ def _fit(p: np.ndarray, t: np.ndarray, dof: int) -> tuple[np.ndarray, np.ndarray
 
 
 def _work_area(workspace: Workspace) -> np.ndarray:
-    """[9, 3] points of the work area on the table: its box's corners and centre at z = 0."""
+    """[9, 3] points of the work area on the table at z = 0: a 3x3 grid over its box (a rigid
+    map's error is largest at the corners)."""
     xs = (workspace.lo[0], 0.5 * (workspace.lo[0] + workspace.hi[0]), workspace.hi[0])
     ys = (workspace.lo[1], 0.5 * (workspace.lo[1] + workspace.hi[1]), workspace.hi[1])
     return np.array([(x, y, 0.0) for x in xs for y in ys])
