@@ -296,3 +296,36 @@ def test_a_node_given_a_base_file_it_cannot_read_says_so(ros_env, tmp_path: Path
                          env=ros_env, capture_output=True, text=True, timeout=60)
     assert run.returncode == 2
     assert "cannot read the robot base file" in run.stderr and "Traceback" not in run.stderr
+
+
+def test_calibrate_check_draws_the_arm_by_its_kinematics(tmp_path: Path, capsys) -> None:
+    from topofold.cli import main
+    from topofold_sim.scene import Bench, SimConfig
+
+    q = np.array([0.2, 0.7, 0.0, -1.3, 0.0, 2.0, 0.785])
+    chain = PandaModel(MOVED).skeleton(q)
+    assert chain.shape == (panda.NUM_JOINTS + 2, 3)
+    assert np.allclose(chain[0], MOVED.xyz_m)
+    import cv2
+
+    with Bench(SimConfig(robot_base=MOVED)) as bench:
+        bench.arm.reset(q)
+        at = p.getLinkState(bench.arm.body, panda.GRASP_LINK, computeForwardKinematics=True,
+                            physicsClientId=bench.arm.client)[4]
+        assert np.allclose(chain[-1], at, atol=1e-6)
+        image = tmp_path / "arm.png"
+        cv2.imwrite(str(image), cv2.cvtColor(bench.render_background().rgb, cv2.COLOR_RGB2BGR))
+    base = tmp_path / "robot.yaml"
+    base.write_text(yaml.safe_dump(MOVED.to_yaml_doc()))
+    camera = str(Path(__file__).resolve().parent.parent / "ros_ws/config/sim_camera.yaml")
+    plain, drawn = tmp_path / "plain.png", tmp_path / "drawn.png"
+    assert main(["calibrate", "check", str(image), "--calibration", camera, "--overlay",
+                 str(plain)]) == 0
+    assert main(["calibrate", "check", str(image), "--calibration", camera, "--robot-base",
+                 str(base), "--joints", ",".join(map(str, q)), "--overlay", str(drawn)]) == 0
+    assert "the arm by its kinematics" in capsys.readouterr().out
+    differ = np.any(cv2.imread(str(plain)) != cv2.imread(str(drawn)), axis=2)
+    assert 200 < differ.sum() < 0.2 * differ.size
+    assert main(["calibrate", "check", str(image), "--calibration", camera, "--joints",
+                 "1,2,3"]) == 1
+    assert "the Panda has 7" in capsys.readouterr().err

@@ -96,6 +96,16 @@ class PandaModel:
     def grasp_position(self, q7: np.ndarray) -> np.ndarray:
         return self.grasp_pose(q7)[0]
 
+    def skeleton(self, q7: np.ndarray) -> np.ndarray:
+        """[9, 3] the arm as a chain of points in the table frame: the base, the seven joints'
+        origins and the grasp point (for drawing the arm over a camera image)."""
+        pin.framesForwardKinematics(self.model, self.data, self._q(q7))
+        points = [self.base.translation.copy()]
+        points += [(self.base * self.data.oMi[j]).translation.copy()
+                   for j in range(1, panda.NUM_JOINTS + 1)]
+        points.append((self.base * self.data.oMf[self.frame]).translation.copy())
+        return np.asarray(points)
+
     def jacobian(self, q7: np.ndarray) -> np.ndarray:
         """[6, 7] Jacobian of the grasp point (linear rows first) in the table frame."""
         q = self._q(q7)

@@ -652,11 +652,13 @@ def draw_table_check(image: np.ndarray, calibration: Calibration,
                      marks: dict[str, tuple[float, float, float]] | None = None,
                      grid_m: float = 0.1, extent_m: float = 1.0,
                      found_px: np.ndarray | None = None,
-                     expected_px: np.ndarray | None = None) -> np.ndarray:
+                     expected_px: np.ndarray | None = None,
+                     skeleton_m: np.ndarray | None = None) -> np.ndarray:
     """The image with the table plane's grid every ``grid_m`` (grey), its x (red) and y
-    (green) axes from the origin, named table points ``marks`` (e.g. the robot's base), and
-    board corners where they were found (``found_px``, yellow rings) and where the calibration
-    puts them (``expected_px``, blue dots)."""
+    (green) axes from the origin, named table points ``marks`` (e.g. the robot's base), board
+    corners where they were found (``found_px``, yellow rings) and where the calibration puts
+    them (``expected_px``, blue dots), and a chain of table-frame points (``skeleton_m`` [K, 3],
+    orange with dots at the points: the arm by its kinematics, to lay over the arm seen)."""
     out = cv2.cvtColor(image, cv2.COLOR_GRAY2RGB) if image.ndim == 2 else image.copy()
     h, w = out.shape[:2]
     scale = max(1, round(max(h, w) / 400))
@@ -682,6 +684,14 @@ def draw_table_check(image: np.ndarray, calibration: Calibration,
     axis = np.linspace(0.0, max(grid_m, 0.1), 20)
     polyline(np.c_[axis, 0 * axis, 0 * axis], (255, 0, 0), 2 * scale)
     polyline(np.c_[0 * axis, axis, 0 * axis], (0, 200, 0), 2 * scale)
+    if skeleton_m is not None and len(skeleton_m):
+        chain = np.asarray(skeleton_m, dtype=float)
+        steps = np.linspace(0.0, 1.0, 12)[:, None]
+        for a, b in zip(chain[:-1], chain[1:], strict=True):
+            polyline(a + steps * (b - a), (255, 140, 0), 2 * scale)
+        for u, v in project_table_points(calibration, chain):
+            if abs(u) < 2 * w and abs(v) < 2 * h:
+                cv2.circle(out, (round(u), round(v)), 2 * scale, (255, 140, 0), -1, cv2.LINE_AA)
     for name, point in (marks or {}).items():
         u, v = project_table_points(calibration, np.array([point]))[0]
         if abs(u) < 2 * w and abs(v) < 2 * h:

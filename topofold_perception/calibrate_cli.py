@@ -173,6 +173,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="PNG: the image as the camera bridge publishes it (rectified, or the "
                         "overhead view), the grid drawn on it")
     _robot_base_argument(p)
+    p.add_argument("--joints", default="",
+                   help="the arm's 7 joint angles (rad, comma-separated) when IMAGE was taken, "
+                        "or 'ros' for the next /joint_states: the arm is drawn by its "
+                        "kinematics at --robot-base over the image, to lay over the arm seen")
 
     p = verbs.add_parser("touch", help="record the arm's joint angles with its tool point on "
                                        "known table points (for calibrate robot)")
@@ -475,6 +479,29 @@ def run_table(args: argparse.Namespace) -> int:
     return 0
 
 
+def _skeleton(args: argparse.Namespace) -> np.ndarray | None:
+    """The arm's chain of points (table frame) at --joints, or None without it."""
+    if not args.joints:
+        return None
+    if args.joints.strip().lower() == "ros":
+        from topofold.ros.joint_states import joint_state_reader
+
+        with joint_state_reader("/joint_states", "topofold_calibrate_check") as reader:
+            q, _ = _read_joints(reader, 1, 5.0)
+    else:
+        try:
+            q = np.array([float(v) for v in args.joints.split(",")])
+        except ValueError as err:
+            raise CalibrationError(f"--joints {args.joints!r}: expected 7 angles (rad) or "
+                                   f"'ros'") from err
+        if q.shape != (panda.NUM_JOINTS,):
+            raise CalibrationError(f"--joints: {q.size} angles given, the Panda has "
+                                   f"{panda.NUM_JOINTS}")
+    from topofold_control.arm import PandaModel
+
+    return PandaModel(_robot_base(args)).skeleton(q)
+
+
 def run_check(args: argparse.Namespace) -> int:
     calibration = _load(args.calibration)
     print("\n".join(describe_calibration(calibration)))
@@ -488,15 +515,19 @@ def run_check(args: argparse.Namespace) -> int:
     if (w, h) != (calibration.width, calibration.height):
         raise CalibrationError(f"{args.image} is {w}x{h} and {args.calibration} is for "
                                f"{calibration.width}x{calibration.height}")
+    skeleton = _skeleton(args)
     _write_png(args.overlay, draw_table_check(rgb, calibration, _robot_marks(args),
-                                              grid_m=args.grid_mm / 1000))
+                                              grid_m=args.grid_mm / 1000, skeleton_m=skeleton))
     print(f"-> {args.overlay}: a {args.grid_mm:g} mm grid on the table plane, the axes (x red, "
-          f"y green) from the table origin, the robot base marked")
+          f"y green) from the table origin, the robot base marked"
+          + ("; the arm by its kinematics in orange: it lies on the arm seen when the "
+             "camera's and the robot's calibrations agree" if skeleton is not None else ""))
     if args.published is not None:
         rectifier = Rectifier(calibration)
         _write_png(args.published, draw_table_check(rectifier(rgb), rectifier.rectified,
                                                     _robot_marks(args),
-                                                    grid_m=args.grid_mm / 1000))
+                                                    grid_m=args.grid_mm / 1000,
+                                                    skeleton_m=skeleton))
         print(f"-> {args.published}: as the bridge publishes it")
     return 0
 

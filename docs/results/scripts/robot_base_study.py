@@ -5,6 +5,8 @@
         --out runs/robot_base
     PYTHONPATH=. .venv/bin/python docs/results/scripts/robot_base_study.py touches \\
         --out runs/robot_base/touches.yaml     # then: ./run calibrate robot THAT --out ...
+    PYTHONPATH=. .venv/bin/python docs/results/scripts/robot_base_study.py overlay \\
+        --robot-base runs/robot_base/robot.yaml --out docs/robot_base_check.png
 
 accuracy: the sim's own arm (PyBullet, its base moved off the bench's default) is driven onto
 board corners by the controller's IK; the joint angles are read back from PyBullet, the touched
@@ -20,7 +22,11 @@ seed with the sim's arm moved, the controller told (a) the bench's default base,
 calibrated from 6 touches with 1 mm placing error, (c) the true base.
 
 touches: the touches file of (b), as ``topofold calibrate touch`` writes it, for ``topofold
-calibrate robot``. Printed per run and per
+calibrate robot``.
+
+overlay: the sim camera's frame of the moved arm over the table, with ``calibrate check
+--joints``'s drawing of the arm by its kinematics at the bench's base (left) and at
+``--robot-base`` (right), the arm's part of the frame enlarged. Printed per run and per
 base: folded (the bench's trial success), area, and each grasp's miss: how far (horizontally)
 the fingers closed from where the controller sent them.
 """
@@ -225,6 +231,31 @@ def run_touches(args: argparse.Namespace) -> None:
     print(f"-> {args.out}")
 
 
+def run_overlay(args: argparse.Namespace) -> None:
+    import cv2
+
+    from topofold_perception.bridge import load_calibration
+    from topofold_perception.calibrate import draw_table_check
+    from topofold_sim.scene import Bench, SimConfig
+
+    q = np.array([0.063, 0.467, 0.036, -2.208, -0.036, 2.675, 0.785])  # grasp 6 cm over (-5, 0)
+    with Bench(SimConfig(robot_base=MOVED)) as bench:
+        bench.arm.reset(q)
+        rgb = bench.render_background().rgb
+    camera = load_calibration(Path(__file__).resolve().parents[3]
+                              / "ros_ws/config/sim_camera.yaml")
+    panels = []
+    for base in (panda.BasePose(), panda.load_base_pose(args.robot_base)):
+        drawn = draw_table_check(rgb, camera, skeleton_m=PandaModel(base).skeleton(q))
+        crop = drawn[64:256, 40:200]  # the arm's part of the frame (it reaches in from below)
+        panels.append(cv2.resize(crop, None, fx=3, fy=3, interpolation=cv2.INTER_NEAREST))
+    gap = np.full((panels[0].shape[0], 12, 3), 255, np.uint8)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(args.out), cv2.cvtColor(np.hstack([panels[0], gap, panels[1]]),
+                                            cv2.COLOR_RGB2BGR))
+    print(f"-> {args.out}")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="what", required=True)
@@ -235,8 +266,12 @@ def main(argv: list[str] | None = None) -> int:
     f.add_argument("--out", type=Path, default=Path("runs/robot_base"))
     t = sub.add_parser("touches")
     t.add_argument("--out", type=Path, default=Path("runs/robot_base/touches.yaml"))
+    o = sub.add_parser("overlay")
+    o.add_argument("--robot-base", type=Path, required=True)
+    o.add_argument("--out", type=Path, default=Path("docs/robot_base_check.png"))
     args = parser.parse_args(argv)
-    {"accuracy": run_accuracy, "fold": run_fold_study, "touches": run_touches}[args.what](args)
+    {"accuracy": run_accuracy, "fold": run_fold_study, "touches": run_touches,
+     "overlay": run_overlay}[args.what](args)
     return 0
 
 
