@@ -162,6 +162,8 @@ def test_joint_states_are_read_by_name() -> None:
     assert q.tolist() == list(JOINT_Q)
     with pytest.raises(BaseCalibrationError, match="no panda_joint7"):
         panda_joint_angles(names[2:], [0.0] * 6)
+    fr3 = [n.replace("panda_joint", "fr3_joint") for n in names]
+    assert panda_joint_angles(fr3, [0.04, *JOINT_Q[::-1]], "fr3_joint").tolist() == list(JOINT_Q)
 
 
 def test_the_sim_and_the_controller_stand_the_arm_where_told() -> None:

@@ -274,18 +274,22 @@ TOUCHES_KEY = "touches"
 STILL_RAD = 2e-3  # a reading whose joints move more than this is of an arm not held still
 
 
-def panda_joint_angles(names: Sequence[str], positions: Sequence[float]) -> np.ndarray:
-    """[7] the Panda's joint angles (panda_joint1..7) out of a JointState's names and
-    positions, in any order and among other joints."""
+def panda_joint_angles(names: Sequence[str], positions: Sequence[float],
+                       prefix: str = "panda_joint") -> np.ndarray:
+    """[7] the arm's joint angles (``prefix``1..7: panda_joint1..7, or e.g. fr3_joint1..7 from
+    an FR3's driver) out of a JointState's names and positions, in any order and among other
+    joints."""
     if len(names) != len(positions):
         raise BaseCalibrationError(f"a joint state with {len(names)} names and "
                                    f"{len(positions)} positions")
     by_name = dict(zip(names, positions, strict=True))
-    missing = [n for n in panda.JOINT_NAMES if n not in by_name]
+    wanted = [f"{prefix}{i}" for i in range(1, panda.NUM_JOINTS + 1)]
+    missing = [n for n in wanted if n not in by_name]
     if missing:
         raise BaseCalibrationError(f"the joint state has no {', '.join(missing)} (it has "
-                                   f"{', '.join(names) or 'no joints'}): is it the Panda's?")
-    q = np.array([float(by_name[n]) for n in panda.JOINT_NAMES])
+                                   f"{', '.join(names) or 'no joints'}): is it the arm's? "
+                                   f"(--joint-prefix names its joints)")
+    q = np.array([float(by_name[n]) for n in wanted])
     if not np.all(np.isfinite(q)):
         raise BaseCalibrationError(f"the joint state holds non-finite angles {q.tolist()}")
     return q

@@ -196,6 +196,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="the board's printed face above the table (default 0)")
     p.add_argument("--joint-states", default="/joint_states",
                    help="the arm's JointState topic (default %(default)s)")
+    p.add_argument("--joint-prefix", default="panda_joint",
+                   help="the arm's joint names without their number (default %(default)s; "
+                        "fr3_joint for an FR3's driver)")
     p.add_argument("--samples", type=int, default=5,
                    help="joint states averaged per touch, read after Enter (default "
                         "%(default)s)")
@@ -565,13 +568,14 @@ def _touch_points(args: argparse.Namespace) -> list[tuple[str, np.ndarray]]:
     return points
 
 
-def _read_joints(reader, samples: int, timeout_s: float) -> tuple[np.ndarray, float]:
+def _read_joints(reader, samples: int, timeout_s: float, prefix: str = "panda_joint"
+                 ) -> tuple[np.ndarray, float]:
     """The mean of the next ``samples`` joint states and the joints' range over them."""
     states = reader.read(samples, timeout_s)
     angles, errors = [], []
     for names, positions in states:
         try:
-            angles.append(panda_joint_angles(names, positions))
+            angles.append(panda_joint_angles(names, positions, prefix))
         except BaseCalibrationError as err:
             errors.append(str(err))
     if len(angles) < samples:
@@ -605,7 +609,7 @@ def run_touch(args: argparse.Namespace) -> int:
             if answer.strip().lower() == "s":
                 print("skipped")
                 continue
-            q, moved = _read_joints(reader, args.samples, args.timeout_s)
+            q, moved = _read_joints(reader, args.samples, args.timeout_s, args.joint_prefix)
             if moved > STILL_RAD:
                 print(f"the arm moved {moved * 1e3:.1f} mrad while it was read: hold it still "
                       f"and touch {label} again (not kept)")
