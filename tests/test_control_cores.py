@@ -641,6 +641,8 @@ def test_watchdog_brakes_within_one_tick_of_stale_input() -> None:
     assert np.abs(qd).max() == 0.0  # stopped while the input stays stale
     out = ctrl.tick(ControllerInput(t, q, qd, False, _sleeve_graph(int(t * 1e9))))
     assert out.status.control_mode != "hold"  # fresh data: moving again
+    # and the status says so: the watchdog's message goes with it
+    assert "watchdog" not in out.status.message and out.status.message.startswith("fold 1")
 
 
 def test_stale_jacobian_holds_and_a_wrong_one_falls_back() -> None:

@@ -170,6 +170,7 @@ def _age(stamp_ns: int, now_s: float) -> float:
     return now_s - stamp_ns * 1e-9
 
 
+WATCHDOG_PREFIX = "watchdog: "
 PREVIEW_TAUS = np.linspace(0.0, 1.0, 9)  # the stage clock's samples of the previewed path
 
 
@@ -195,6 +196,7 @@ class FoldController:
         self.tau = 0.0
         self.done = False
         self.message = ""
+        self._standing_message = ""  # the message a watchdog's replaced (see tick)
         self.mode: ControlMode = "hold"
         self._seq = 0
         self._ticks_in_stage = 0
@@ -236,6 +238,13 @@ class FoldController:
 
     # ------------------------------------------------------------------------------------
     def tick(self, inp: ControllerInput) -> ControllerOutput:
+        # A watchdog's message lasts while it holds: the tick after, the message it replaced
+        # is back (and a tick still stale sets it again). Kept, it read "holding" through a
+        # whole fold that had moved on after one stale tick (a dry run of the cell profile).
+        if self.message.startswith(WATCHDOG_PREFIX):
+            self.message = self._standing_message
+        else:
+            self._standing_message = self.message
         q = np.asarray(inp.q, dtype=float)
         qd_prev = np.asarray(inp.qd, dtype=float)
         grasp_now = self.ik.model.grasp_position(q)

@@ -85,6 +85,10 @@ class ControllerNodeConfig:
     # where the arm stands on the table: a robot_base YAML (topofold calibrate robot); empty:
     # the bench's default (topofold_sim.panda.BasePose)
     robot_base: str = ""
+    # a close that reports nothing held after this long (wall or sim time) is retried lower:
+    # 0 takes the core's empty_close_ticks (0.2 s at 30 Hz, the sim's instant pinch); a real
+    # hand takes 0.3-1 s to close (the cell profile gives it 1 s)
+    empty_close_s: float = 0.0
 
 
 class ControllerNode(Node):
@@ -96,7 +100,9 @@ class ControllerNode(Node):
         self.core = FoldController(ControllerConfig(
             rate_hz=float(cfg.rate_hz), max_input_age_s=float(cfg.max_input_age_s),
             open_loop=bool(cfg.open_loop), planner=PlannerConfig(max_folds=int(cfg.max_folds)),
-            robot_base=panda.base_pose_setting(str(cfg.robot_base))))
+            robot_base=panda.base_pose_setting(str(cfg.robot_base)),
+            **({"empty_close_ticks": max(1, round(float(cfg.empty_close_s) * float(cfg.rate_hz)))}
+               if cfg.empty_close_s > 0 else {})))
         if cfg.robot_base:
             self.get_logger().info(f"the arm's base at {self.core.cfg.robot_base.describe()} "
                                    f"({cfg.robot_base})")

@@ -1,0 +1,30 @@
+# A real cell: a calibrated camera, the learned perception and dynamics, and the fold
+# controller as a free-running 30 Hz servo on wall time (no sim, no lockstep). The arm is the
+# robot's own driver: a JointGroupVelocityController named velocity_controller taking
+# /velocity_controller/commands (7 rad/s) and publishing /joint_states, and a gripper driver
+# taking /gripper/command (Bool); `--with mock_arm` stands a mock Panda in for both, for a dry
+# run on footage.
+#   topofold launch cell -p camera_bridge.source:=/dev/video0 -p '*.calibration:=camera.yaml' \
+#       -p controller.robot_base:=robot.yaml                 # topofold calibrate (README)
+#   topofold launch cell --with mock_arm -p camera_bridge.source:=runs/footage/ \
+#       -p '*.calibration:=ros_ws/config/sim_camera.yaml' -p camera_bridge.loop:=true
+#   topofold topic echo /topofold/fold_status --field stage
+description: camera bridge -> extractor -> tracker -> dynamics -> controller (free-running), a real arm's driver
+nodes:
+  - name: camera_bridge
+    module: topofold_perception.node
+    parameters: {role: camera_bridge, source: "", calibration: "", rate_hz: 30.0, loop: false}
+  - name: extractor
+    module: topofold_perception.node
+    parameters: {role: extractor, perception: model, calibration: "",
+                 extract_when: between_folds, extract_period_s: 1.0}
+  - name: tracker
+    module: topofold_perception.node
+    parameters: {role: tracker, calibration: ""}
+  - name: dynamics
+    module: topofold_dynamics.node
+  - name: controller
+    module: topofold_control.node
+    parameters: {tick_timer: true, robot_base: "", graph_topic: /topofold/graph,
+                 exit_when_done: true, start_wait_s: 25.0, empty_close_s: 1.0}
+    exit_shuts_down: true

@@ -1,0 +1,69 @@
+"""The real cell's node graph (`topofold launch cell`) in a dry run: footage of a sim frame
+through the camera bridge, the learned perception and dynamics, the controller as a
+free-running servo on wall time, and the mock Panda (`--with mock_arm`) in place of the arm's
+driver. The fold must get as far as a grasp closed on the mock hand, every command within the
+Panda's limits."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from tests.helpers.ros_wait import spin_until
+
+pytestmark = pytest.mark.ros
+
+
+def test_the_cell_profile_folds_on_footage_with_a_mock_arm(ros_env, sim_observation,
+                                                           tmp_path) -> None:
+    import rclpy
+    from rclpy.node import Node
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray, String
+
+    from msgs_json import decode
+    from topofold.ros.common import stop_process_group
+    from topofold_perception.bridge import calibration_yaml
+    from topofold_perception.types import CameraModel
+    from topofold_sim import panda
+    from topofold_sim.camera import CameraConfig
+
+    folder = tmp_path / "footage"
+    folder.mkdir()
+    cv2.imwrite(str(folder / "000.png"), cv2.cvtColor(sim_observation.frame.rgb,
+                                                      cv2.COLOR_RGB2BGR))
+    calib = tmp_path / "camera.yaml"
+    calib.write_text(calibration_yaml(CameraModel.from_sim(CameraConfig())))
+    launch = subprocess.Popen(
+        [sys.executable, "-m", "topofold.cli", "launch", "cell", "--with", "mock_arm",
+         "-p", f"camera_bridge.source:={folder}", "-p", f"*.calibration:={calib}",
+         "-p", "camera_bridge.loop:=true"], env=ros_env, start_new_session=True)
+    rclpy.init()
+    node = Node("cell_test")
+    reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    stages: list[str] = []
+    joints: list[np.ndarray] = []
+    commands: list[np.ndarray] = []
+    node.create_subscription(String, "/topofold/fold_status",
+                             lambda m: stages.append(decode(m.data).stage), reliable)
+    node.create_subscription(JointState, "/joint_states",
+                             lambda m: joints.append(np.array(m.position[:7])), 10)
+    node.create_subscription(Float64MultiArray, "/velocity_controller/commands",
+                             lambda m: commands.append(np.array(m.data)), 10)
+    try:
+        assert spin_until(node, lambda: "lift" in stages, 180), \
+            f"no grasp closed; stages seen {sorted(set(stages))}, {len(joints)} joint states"
+        assert launch.poll() is None, "a node of the cell died"
+        assert np.abs(joints[-1] - np.asarray(panda.HOME_Q_RAD)).max() > 0.1  # it moved
+        sent = np.array(commands)
+        assert len(sent) > 30 and np.all(np.isfinite(sent))
+        assert np.all(np.abs(sent) <= panda.QD_MAX_RAD_S + 1e-9)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        stop_process_group(launch)
