@@ -237,7 +237,7 @@ def test_calibrate_touch_records_the_arms_joint_states(ros_env, tmp_path: Path) 
         run = subprocess.run(
             [sys.executable, "-m", "topofold.cli", "calibrate", "touch", "--out", str(out),
              "--corners", "0,5", "--origin=-0.1,0.05", "--point", "0.2,-0.1",
-             "--timeout-s", "20"],
+             "--timeout-s", "20", "--tip-offset-mm", "8"],
             env=ros_env, input="\ns\n\n", capture_output=True, text=True, timeout=60)
         assert run.returncode == 0, run.stdout + run.stderr
         assert "skipped" in run.stdout and "2 touches" in run.stdout
@@ -248,7 +248,7 @@ def test_calibrate_touch_records_the_arms_joint_states(ros_env, tmp_path: Path) 
         # first row, and down the print, which is the table's -y at yaw 0 (7x5, 40 mm)
         assert np.allclose(touches[0].point_m, [-0.06, 0.01, 0.0])
         assert np.allclose(touches[1].point_m, [0.2, -0.1, 0.0])
-        assert meta["joint_states"] == "/joint_states"
+        assert meta["joint_states"] == "/joint_states" and meta["tip_offset_mm"] == 8.0
     finally:
         pub.send_signal(signal.SIGINT)
         try:

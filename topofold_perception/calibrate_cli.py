@@ -196,6 +196,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="the board's printed face above the table (default 0)")
     p.add_argument("--joint-states", default="/joint_states",
                    help="the arm's JointState topic (default %(default)s)")
+    p.add_argument("--tip-offset-mm", type=float, default=0.0,
+                   help="the touching point's distance beyond panda_grasptarget along the "
+                        "gripper's axis, kept in the file for calibrate robot (default 0)")
     p.add_argument("--joint-prefix", default="panda_joint",
                    help="the arm's joint names without their number (default %(default)s; "
                         "fr3_joint for an FR3's driver)")
@@ -594,29 +597,34 @@ def run_touch(args: argparse.Namespace) -> int:
         raise CalibrationError(f"--samples must be >= 1, got {args.samples}")
     touches: list[Touch] = []
     meta = {"made_by": "topofold calibrate touch", "joint_states": args.joint_states,
-            "tip_offset_mm": 0.0}
+            "tip_offset_mm": float(args.tip_offset_mm)}
     print(f"{len(points)} points to touch. For each: bring the tool point (between the finger "
           f"pads: panda_grasptarget) onto it, hold the arm still and press Enter; s Enter "
           f"skips it, q Enter stops. Each touch is written to {args.out} at once.")
     with joint_state_reader(args.joint_states, "topofold_calibrate_touch") as reader:
+        stopped = False
         for i, (label, point) in enumerate(points):
-            print(f"[{i + 1}/{len(points)}] {label} at ({point[0]:+.4f}, {point[1]:+.4f}, "
-                  f"{point[2]:+.4f}) m: ", end="", flush=True)
-            answer = sys.stdin.readline()
-            if answer == "" or answer.strip().lower() == "q":
-                print("stopped")
+            while not stopped:  # this point until it is kept, skipped or the run stopped
+                print(f"[{i + 1}/{len(points)}] {label} at ({point[0]:+.4f}, "
+                      f"{point[1]:+.4f}, {point[2]:+.4f}) m: ", end="", flush=True)
+                answer = sys.stdin.readline()
+                if answer == "" or answer.strip().lower() == "q":
+                    print("stopped")
+                    stopped = True
+                    break
+                if answer.strip().lower() == "s":
+                    print("skipped")
+                    break
+                q, moved = _read_joints(reader, args.samples, args.timeout_s,
+                                        args.joint_prefix)
+                if moved > STILL_RAD:
+                    print(f"the arm moved {moved * 1e3:.1f} mrad while it was read (not "
+                          f"kept): hold it still and press Enter again")
+                    continue
+                touches.append(Touch(q, point, label))
+                _write_yaml(args.out, touches_to_yaml(touches, **meta))
+                print(f"kept (joints {np.round(q, 4).tolist()})")
                 break
-            if answer.strip().lower() == "s":
-                print("skipped")
-                continue
-            q, moved = _read_joints(reader, args.samples, args.timeout_s, args.joint_prefix)
-            if moved > STILL_RAD:
-                print(f"the arm moved {moved * 1e3:.1f} mrad while it was read: hold it still "
-                      f"and touch {label} again (not kept)")
-                continue
-            touches.append(Touch(q, point, label))
-            _write_yaml(args.out, touches_to_yaml(touches, **meta))
-            print(f"kept (joints {np.round(q, 4).tolist()})")
     print(f"{len(touches)} touches -> {args.out}. Next: topofold calibrate robot {args.out} "
           f"--out robot.yaml")
     return 0 if touches else 1
