@@ -47,17 +47,24 @@ def test_the_cell_profile_folds_on_footage_with_a_mock_arm(ros_env, sim_observat
     node = Node("cell_test")
     reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
     stages: list[str] = []
+    messages: list[str] = []
     joints: list[np.ndarray] = []
     commands: list[np.ndarray] = []
-    node.create_subscription(String, "/topofold/fold_status",
-                             lambda m: stages.append(decode(m.data).stage), reliable)
+    def on_status(m: String) -> None:
+        status = decode(m.data)
+        stages.append(status.stage)
+        if not messages or messages[-1] != status.message:
+            messages.append(status.message)
+
+    node.create_subscription(String, "/topofold/fold_status", on_status, reliable)
     node.create_subscription(JointState, "/joint_states",
                              lambda m: joints.append(np.array(m.position[:7])), 10)
     node.create_subscription(Float64MultiArray, "/velocity_controller/commands",
                              lambda m: commands.append(np.array(m.data)), 10)
     try:
         assert spin_until(node, lambda: "lift" in stages, 180), \
-            f"no grasp closed; stages seen {sorted(set(stages))}, {len(joints)} joint states"
+            (f"no grasp closed; stages seen {sorted(set(stages))}, {len(joints)} joint states, "
+             f"the controller's messages {messages}")
         assert launch.poll() is None, "a node of the cell died"
         assert np.abs(joints[-1] - np.asarray(panda.HOME_Q_RAD)).max() > 0.1  # it moved
         sent = np.array(commands)

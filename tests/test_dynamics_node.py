@@ -71,6 +71,21 @@ def test_dynamics_node_answers_every_frame_and_drops_bad_input(ros_env) -> None:
         assert all(not x.invariant_errors() for x in got["graph"] + got["predicted"])
         stamps = [x.stamp_ns for x in got["graph"][1:]]
         assert stamps == [f * 33_333_333 for f in range(1, frames + 1)]
+        # A re-extraction of the same topology, of an image older than the last frame (no
+        # lockstep: it came late), re-seeds the tracker: its tracks are taken
+        import dataclasses
+
+        late = dataclasses.replace(g, seq=5, stamp_ns=3 * 33_333_333)
+        pubs["/topofold/graph/observed"].publish(String(data=encode(late)))
+        count = len(got["graph"])
+        for f in range(frames + 1, frames + 4):
+            pubs["/topofold/tracks"].publish(String(data=encode(NodeTracks(
+                stamp_ns=f * 33_333_333, frame_id="table", seq=f, graph_seq=5,
+                tracks=tuple(NodeTrack(node_id=n.id, pixel=(0.0, 0.0), p=n.p, visible=True,
+                                       confidence=1.0) for n in g.nodes)))))
+        assert spin_until(node, lambda: any(x.stamp_ns == (frames + 3) * 33_333_333
+                                            for x in got["graph"][count:]), 10), \
+            "the tracks of a late re-extraction were not taken"
         # Malformed and inconsistent inputs: dropped and counted, and the node lives on.
         for k in range(6):
             pubs["/topofold/tracks"].publish(String(data="not json" if k % 2 else encode(

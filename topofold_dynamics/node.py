@@ -84,6 +84,12 @@ class DynamicsNode(Node):
         try:
             if self.core.same_topology(graph):
                 if self._seen(graph.stamp_ns):
+                    # Free-running (no lockstep): a re-extraction of an image older than the
+                    # last frame, which the tracker re-seeded on. Without its seq, every track
+                    # of it was dropped and no corrected graph came again (the cell's dry run
+                    # on still footage: the controller's watchdog held for minutes).
+                    if graph.seq != self.core.graph_seq:
+                        self.core.adopt_seq(graph)
                     return
                 self.core.on_graph_frame(graph)
             else:

@@ -135,6 +135,14 @@ class DynamicsPipeline:
         vis = np.array([n.visible for n in graph.nodes]) & np.isfinite(pos).all(axis=1)
         self.history.push(pos, vis)
 
+    def adopt_seq(self, graph: TopoGraph) -> None:
+        """A re-extraction of the current topology that came after a newer frame: its frame is
+        not pushed (it is older than the history's last), but the tracks that follow are of
+        its seq (the tracker re-seeded on it), so they are taken as the current graph's."""
+        if not self.same_topology(graph):
+            raise InputError(f"graph seq {graph.seq} does not have the current topology")
+        self.graph_seq = graph.seq
+
     def on_action(self, action: RobotAction) -> None:
         if not np.isfinite(action.p_robot).all():
             raise InputError(f"action seq {action.seq} has a non-finite p_robot")
