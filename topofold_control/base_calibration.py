@@ -36,8 +36,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import yaml
+from scipy.spatial.transform import Rotation
 
 from topofold.errors import TopofoldError
+from topofold.yamlio import read_yaml_mapping
 from topofold_control.arm import PandaModel, Workspace
 from topofold_sim import panda
 
@@ -113,8 +115,7 @@ def _yaw_of(rot: np.ndarray) -> float:
 
 def _rpy_of(rot: np.ndarray) -> tuple[float, float, float]:
     """(roll, pitch, yaw) with R = Rz(yaw) Ry(pitch) Rx(roll) (panda.BasePose's order)."""
-    pitch = math.asin(max(-1.0, min(1.0, -rot[2, 0])))
-    return math.atan2(rot[2, 1], rot[2, 2]), pitch, math.atan2(rot[1, 0], rot[0, 0])
+    return tuple(float(v) for v in Rotation.from_matrix(rot).as_euler("xyz"))  # type: ignore
 
 
 def _fit_upright(p: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -312,11 +313,8 @@ def touches_to_yaml(touches: Sequence[Touch], **meta) -> str:
 def load_touches(path: str | Path) -> tuple[list[Touch], dict]:
     """(the touches, the file's other keys) of a touches file."""
     path = Path(path)
-    try:
-        doc = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as err:
-        raise BaseCalibrationError(f"cannot read the touches {path}: {err}") from err
-    entries = doc.get(TOUCHES_KEY) if isinstance(doc, dict) else None
+    doc = read_yaml_mapping(path, BaseCalibrationError, "touches")
+    entries = doc.get(TOUCHES_KEY)
     if not isinstance(entries, list):
         raise BaseCalibrationError(f"{path}: no {TOUCHES_KEY!r} list (entries with label, "
                                    f"point_m and q_rad); record one with topofold calibrate "

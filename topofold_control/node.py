@@ -48,7 +48,7 @@ from topofold_control.controller import (
 from topofold_control.planner import PlannerConfig
 from topofold_sim import panda
 
-FINGER_NAMES = ("panda_finger_joint1", "panda_finger_joint2")
+FINGER_NAMES = panda.FINGER_JOINT_NAMES
 NO_GRAPH_WAIT_S = 0.5  # the most a tick waits while no graph has ever arrived
 
 
@@ -86,8 +86,8 @@ class ControllerNodeConfig:
     # the bench's default (topofold_sim.panda.BasePose)
     robot_base: str = ""
     # a close that reports nothing held after this long (wall or sim time) is retried lower:
-    # 0 takes the core's empty_close_ticks (0.2 s at 30 Hz, the sim's instant pinch); a real
-    # hand takes 0.3-1 s to close (the cell profile gives it 1 s)
+    # 0 takes the core's empty_close_ticks (0.2 s at 30 Hz, the sim's instant pinch); a hand
+    # closing at the Franka Hand's 0.1 m/s takes about 0.4 s from open (the cell gives it 1 s)
     empty_close_s: float = 0.0
 
 

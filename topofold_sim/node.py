@@ -42,7 +42,6 @@ from topofold_sim.scene import SimConfig
 from topofold_sim.session import EXPLODED_KEY, Observation, SessionConfig, SimSession
 
 CAMERA_FRAME = "camera_color_optical"
-FINGER_JOINT_NAMES = ("panda_finger_joint1", "panda_finger_joint2")
 
 
 @dataclass(frozen=True)
@@ -229,7 +228,7 @@ class SimNode(Node):
             depth.header.stamp, depth.header.frame_id = stamp, CAMERA_FRAME
             self._depth_pub.publish(depth)
         finger = 0.0 if obs.gripper_closed else panda.FINGER_OPEN_M
-        joints = JointState(name=[*panda.JOINT_NAMES, *FINGER_JOINT_NAMES],
+        joints = JointState(name=[*panda.JOINT_NAMES, *panda.FINGER_JOINT_NAMES],
                             position=[*obs.q_rad.tolist(), finger, finger],
                             velocity=[*obs.qd_rad_s.tolist(), 0.0, 0.0])
         joints.header.stamp = stamp

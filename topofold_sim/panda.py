@@ -12,12 +12,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yaml
 
+from topofold.yamlio import read_yaml_mapping
 from topofold_sim.errors import SimError
 
 NUM_JOINTS = 7
 JOINT_NAMES: tuple[str, ...] = tuple(f"panda_joint{i}" for i in range(1, 8))
+FINGER_JOINT_NAMES: tuple[str, str] = ("panda_finger_joint1", "panda_finger_joint2")
 FINGER_JOINTS: tuple[int, int] = (9, 10)  # PyBullet joint indices of the two fingers
 GRASP_LINK = 11  # panda_grasptarget: the point between the fingertips
 HAND_LINK = 8  # panda_hand; the fingers are 9 and 10
@@ -54,12 +55,9 @@ class BasePose:
 
     def rotation(self) -> np.ndarray:
         """[3, 3] the base's axes in the table frame."""
-        roll, pitch, yaw = (float(v) for v in self.rpy_rad)
-        cr, sr, cp, sp, cy, sy = (math.cos(roll), math.sin(roll), math.cos(pitch),
-                                  math.sin(pitch), math.cos(yaw), math.sin(yaw))
-        return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                         [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                         [-sp, cp * sr, cp * cr]])
+        from scipy.spatial.transform import Rotation
+
+        return Rotation.from_euler("xyz", [float(v) for v in self.rpy_rad]).as_matrix()
 
     @property
     def translation(self) -> np.ndarray:
@@ -81,15 +79,12 @@ class BasePose:
                                  "rpy_rad": [float(v) for v in self.rpy_rad], **extra}}
 
 
-def load_base_pose(path: str | Path) -> BasePose:
-    """The ``robot_base`` of a YAML file (``topofold calibrate robot --out``); other keys are
-    ignored, so it may live in the camera's calibration file too."""
+def load_base_entry(path: str | Path) -> tuple[BasePose, dict]:
+    """(the pose, its whole mapping: ``fit`` too, where calibrate robot wrote one) of the
+    ``robot_base`` of a YAML file; other keys are ignored, so it may live in the camera's
+    calibration file too."""
     path = Path(path)
-    try:
-        doc = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as err:
-        raise SimError(f"cannot read the robot base file {path}: {err}") from err
-    entry = doc.get(ROBOT_BASE_KEY) if isinstance(doc, dict) else None
+    entry = read_yaml_mapping(path, SimError, "robot base file").get(ROBOT_BASE_KEY)
     if not isinstance(entry, dict):
         raise SimError(f"{path}: no {ROBOT_BASE_KEY!r} mapping (with xyz_m and rpy_rad); "
                        f"make one with topofold calibrate robot")
@@ -99,7 +94,12 @@ def load_base_pose(path: str | Path) -> BasePose:
     except (KeyError, TypeError, ValueError) as err:
         raise SimError(f"{path}: {ROBOT_BASE_KEY}.xyz_m must be three numbers (m) and "
                        f"rpy_rad three numbers (rad), got {entry!r}") from err
-    return BasePose(xyz, rpy)  # type: ignore[arg-type]
+    return BasePose(xyz, rpy), entry  # type: ignore[arg-type]
+
+
+def load_base_pose(path: str | Path) -> BasePose:
+    """The ``robot_base`` of a YAML file (``topofold calibrate robot --out``)."""
+    return load_base_entry(path)[0]
 
 
 def base_pose_setting(path: str) -> BasePose:

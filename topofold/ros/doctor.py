@@ -323,17 +323,16 @@ def check_robot_base(path: Path) -> Check:
     import math
 
     import numpy as np
-    import yaml
 
     from topofold_sim import panda
     from topofold_sim.errors import SimError
 
     try:
-        base = panda.load_base_pose(path)
-        fit = (yaml.safe_load(path.read_text()) or {})[panda.ROBOT_BASE_KEY].get("fit") or {}
-    except (SimError, OSError, AttributeError, yaml.YAMLError) as err:
+        base, entry = panda.load_base_entry(path)
+    except SimError as err:
         return Check("robot_base", FAIL, str(err), "make one with topofold calibrate touch "
                                                    "and topofold calibrate robot")
+    fit = entry.get("fit") if isinstance(entry.get("fit"), dict) else {}
     shift = float(np.linalg.norm(base.translation - panda.BasePose().translation)) * 1e3
     detail = f"{base.describe()}, {shift:.0f} mm from the bench's base"
     if not fit:

@@ -6,8 +6,9 @@ rad/s, as a JointGroupVelocityController takes them) into ``/joint_states`` at `
 wall time, within the Panda's datasheet position and velocity limits, and closes or opens its
 fingers on ``/gripper/command`` (Bool) at the Franka Hand's 0.1 m/s. It holds nothing: closed
 fingers read as holding, as the controller reads a real hand's grasp result. A command older
-than ``command_timeout_s`` stops the joints (Franka's own reflex on lost commands is a stop,
-too). It starts at ``q0`` (default the controller's home pose, out of the camera's view).
+than ``command_timeout_s`` stops the joints (the safe choice; a real driver's behaviour on
+lost commands is its own). It starts at ``q0`` (default the controller's home pose, out of
+the camera's view).
 
 Parameters: ``rate_hz`` (30), ``q0`` (7 rad), ``command_timeout_s`` (0.1).
 """
@@ -26,7 +27,6 @@ from topofold.errors import TopofoldError
 from topofold.ros.common import declare_config, run_node
 from topofold_sim import panda
 
-FINGER_JOINT_NAMES = ("panda_finger_joint1", "panda_finger_joint2")
 FINGER_SPEED_M_S = 0.1  # the Franka Hand's maximum (per finger: half the width's rate)
 
 
@@ -80,13 +80,13 @@ class MockArm(Node):
         dt, self._last = now - self._last, now
         if now - self._command_at > float(self.cfg.command_timeout_s):
             self.qd = np.zeros(panda.NUM_JOINTS)
-        q = np.clip(self.q + self.qd * dt, panda.Q_MIN_RAD, panda.Q_MAX_RAD)
-        self.qd = np.where(q != self.q + self.qd * dt, 0.0, self.qd)  # stopped at a limit
-        self.q = q
+        free = self.q + self.qd * dt
+        self.q = np.clip(free, panda.Q_MIN_RAD, panda.Q_MAX_RAD)
+        self.qd = np.where(self.q != free, 0.0, self.qd)  # stopped at a limit
         goal = 0.0 if self._close else panda.FINGER_OPEN_M
         step = FINGER_SPEED_M_S / 2 * dt
         self.finger += float(np.clip(goal - self.finger, -step, step))
-        msg = JointState(name=[*panda.JOINT_NAMES, *FINGER_JOINT_NAMES],
+        msg = JointState(name=[*panda.JOINT_NAMES, *panda.FINGER_JOINT_NAMES],
                          position=[*self.q.tolist(), self.finger, self.finger],
                          velocity=[*self.qd.tolist(), 0.0, 0.0])
         msg.header.stamp = self.get_clock().now().to_msg()
