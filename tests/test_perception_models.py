@@ -285,6 +285,24 @@ def test_focal_loss_rewards_the_right_peak_and_weighs_types_alike() -> None:
                          focal_heatmap_loss(miss_sleeve, target, 2.0, 4.0, w))
 
 
+
+def test_crease_frames_are_drawn_by_their_weight() -> None:
+    from topofold_perception.train import TrainConfig, frame_sampling
+
+    crease = np.array([[10.0, 10.0, 1]], np.float32)
+    plain = np.array([[10.0, 10.0, 0], [20.0, 20.0, 2]], np.float32)
+    empty = np.zeros((0, 3), np.float32)
+    kps = [crease, plain, empty, plain]
+    assert frame_sampling(kps, 1.0) is None  # uniform: the draw of older runs, unchanged
+    p = frame_sampling(kps, 4.0)
+    assert np.allclose(p, [4 / 7, 1 / 7, 1 / 7, 1 / 7])
+    draws = np.random.default_rng(0).choice(len(kps), 20000, p=p)
+    assert abs((draws == 0).mean() - 4 / 7) < 0.02
+    with pytest.raises(ValueError, match="no training frame shows a crease"):
+        frame_sampling([plain, empty], 4.0)
+    with pytest.raises(ValueError, match="crease_frame_weight"):
+        TrainConfig(crease_frame_weight=0.5)
+
 def test_per_type_decoders_are_stored_and_used(tmp_path: Path) -> None:
     from dataclasses import asdict
 

@@ -92,6 +92,9 @@ def add_train_arguments(verbs: argparse._SubParsersAction) -> None:
     p.add_argument("--crop-prob", type=float, default=d.crop_prob,
                    help="with --crop: the fraction of training frames cropped (the rest "
                         "whole, for the first pass)")
+    p.add_argument("--crease-frame-weight", type=float, default=d.crease_frame_weight,
+                   help="draw training frames that show a crease node this many times as "
+                        "often as the others (1: uniform)")
     p.add_argument("--work-dir", type=Path, default=Path("runs/perception/train"),
                    help="where the resumable checkpoint is kept")
     p.add_argument("--init", type=Path, default=None,
@@ -149,6 +152,7 @@ def run_train(args: argparse.Namespace) -> int:
                           seg_weight_power=args.seg_weight_power, rotate_deg=args.rotate_deg,
                           scale_jitter=args.scale_jitter, crop=args.crop,
                           crop_prob=args.crop_prob,
+                          crease_frame_weight=args.crease_frame_weight,
                           time_limit_s=args.time_limit_min * 60.0)
         changes = {k: v for k, v in (("heatmap_stride", args.heatmap_stride),
                                      ("depth", args.depth),

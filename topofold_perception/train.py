@@ -88,6 +88,9 @@ class TrainConfig:
     crop_prob: float = 0.75
     crop_shift: float = 0.04
     crop_scale: float = 0.1
+    # Rare-class sampling: a training frame that shows a crease node (visible, any count) is
+    # drawn this many times as often as one that shows none (1 = uniform, as before).
+    crease_frame_weight: float = 1.0
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch < 1 or self.lr <= 0:
@@ -104,6 +107,8 @@ class TrainConfig:
                 or not 0 <= self.crop_scale < 1:
             raise ValueError("crop_prob must lie in [0, 1], crop_shift in [0, 0.5) and "
                              "crop_scale in [0, 1)")
+        if self.crease_frame_weight < 1:
+            raise ValueError("crease_frame_weight must be >= 1 (1 = uniform sampling)")
 
 
 @dataclass
@@ -479,6 +484,20 @@ def _lr(step: int, cfg: TrainConfig) -> float:
     return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(t, 1.0)))
 
 
+def frame_sampling(keypoints: list[np.ndarray], crease_frame_weight: float
+                   ) -> np.ndarray | None:
+    """Sampling probabilities of the training frames: a frame with a visible crease node
+    weighs ``crease_frame_weight``, the others 1; None for uniform sampling."""
+    if crease_frame_weight == 1.0:
+        return None
+    crease = KEYPOINT_TYPES.index("crease")
+    has = np.array([bool(len(k)) and bool((k[:, 2] == crease).any()) for k in keypoints])
+    if not has.any():
+        raise ValueError("crease_frame_weight: no training frame shows a crease node")
+    w = np.where(has, crease_frame_weight, 1.0)
+    return w / w.sum()
+
+
 def load_splits(data_dirs: list[Path], split: str, size_px: int, limit: int = 0
                 ) -> ArraySplit:
     """``split`` of every dataset in ``data_dirs``, concatenated (at most ``limit`` frames:
@@ -544,13 +563,19 @@ def train(data_dirs: Path | list[Path], out_dir: Path, model_cfg: ModelConfig | 
         start, wall_before = state["step"], state["wall_s"]
     t0 = time.monotonic()
     n = len(train_set.rgb)
+    sampling = frame_sampling(train_set.keypoints, cfg.crease_frame_weight)
+    if sampling is not None and progress:
+        crease_share = float(sampling[sampling > sampling.min()].sum())
+        print(f"crease frames weighted x{cfg.crease_frame_weight:g}: drawn "
+              f"{crease_share:.0%} of the time")
     bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc="train perception",
                unit="step", disable=not progress)
     for step in bar:
         model.train()
         for g in opt.param_groups:
             g["lr"] = _lr(step, cfg)
-        idx = rng.integers(0, n, cfg.batch)
+        idx = (rng.integers(0, n, cfg.batch) if sampling is None
+               else rng.choice(n, cfg.batch, p=sampling))
         x, layers, kps = augment(train_set.rgb[idx], train_set.layers[idx],
                                  [train_set.keypoints[i] for i in idx], rng,
                                  cfg.rotate_deg, cfg.scale_jitter, cfg)
@@ -694,6 +719,8 @@ def train_command(data_dirs: list[Path], out_dir: Path, cfg: TrainConfig,
              f"--seg-weight-power {cfg.seg_weight_power:g}"]
     if cfg.crop:
         parts.append(f"--crop --crop-prob {cfg.crop_prob:g}")
+    if cfg.crease_frame_weight != 1.0:
+        parts.append(f"--crease-frame-weight {cfg.crease_frame_weight:g}")
     if cfg.time_limit_s > 0:
         parts.append(f"--time-limit-min {cfg.time_limit_s / 60:g}")
     if init is not None:
