@@ -86,6 +86,23 @@ def test_dynamics_node_answers_every_frame_and_drops_bad_input(ros_env) -> None:
         assert spin_until(node, lambda: any(x.stamp_ns == (frames + 3) * 33_333_333
                                             for x in got["graph"][count:]), 10), \
             "the tracks of a late re-extraction were not taken"
+        # Tracks that come before their graph (the tracker re-seeded on an extraction still
+        # on its way here): held, and taken in order once the graph comes.
+        base = (frames + 10) * 33_333_333
+        for f in range(1, 4):
+            pubs["/topofold/tracks"].publish(String(data=encode(NodeTracks(
+                stamp_ns=base + f * 33_333_333, frame_id="table", seq=100 + f, graph_seq=9,
+                tracks=tuple(NodeTrack(node_id=n.id, pixel=(0.0, 0.0), p=n.p, visible=True,
+                                       confidence=1.0) for n in g.nodes)))))
+        assert spin_until(node, lambda: diags and int(diags[-1]["held_tracks"]) >= 3, 15), \
+            f"the early tracks were not held: {diags[-1:]}"
+        count = len(got["graph"])
+        pubs["/topofold/graph/observed"].publish(String(data=encode(
+            dataclasses.replace(g, seq=9, stamp_ns=base))))
+        want = [base + f * 33_333_333 for f in range(4)]
+        assert spin_until(node, lambda: len(got["graph"]) >= count + 4, 10), \
+            "the held tracks were not taken after their graph"
+        assert [x.stamp_ns for x in got["graph"][count:count + 4]] == want
         # Malformed and inconsistent inputs: dropped and counted, and the node lives on.
         for k in range(6):
             pubs["/topofold/tracks"].publish(String(data="not json" if k % 2 else encode(

@@ -435,3 +435,34 @@ def test_a_re_extraction_of_the_same_topology_takes_the_tracks_of_its_seq() -> N
     pipe.frame(_tracks(g, 2, graph_seq=again.seq), 2)
     with pytest.raises(InputError, match=f"graph seq {g.seq}"):
         pipe.frame(_tracks(g, 3, graph_seq=g.seq), 3)
+
+
+def test_tracks_that_come_before_their_graph_are_held_until_it_comes() -> None:
+    """Free-running, the tracker's tracks of a new extraction can reach the node before the
+    extraction does: they are held, handed back in stamp order once the graph of their seq
+    is in, and let go when their graph never came or when too many wait."""
+    from topofold_dynamics.pipeline import EarlyTracks
+
+    g = synthetic_graph(16)
+    early = EarlyTracks(max_frames=4)
+    assert early.early(_tracks(g, 1, graph_seq=0), None)  # before any graph
+    assert early.early(_tracks(g, 1, graph_seq=3), 2)
+    assert not early.early(_tracks(g, 1, graph_seq=2), 2)
+    assert not early.early(_tracks(g, 1, graph_seq=1), 2)  # older: refused by the pipeline
+    for stamp, seq in ((12, 3), (11, 3), (13, 4), (9, 3)):
+        assert early.hold(_tracks(g, stamp, graph_seq=seq)) is None
+    ready, gone = early.release(3, after_ns=10)
+    assert [t.stamp_ns for t in ready] == [11, 12] and gone == 1  # 9 is before the graph
+    assert len(early) == 1  # seq 4's stays for its graph
+    ready, gone = early.release(5, after_ns=0)  # seq 4 never came: let go
+    assert ready == [] and gone == 1 and len(early) == 0
+    for stamp in range(6):
+        let_go = early.hold(_tracks(g, stamp, graph_seq=7))
+        assert (let_go is None) == (stamp < 4)
+    assert let_go.stamp_ns == 1 and len(early) == 4
+    # The pipeline takes the held tracks once their graph is in.
+    pipe = DynamicsPipeline(ForwardModel().eval(), FeedbackModel().eval())
+    pipe.on_observed(dataclasses.replace(g, seq=7, stamp_ns=1))
+    ready, _ = early.release(7, after_ns=1)
+    results = [pipe.frame(t, t.stamp_ns) for t in ready]
+    assert [r.corrected.stamp_ns for r in results] == [2, 3, 4, 5]

@@ -9,7 +9,9 @@ Jacobian is for). For every frame it receives it publishes ``/topofold/graph`` (
 ``/topofold/jacobian``, all stamped with the frame's stamp. Malformed or inconsistent inputs
 and non-finite model outputs are dropped with a logged reason and counted in ``/diagnostics``.
 A frame with the last frame's stamp (the sim publishes a waiting frame again)
-is skipped, unless it brings a new topology.
+is skipped, unless it brings a new topology. Tracks of a graph seq newer than the current one
+(free-running, the tracker's tracks of a re-extraction can come before it) are held until that
+graph comes (``pipeline.EarlyTracks``; counted as ``held_tracks``).
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from std_msgs.msg import String
 
 from msgs_json import DecodeError, FoldStatus, NodeTracks, RobotAction, TopoGraph, decode, encode
 from topofold.ros.common import declare_config, run_node
-from topofold_dynamics.pipeline import DynamicsPipeline, InputError, ModelError
+from topofold_dynamics.pipeline import DynamicsPipeline, EarlyTracks, InputError, ModelError
 
 
 @dataclass(frozen=True)
@@ -44,7 +46,9 @@ class DynamicsNode(Node):
         from topofold_dynamics.train import load_models
 
         self.core = DynamicsPipeline(*load_models(cfg.weights_dir, cfg.use_feedback))
-        self._counts = {"frames": 0, "dropped_inputs": 0, "dropped_outputs": 0}
+        self._counts = {"frames": 0, "dropped_inputs": 0, "dropped_outputs": 0,
+                         "held_tracks": 0}
+        self._early = EarlyTracks()
         self._last_reason = ""
         self._last_frame_ns: int | None = None
         self.frame_ms: list[float] = []
@@ -90,6 +94,7 @@ class DynamicsNode(Node):
                     # on still footage: the controller's watchdog held for minutes).
                     if graph.seq != self.core.graph_seq:
                         self.core.adopt_seq(graph)
+                    self._replay_early(graph)
                     return
                 self.core.on_graph_frame(graph)
             else:
@@ -98,11 +103,35 @@ class DynamicsNode(Node):
             self._drop(str(err))
             return
         self._frame(None, graph.stamp_ns)
+        self._replay_early(graph)
 
     def _on_tracks(self, msg: String) -> None:
         tracks = self._decode(msg, NodeTracks)
-        if tracks is not None and not self._seen(tracks.stamp_ns):
+        if tracks is None:
+            return
+        if self._early.early(tracks, self.core.graph_seq):
+            # The tracker re-seeded on a graph that has not reached this node yet.
+            self._counts["held_tracks"] += 1
+            gone = self._early.hold(tracks)
+            if gone is not None:
+                self._drop(f"tracks of graph seq {gone.graph_seq}: held for "
+                           f"{self._early.max_frames} frames and their observed graph never "
+                           f"came (is the extractor's /topofold/graph/observed reaching this "
+                           f"node?)")
+            return
+        if not self._seen(tracks.stamp_ns):
             self._frame(tracks, tracks.stamp_ns)
+
+    def _replay_early(self, graph: TopoGraph) -> None:
+        """The held tracks of ``graph``, now that it is in, as frames in their order."""
+        ready, gone = self._early.release(graph.seq, graph.stamp_ns)
+        if gone:
+            self._counts["dropped_inputs"] += gone - 1
+            self._drop(f"{gone} held tracks of graphs that never came or of frames before "
+                       f"graph seq {graph.seq}")
+        for tracks in ready:
+            if not self._seen(tracks.stamp_ns):
+                self._frame(tracks, tracks.stamp_ns)
 
     def _seen(self, stamp_ns: int) -> bool:
         """A frame this node has had, or an older one (a waiting frame's graph said again

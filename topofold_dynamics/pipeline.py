@@ -21,6 +21,7 @@ non-finite model output raises ``ModelError`` and nothing of that frame is retur
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -86,6 +87,50 @@ def jacobian_message(j: np.ndarray, stamp_ns: int, grasp_node: int, feature_node
                                feature_nodes=tuple(int(i) for i in feature_nodes),
                                jacobian=tuple(tuple(float(v) for v in row) for row in j),
                                condition_number=min(cond, 1e12))
+
+
+class EarlyTracks:
+    """Tracks that came before their observed graph, held until it comes.
+
+    Free-running (no lockstep), the tracker re-seeds on an extraction and its next tracks can
+    reach this node before the extraction itself does: they name a graph seq newer than the
+    current one. They are held (at most ``max_frames``, the oldest let go first) and handed
+    back, in stamp order, once the graph of their seq is in; those of a graph that never came
+    are let go when a newer one is. The extractor numbers its graphs in increasing order."""
+
+    def __init__(self, max_frames: int = 60) -> None:
+        self._held: deque[NodeTracks] = deque()
+        self.max_frames = max_frames
+
+    def __len__(self) -> int:
+        return len(self._held)
+
+    def early(self, tracks: NodeTracks, graph_seq: int | None) -> bool:
+        """Whether ``tracks`` are of a graph newer than the current ``graph_seq`` (or come
+        before any graph)."""
+        return graph_seq is None or tracks.graph_seq > graph_seq
+
+    def hold(self, tracks: NodeTracks) -> NodeTracks | None:
+        """Hold ``tracks``; returns the held tracks let go to make room, if any."""
+        self._held.append(tracks)
+        return self._held.popleft() if len(self._held) > self.max_frames else None
+
+    def release(self, graph_seq: int, after_ns: int) -> tuple[list[NodeTracks], int]:
+        """(the held tracks of ``graph_seq`` newer than ``after_ns``, in stamp order; how many
+        held tracks were let go: those of older graphs, or of frames not after ``after_ns``).
+        Tracks of newer graphs stay held."""
+        keep: deque[NodeTracks] = deque()
+        out: list[NodeTracks] = []
+        gone = 0
+        for t in self._held:
+            if t.graph_seq > graph_seq:
+                keep.append(t)
+            elif t.graph_seq == graph_seq and t.stamp_ns > after_ns:
+                out.append(t)
+            else:
+                gone += 1
+        self._held = keep
+        return sorted(out, key=lambda t: t.stamp_ns), gone
 
 
 class DynamicsPipeline:
