@@ -2,12 +2,15 @@
 through the camera bridge, the learned perception and dynamics, the controller as a
 free-running servo on wall time, and the mock Panda (`--with mock_arm`) in place of the arm's
 driver. The fold must get as far as a grasp closed on the mock hand, every command within the
-Panda's limits."""
+Panda's limits; the operator then pauses it (the arm comes to rest, holding the cloth),
+resumes it (the arm moves on) and stops it (done, not a success, and the cell ends), with
+`topofold control`."""
 
 from __future__ import annotations
 
 import subprocess
 import sys
+import time
 
 import cv2
 import numpy as np
@@ -39,6 +42,14 @@ def test_the_cell_profile_folds_on_footage_with_a_mock_arm(ros_env, sim_observat
                                                       cv2.COLOR_RGB2BGR))
     calib = tmp_path / "camera.yaml"
     calib.write_text(calibration_yaml(CameraModel.from_sim(CameraConfig())))
+
+    def operator(verb: str, timeout_s: float = 30.0) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "topofold.cli", "control", verb,
+                               "--timeout-s", str(timeout_s)], env=ros_env,
+                              capture_output=True, text=True, timeout=120)
+
+    alone = operator("pause", 0.5)  # no controller yet: a clear error, not a hang
+    assert alone.returncode == 1 and "no service /controller/pause" in alone.stderr, alone
     launch = subprocess.Popen(
         [sys.executable, "-m", "topofold.cli", "launch", "cell", "--with", "mock_arm",
          "-p", f"camera_bridge.source:={folder}", "-p", f"*.calibration:={calib}",
@@ -47,12 +58,14 @@ def test_the_cell_profile_folds_on_footage_with_a_mock_arm(ros_env, sim_observat
     node = Node("cell_test")
     reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
     stages: list[str] = []
+    last: dict = {}
     messages: list[str] = []
     joints: list[np.ndarray] = []
     commands: list[np.ndarray] = []
     def on_status(m: String) -> None:
         status = decode(m.data)
         stages.append(status.stage)
+        last["status"] = status
         if not messages or messages[-1] != status.message:
             messages.append(status.message)
 
@@ -70,7 +83,34 @@ def test_the_cell_profile_folds_on_footage_with_a_mock_arm(ros_env, sim_observat
         sent = np.array(commands)
         assert len(sent) > 30 and np.all(np.isfinite(sent))
         assert np.all(np.abs(sent) <= panda.QD_MAX_RAD_S + 1e-9)
+
+        def settle(seconds: float) -> None:
+            end = time.monotonic() + seconds
+            spin_until(node, lambda: time.monotonic() > end, seconds + 1)
+
+        paused = operator("pause")
+        assert paused.returncode == 0 and "paused at stage" in paused.stdout, paused
+        assert spin_until(node, lambda: last["status"].message.startswith(
+            "paused by the operator"), 10), last["status"]
+        settle(1.5)  # braking takes a fraction of a second at the Panda's limits
+        at_rest = joints[-1].copy()
+        settle(1.0)
+        assert np.abs(joints[-1] - at_rest).max() < 1e-9, "the arm moved while paused"
+        assert last["status"].control_mode == "hold" and not last["status"].done
+        resumed = operator("resume")
+        assert resumed.returncode == 0 and "resumed at stage" in resumed.stdout, resumed
+        assert spin_until(node, lambda: np.abs(joints[-1] - at_rest).max() > 1e-3
+                          or last["status"].stage in ("leave", "extract"), 20), \
+            "the arm did not move on after resume"
+        stopped = operator("stop")
+        assert stopped.returncode == 0 and "stopped at stage" in stopped.stdout, stopped
+        assert spin_until(node, lambda: last["status"].done, 10), last["status"]
+        assert last["status"].success is False and last["status"].stage == "done"
+        assert last["status"].message.startswith("stopped by the operator")
+        # The cell's controller exits when done, and the launcher ends the cell with it.
+        assert launch.wait(timeout=30) == 0
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
-        stop_process_group(launch)
+        if launch.poll() is None:
+            stop_process_group(launch)

@@ -645,6 +645,50 @@ def test_watchdog_brakes_within_one_tick_of_stale_input() -> None:
     assert "watchdog" not in out.status.message and out.status.message.startswith("fold 1")
 
 
+def test_the_operator_pauses_resumes_and_stops_a_fold() -> None:
+    """Paused, the arm brakes to a standstill with fresh graphs coming and the stage clock
+    stops; resumed, the fold goes on where it was; stopped, the run is done and no success."""
+    ctrl = FoldController(ControllerConfig(settle_s=0.0))
+    q, qd, t = np.array(panda.HOME_Q_RAD), np.zeros(7), 0.0
+
+    def step(n: int):
+        nonlocal q, qd, t
+        out = None
+        for _ in range(n):
+            out = ctrl.tick(ControllerInput(t, q, qd, False, _sleeve_graph(int(t * 1e9))))
+            q, qd, t = q + out.qd * DT, out.qd, t + DT
+        return out
+
+    for _ in range(400):
+        step(1)
+        if ctrl.stage == "approach" and np.abs(qd).max() > 0.05:
+            break
+    assert ctrl.stage == "approach"
+    assert ctrl.resume().startswith("not paused")
+    assert ctrl.pause("a person at the table") == "paused at stage approach, fold 1 " \
+        f"{ctrl.plan.kind}"
+    ticks, standing = ctrl._ticks_in_stage, ctrl.message
+    out = step(1)
+    assert out.status.control_mode == "hold" and out.status.stage == "approach"
+    assert out.status.message == "paused by the operator: a person at the table"
+    assert np.all(np.abs(out.qd) <= np.abs(qd) + 1e-9)  # braking within the limits
+    out = step(30)
+    assert np.abs(qd).max() == 0.0 and ctrl._ticks_in_stage == ticks  # still; clock stopped
+    assert ctrl.resume() == f"resumed at stage approach, fold 1 {ctrl.plan.kind}"
+    out = step(1)
+    assert out.status.control_mode != "hold" and out.status.message == standing
+    step(5)
+    assert np.abs(qd).max() > 0.0 and ctrl._ticks_in_stage > ticks  # moving on
+    assert ctrl.stop("done for today").startswith("stopped at stage approach")
+    out = step(30)
+    assert np.abs(qd).max() == 0.0 and out.status.stage == "done"
+    assert out.status.done and out.status.success is False
+    assert out.status.message.startswith("stopped by the operator at stage approach")
+    assert out.status.message.endswith("done for today")
+    assert ctrl.resume().startswith("stopped") and ctrl.pause().startswith("stopped already")
+    assert ctrl.stop().startswith("stopped already")
+
+
 def test_stale_jacobian_holds_and_a_wrong_one_falls_back() -> None:
     ctrl = FoldController()
     ctrl.plan = sleeve_plans(_sleeve_graph(0), PlannerConfig(), BASE_XY)[0]

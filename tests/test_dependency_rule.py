@@ -17,7 +17,8 @@ from tests.conftest import REPO
 PACKAGES = ("msgs_json", "topofold", "topofold_sim", "topofold_perception",
             "topofold_dynamics", "topofold_control")
 ROS_MODULES = ("rclpy", "std_msgs", "sensor_msgs", "geometry_msgs", "rosgraph_msgs",
-               "visualization_msgs", "diagnostic_msgs", "builtin_interfaces", "rcl_interfaces")
+               "visualization_msgs", "diagnostic_msgs", "builtin_interfaces", "rcl_interfaces",
+               "std_srvs")
 
 
 def is_thin_ros_module(path: Path) -> bool:

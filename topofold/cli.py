@@ -28,7 +28,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "calibrate": ("topofold_perception.calibrate_cli",
                   "calibrate a real cell: the camera's lens, where the table is, where the "
                   "arm stands"),
-    "control": ("topofold_control.cli", "the fold controller in the sim, in one process"),
+    "control": ("topofold_control.cli", "the fold controller in the sim, in one process; "
+                "pause, resume or stop a running one"),
     "bench": ("topofold.benchcli", "measured benchmarks (--json for one JSON object)"),
     "doctor": ("topofold.ros.doctor", "check this machine can run TopoFold; say what to fix"),
 }

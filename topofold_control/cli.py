@@ -1,8 +1,10 @@
-"""``topofold control ...``: the fold controller in the sim, in one process (no ROS).
+"""``topofold control ...``: the fold controller in the sim, in one process (no ROS), and the
+operator's pause, resume and stop of a running controller node.
 
     topofold control fold --seed 0                  # fold one jacket, per-fold errors
     topofold control fold --seeds 0..9 [--json]     # the table over seeds (2 workers)
     topofold control hem-study --seeds 0..9         # a hem fold replayed: one pinch vs two
+    topofold control pause | resume | stop          # a running controller node (ROS)
 
 Ground-truth graph from the sim, deformation Jacobian from the sim's own finite differences
 (``--jacobian sim_fd``, default) or none (``--jacobian none``: the grasp point's path).
@@ -22,6 +24,11 @@ from topofold.errors import TopofoldError
 from topofold.measure import Report, add_json_flag, seed_range
 
 PLACE_TOLERANCE_M = 0.02
+OPERATOR_HELP = {
+    "pause": "a running controller node: brake and hold (the gripper keeps what it holds)",
+    "resume": "a running controller node: go on where the paused fold was",
+    "stop": "a running controller node: end the run (brake and stay; done, not a success)",
+}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -52,6 +59,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="hold still before release (default: the config's)")
     add_json_flag(p)
     _add_hem_study(verbs)
+    for verb, text in OPERATOR_HELP.items():
+        o = verbs.add_parser(verb, help=text, description=text)
+        o.add_argument("--node", default="/controller",
+                       help="the controller node's name (default /controller)")
+        o.add_argument("--timeout-s", type=float, default=10.0,
+                       help="how long to look for the controller's service")
+
+
+def _operator(args: argparse.Namespace) -> int:
+    from topofold.ros.operator import call_operator
+
+    ok, answer = call_operator(args.verb, args.node, args.timeout_s)
+    print(f"{args.node}: {answer}")
+    return 0 if ok else 1
 
 
 def _add_hem_study(verbs) -> None:
@@ -73,6 +94,8 @@ def _add_hem_study(verbs) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.verb in OPERATOR_HELP:
+        return _operator(args)
     if args.verb == "hem-study":
         return _hem_study(args)
     if args.seeds:

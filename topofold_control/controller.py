@@ -11,6 +11,11 @@ as its acceleration limits allow, the stage clock stops, and motion resumes when
 returns. A gripper found open while the plan holds cloth aborts the fold (the grasp was lost);
 the controller leaves and plans again from the next graph.
 
+The operator (``pause``, ``resume``, ``stop``; the controller node's services): paused, every tick
+brakes as the watchdog's hold does, the gripper keeps what it holds and the stage clock stops,
+so ``resume`` goes on where the fold was. ``stop`` ends the run: the arm brakes and stays, the
+gripper keeps what it holds, and the status is done and not a success.
+
 Open loop (``open_loop=True``, the baseline the paper argues against): the first graph the
 controller plans from is the only one it ever sees. Every later tick gets that belief (restamped,
 so the watchdog is satisfied), no Jacobian and no slip refinement; after each placed fold the
@@ -171,6 +176,8 @@ def _age(stamp_ns: int, now_s: float) -> float:
 
 
 WATCHDOG_PREFIX = "watchdog: "
+PAUSED_PREFIX = "paused by the operator"
+STOPPED_PREFIX = "stopped by the operator"
 PREVIEW_TAUS = np.linspace(0.0, 1.0, 9)  # the stage clock's samples of the previewed path
 
 
@@ -235,13 +242,47 @@ class FoldController:
         self._drag_ticks = 0  # ticks since the place path ended (the drag is bounded too)
         self._then: FoldPlan | None = None  # the second part of a two-part fold, once due
         self.belief: TopoGraph | None = None  # open loop: the graph it plans and folds on
+        self.paused: str | None = None  # the operator's reason while paused
+        self.stopped = False
+
+    # -- the operator ------------------------------------------------------------------------
+    def where(self) -> str:
+        """Where the run is, in words (for the operator's answers)."""
+        fold = self.folds_done + (0 if self.plan is None else 1)
+        kind = "" if self.plan is None else f" {self.plan.kind}"
+        return f"stage {self.stage}, fold {fold}{kind}"
+
+    def pause(self, reason: str = "") -> str:
+        """Brake and hold from the next tick on, until :meth:`resume`; returns what it did."""
+        if self.stopped:
+            return f"stopped already ({self.where()}): nothing to pause"
+        self.paused = reason or "no reason given"
+        return f"paused at {self.where()}"
+
+    def resume(self) -> str:
+        if self.stopped:
+            return f"stopped ({self.where()}): a stopped run does not resume; start a new one"
+        if self.paused is None:
+            return f"not paused ({self.where()})"
+        self.paused = None
+        return f"resumed at {self.where()}"
+
+    def stop(self, reason: str = "") -> str:
+        """End the run: brake and stay, the gripper as it is; done, not a success."""
+        if self.stopped:
+            return f"stopped already ({self.where()})"
+        where = self.where()
+        self.stopped, self.paused, self.done = True, None, True
+        self.stage = "done"
+        self.message = f"{STOPPED_PREFIX} at {where}: {reason or 'no reason given'}"
+        return f"stopped at {where}"
 
     # ------------------------------------------------------------------------------------
     def tick(self, inp: ControllerInput) -> ControllerOutput:
         # A watchdog's message lasts while it holds: the tick after, the message it replaced
         # is back (and a tick still stale sets it again). Kept, it read "holding" through a
         # whole fold that had moved on after one stale tick (a dry run of the cell profile).
-        if self.message.startswith(WATCHDOG_PREFIX):
+        if self.message.startswith((WATCHDOG_PREFIX, PAUSED_PREFIX)):
             self.message = self._standing_message
         else:
             self._standing_message = self.message
@@ -259,7 +300,10 @@ class FoldController:
         if graph is not None and self._first_area is None:
             self._first_area = getattr(graph, "flat_area_m2", None)
         stage = self.stage
-        if stage in ("approach", "lift", "place") and not fresh_graph:
+        if self.paused is not None or self.stopped:
+            if self.paused is not None:
+                self.message = f"{PAUSED_PREFIX}: {self.paused}"
+        elif stage in ("approach", "lift", "place") and not fresh_graph:
             self.message = "watchdog: graph older than max_input_age_s (or none): holding"
         elif stage == "extract":
             joint_target = self._extract(inp, q)
@@ -284,7 +328,8 @@ class FoldController:
         if not self.ik.admissible(q, qd_prev, qd, self.dt):  # last line of defence
             qd = self.ik.joint_command(q, qd_prev, np.zeros(7), self.dt)
             self.message = "a command outside the limits was replaced by braking"
-        self._ticks_in_stage += 1
+        if self.paused is None:  # paused, the stage clock stops
+            self._ticks_in_stage += 1
         return self._output(inp, qd, grasp_now, graph)
 
     # -- stages --------------------------------------------------------------------------
@@ -643,7 +688,9 @@ class FoldController:
             if area is not None and flat:
                 area_ratio = float(area / flat)
         success = None
-        if self.done and area_ratio is not None:
+        if self.stopped:
+            success = False  # an aborted trial is not a success, however it lies
+        elif self.done and area_ratio is not None:
             success = bool(area_ratio <= self.cfg.planner.success_area_ratio)
         targets = () if plan is None else tuple(tuple(float(x) for x in t) for t in plan.targets)
         status = FoldStatus(

@@ -19,6 +19,12 @@ dynamics node before the frame that command produces. ``open_loop`` is the contr
 open-loop baseline (``ControllerConfig.open_loop``). With ``exit_when_done`` the node exits
 ``done_hold_s`` (sim time) after the fold is done, or gives up at ``max_sim_s`` (the
 launcher's ``exit_shuts_down`` ends the run there).
+
+The operator's services (std_srvs/Trigger; ``topofold control pause|resume|stop``):
+``/controller/pause`` brakes and holds (the gripper keeps what it holds, the stage clock stops),
+``/controller/resume`` goes on where the fold was, ``/controller/stop`` ends the run (brakes and
+stays; done, not a success; with ``exit_when_done`` the node then exits). Each answers with
+where the fold was.
 """
 
 from __future__ import annotations
@@ -35,6 +41,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, ColorRGBA, Float64MultiArray, String
+from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
 from msgs_json import DecodeError, DeformationJacobian, TopoGraph, decode, encode
@@ -49,6 +56,7 @@ from topofold_control.planner import PlannerConfig
 from topofold_sim import panda
 
 FINGER_NAMES = panda.FINGER_JOINT_NAMES
+OPERATOR_VERBS = ("pause", "resume", "stop")  # the node's Trigger services, ~/VERB
 NO_GRAPH_WAIT_S = 0.5  # the most a tick waits while no graph has ever arrived
 
 
@@ -133,6 +141,9 @@ class ControllerNode(Node):
         self.create_subscription(JointState, "/joint_states", self._on_joints, 10)
         self.create_subscription(String, cfg.graph_topic, self._on_graph, reliable)
         self.create_subscription(String, "/topofold/jacobian", self._on_jacobian, reliable)
+        for verb in OPERATOR_VERBS:
+            self.create_service(Trigger, f"~/{verb}",
+                                lambda req, res, verb=verb: self._on_operator(verb, res))
         # A steady (wall) poll: a timer on ROS time would wait for a /clock that, in lockstep,
         # only advances after this node's command. The ticks themselves follow ROS time.
         # A tick is tried whenever an input arrives, and by this poll for the bounded waits.
@@ -191,6 +202,22 @@ class ControllerNode(Node):
     def _drop(self, what: str, reason: str) -> None:
         self._last_reason = f"dropped a {what}: {reason}"
         self.get_logger().warning(self._last_reason, throttle_duration_sec=1.0)
+
+    def _on_operator(self, verb: str, response: Trigger.Response) -> Trigger.Response:
+        reason = f"{self.get_fully_qualified_name()}/{verb} called"
+        if verb == "pause":
+            answer = self.core.pause(reason)
+        elif verb == "resume":
+            answer = self.core.resume()
+        else:
+            answer = self.core.stop(reason)
+        done = answer.startswith(("paused at", "resumed at", "stopped at"))
+        if verb == "resume":  # one severity per call site (rclpy's logger insists)
+            self.get_logger().info(f"operator: {answer}")
+        else:
+            self.get_logger().warning(f"operator: {answer}")
+        response.success, response.message = done, answer
+        return response
 
     # --- ticking --------------------------------------------------------------------------
     def _timer_tick(self) -> None:
@@ -297,7 +324,10 @@ class ControllerNode(Node):
                                   else DiagnosticStatus.WARN,
                                   message=self._last_reason or "ok")
         status.values = [KeyValue(key=k, value=str(v)) for k, v in self._counts.items()]
+        operator = "stopped" if self.core.stopped else \
+            "paused" if self.core.paused is not None else ""
         status.values += [KeyValue(key="stage", value=self.core.stage),
+                          KeyValue(key="operator", value=operator),
                           KeyValue(key="mode", value=self.core.mode),
                           KeyValue(key="tick_ms_p99",
                                    value=f"{np.percentile(ms, 99):.3f}" if ms else "n/a")]
