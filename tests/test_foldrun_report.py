@@ -1,5 +1,5 @@
 """The main job's report from a recorded run (no ROS): a run whose simulated cloth blew up is
-void whatever its area says, and says so."""
+void whatever its area says, and says so; so is a run the operator stopped."""
 
 from __future__ import annotations
 
@@ -34,3 +34,16 @@ def test_a_run_whose_cloth_exploded_is_no_success() -> None:
     report = fold_report(log)
     assert not report["success"] and report["cloth_exploded_at_s"] == 41.2
     assert report["message"] == reason
+
+
+def test_a_run_the_operator_stopped_is_no_success() -> None:
+    from topofold_control.controller import STOPPED_PREFIX
+
+    log = _folded_log()
+    assert not fold_report(log)["stopped_by_operator"]
+    stop = replace(log.statuses[0], success=False,
+                   message=f"{STOPPED_PREFIX} at stage place, fold 2 body: stop called")
+    log.statuses = [stop]
+    report = fold_report(log)
+    assert report["stopped_by_operator"] and not report["success"]  # the area is folded
+    assert report["message"].startswith(STOPPED_PREFIX)

@@ -174,7 +174,12 @@ def fold_report(log: FoldLog) -> dict[str, Any]:
     table = on_table(final)
     exploded = log.cloth_exploded_at_s is not None
     # A trial whose simulated cloth blew up is void: not a success, whatever its area says.
-    success = trial_success(last.done, final.area_ratio, folds_used, table) and not exploded
+    # So is one the operator stopped (topofold control stop), however it lies.
+    from topofold_control.controller import STOPPED_PREFIX
+
+    stopped = last.message.startswith(STOPPED_PREFIX)
+    success = trial_success(last.done, final.area_ratio, folds_used, table) and not exploded \
+        and not stopped
     ticks = sorted({s.stamp_ns for s in log.statuses})
     fed = sum(1 for t in ticks if t in log.graphs)
     sim_s = (ticks[-1] - ticks[0]) * 1e-9 if len(ticks) > 1 else 0.0
@@ -188,7 +193,7 @@ def fold_report(log: FoldLog) -> dict[str, Any]:
         return float(np.percentile(v, q)) if v else None
 
     return {
-        "success": success, "done": bool(last.done),
+        "success": success, "done": bool(last.done), "stopped_by_operator": stopped,
         "message": log.cloth_exploded_message if exploded else last.message,
         "cloth_exploded_at_s": log.cloth_exploded_at_s,
         "area_ratio_start": float(first.area_ratio), "area_ratio": float(final.area_ratio),

@@ -227,6 +227,7 @@ def _print_report(r: dict, run_dir: Path) -> None:
         return "-" if v is None else f"{v:.0f} ms"
 
     verdict = ("VOID (the simulated cloth exploded)" if r.get("cloth_exploded_at_s") is not None
+               else "STOPPED by the operator" if r.get("stopped_by_operator")
                else "SUCCESS" if r["success"] else "not folded")
     print(f"[fold] {verdict}: area {r['area_ratio']:.3f} of flat (start "
           f"{r['area_ratio_start']:.3f}; success <= 0.40), {r['folds_used']} fold(s): "
