@@ -300,6 +300,37 @@ def test_a_node_given_a_base_file_it_cannot_read_says_so(ros_env, tmp_path: Path
     assert "cannot read the robot base file" in run.stderr and "Traceback" not in run.stderr
 
 
+@pytest.mark.ros
+@pytest.mark.parametrize(("override", "says"), [
+    ("workspace_hi:=[-0.6, 0.4, 0.3]", "every lo below its hi"),  # x: hi under lo
+    ("rate_hz:=30", "a float with a decimal point"),  # an integer for a float
+])
+def test_a_controller_given_a_setting_it_cannot_take_says_why(ros_env, override: str,
+                                                              says: str) -> None:
+    run = subprocess.run([sys.executable, "-m", "topofold_control.node", "--ros-args", "-p",
+                          override], env=ros_env, capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2, run.stderr
+    assert says in run.stderr and "Traceback" not in run.stderr
+
+
+def test_the_workspace_is_a_setting_the_ik_keeps() -> None:
+    from topofold.errors import TopofoldError
+    from topofold_control.arm import Workspace
+    from topofold_control.controller import ControllerConfig, FoldController
+
+    with pytest.raises(TopofoldError, match="every lo below its hi"):
+        Workspace((0.1, 0.0, 0.0), (0.0, 0.2, 0.3))
+    with pytest.raises(TopofoldError, match="three finite numbers"):
+        Workspace((0.0, 0.0), (0.1, 0.2, 0.3))
+    small = Workspace((-0.2, -0.2, 0.0), (0.2, 0.2, 0.2))
+    ctrl = FoldController(ControllerConfig(workspace=small))
+    assert ctrl.ik.cfg.workspace == small
+    grasp = np.array([0.0, 0.0, 0.15])
+    # a velocity that would take the grasp point out through the box's top face is cut to it
+    out, clipped = ctrl.ik._keep_in_workspace(grasp, np.array([0.1, 0.0, 3.0]), 1 / 30)
+    assert clipped and np.isclose(grasp[2] + out[2] / 30, small.hi[2]) and out[0] == 0.1
+
+
 def test_calibrate_check_draws_the_arm_by_its_kinematics(tmp_path: Path, capsys) -> None:
     from topofold.cli import main
     from topofold_sim.scene import Bench, SimConfig

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
+from topofold.errors import TopofoldError
 from topofold_sim import panda
 
 GRASP_FRAME = "panda_grasptarget"
@@ -44,6 +45,20 @@ class Workspace:
 
     lo: tuple[float, float, float] = (-0.55, -0.35, 0.0)
     hi: tuple[float, float, float] = (0.55, 0.45, 0.45)
+
+    def __post_init__(self) -> None:
+        lo, hi = np.asarray(self.lo, dtype=float), np.asarray(self.hi, dtype=float)
+        if lo.shape != (3,) or hi.shape != (3,) or not np.isfinite([*lo, *hi]).all() \
+                or not np.all(lo < hi):
+            raise TopofoldError(
+                f"workspace lo {tuple(self.lo)} / hi {tuple(self.hi)}: give three finite "
+                f"numbers each (x, y, z in m, table frame), every lo below its hi")
+        object.__setattr__(self, "lo", tuple(float(v) for v in lo))
+        object.__setattr__(self, "hi", tuple(float(v) for v in hi))
+
+    def describe(self) -> str:
+        return " x ".join(f"[{a:+.3f}, {b:+.3f}]" for a, b in zip(self.lo, self.hi,
+                                                                    strict=True)) + " m"
 
     def contains(self, p: np.ndarray, tol: float = 1e-9) -> bool:
         return bool(np.all(p >= np.asarray(self.lo) - tol) and np.all(p <= np.asarray(self.hi)

@@ -33,7 +33,7 @@ import numpy as np
 
 from msgs_json import DeformationJacobian, FoldStatus, RobotAction, TopoGraph
 from msgs_json.types import ControlMode, FoldKind, FoldStage
-from topofold_control.arm import POSTURE_Q_RAD, DiffIK, PandaModel
+from topofold_control.arm import POSTURE_Q_RAD, DiffIK, IKConfig, PandaModel, Workspace
 from topofold_control.law import LawConfig, jacobian_velocity
 from topofold_control.planner import (
     LONG_SLEEVE_FIRST_HALF,
@@ -129,6 +129,8 @@ class ControllerConfig:
     # where the arm stands on the table (a cell's own: topofold calibrate robot); the IK's
     # kinematics and the planner's reach follow it
     robot_base: panda.BasePose = field(default_factory=panda.BasePose)
+    # the box the grasp point stays in (table frame): the IK cuts any velocity that leaves it
+    workspace: Workspace = field(default_factory=Workspace)
 
     def __post_init__(self) -> None:
         if self.place_path not in PLACE_PATHS:
@@ -192,7 +194,8 @@ class FoldController:
 
     def __init__(self, cfg: ControllerConfig | None = None, ik: DiffIK | None = None) -> None:
         self.cfg = cfg or ControllerConfig()
-        self.ik = ik or DiffIK(PandaModel(self.cfg.robot_base))
+        self.ik = ik or DiffIK(PandaModel(self.cfg.robot_base),
+                               IKConfig(workspace=self.cfg.workspace))
         self.dt = 1.0 / self.cfg.rate_hz
         self.base_xy = self.ik.model.base.translation[:2].copy()  # the planner's reach
         self.home = np.asarray(panda.HOME_Q_RAD, dtype=float)

@@ -46,6 +46,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from msgs_json import DecodeError, DeformationJacobian, TopoGraph, decode, encode
 from topofold.ros.common import BoundedWait, declare_config, run_node
+from topofold_control.arm import Workspace
 from topofold_control.controller import (
     ControllerConfig,
     ControllerInput,
@@ -97,6 +98,10 @@ class ControllerNodeConfig:
     # 0 takes the core's empty_close_ticks (0.2 s at 30 Hz, the sim's instant pinch); a hand
     # closing at the Franka Hand's 0.1 m/s takes about 0.4 s from open (the cell gives it 1 s)
     empty_close_s: float = 0.0
+    # the box the grasp point stays in (table frame, m; the IK cuts any velocity that leaves
+    # it): a cell's table and what stands on it (default: the bench's table)
+    workspace_lo: tuple[float, float, float] = Workspace().lo
+    workspace_hi: tuple[float, float, float] = Workspace().hi
 
 
 class ControllerNode(Node):
@@ -109,11 +114,15 @@ class ControllerNode(Node):
             rate_hz=float(cfg.rate_hz), max_input_age_s=float(cfg.max_input_age_s),
             open_loop=bool(cfg.open_loop), planner=PlannerConfig(max_folds=int(cfg.max_folds)),
             robot_base=panda.base_pose_setting(str(cfg.robot_base)),
+            workspace=Workspace(tuple(cfg.workspace_lo), tuple(cfg.workspace_hi)),
             **({"empty_close_ticks": max(1, round(float(cfg.empty_close_s) * float(cfg.rate_hz)))}
                if cfg.empty_close_s > 0 else {})))
         if cfg.robot_base:
             self.get_logger().info(f"the arm's base at {self.core.cfg.robot_base.describe()} "
                                    f"({cfg.robot_base})")
+        if self.core.cfg.workspace != Workspace():
+            self.get_logger().info(f"the grasp point's workspace "
+                                   f"{self.core.cfg.workspace.describe()}")
         self.finished = Future()
         self._done_at_s: float | None = None
         self._holding_node = False  # the last action held a node: a Jacobian is due

@@ -6,6 +6,9 @@
 # run on footage.
 #   topofold launch cell -p camera_bridge.source:=/dev/video0 -p '*.calibration:=camera.yaml' \
 #       -p controller.robot_base:=robot.yaml                 # topofold calibrate (README)
+#       -p 'controller.workspace_lo:=[-0.4, -0.3, 0.0]' -p 'controller.workspace_hi:=[0.4, 0.4, 0.4]'
+#                                                            # the grasp point's box on your table
+#   topofold control pause | resume | stop                   # the operator
 #   topofold launch cell --with mock_arm -p camera_bridge.source:=runs/footage/ \
 #       -p '*.calibration:=ros_ws/config/sim_camera.yaml' -p camera_bridge.loop:=true
 #   topofold topic echo /topofold/fold_status --field stage

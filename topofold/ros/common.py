@@ -262,14 +262,22 @@ def declare_config(node: Node, config_type: type) -> Any:
     from dataclasses import fields
 
     from rcl_interfaces.msg import ParameterDescriptor
+    from rclpy.exceptions import InvalidParameterTypeException
 
     defaults = config_type()
     name = node.get_name()
     for f in fields(config_type):
-        node.declare_parameter(f.name, getattr(defaults, f.name), ParameterDescriptor(
-            description=(f"{config_type.__name__}.{f.name}, read at startup: relaunch with "
-                         f"-p {name}.{f.name}:=VALUE to change it"),
-            read_only=True))
+        try:
+            node.declare_parameter(f.name, getattr(defaults, f.name), ParameterDescriptor(
+                description=(f"{config_type.__name__}.{f.name}, read at startup: relaunch "
+                             f"with -p {name}.{f.name}:=VALUE to change it"),
+                read_only=True))
+        except InvalidParameterTypeException as err:
+            default = getattr(defaults, f.name)
+            raise TopofoldError(
+                f"parameter {name}.{f.name}: {err.args[0] if err.args else err}; give it as "
+                f"its default is written ({default!r}: a float with a decimal point, as 30.0, "
+                f"and a list of floats as [0.0, -0.3, 0.0])") from None
     return config_type(**{f.name: node.get_parameter(f.name).value
                           for f in fields(config_type)})
 
