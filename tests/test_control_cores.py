@@ -645,6 +645,24 @@ def test_watchdog_brakes_within_one_tick_of_stale_input() -> None:
     assert "watchdog" not in out.status.message and out.status.message.startswith("fold 1")
 
 
+def test_stale_joint_states_hold_the_arm_in_every_stage() -> None:
+    """The arm's driver went quiet: a q older than max_input_age_s brakes, even at home
+    (extract) where the graph's watchdog does not look; a fresh one moves on."""
+    ctrl = FoldController(ControllerConfig(settle_s=0.0))
+    q = np.array(panda.HOME_Q_RAD) + 0.2  # away from home: extract drives it back
+    qd = np.zeros(7)
+    out = ctrl.tick(ControllerInput(0.0, q, qd, False, _sleeve_graph(0)))
+    assert ctrl.stage == "extract" and np.abs(out.qd).max() > 0
+    qd = out.qd
+    out = ctrl.tick(ControllerInput(DT, q, qd, False, _sleeve_graph(int(DT * 1e9)),
+                                    q_age_s=0.5))
+    assert out.status.control_mode == "hold"
+    assert out.status.message.startswith("watchdog: joint states 0.50 s old")
+    assert np.all(np.abs(out.qd) <= np.abs(qd) + 1e-12)  # braking, within the limits
+    out = ctrl.tick(ControllerInput(2 * DT, q, out.qd, False, _sleeve_graph(int(2 * DT * 1e9))))
+    assert out.status.control_mode != "hold" and "watchdog" not in out.status.message
+
+
 def test_the_operator_pauses_resumes_and_stops_a_fold() -> None:
     """Paused, the arm brakes to a standstill with fresh graphs coming and the stage clock
     stops; resumed, the fold goes on where it was; stopped, the run is done and no success."""

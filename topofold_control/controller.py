@@ -8,8 +8,9 @@ command, the action a_t for the dynamics model, and the fold status.
 Safety: during approach, lift and place a graph older than ``max_input_age_s`` (sim time), or a
 Jacobian that was arriving and went stale, puts the controller in ``hold``: the arm brakes as hard
 as its acceleration limits allow, the stage clock stops, and motion resumes when fresh data
-returns. A gripper found open while the plan holds cloth aborts the fold (the grasp was lost);
-the controller leaves and plans again from the next graph.
+returns. A joint state older than that (the arm's driver went quiet) holds in every stage. A
+gripper found open while the plan holds cloth aborts the fold (the grasp was lost); the
+controller leaves and plans again from the next graph.
 
 The operator (``pause``, ``resume``, ``stop``; the controller node's services): paused, every tick
 brakes as the watchdog's hold does, the gripper keeps what it holds and the stage clock stops,
@@ -149,6 +150,9 @@ class ControllerInput:
     gripper_closed: bool
     graph: TopoGraph | None
     jacobian: DeformationJacobian | None = None
+    # how old the joint state q is (s of the controller's clock since it arrived): a state older
+    # than max_input_age_s brakes and holds in every stage (the arm's driver went quiet)
+    q_age_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -306,8 +310,11 @@ class FoldController:
         if self.paused is not None or self.stopped:
             if self.paused is not None:
                 self.message = f"{PAUSED_PREFIX}: {self.paused}"
+        elif inp.q_age_s > self.cfg.max_input_age_s:
+            self.message = (f"{WATCHDOG_PREFIX}joint states {inp.q_age_s:.2f} s old (over "
+                            f"max_input_age_s): holding")
         elif stage in ("approach", "lift", "place") and not fresh_graph:
-            self.message = "watchdog: graph older than max_input_age_s (or none): holding"
+            self.message = f"{WATCHDOG_PREFIX}graph older than max_input_age_s (or none): holding"
         elif stage == "extract":
             joint_target = self._extract(inp, q)
         elif stage == "approach":

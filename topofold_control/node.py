@@ -127,6 +127,7 @@ class ControllerNode(Node):
         self._done_at_s: float | None = None
         self._holding_node = False  # the last action held a node: a Jacobian is due
         self._q: np.ndarray | None = None
+        self._q_at_ns = 0  # when the last joint state arrived (this node's clock)
         self._qd = np.zeros(panda.NUM_JOINTS)
         self._gripper_closed = False
         self._graph: TopoGraph | None = None
@@ -173,6 +174,7 @@ class ControllerNode(Node):
         except KeyError as err:
             self._drop("joint_states", f"joint state without {err}")
             return
+        self._q_at_ns = self.get_clock().now().nanoseconds
         fingers = [pos[n] for n in FINGER_NAMES if n in pos]
         if fingers:
             self._gripper_closed = float(np.mean(fingers)) < panda.FINGER_OPEN_M / 2
@@ -297,7 +299,8 @@ class ControllerNode(Node):
         t0 = time.perf_counter()
         out = self.core.tick(ControllerInput(now_s=now, q=self._q, qd=self._qd,
                                              gripper_closed=self._gripper_closed,
-                                             graph=self._graph, jacobian=self._jacobian))
+                                             graph=self._graph, jacobian=self._jacobian,
+                                             q_age_s=max(0.0, (now_ns - self._q_at_ns) * 1e-9)))
         self.tick_ms.append((time.perf_counter() - t0) * 1e3)
         self._counts["ticks"] += 1
         self._qd = out.qd  # what was commanded is the reference for the next limits
