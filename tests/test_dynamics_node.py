@@ -103,6 +103,8 @@ def test_dynamics_node_answers_every_frame_and_drops_bad_input(ros_env) -> None:
         assert spin_until(node, lambda: len(got["graph"]) >= count + 4, 10), \
             "the held tracks were not taken after their graph"
         assert [x.stamp_ns for x in got["graph"][count:count + 4]] == want
+        assert spin_until(node, lambda: int(diags[-1]["held_tracks_taken"]) >= 3, 15), \
+            diags[-1:]
         # Malformed and inconsistent inputs: dropped and counted, and the node lives on.
         for k in range(6):
             pubs["/topofold/tracks"].publish(String(data="not json" if k % 2 else encode(

@@ -11,7 +11,8 @@ and non-finite model outputs are dropped with a logged reason and counted in ``/
 A frame with the last frame's stamp (the sim publishes a waiting frame again)
 is skipped, unless it brings a new topology. Tracks of a graph seq newer than the current one
 (free-running, the tracker's tracks of a re-extraction can come before it) are held until that
-graph comes (``pipeline.EarlyTracks``; counted as ``held_tracks``).
+graph comes (``pipeline.EarlyTracks``; counted as ``held_tracks``, and ``held_tracks_taken``
+once their graph came).
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ class DynamicsNode(Node):
 
         self.core = DynamicsPipeline(*load_models(cfg.weights_dir, cfg.use_feedback))
         self._counts = {"frames": 0, "dropped_inputs": 0, "dropped_outputs": 0,
-                         "held_tracks": 0}
+                         "held_tracks": 0, "held_tracks_taken": 0}
         self._early = EarlyTracks()
         self._last_reason = ""
         self._last_frame_ns: int | None = None
@@ -131,6 +132,7 @@ class DynamicsNode(Node):
                        f"graph seq {graph.seq}")
         for tracks in ready:
             if not self._seen(tracks.stamp_ns):
+                self._counts["held_tracks_taken"] += 1
                 self._frame(tracks, tracks.stamp_ns)
 
     def _seen(self, stamp_ns: int) -> bool:
