@@ -304,6 +304,7 @@ def test_a_node_given_a_base_file_it_cannot_read_says_so(ros_env, tmp_path: Path
 @pytest.mark.parametrize(("override", "says"), [
     ("workspace_hi:=[-0.6, 0.4, 0.3]", "every lo below its hi"),  # x: hi under lo
     ("rate_hz:=30", "a float with a decimal point"),  # an integer for a float
+    ("home_q:=[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]", "inside the Panda's limits"),  # joint 4
 ])
 def test_a_controller_given_a_setting_it_cannot_take_says_why(ros_env, override: str,
                                                               says: str) -> None:
@@ -311,6 +312,20 @@ def test_a_controller_given_a_setting_it_cannot_take_says_why(ros_env, override:
                           override], env=ros_env, capture_output=True, text=True, timeout=60)
     assert run.returncode == 2, run.stderr
     assert says in run.stderr and "Traceback" not in run.stderr
+
+
+def test_the_home_pose_is_a_setting_the_controller_goes_to() -> None:
+    from topofold_control.controller import ControllerConfig, ControllerInput, FoldController
+    from topofold_sim import panda as sim_panda
+
+    home = np.array(sim_panda.HOME_Q_RAD) + np.array([0.3, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0])
+    ctrl = FoldController(ControllerConfig(home_q=tuple(home)))
+    q = np.array(sim_panda.HOME_Q_RAD)
+    qd = np.zeros(7)
+    for k in range(150):  # extract: to its home first, within the limits
+        out = ctrl.tick(ControllerInput(k / 30, q, qd, False, None))
+        q, qd = q + out.qd / 30, out.qd
+    assert np.abs(q - home).max() < 0.02 and ctrl.stage == "extract"
 
 
 def test_the_workspace_is_a_setting_the_ik_keeps() -> None:

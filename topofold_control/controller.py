@@ -34,6 +34,7 @@ import numpy as np
 
 from msgs_json import DeformationJacobian, FoldStatus, RobotAction, TopoGraph
 from msgs_json.types import ControlMode, FoldKind, FoldStage
+from topofold.errors import TopofoldError
 from topofold_control.arm import POSTURE_Q_RAD, DiffIK, IKConfig, PandaModel, Workspace
 from topofold_control.law import LawConfig, jacobian_velocity
 from topofold_control.planner import (
@@ -132,11 +133,24 @@ class ControllerConfig:
     robot_base: panda.BasePose = field(default_factory=panda.BasePose)
     # the box the grasp point stays in (table frame): the IK cuts any velocity that leaves it
     workspace: Workspace = field(default_factory=Workspace)
+    # where the arm waits between folds, out of the camera's view (7 joint angles, rad; a
+    # cell's own where its camera or mount differs from the bench's)
+    home_q: tuple[float, ...] = panda.HOME_Q_RAD
 
     def __post_init__(self) -> None:
         if self.place_path not in PLACE_PATHS:
             raise ValueError(f"ControllerConfig.place_path = {self.place_path!r}: use one of "
                              f"{PLACE_PATHS}")
+        home = np.asarray(self.home_q, dtype=float)
+        margin = IKConfig().position_margin_rad
+        if home.shape != (panda.NUM_JOINTS,) or not np.isfinite(home).all() or \
+                np.any(home < panda.Q_MIN_RAD + margin) or \
+                np.any(home > panda.Q_MAX_RAD - margin):
+            limits = ", ".join(f"[{a:.3f}, {b:.3f}]"
+                               for a, b in zip(panda.Q_MIN_RAD, panda.Q_MAX_RAD, strict=True))
+            raise TopofoldError(
+                f"home_q {tuple(self.home_q)}: give {panda.NUM_JOINTS} joint angles (rad), "
+                f"each at least {margin} rad inside the Panda's limits {limits}")
         if not 0.0 < self.lift_top_deg <= 180.0:
             raise ValueError(f"ControllerConfig.lift_top_deg = {self.lift_top_deg}: the lift "
                              "arc must end in (0, 180] degrees round the crease")
@@ -202,7 +216,7 @@ class FoldController:
                                IKConfig(workspace=self.cfg.workspace))
         self.dt = 1.0 / self.cfg.rate_hz
         self.base_xy = self.ik.model.base.translation[:2].copy()  # the planner's reach
-        self.home = np.asarray(panda.HOME_Q_RAD, dtype=float)
+        self.home = np.asarray(self.cfg.home_q, dtype=float)
         self.stage: FoldStage = "extract"
         self.plan: FoldPlan | None = None
         self.traj: FoldTrajectory | None = None

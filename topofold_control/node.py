@@ -102,6 +102,9 @@ class ControllerNodeConfig:
     # it): a cell's table and what stands on it (default: the bench's table)
     workspace_lo: tuple[float, float, float] = Workspace().lo
     workspace_hi: tuple[float, float, float] = Workspace().hi
+    # where the arm waits between folds, out of the camera's view (7 rad; default the
+    # bench's, topofold_sim.panda.HOME_Q_RAD)
+    home_q: tuple[float, ...] = panda.HOME_Q_RAD
 
 
 class ControllerNode(Node):
@@ -115,11 +118,15 @@ class ControllerNode(Node):
             open_loop=bool(cfg.open_loop), planner=PlannerConfig(max_folds=int(cfg.max_folds)),
             robot_base=panda.base_pose_setting(str(cfg.robot_base)),
             workspace=Workspace(tuple(cfg.workspace_lo), tuple(cfg.workspace_hi)),
+            home_q=tuple(float(v) for v in cfg.home_q),
             **({"empty_close_ticks": max(1, round(float(cfg.empty_close_s) * float(cfg.rate_hz)))}
                if cfg.empty_close_s > 0 else {})))
         if cfg.robot_base:
             self.get_logger().info(f"the arm's base at {self.core.cfg.robot_base.describe()} "
                                    f"({cfg.robot_base})")
+        if tuple(self.core.cfg.home_q) != tuple(panda.HOME_Q_RAD):
+            self.get_logger().info("home at q = [" + ", ".join(
+                f"{v:.3f}" for v in self.core.cfg.home_q) + "] rad")
         if self.core.cfg.workspace != Workspace():
             self.get_logger().info(f"the grasp point's workspace "
                                    f"{self.core.cfg.workspace.describe()}")
