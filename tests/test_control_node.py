@@ -1,7 +1,8 @@
 """The controller node over DDS with the sim in lockstep: it holds its first tick until the
 awaited subscriber (as a run's bag recorder) has subscribed, answers every frame, reaches the
 lift of its first fold from the ground-truth graph, every command it sends keeps the Panda's
-limits, and malformed graphs and Jacobians are dropped and counted."""
+limits, malformed graphs and Jacobians are dropped and counted, and Ctrl-C brakes the arm to
+rest within its limits."""
 
 from __future__ import annotations
 
@@ -106,12 +107,27 @@ def test_controller_folds_from_truth_in_lockstep(ros_env) -> None:
         for _, q in joints:
             assert np.all(q >= panda.Q_MIN_RAD - 1e-9) and np.all(q <= panda.Q_MAX_RAD + 1e-9)
         assert launch.poll() is None, "a node died"
+        # Ctrl-C in the lift, the arm moving: the controller brakes it to rest within the
+        # acceleration limits before it exits (a velocity controller holds its last command).
+        import os
+        import signal
+
+        moving = len(commands)
+        assert np.abs(commands[-1]).max() > 1e-3, "the arm was not moving"
+        os.killpg(launch.pid, signal.SIGINT)
+        assert spin_until(node, lambda: len(commands) > moving
+                          and np.abs(commands[-1]).max() == 0.0, 20), \
+            "no command to rest after Ctrl-C"
+        steps = np.abs(np.diff(np.array(commands[moving - 1:]), axis=0))
+        assert np.all(steps <= panda.QDD_MAX_RAD_S2 / 30 + 1e-9), steps.max(axis=0)
+        assert launch.wait(timeout=30) is not None
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
         from topofold.ros.common import stop_process_group
 
-        stop_process_group(launch, timeout_s=20)
+        if launch.poll() is None:
+            stop_process_group(launch, timeout_s=20)
 
 
 def test_the_servo_timer_ticks_at_30_hz_of_wall_time_with_the_latest_inputs(ros_env) -> None:

@@ -327,6 +327,26 @@ class ControllerNode(Node):
                 self.get_logger().info(f"fold done ({out.status.message}): exiting")
                 self.finished.set_result(True)
 
+    def brake_to_rest(self, limit_s: float = 2.0) -> int:
+        """Stopped by a signal (Ctrl-C, the launcher's shutdown): command the arm to rest
+        within its acceleration limits, on wall time, then zeros. A velocity controller holds
+        its last command, so a node that just exited would leave the arm moving. Returns the
+        ticks it took; the gripper is left as it is."""
+        if self._q is None:
+            return 0
+        dt = 1.0 / float(self.cfg.rate_hz)
+        q, qd = self._q.copy(), np.asarray(self._qd, dtype=float)
+        ticks = 0
+        while np.abs(qd).max() > 0.0 and ticks < limit_s / dt:
+            qd = self.core.ik.joint_command(q, qd, np.zeros(panda.NUM_JOINTS), dt)
+            q = q + qd * dt  # the state it will be in (no spinning here)
+            self._cmd_pub.publish(Float64MultiArray(data=[float(x) for x in qd]))
+            ticks += 1
+            time.sleep(dt)
+        self._cmd_pub.publish(Float64MultiArray(data=[0.0] * panda.NUM_JOINTS))
+        self.get_logger().info(f"interrupted: the arm braked to rest in {ticks} ticks")
+        return ticks
+
     # --- outputs --------------------------------------------------------------------------
     def _publish(self, out: ControllerOutput) -> None:
         # action and status first: the dynamics node needs them before the next frame
@@ -390,7 +410,8 @@ def markers(out: ControllerOutput, graph: TopoGraph | None, stamp) -> MarkerArra
 
 
 def main(args: list[str] | None = None) -> None:
-    run_node(ControllerNode, args, finished=lambda node: node.finished)
+    run_node(ControllerNode, args, finished=lambda node: node.finished,
+             on_interrupt=lambda node: node.brake_to_rest())
 
 
 if __name__ == "__main__":

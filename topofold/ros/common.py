@@ -332,13 +332,29 @@ def _quiet_half_built_futures(unraisable) -> None:
     sys.__unraisablehook__(unraisable)
 
 
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
 def run_node(make_node: Callable[[], Node], args: list[str] | None = None,
-             finished: Callable[[Node], Future] | None = None) -> None:
+             finished: Callable[[Node], Future] | None = None,
+             on_interrupt: Callable[[Node], None] | None = None) -> None:
     """The Jazzy ``main()`` idiom, once: init, build the node, spin (until ``finished(node)``
     completes when given), stop quietly on Ctrl-C or an external shutdown, destroy the node
     and ``rclpy.try_shutdown()``. A TopofoldError (a parameter the node cannot take) exits 2
-    with its message."""
-    rclpy.init(args=args)
+    with its message.
+
+    ``on_interrupt(node)`` runs on Ctrl-C or SIGTERM while the node can still publish (the
+    controller brakes the arm to rest): rclpy's own signal handlers, which shut the context
+    down at once, are then not installed, and both signals raise KeyboardInterrupt."""
+    from rclpy.signals import SignalHandlerOptions
+
+    if on_interrupt is None:
+        rclpy.init(args=args)
+    else:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+        signal.signal(signal.SIGINT, _interrupt)
+        signal.signal(signal.SIGTERM, _interrupt)
     sys.unraisablehook = _quiet_half_built_futures
     node = None
     try:
@@ -347,7 +363,13 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None,
             rclpy.spin(node)
         else:
             rclpy.spin_until_future_complete(node, finished(node))
-    except (KeyboardInterrupt, ExternalShutdownException):
+    except KeyboardInterrupt:
+        if on_interrupt is not None and node is not None and rclpy.ok():
+            try:
+                on_interrupt(node)
+            except KeyboardInterrupt:  # a second Ctrl-C: stop now
+                pass
+    except ExternalShutdownException:
         pass
     except TopofoldError as err:  # a setting the node cannot take: said, without a traceback
         print(f"{getattr(make_node, '__name__', 'node')}: error: {err}", file=sys.stderr,
