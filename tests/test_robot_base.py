@@ -377,3 +377,37 @@ def test_calibrate_check_draws_the_arm_by_its_kinematics(tmp_path: Path, capsys)
     assert main(["calibrate", "check", str(image), "--calibration", camera, "--joints",
                  "1,2,3"]) == 1
     assert "the Panda has 7" in capsys.readouterr().err
+
+
+def test_doctor_checks_that_the_camera_the_workspace_and_the_arm_fit(tmp_path: Path,
+                                                                     capsys) -> None:
+    from topofold.ros import doctor
+    from topofold_control.arm import POSTURE_Q_RAD
+    from topofold_control.cell_layout import cell_layout
+    from topofold_perception.types import CameraModel
+    from topofold_sim.camera import CameraConfig
+
+    calib = Path("ros_ws/config/sim_camera.yaml")
+    base = tmp_path / "robot.yaml"
+    base.write_text(yaml.safe_dump(MOVED.to_yaml_doc()))
+    check = doctor.check_cell(calib, base)
+    assert check.status == doctor.OK, check
+    assert "at home 0 of" in check.detail and "the arm reaches" in check.detail
+    # over the table, the posture the approach starts from hides part of the image
+    check = doctor.check_cell(calib, base, tuple(POSTURE_Q_RAD))
+    assert check.status == doctor.WARN and "home_q" in check.fix
+    far = tmp_path / "far.yaml"  # the arm a metre and a half off the table's edge
+    far.write_text(yaml.safe_dump(panda.BasePose(xyz_m=(0.0, -2.0, 0.0),
+                                                 rpy_rad=(0.0, 0.0, math.pi / 2)).to_yaml_doc()))
+    check = doctor.check_cell(calib, far)
+    assert check.status == doctor.WARN and "reaches little" in check.fix
+    cam = CameraModel.from_sim(CameraConfig())
+    elsewhere = CameraModel(cam.width, cam.height, cam.K, cam.R_cam_table,
+                            cam.t_cam_table + cam.R_cam_table @ np.array([5.0, 0.0, 0.0]))
+    assert cell_layout(elsewhere).seen_area_m2 == 0.0  # (doctor: FAIL, frames not shared)
+    capsys.readouterr()
+    assert topofold_main(["doctor", "--skip", *doctor.CHECKS, "--robot-base", str(base),
+                          "--calibration", str(calib), "--home-q",
+                          ",".join(str(v) for v in POSTURE_Q_RAD)]) == 0
+    out = capsys.readouterr().out
+    assert f"{doctor.WARN:>4}  cell" in out

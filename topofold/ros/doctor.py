@@ -54,7 +54,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--calibration", type=Path, default=None,
                         help="also check a real camera's calibration YAML (topofold calibrate)")
     parser.add_argument("--robot-base", type=Path, default=None, metavar="FILE",
-                        help="also check a robot_base YAML (topofold calibrate robot)")
+                        help="also check a robot_base YAML (topofold calibrate robot); with "
+                             "--calibration, also that the camera, the workspace and the arm "
+                             "fit together (cell)")
+    parser.add_argument("--home-q", default=None, metavar="Q1,...,Q7",
+                        help="with --calibration and --robot-base: the controller's home_q to "
+                             "check out of view (default the bench's)")
     parser.add_argument("--camera", default=None, metavar="SOURCE",
                         help="also read a frame from this camera: /dev/videoN, a video or an "
                              "image folder (with --calibration: at its size)")
@@ -347,6 +352,58 @@ def check_robot_base(path: Path) -> Check:
     return Check("robot_base", OK, detail)
 
 
+def _home_q(text: str | None) -> tuple[float, ...] | None:
+    if text is None:
+        return None
+    try:
+        q = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        q = ()
+    if len(q) != 7:
+        from topofold.errors import TopofoldError
+
+        raise TopofoldError(f"--home-q {text!r}: give 7 joint angles in rad, comma-separated")
+    return q
+
+
+CELL_REACH_WARN = 0.5  # of the seen workspace, the least share the arm should reach
+
+
+def check_cell(calibration_path: Path, base_path: Path, home_q: tuple[float, ...] | None = None
+               ) -> Check:
+    """The camera, the workspace box and the arm fit together (``cell_layout``): the camera
+    sees the workspace's table, the arm reaches most of what is seen, and at home the arm is
+    out of the image."""
+    from topofold_control.cell_layout import cell_layout
+    from topofold_perception.bridge import BridgeError, load_calibration
+    from topofold_sim import panda
+    from topofold_sim.errors import SimError
+
+    try:
+        calibration = load_calibration(calibration_path)
+        base = panda.load_base_pose(base_path)
+    except (BridgeError, SimError) as err:
+        return Check("cell", FAIL, str(err), "fix the calibration and robot_base checks first")
+    if calibration.R_cam_table is None:
+        return Check("cell", FAIL, "the calibration has no table pose",
+                     f"topofold calibrate table IMAGE --calibration {calibration_path}")
+    layout = cell_layout(calibration.camera_model(), base,
+                         home_q=home_q if home_q is not None else panda.HOME_Q_RAD)
+    detail = layout.describe()
+    if layout.seen_area_m2 <= 0:
+        return Check("cell", FAIL, detail, "the camera sees none of the workspace: do the "
+                                           "calibration and the robot base share the table "
+                                           "frame (the same board origin)?")
+    if layout.home_in_view:
+        return Check("cell", WARN, detail, "at home the arm hides part of the image: give the "
+                                           "controller a home out of view (-p "
+                                           "'controller.home_q:=[...]')")
+    if layout.reachable_share < CELL_REACH_WARN:
+        return Check("cell", WARN, detail, "the arm reaches little of what the camera sees: "
+                                           "move the garment area, the arm or the camera")
+    return Check("cell", OK, detail)
+
+
 def check_camera(source: str, calibration_path: Path | None,
                  timeout_s: float = CAMERA_TIMEOUT_S) -> Check:
     """A frame from ``source`` within ``timeout_s``, of the calibration's size if given."""
@@ -426,6 +483,9 @@ def run(args: argparse.Namespace) -> int:
         extra["camera"] = lambda: check_camera(args.camera, args.calibration)
     if getattr(args, "robot_base", None) is not None:
         extra["robot_base"] = lambda: check_robot_base(args.robot_base)
+    if args.calibration is not None and getattr(args, "robot_base", None) is not None:
+        extra["cell"] = lambda: check_cell(args.calibration, args.robot_base,
+                                           _home_q(getattr(args, "home_q", None)))
     if not names and not extra:
         from topofold.errors import TopofoldError
 
