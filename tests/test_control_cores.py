@@ -645,6 +645,20 @@ def test_watchdog_brakes_within_one_tick_of_stale_input() -> None:
     assert "watchdog" not in out.status.message and out.status.message.startswith("fold 1")
 
 
+def test_braking_to_rest_takes_the_ticks_the_acceleration_limits_need() -> None:
+    """What the controller node sends on Ctrl-C: from 1 rad/s on every joint, several ticks
+    of deceleration within the limits, then zeros."""
+    ik = DiffIK()
+    q, qd = np.array(panda.HOME_Q_RAD), np.full(7, 1.0)
+    commands = ik.brake_to_rest(q, qd, DT, 60)
+    assert len(commands) > 3 and np.abs(commands[-1]).max() == 0.0
+    steps = np.abs(np.diff(np.array([qd, *commands]), axis=0))
+    assert np.all(steps <= panda.QDD_MAX_RAD_S2 * DT + 1e-9)
+    assert np.all(np.abs(np.array(commands)) <= np.abs(qd) + 1e-12)  # slowing only
+    assert len(ik.brake_to_rest(q, qd, DT, 2)) == 3  # bounded, then zeros
+    assert len(ik.brake_to_rest(q, np.zeros(7), DT, 60)) == 1  # at rest: zeros only
+
+
 def test_stale_joint_states_hold_the_arm_in_every_stage() -> None:
     """The arm's driver went quiet: a q older than max_input_age_s brakes, even at home
     (extract) where the graph's watchdog does not look; a fresh one moves on."""

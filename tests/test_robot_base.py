@@ -411,3 +411,6 @@ def test_doctor_checks_that_the_camera_the_workspace_and_the_arm_fit(tmp_path: P
                           ",".join(str(v) for v in POSTURE_Q_RAD)]) == 0
     out = capsys.readouterr().out
     assert f"{doctor.WARN:>4}  cell" in out
+    assert topofold_main(["doctor", "--skip", *doctor.CHECKS, "--robot-base", str(base),
+                          "--calibration", str(calib), "--home-q", "0,0,0,0,0,0"]) == 1
+    assert "--home-q: 6 angles given, the Panda has 7" in capsys.readouterr().err

@@ -195,6 +195,19 @@ class DiffIK:
         """A joint-space move (e.g. to home), through the same limits."""
         return self.limit(np.asarray(q, float), qd_prev, np.asarray(qd_wanted, float), dt)[0]
 
+    def brake_to_rest(self, q: np.ndarray, qd: np.ndarray, dt: float, max_ticks: int
+                      ) -> list[np.ndarray]:
+        """The joint velocities, one per tick of ``dt``, that bring the arm from ``qd`` to
+        rest within its limits (at most ``max_ticks`` of them), then zeros."""
+        q, qd = np.asarray(q, dtype=float).copy(), np.asarray(qd, dtype=float)
+        out: list[np.ndarray] = []
+        while np.abs(qd).max() > 0.0 and len(out) < max_ticks:
+            qd = self.joint_command(q, qd, np.zeros(panda.NUM_JOINTS), dt)
+            q = q + qd * dt  # the state it will be in
+            out.append(qd)
+        out.append(np.zeros(panda.NUM_JOINTS))
+        return out
+
     def _singularity_scale(self, cond: float) -> float:
         lo, hi = self.cfg.singular_slow_down, self.cfg.singular_stop
         if not math.isfinite(cond) or cond >= hi:

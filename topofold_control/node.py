@@ -329,21 +329,18 @@ class ControllerNode(Node):
 
     def brake_to_rest(self, limit_s: float = 2.0) -> int:
         """Stopped by a signal (Ctrl-C, the launcher's shutdown): command the arm to rest
-        within its acceleration limits, on wall time, then zeros. A velocity controller holds
-        its last command, so a node that just exited would leave the arm moving. Returns the
-        ticks it took; the gripper is left as it is."""
+        within its acceleration limits, on wall time, then zeros (``DiffIK.brake_to_rest``).
+        A velocity controller holds its last command, so a node that just exited would leave
+        the arm moving. Returns the ticks it took; the gripper is left as it is."""
         if self._q is None:
             return 0
         dt = 1.0 / float(self.cfg.rate_hz)
-        q, qd = self._q.copy(), np.asarray(self._qd, dtype=float)
-        ticks = 0
-        while np.abs(qd).max() > 0.0 and ticks < limit_s / dt:
-            qd = self.core.ik.joint_command(q, qd, np.zeros(panda.NUM_JOINTS), dt)
-            q = q + qd * dt  # the state it will be in (no spinning here)
+        commands = self.core.ik.brake_to_rest(self._q, self._qd, dt, int(limit_s / dt))
+        for k, qd in enumerate(commands):
+            if k:
+                time.sleep(dt)
             self._cmd_pub.publish(Float64MultiArray(data=[float(x) for x in qd]))
-            ticks += 1
-            time.sleep(dt)
-        self._cmd_pub.publish(Float64MultiArray(data=[0.0] * panda.NUM_JOINTS))
+        ticks = len(commands) - 1
         self.get_logger().info(f"interrupted: the arm braked to rest in {ticks} ticks")
         return ticks
 

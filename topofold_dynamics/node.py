@@ -76,8 +76,8 @@ class DynamicsNode(Node):
             return self._drop(f"a {type(value).__name__} where a {kind.__name__} belongs")
         return value
 
-    def _drop(self, reason: str, counter: str = "dropped_inputs") -> None:
-        self._counts[counter] += 1
+    def _drop(self, reason: str, counter: str = "dropped_inputs", count: int = 1) -> None:
+        self._counts[counter] += count
         self._last_reason = reason
         self.get_logger().warning(f"dropped {reason}", throttle_duration_sec=1.0)
         return None
@@ -127,9 +127,8 @@ class DynamicsNode(Node):
         """The held tracks of ``graph``, now that it is in, as frames in their order."""
         ready, gone = self._early.release(graph.seq, graph.stamp_ns)
         if gone:
-            self._counts["dropped_inputs"] += gone - 1
             self._drop(f"{gone} held tracks of graphs that never came or of frames before "
-                       f"graph seq {graph.seq}")
+                       f"graph seq {graph.seq}", count=gone)
         for tracks in ready:
             if not self._seen(tracks.stamp_ns):
                 self._counts["held_tracks_taken"] += 1

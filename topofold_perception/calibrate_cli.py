@@ -495,14 +495,7 @@ def _skeleton(args: argparse.Namespace) -> np.ndarray | None:
         with joint_state_reader("/joint_states", "topofold_calibrate_check") as reader:
             q, _ = _read_joints(reader, 1, 5.0)
     else:
-        try:
-            q = np.array([float(v) for v in args.joints.split(",")])
-        except ValueError as err:
-            raise CalibrationError(f"--joints {args.joints!r}: expected 7 angles (rad) or "
-                                   f"'ros'") from err
-        if q.shape != (panda.NUM_JOINTS,):
-            raise CalibrationError(f"--joints: {q.size} angles given, the Panda has "
-                                   f"{panda.NUM_JOINTS}")
+        q = panda.parse_joint_angles(args.joints, "--joints (or 'ros')")
     from topofold_control.arm import PandaModel
 
     return PandaModel(_robot_base(args)).skeleton(q)

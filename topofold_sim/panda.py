@@ -102,6 +102,19 @@ def load_base_pose(path: str | Path) -> BasePose:
     return load_base_entry(path)[0]
 
 
+def parse_joint_angles(text: str, option: str) -> np.ndarray:
+    """Seven comma-separated joint angles (rad) as given to ``option``; a SimError says what
+    was wrong."""
+    try:
+        q = np.array([float(v) for v in text.split(",")])
+    except ValueError as err:
+        raise SimError(f"{option} {text!r}: expected {NUM_JOINTS} comma-separated angles "
+                       f"(rad)") from err
+    if q.shape != (NUM_JOINTS,):
+        raise SimError(f"{option}: {q.size} angles given, the Panda has {NUM_JOINTS}")
+    return q
+
+
 def base_pose_setting(path: str) -> BasePose:
     """A node's or command's ``robot_base`` setting: a file, or "" for the bench's default."""
     return load_base_pose(path) if path else BasePose()

@@ -352,20 +352,6 @@ def check_robot_base(path: Path) -> Check:
     return Check("robot_base", OK, detail)
 
 
-def _home_q(text: str | None) -> tuple[float, ...] | None:
-    if text is None:
-        return None
-    try:
-        q = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        q = ()
-    if len(q) != 7:
-        from topofold.errors import TopofoldError
-
-        raise TopofoldError(f"--home-q {text!r}: give 7 joint angles in rad, comma-separated")
-    return q
-
-
 CELL_REACH_WARN = 0.5  # of the seen workspace, the least share the arm should reach
 
 
@@ -468,6 +454,13 @@ def run_checks(names: list[str], extra: dict[str, Callable[[], Check]] | None = 
     return out
 
 
+def _home_q(args: argparse.Namespace) -> tuple[float, ...] | None:
+    from topofold_sim import panda
+
+    text = getattr(args, "home_q", None)
+    return None if text is None else tuple(panda.parse_joint_angles(text, "--home-q"))
+
+
 def run(args: argparse.Namespace) -> int:
     unknown = [s for s in args.skip if s not in CHECKS]
     if unknown:
@@ -484,8 +477,8 @@ def run(args: argparse.Namespace) -> int:
     if getattr(args, "robot_base", None) is not None:
         extra["robot_base"] = lambda: check_robot_base(args.robot_base)
     if args.calibration is not None and getattr(args, "robot_base", None) is not None:
-        extra["cell"] = lambda: check_cell(args.calibration, args.robot_base,
-                                           _home_q(getattr(args, "home_q", None)))
+        home_q = _home_q(args)  # a bad --home-q is the command's error, not a check's
+        extra["cell"] = lambda: check_cell(args.calibration, args.robot_base, home_q)
     if not names and not extra:
         from topofold.errors import TopofoldError
 
