@@ -1002,3 +1002,43 @@ def test_the_preview_is_the_rest_of_the_stage_path_and_follows_a_refinement() ->
     ahead = [tau for tau in PREVIEW_TAUS if tau >= ctrl.tau] or [1.0]
     assert np.allclose(out.preview[-k:], ctrl.traj.lift(1.0)[:k])
     assert np.allclose(out.preview[:k], ctrl.traj.lift(ahead[0])[:k])
+
+
+def test_a_plan_in_the_background_holds_the_ticks_at_home_and_plans_the_same(monkeypatch
+                                                                             ) -> None:
+    """plan_in_background (a free-running servo): the tick that starts the plan returns at
+    once, holding the arm at home, and so does every tick while the plan runs; the plan is the
+    one the tick itself would have made."""
+    import dataclasses
+    import threading
+
+    import topofold_control.controller as controller_module
+
+    g = _golden_graph("seed19_before_fourth_fold")
+    g = dataclasses.replace(g, stamp_ns=int(2e9))
+    q = np.array(panda.HOME_Q_RAD)
+    cfg = ControllerConfig(settle_s=0.0)
+    inline = FoldController(cfg)
+    assert inline._extract(ControllerInput(2.0, q, np.zeros(7), False, g), q) is None
+    release = threading.Event()
+    real = controller_module.plan_next
+
+    def slow_plan_next(*args, **kwargs):
+        assert release.wait(30), "the test never let the plan finish"
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(controller_module, "plan_next", slow_plan_next)
+    ctrl = FoldController(dataclasses.replace(cfg, plan_in_background=True))
+    for k in range(3):  # the plan is running: each tick holds at home, at rest
+        out = ctrl.tick(ControllerInput(2.0 + k / 30, q, np.zeros(7), False, g))
+        assert ctrl.stage == "extract" and ctrl.plan is None
+        assert ctrl.message.startswith("planning the next fold from graph seq")
+        assert np.all(out.qd == 0)
+    release.set()
+    ctrl._planning[1].join(30)
+    ctrl.tick(ControllerInput(2.2, q, np.zeros(7), False, g))
+    assert ctrl.stage == "approach" and ctrl.plan is not None
+    assert (ctrl.plan.kind, ctrl.plan.grasp_node, ctrl.plan.feature_nodes) == \
+        (inline.plan.kind, inline.plan.grasp_node, inline.plan.feature_nodes)
+    assert np.array_equal(ctrl.plan.targets, inline.plan.targets)
+    assert len(ctrl.plan_s) == 1 and len(inline.plan_s) == 1

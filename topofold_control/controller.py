@@ -27,6 +27,8 @@ over it, the feature nodes on their targets), and the next fold is planned from 
 from __future__ import annotations
 
 import math
+import threading
+import time
 from dataclasses import dataclass, field, replace
 from typing import get_args
 
@@ -136,6 +138,11 @@ class ControllerConfig:
     # where the arm waits between folds, out of the camera's view (7 joint angles, rad; a
     # cell's own where its camera or mount differs from the bench's)
     home_q: tuple[float, ...] = panda.HOME_Q_RAD
+    # Plan the next fold in a worker thread while the ticks hold the arm at home (a
+    # free-running servo: a body fold's crease search takes 0.5-1.2 s of Python, and planned in
+    # the tick it stopped the 30 Hz commands that long: session 39's dry run). False: in the
+    # tick, so that in the sim's lockstep the plan is the same on every run and machine.
+    plan_in_background: bool = False
 
     def __post_init__(self) -> None:
         if self.place_path not in PLACE_PATHS:
@@ -258,6 +265,9 @@ class FoldController:
         # per released fold, each feature node's distance from its target (NaN: unseen)
         self.place_errors_m: list[np.ndarray] = []
         self.start_positions = np.zeros((0, 3))  # the plan's feature nodes when it started
+        # plan_in_background: the graph planned from and the worker's [plan or error] when done
+        self._planning: tuple[TopoGraph, threading.Thread, list] | None = None
+        self.plan_s: list[float] = []  # how long each plan_next took (s of wall time)
         self._finish_goal: np.ndarray | None = None  # the drag's end, once the place path ends
         self._finish_ticks = 0
         self._drag_ticks = 0  # ticks since the place path ended (the drag is bounded too)
@@ -375,19 +385,24 @@ class FoldController:
             return None
         if self.cfg.open_loop and self.belief is None:
             self.belief = g  # the only graph open loop ever plans from
-        try:
-            given_up = frozenset(n for n, k in self.sleeve_attempts.items()
-                                 if k >= self.cfg.max_sleeve_attempts)
-            if self.cfg.sleeves_from_first_graph:
-                if self.sleeves_out is None:
-                    self.sleeves_out = frozenset(
-                        p.kind for p in sleeve_plans(g, self.cfg.planner, self.base_xy))
-                given_up |= SLEEVE_KINDS - self.sleeves_out
-            plan = plan_next(g, self.cfg.planner, self.base_xy, self.folds_done,
-                             self.body_folded, given_up, tuple(self.unreached_xy))
-        except ValueError as exc:
-            self.message = f"no plan from this graph ({exc}); waiting for the next one"
+        if self.cfg.plan_in_background:
+            if self._planning is None:
+                worker = threading.Thread(target=self._plan_into, args=(g, box := []),
+                                          name="fold-planner", daemon=True)
+                self._planning = (g, worker, box)
+                worker.start()
+            g, worker, box = self._planning
+            if worker.is_alive():
+                self.message = f"planning the next fold from graph seq {g.seq}"
+                return self.home  # the arm holds there; the ticks go on
+            self._planning = None
+            result = box[0]
+        else:
+            result = self._plan_into(g, [])
+        if isinstance(result, ValueError):
+            self.message = f"no plan from this graph ({result}); waiting for the next one"
             return self.home
+        plan = result
         if plan is None:
             self.done = True
             self.stage = "done"
@@ -398,6 +413,26 @@ class FoldController:
             self.sleeve_attempts[plan.kind] = self.sleeve_attempts.get(plan.kind, 0) + 1
         self._start(plan, g)
         return None
+
+    def _plan_into(self, g: TopoGraph, box: list) -> FoldPlan | ValueError | None:
+        """plan_next from graph ``g``: the plan (None: nothing left to fold) or the
+        ValueError that said why there is none, appended to ``box`` and returned."""
+        t0 = time.perf_counter()
+        try:
+            given_up = frozenset(n for n, k in self.sleeve_attempts.items()
+                                 if k >= self.cfg.max_sleeve_attempts)
+            if self.cfg.sleeves_from_first_graph:
+                if self.sleeves_out is None:
+                    self.sleeves_out = frozenset(
+                        p.kind for p in sleeve_plans(g, self.cfg.planner, self.base_xy))
+                given_up |= SLEEVE_KINDS - self.sleeves_out
+            result = plan_next(g, self.cfg.planner, self.base_xy, self.folds_done,
+                               self.body_folded, given_up, tuple(self.unreached_xy))
+        except ValueError as exc:
+            result = exc
+        self.plan_s.append(time.perf_counter() - t0)
+        box.append(result)
+        return result
 
     def _start(self, plan: FoldPlan, graph: TopoGraph) -> None:
         pos = _positions(graph, plan)

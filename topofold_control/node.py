@@ -2,7 +2,8 @@
 
 Subscribes ``/joint_states``, the graph (``graph_topic``: ``/topofold/graph`` from the dynamics
 node, or ``/sim/garment_truth`` to fold from the sim's ground truth) and ``/topofold/jacobian``;
-publishes ``/velocity_controller/commands``, ``/gripper/command``, ``/topofold/action``,
+publishes ``command_topic`` (``/velocity_controller/commands``; the cell's, through the command
+guard: ``/topofold/velocity_commands``), ``/gripper/command``, ``/topofold/action``,
 ``/topofold/fold_status``, ``/topofold/markers`` and ``/diagnostics``.
 
 Timing: one control tick per 1/rate_hz of ROS time (``/clock`` under ``use_sim_time``). A tick
@@ -64,6 +65,9 @@ NO_GRAPH_WAIT_S = 0.5  # the most a tick waits while no graph has ever arrived
 @dataclass(frozen=True)
 class ControllerNodeConfig:
     graph_topic: str = "/topofold/graph"
+    # the joint velocities' topic: the arm's JointGroupVelocityController, or the command
+    # guard in front of it (topofold_control.nodes.command_guard; the cell profile)
+    command_topic: str = "/velocity_controller/commands"
     rate_hz: float = 30.0
     max_input_age_s: float = 0.2
     input_wait_s: float = 0.5
@@ -119,6 +123,7 @@ class ControllerNode(Node):
             robot_base=panda.base_pose_setting(str(cfg.robot_base)),
             workspace=Workspace(tuple(cfg.workspace_lo), tuple(cfg.workspace_hi)),
             home_q=tuple(float(v) for v in cfg.home_q),
+            plan_in_background=bool(cfg.tick_timer),
             **({"empty_close_ticks": max(1, round(float(cfg.empty_close_s) * float(cfg.rate_hz)))}
                if cfg.empty_close_s > 0 else {})))
         if cfg.robot_base:
@@ -148,8 +153,7 @@ class ControllerNode(Node):
         self.tick_ms: list[float] = []
 
         reliable = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
-        self._cmd_pub = self.create_publisher(Float64MultiArray,
-                                              "/velocity_controller/commands", 10)
+        self._cmd_pub = self.create_publisher(Float64MultiArray, str(cfg.command_topic), 10)
         self._grip_pub = self.create_publisher(Bool, "/gripper/command", 10)
         self._action_pub = self.create_publisher(String, "/topofold/action", reliable)
         self._status_pub = self.create_publisher(String, "/topofold/fold_status", reliable)
@@ -177,10 +181,19 @@ class ControllerNode(Node):
         vel = dict(zip(msg.name, msg.velocity, strict=False))
         try:
             self._q = np.array([pos[n] for n in panda.JOINT_NAMES], dtype=float)
-            self._qd = np.array([vel.get(n, 0.0) for n in panda.JOINT_NAMES], dtype=float)
+            qd = np.array([vel.get(n, 0.0) for n in panda.JOINT_NAMES], dtype=float)
         except KeyError as err:
             self._drop("joint_states", f"joint state without {err}")
             return
+        # The reference of the next command's acceleration limits. Free-running (a real
+        # arm), it is the last command: a driver's limits act on the command signal, and its
+        # measured velocity lags that by its own period and the network, so a reference
+        # taken from it let one command differ from the one before by up to twice the
+        # Panda's acceleration step (the command guard's clips in session 39's dry run). In
+        # the sim's lockstep each joint state answers the command before it: the measured
+        # velocity, as the in-process run takes it.
+        if not self.cfg.tick_timer:
+            self._qd = qd
         self._q_at_ns = self.get_clock().now().nanoseconds
         fingers = [pos[n] for n in FINGER_NAMES if n in pos]
         if fingers:
@@ -366,7 +379,10 @@ class ControllerNode(Node):
                           KeyValue(key="operator", value=operator),
                           KeyValue(key="mode", value=self.core.mode),
                           KeyValue(key="tick_ms_p99",
-                                   value=f"{np.percentile(ms, 99):.3f}" if ms else "n/a")]
+                                   value=f"{np.percentile(ms, 99):.3f}" if ms else "n/a"),
+                          KeyValue(key="tick_ms_max", value=f"{max(ms):.3f}" if ms else "n/a"),
+                          KeyValue(key="plan_ms_max", value=f"{max(self.core.plan_s) * 1e3:.1f}"
+                                   if self.core.plan_s else "n/a")]
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self.get_clock().now().to_msg()
         self._diag_pub.publish(msg)

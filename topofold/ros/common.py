@@ -5,6 +5,7 @@ Message types are named as in ``ros2 topic`` (``sensor_msgs/msg/Image``).
 
 from __future__ import annotations
 
+import gc
 import importlib
 import os
 import signal
@@ -359,6 +360,10 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None,
     node = None
     try:
         node = make_node()
+        # What the node built (modules, models, the kinematics) is never garbage: freezing it
+        # keeps the collector's full passes from walking it mid-spin (a 70-130 ms pause of the
+        # controller's servo in session 39's dry run of the cell).
+        gc.freeze()
         if finished is None:
             rclpy.spin(node)
         else:

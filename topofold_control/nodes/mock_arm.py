@@ -6,11 +6,12 @@ rad/s, as a JointGroupVelocityController takes them) into ``/joint_states`` at `
 wall time, within the Panda's datasheet position and velocity limits, and closes or opens its
 fingers on ``/gripper/command`` (Bool) at the Franka Hand's 0.1 m/s. It holds nothing: closed
 fingers read as holding, as the controller reads a real hand's grasp result. A command older
-than ``command_timeout_s`` stops the joints (the safe choice; a real driver's behaviour on
-lost commands is its own). It starts at ``q0`` (default the controller's home pose, out of
-the camera's view).
+than ``command_timeout_s`` stops the joints; 0 holds the last command for ever, as a
+JointGroupVelocityController does (the cell's dry run: the command guard is then what brakes a
+controller that died). It starts at ``q0`` (default the controller's home pose, out of the
+camera's view).
 
-Parameters: ``rate_hz`` (30), ``q0`` (7 rad), ``command_timeout_s`` (0.1).
+Parameters: ``rate_hz`` (30), ``q0`` (7 rad), ``command_timeout_s`` (0.1; 0: hold).
 """
 
 from __future__ import annotations
@@ -39,6 +40,9 @@ class MockArmConfig:
     def __post_init__(self) -> None:
         if not self.rate_hz > 0:
             raise TopofoldError(f"mock_arm: rate_hz must be > 0, got {self.rate_hz}")
+        if not self.command_timeout_s >= 0:
+            raise TopofoldError(f"mock_arm: command_timeout_s must be >= 0 (0: hold the last "
+                                f"command), got {self.command_timeout_s}")
         if len(self.q0) != panda.NUM_JOINTS:
             raise TopofoldError(f"mock_arm: q0 needs {panda.NUM_JOINTS} joint angles, got "
                                 f"{len(self.q0)}")
@@ -78,7 +82,8 @@ class MockArm(Node):
     def _tick(self) -> None:
         now = time.monotonic()
         dt, self._last = now - self._last, now
-        if now - self._command_at > float(self.cfg.command_timeout_s):
+        timeout = float(self.cfg.command_timeout_s)
+        if timeout > 0 and now - self._command_at > timeout:
             self.qd = np.zeros(panda.NUM_JOINTS)
         free = self.q + self.qd * dt
         self.q = np.clip(free, panda.Q_MIN_RAD, panda.Q_MAX_RAD)

@@ -2,7 +2,7 @@
 frame (seed SEED's fling, looped by the camera bridge), watched for SECONDS of wall time.
 
     PYTHONPATH=. .venv/bin/python docs/results/scripts/cell_dry_run.py --seconds 90 \
-        [--pause-at lift] [--domain 77]
+        [--pause-at lift | --kill-controller-at lift [--no-guard]] [--domain 77]
 
 Prints: the stages the controller went through (ticks in each), the corrected graph's age
 when it reached this watcher (stamp against the wall clock: p50 / p99 / max, and the longest
@@ -10,7 +10,15 @@ gap between two), and the dynamics node's counters from /diagnostics (frames, he
 tracks that came before their graph, held_tracks_taken: those whose graph then came,
 dropped_inputs). With --pause-at STAGE it pauses the
 controller (`topofold control pause`) when it first enters STAGE, for 3 s, and prints how
-fast the mock arm came to rest and that it moved on after resume.
+fast the mock arm came to rest and that it moved on after resume. It also prints the command
+guard's counters (timeouts: the commands stopped while the arm moved; clipped, rejected).
+
+With --kill-controller-at STAGE the mock arm runs outside the launch, as a real arm's driver
+does, holding its last command as a JointGroupVelocityController does, and the controller is
+SIGKILLed once it is in STAGE with the arm moving: it prints how fast the arm was moving, how
+long it took to come to rest and how far its joints went after the kill. --no-guard sends the
+controller's commands straight to the arm (the command guard then hears nothing): the
+baseline, an arm left at its last command.
 """
 
 from __future__ import annotations
@@ -51,6 +59,10 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--domain", type=int, default=77)
     ap.add_argument("--pause-at", default="", help="a stage to pause the controller in, 3 s")
+    ap.add_argument("--kill-controller-at", default="",
+                    help="a stage to SIGKILL the controller in, with the arm moving")
+    ap.add_argument("--no-guard", action="store_true",
+                    help="the controller commands the arm directly (no command guard)")
     ap.add_argument("--log", type=Path, default=None, help="the launcher's output, to this file")
     args = ap.parse_args()
     env = {**os.environ, "ROS_DOMAIN_ID": str(args.domain),
@@ -68,10 +80,17 @@ def main() -> int:
 
     tmp = Path(tempfile.mkdtemp(prefix="cell_dry_run_"))
     calib = footage(tmp, args.seed)
+    kill = args.kill_controller_at
+    arm = subprocess.Popen([sys.executable, "-m", "topofold_control.nodes.mock_arm",
+                            "--ros-args", "-p", "command_timeout_s:=0.0"], env=env,
+                           start_new_session=True) if kill else None
     launch = subprocess.Popen(
-        [sys.executable, "-m", "topofold.cli", "launch", "cell", "--with", "mock_arm",
+        [sys.executable, "-m", "topofold.cli", "launch", "cell",
+         *([] if kill else ["--with", "mock_arm"]),
          "-p", f"camera_bridge.source:={tmp / 'footage'}", "-p", f"*.calibration:={calib}",
-         "-p", "camera_bridge.loop:=true"], env=env, start_new_session=True,
+         "-p", "camera_bridge.loop:=true",
+         *(["-p", "controller.command_topic:=/velocity_controller/commands"]
+           if args.no_guard else [])], env=env, start_new_session=True,
         stdout=args.log.open("w") if args.log else subprocess.DEVNULL, stderr=subprocess.STDOUT)
     rclpy.init()
     node = Node("cell_dry_run")
@@ -81,7 +100,9 @@ def main() -> int:
     ages: list[float] = []
     arrivals: list[float] = []
     dyn: dict[str, str] = {}
+    guard: dict[str, str] = {}
     joints: list[tuple[float, np.ndarray]] = []
+    speeds: list[float] = []  # the joint states' largest |velocity|, rad/s
 
     def on_status(m: String) -> None:
         s = decode(m.data)
@@ -97,18 +118,26 @@ def main() -> int:
 
     node.create_subscription(String, "/topofold/fold_status", on_status, reliable)
     node.create_subscription(String, "/topofold/graph", on_graph, reliable)
-    node.create_subscription(
-        DiagnosticArray, "/diagnostics",
-        lambda m: [dyn.update({kv.key: kv.value for kv in s.values})
-                   for s in m.status if s.name == "dynamics"], 10)
-    node.create_subscription(JointState, "/joint_states",
-                             lambda m: joints.append((time.monotonic(),
-                                                      np.array(m.position[:7]))), 50)
-    paused_report = ""
+    def on_diagnostics(m: DiagnosticArray) -> None:
+        for s in m.status:
+            if s.name in ("dynamics", "command_guard"):
+                (dyn if s.name == "dynamics" else guard).update(
+                    {kv.key: kv.value for kv in s.values})
+
+    def on_joints(m: JointState) -> None:
+        joints.append((time.monotonic(), np.array(m.position[:7])))
+        speeds.append(float(np.abs(m.velocity[:7]).max()) if len(m.velocity) >= 7 else 0.0)
+
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, 10)
+    node.create_subscription(JointState, "/joint_states", on_joints, 50)
+    paused_report = kill_report = ""
     end = time.monotonic() + args.seconds
     try:
         while time.monotonic() < end and launch.poll() is None:
             rclpy.spin_once(node, timeout_sec=0.05)
+            if kill and order and order[-1] == kill and speeds and speeds[-1] > 0.05:
+                kill_report = kill_controller(launch.pid, node, joints, speeds)
+                break
             if args.pause_at and not paused_report and order and order[-1] == args.pause_at:
                 t0 = time.monotonic()
                 subprocess.run([sys.executable, "-m", "topofold.cli", "control", "pause"],
@@ -136,9 +165,11 @@ def main() -> int:
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
-        if launch.poll() is None:
-            stop_process_group(launch)
-    print(f"cell dry run, seed {args.seed}'s fling as footage, {args.seconds:.0f} s")
+        for proc in (launch, arm):
+            if proc is not None and proc.poll() is None:
+                stop_process_group(proc)
+    print(f"cell dry run, seed {args.seed}'s fling as footage, {args.seconds:.0f} s"
+          + (", no command guard" if args.no_guard else ""))
     print("stages in order: " + " -> ".join(order))
     print("ticks per stage: " + ", ".join(f"{k} {v}" for k, v in ticks.items()))
     if ages:
@@ -151,9 +182,51 @@ def main() -> int:
                                         ("frames", "held_tracks", "held_tracks_taken",
                                          "dropped_inputs",
                                          "dropped_outputs")))
-    if paused_report:
-        print(paused_report)
+    print("command guard: " + ", ".join(f"{k} {guard.get(k, '?')}" for k in
+                                        ("forwarded", "clipped", "rejected", "timeouts",
+                                         "brake_steps", "longest_gap_s")))
+    for report in (paused_report, kill_report):
+        if report:
+            print(report)
     return 0
+
+
+def kill_controller(launcher: int, node, joints: list, speeds: list) -> str:
+    """SIGKILL the launcher's controller; watch the arm for 3 s; what it did."""
+    import signal
+
+    import rclpy
+
+    pid = next(int(p.name) for p in Path("/proc").iterdir() if p.name.isdigit()
+               and _ppid(p) == launcher and b"topofold_control.node" in _cmdline(p).split(b"\0"))
+    speed, n0 = speeds[-1], len(joints)
+    os.kill(pid, signal.SIGKILL)
+    killed = time.monotonic()
+    while time.monotonic() < killed + 3.0:
+        rclpy.spin_once(node, timeout_sec=0.02)
+    after = joints[n0:]
+    moving = [t for (t, _), v in zip(after, speeds[n0:], strict=True) if v > 0]
+    rest_s = (moving[-1] - killed) if moving else 0.0
+    travel = np.abs(after[-1][1] - joints[n0 - 1][1]).max() if after else float("nan")
+    still = speeds[-1] > 0
+    return (f"controller SIGKILLed with the arm at {speed:.2f} rad/s (its fastest joint): "
+            + (f"still moving at {speeds[-1]:.2f} rad/s 3 s later" if still else
+               f"at rest {rest_s:.2f} s after the kill")
+            + f"; the joints went {travel:.3f} rad (the most of one) after the kill")
+
+
+def _ppid(proc: Path) -> int:
+    try:
+        return int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, IndexError, ValueError):
+        return -1
+
+
+def _cmdline(proc: Path) -> bytes:
+    try:
+        return (proc / "cmdline").read_bytes()
+    except OSError:
+        return b""
 
 
 if __name__ == "__main__":
