@@ -10,13 +10,16 @@ gap between two), and the dynamics node's counters from /diagnostics (frames, he
 tracks that came before their graph, held_tracks_taken: those whose graph then came,
 dropped_inputs). With --pause-at STAGE it pauses the
 controller (`topofold control pause`) when it first enters STAGE, for 3 s, and prints how
-fast the mock arm came to rest and that it moved on after resume. It also prints the command
-guard's counters (timeouts: the commands stopped while the arm moved; clipped, rejected).
+fast the mock arm came to rest and that it moved on after resume. It also prints the gaps
+between the controller's joint velocity commands (its servo's 30 Hz as the arm's side sees
+it), the controller's longest tick and plan, and the command guard's counters (timeouts: the
+commands stopped while the arm moved; clipped, rejected).
 
 With --kill-controller-at STAGE the mock arm runs outside the launch, as a real arm's driver
 does, holding its last command as a JointGroupVelocityController does, and the controller is
-SIGKILLed once it is in STAGE with the arm moving: it prints how fast the arm was moving, how
-long it took to come to rest and how far its joints went after the kill. --no-guard sends the
+SIGKILLed once it is in STAGE with the arm moving (--signal STOP: frozen, a hung controller
+that the launcher cannot see die): it prints how fast the arm was moving, how long it took to
+come to rest and how far its joints went after the signal. --no-guard sends the
 controller's commands straight to the arm (the command guard then hears nothing): the
 baseline, an arm left at its last command.
 """
@@ -61,6 +64,8 @@ def main() -> int:
     ap.add_argument("--pause-at", default="", help="a stage to pause the controller in, 3 s")
     ap.add_argument("--kill-controller-at", default="",
                     help="a stage to SIGKILL the controller in, with the arm moving")
+    ap.add_argument("--signal", choices=("KILL", "STOP"), default="KILL",
+                    help="with --kill-controller-at: SIGKILL, or SIGSTOP (a hang)")
     ap.add_argument("--no-guard", action="store_true",
                     help="the controller commands the arm directly (no command guard)")
     ap.add_argument("--log", type=Path, default=None, help="the launcher's output, to this file")
@@ -73,7 +78,7 @@ def main() -> int:
     from rclpy.node import Node
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
-    from std_msgs.msg import String
+    from std_msgs.msg import Float64MultiArray, String
 
     from msgs_json import decode
     from topofold.ros.common import stop_process_group
@@ -101,6 +106,8 @@ def main() -> int:
     arrivals: list[float] = []
     dyn: dict[str, str] = {}
     guard: dict[str, str] = {}
+    ctl: dict[str, str] = {}
+    command_at: list[float] = []
     joints: list[tuple[float, np.ndarray]] = []
     speeds: list[float] = []  # the joint states' largest |velocity|, rad/s
 
@@ -120,15 +127,19 @@ def main() -> int:
     node.create_subscription(String, "/topofold/graph", on_graph, reliable)
     def on_diagnostics(m: DiagnosticArray) -> None:
         for s in m.status:
-            if s.name in ("dynamics", "command_guard"):
-                (dyn if s.name == "dynamics" else guard).update(
-                    {kv.key: kv.value for kv in s.values})
+            into = {"dynamics": dyn, "command_guard": guard, "controller": ctl}.get(s.name)
+            if into is not None:
+                into.update({kv.key: kv.value for kv in s.values})
 
     def on_joints(m: JointState) -> None:
         joints.append((time.monotonic(), np.array(m.position[:7])))
         speeds.append(float(np.abs(m.velocity[:7]).max()) if len(m.velocity) >= 7 else 0.0)
 
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, 10)
+    node.create_subscription(  # the controller's own commands, before the guard
+        Float64MultiArray, "/velocity_controller/commands" if args.no_guard
+        else "/topofold/velocity_commands", lambda m: command_at.append(time.monotonic()),
+        reliable)
     node.create_subscription(JointState, "/joint_states", on_joints, 50)
     paused_report = kill_report = ""
     end = time.monotonic() + args.seconds
@@ -136,7 +147,7 @@ def main() -> int:
         while time.monotonic() < end and launch.poll() is None:
             rclpy.spin_once(node, timeout_sec=0.05)
             if kill and order and order[-1] == kill and speeds and speeds[-1] > 0.05:
-                kill_report = kill_controller(launch.pid, node, joints, speeds)
+                kill_report = kill_controller(launch.pid, node, joints, speeds, args.signal)
                 break
             if args.pause_at and not paused_report and order and order[-1] == args.pause_at:
                 t0 = time.monotonic()
@@ -182,6 +193,13 @@ def main() -> int:
                                         ("frames", "held_tracks", "held_tracks_taken",
                                          "dropped_inputs",
                                          "dropped_outputs")))
+    if len(command_at) > 1:
+        gaps = np.diff(command_at)
+        print(f"controller's commands {len(command_at)}: gap p50 {np.median(gaps) * 1e3:.0f} "
+              f"ms, p99 {np.percentile(gaps, 99) * 1e3:.0f} ms, max {gaps.max() * 1e3:.0f} ms; "
+              f"over 0.1 s {int((gaps > 0.1).sum())}, over 0.25 s {int((gaps > 0.25).sum())}")
+    print("controller: " + ", ".join(f"{k} {ctl.get(k, '?')}" for k in
+                                     ("tick_ms_p99", "tick_ms_max", "plan_ms_max")))
     print("command guard: " + ", ".join(f"{k} {guard.get(k, '?')}" for k in
                                         ("forwarded", "clipped", "rejected", "timeouts",
                                          "brake_steps", "longest_gap_s")))
@@ -191,8 +209,8 @@ def main() -> int:
     return 0
 
 
-def kill_controller(launcher: int, node, joints: list, speeds: list) -> str:
-    """SIGKILL the launcher's controller; watch the arm for 3 s; what it did."""
+def kill_controller(launcher: int, node, joints: list, speeds: list, sig: str) -> str:
+    """SIGKILL (SIGSTOP) the launcher's controller; watch the arm for 3 s; what it did."""
     import signal
 
     import rclpy
@@ -200,7 +218,7 @@ def kill_controller(launcher: int, node, joints: list, speeds: list) -> str:
     pid = next(int(p.name) for p in Path("/proc").iterdir() if p.name.isdigit()
                and _ppid(p) == launcher and b"topofold_control.node" in _cmdline(p).split(b"\0"))
     speed, n0 = speeds[-1], len(joints)
-    os.kill(pid, signal.SIGKILL)
+    os.kill(pid, signal.Signals[f"SIG{sig}"])
     killed = time.monotonic()
     while time.monotonic() < killed + 3.0:
         rclpy.spin_once(node, timeout_sec=0.02)
@@ -209,10 +227,12 @@ def kill_controller(launcher: int, node, joints: list, speeds: list) -> str:
     rest_s = (moving[-1] - killed) if moving else 0.0
     travel = np.abs(after[-1][1] - joints[n0 - 1][1]).max() if after else float("nan")
     still = speeds[-1] > 0
-    return (f"controller SIGKILLed with the arm at {speed:.2f} rad/s (its fastest joint): "
+    if sig == "STOP":
+        os.kill(pid, signal.SIGKILL)  # a frozen process would hold the launch up
+    return (f"controller SIG{sig} with the arm at {speed:.2f} rad/s (its fastest joint): "
             + (f"still moving at {speeds[-1]:.2f} rad/s 3 s later" if still else
-               f"at rest {rest_s:.2f} s after the kill")
-            + f"; the joints went {travel:.3f} rad (the most of one) after the kill")
+               f"at rest {rest_s:.2f} s after the signal")
+            + f"; the joints went {travel:.3f} rad (the most of one) after the signal")
 
 
 def _ppid(proc: Path) -> int:
