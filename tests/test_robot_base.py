@@ -382,7 +382,7 @@ def test_calibrate_check_draws_the_arm_by_its_kinematics(tmp_path: Path, capsys)
 def test_doctor_checks_that_the_camera_the_workspace_and_the_arm_fit(tmp_path: Path,
                                                                      capsys) -> None:
     from topofold.ros import doctor
-    from topofold_control.arm import POSTURE_Q_RAD
+    from topofold_control.arm import POSTURE_Q_RAD, Workspace
     from topofold_control.cell_layout import cell_layout
     from topofold_perception.types import CameraModel
     from topofold_sim.camera import CameraConfig
@@ -414,3 +414,17 @@ def test_doctor_checks_that_the_camera_the_workspace_and_the_arm_fit(tmp_path: P
     assert topofold_main(["doctor", "--skip", *doctor.CHECKS, "--robot-base", str(base),
                           "--calibration", str(calib), "--home-q", "0,0,0,0,0,0"]) == 1
     assert "--home-q: 6 angles given, the Panda has 7" in capsys.readouterr().err
+    # the controller's own workspace box: a smaller table is a smaller area seen
+    small = doctor.check_cell(calib, base, workspace=Workspace((-0.2, -0.2, 0.0),
+                                                               (0.2, 0.2, 0.3)))
+    assert "of the workspace's 0.16 m²" in small.detail, small
+    assert topofold_main(["doctor", "--skip", *doctor.CHECKS, "--robot-base", str(base),
+                          "--calibration", str(calib), "--workspace-lo=-0.2,-0.2,0",
+                          "--workspace-hi", "0.2,0.2,0.3"]) == 0
+    assert "of the workspace's 0.16 m²" in capsys.readouterr().out
+    assert topofold_main(["doctor", "--skip", *doctor.CHECKS, "--robot-base", str(base),
+                          "--calibration", str(calib), "--workspace-hi", "0.2,0.2"]) == 1
+    assert "--workspace-hi '0.2,0.2': give x,y,z" in capsys.readouterr().err
+    assert topofold_main(["doctor", "--skip", *doctor.CHECKS, "--robot-base", str(base),
+                          "--calibration", str(calib), "--workspace-hi=-0.9,0,0.3"]) == 1
+    assert "every lo below its hi" in capsys.readouterr().err

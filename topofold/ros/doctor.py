@@ -60,6 +60,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--home-q", default=None, metavar="Q1,...,Q7",
                         help="with --calibration and --robot-base: the controller's home_q to "
                              "check out of view (default the bench's)")
+    parser.add_argument("--workspace-lo", default=None, metavar="X,Y,Z",
+                        help="with --calibration and --robot-base: the controller's "
+                             "workspace_lo (m, table frame; default the bench's)")
+    parser.add_argument("--workspace-hi", default=None, metavar="X,Y,Z",
+                        help="with --calibration and --robot-base: the controller's "
+                             "workspace_hi")
     parser.add_argument("--camera", default=None, metavar="SOURCE",
                         help="also read a frame from this camera: /dev/videoN, a video or an "
                              "image folder (with --calibration: at its size)")
@@ -355,8 +361,8 @@ def check_robot_base(path: Path) -> Check:
 CELL_REACH_WARN = 0.5  # of the seen workspace, the least share the arm should reach
 
 
-def check_cell(calibration_path: Path, base_path: Path, home_q: tuple[float, ...] | None = None
-               ) -> Check:
+def check_cell(calibration_path: Path, base_path: Path, home_q: tuple[float, ...] | None = None,
+               workspace=None) -> Check:
     """The camera, the workspace box and the arm fit together (``cell_layout``): the camera
     sees the workspace's table, the arm reaches most of what is seen, and at home the arm is
     out of the image."""
@@ -373,7 +379,7 @@ def check_cell(calibration_path: Path, base_path: Path, home_q: tuple[float, ...
     if calibration.R_cam_table is None:
         return Check("cell", FAIL, "the calibration has no table pose",
                      f"topofold calibrate table IMAGE --calibration {calibration_path}")
-    layout = cell_layout(calibration.camera_model(), base,
+    layout = cell_layout(calibration.camera_model(), base, workspace=workspace,
                          home_q=home_q if home_q is not None else panda.HOME_Q_RAD)
     detail = layout.describe()
     if layout.seen_area_m2 <= 0:
@@ -461,6 +467,30 @@ def _home_q(args: argparse.Namespace) -> tuple[float, ...] | None:
     return None if text is None else tuple(panda.parse_joint_angles(text, "--home-q"))
 
 
+def _workspace(args: argparse.Namespace):
+    """The --workspace-lo/--workspace-hi box (either falls back to the bench's), or None."""
+    from topofold.errors import TopofoldError
+    from topofold_control.arm import Workspace
+
+    given = {k: getattr(args, f"workspace_{k}", None) for k in ("lo", "hi")}
+    if all(v is None for v in given.values()):
+        return None
+    corners = {}
+    for k, text in given.items():
+        if text is None:
+            corners[k] = getattr(Workspace(), k)
+            continue
+        try:
+            values = tuple(float(v) for v in text.replace(" ", "").strip("[]").split(","))
+        except ValueError:
+            values = ()
+        if len(values) != 3:
+            raise TopofoldError(f"--workspace-{k} {text!r}: give x,y,z in m (table frame), "
+                                f"e.g. --workspace-{k}=-0.4,-0.3,0.0")
+        corners[k] = values
+    return Workspace(corners["lo"], corners["hi"])  # a lo above its hi: said by Workspace
+
+
 def run(args: argparse.Namespace) -> int:
     unknown = [s for s in args.skip if s not in CHECKS]
     if unknown:
@@ -478,7 +508,9 @@ def run(args: argparse.Namespace) -> int:
         extra["robot_base"] = lambda: check_robot_base(args.robot_base)
     if args.calibration is not None and getattr(args, "robot_base", None) is not None:
         home_q = _home_q(args)  # a bad --home-q is the command's error, not a check's
-        extra["cell"] = lambda: check_cell(args.calibration, args.robot_base, home_q)
+        workspace = _workspace(args)  # so is a bad box
+        extra["cell"] = lambda: check_cell(args.calibration, args.robot_base, home_q,
+                                           workspace)
     if not names and not extra:
         from topofold.errors import TopofoldError
 
