@@ -23,7 +23,8 @@ nodes:
   - name: extractor
     module: topofold_perception.node
     parameters: {role: extractor, perception: model, calibration: "",
-                 extract_when: between_folds, extract_period_s: 1.0}
+                 extract_when: between_folds, extract_period_s: 1.0,
+                 wait_for_subscribers: "tracker,dynamics"}
   - name: tracker
     module: topofold_perception.node
     parameters: {role: tracker, calibration: ""}
