@@ -30,6 +30,7 @@ where the fold was.
 
 from __future__ import annotations
 
+import collections
 import time
 from dataclasses import dataclass
 
@@ -151,6 +152,7 @@ class ControllerNode(Node):
         self._last_reason = ""
         self._subscriber_wait = BoundedWait(float(cfg.subscriber_wait_s))
         self.tick_ms: list[float] = []
+        self.command_ms = collections.deque(maxlen=300)  # tick's start -> its command sent
 
         reliable = QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE)
         self._cmd_pub = self.create_publisher(Float64MultiArray, str(cfg.command_topic), 10)
@@ -327,7 +329,7 @@ class ControllerNode(Node):
         self._holding_node = bool(out.action.gripper) and out.action.grasped_node is not None \
             and self._graph is not None and \
             any(n.id == out.action.grasped_node for n in self._graph.nodes)
-        self._publish(out)
+        self._publish(out, t0)
         if self.cfg.exit_when_done and self.cfg.max_sim_s and now >= self.cfg.max_sim_s \
                 and not out.status.done and not self.finished.done():
             self.get_logger().warning(f"{now:.1f} s of sim time and not done "
@@ -358,13 +360,25 @@ class ControllerNode(Node):
         return ticks
 
     # --- outputs --------------------------------------------------------------------------
-    def _publish(self, out: ControllerOutput) -> None:
-        # action and status first: the dynamics node needs them before the next frame
+    def _publish(self, out: ControllerOutput, t0: float) -> None:
+        """The tick's outputs. In lockstep the action and status go first: the dynamics node
+        needs them before the frame the command produces. Free-running, the command goes
+        first: each publish wakes its subscribers, and on a loaded machine the kernel runs
+        them before this node goes on (in the cell's dry run on 2 cores the action took
+        3.5 ms and the gripper 2.5 ms per publish of wall time, for 3.7 ms of this node's
+        CPU per tick), so a command published last left 8-10 ms after the tick began."""
+        command = Float64MultiArray(data=[float(x) for x in out.qd])
+        if self.cfg.tick_timer:
+            self._cmd_pub.publish(command)
+            self.command_ms.append((time.perf_counter() - t0) * 1e3)
+            self._grip_pub.publish(Bool(data=bool(out.close_gripper)))
         self._action_pub.publish(String(data=encode(out.action)))
         self._status_pub.publish(String(data=encode(out.status)))
         self._marker_pub.publish(markers(out, self._graph, self.get_clock().now().to_msg()))
-        self._grip_pub.publish(Bool(data=bool(out.close_gripper)))
-        self._cmd_pub.publish(Float64MultiArray(data=[float(x) for x in out.qd]))
+        if not self.cfg.tick_timer:
+            self._grip_pub.publish(Bool(data=bool(out.close_gripper)))
+            self._cmd_pub.publish(command)
+            self.command_ms.append((time.perf_counter() - t0) * 1e3)
 
     def _publish_diagnostics(self) -> None:
         ms = self.tick_ms[-300:]
@@ -381,6 +395,12 @@ class ControllerNode(Node):
                           KeyValue(key="tick_ms_p99",
                                    value=f"{np.percentile(ms, 99):.3f}" if ms else "n/a"),
                           KeyValue(key="tick_ms_max", value=f"{max(ms):.3f}" if ms else "n/a"),
+                          KeyValue(key="command_ms_p50",
+                                   value=f"{np.percentile(self.command_ms, 50):.3f}"
+                                   if self.command_ms else "n/a"),
+                          KeyValue(key="command_ms_p99",
+                                   value=f"{np.percentile(self.command_ms, 99):.3f}"
+                                   if self.command_ms else "n/a"),
                           KeyValue(key="plan_ms_max", value=f"{max(self.core.plan_s) * 1e3:.1f}"
                                    if self.core.plan_s else "n/a")]
         msg = DiagnosticArray(status=[status])

@@ -199,7 +199,8 @@ def main() -> int:
               f"ms, p99 {np.percentile(gaps, 99) * 1e3:.0f} ms, max {gaps.max() * 1e3:.0f} ms; "
               f"over 0.1 s {int((gaps > 0.1).sum())}, over 0.25 s {int((gaps > 0.25).sum())}")
     print("controller: " + ", ".join(f"{k} {ctl.get(k, '?')}" for k in
-                                     ("tick_ms_p99", "tick_ms_max", "plan_ms_max")))
+                                     ("tick_ms_p99", "tick_ms_max", "command_ms_p50",
+                                      "command_ms_p99", "plan_ms_max")))
     print("command guard: " + ", ".join(f"{k} {guard.get(k, '?')}" for k in
                                         ("forwarded", "clipped", "rejected", "timeouts",
                                          "brake_steps", "longest_gap_s")))
