@@ -124,3 +124,36 @@ def test_the_guard_brakes_an_arm_whose_controller_went_silent(ros_env) -> None:
         for proc in (guard, arm):
             if proc.poll() is None:
                 stop_process_group(proc)
+
+
+CRASHING_NODE = '''
+import sys
+from rclpy.node import Node
+from topofold.ros.common import run_node
+
+class Crashing(Node):
+    def __init__(self):
+        super().__init__("crashing")
+        self.ticks = 0
+        self.create_timer(0.01, self.tick)
+
+    def tick(self):
+        self.ticks += 1
+        if self.ticks == 3:
+            raise RuntimeError("a bug in the tick")
+
+def stop(node):
+    print(f"stopped after {node.ticks} ticks", flush=True)
+
+run_node(Crashing, sys.argv[1:], on_interrupt=stop)
+'''
+
+
+def test_a_node_whose_callback_crashes_stops_as_on_ctrl_c_first(ros_env) -> None:
+    """run_node's on_interrupt (the controller's and the guard's braking) runs when a
+    callback raises, then the traceback exits the process with 1."""
+    done = subprocess.run([sys.executable, "-c", CRASHING_NODE], env=ros_env,
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 1, done
+    assert "stopped after 3 ticks" in done.stdout, done
+    assert "RuntimeError: a bug in the tick" in done.stderr, done

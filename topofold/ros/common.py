@@ -337,6 +337,18 @@ def _interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
+def _run_on_interrupt(on_interrupt: Callable[[Node], None] | None, node: Node | None) -> None:
+    if on_interrupt is None or node is None or not rclpy.ok():
+        return
+    try:
+        on_interrupt(node)
+    except KeyboardInterrupt:  # a second Ctrl-C: stop now
+        pass
+    except Exception as err:  # noqa: BLE001 - the first error is the one to report
+        print(f"{node.get_name()}: stopping after an error, and that failed too: {err!r}",
+              file=sys.stderr, flush=True)
+
+
 def run_node(make_node: Callable[[], Node], args: list[str] | None = None,
              finished: Callable[[Node], Future] | None = None,
              on_interrupt: Callable[[Node], None] | None = None) -> None:
@@ -347,7 +359,9 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None,
 
     ``on_interrupt(node)`` runs on Ctrl-C or SIGTERM while the node can still publish (the
     controller brakes the arm to rest): rclpy's own signal handlers, which shut the context
-    down at once, are then not installed, and both signals raise KeyboardInterrupt."""
+    down at once, are then not installed, and both signals raise KeyboardInterrupt. It also
+    runs when a callback raises (a bug in a tick must not leave the arm at its last command),
+    before the exception goes on to exit the process with its traceback."""
     from rclpy.signals import SignalHandlerOptions
 
     if on_interrupt is None:
@@ -369,17 +383,17 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None,
         else:
             rclpy.spin_until_future_complete(node, finished(node))
     except KeyboardInterrupt:
-        if on_interrupt is not None and node is not None and rclpy.ok():
-            try:
-                on_interrupt(node)
-            except KeyboardInterrupt:  # a second Ctrl-C: stop now
-                pass
+        _run_on_interrupt(on_interrupt, node)
     except ExternalShutdownException:
         pass
     except TopofoldError as err:  # a setting the node cannot take: said, without a traceback
+        _run_on_interrupt(on_interrupt, node)  # (raised mid-spin: the node stops as on Ctrl-C)
         print(f"{getattr(make_node, '__name__', 'node')}: error: {err}", file=sys.stderr,
               flush=True)
         raise SystemExit(2) from None
+    except Exception:  # a callback crashed: stop as on Ctrl-C (the arm braked), then the trace
+        _run_on_interrupt(on_interrupt, node)
+        raise
     finally:
         if node is not None:
             node.destroy_node()
