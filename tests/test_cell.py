@@ -38,6 +38,15 @@ def footage(sim_observation, tmp_path):
     return folder, calib
 
 
+def launch_cell(ros_env, footage, *extra: str) -> subprocess.Popen:
+    """``topofold launch cell`` on the looped footage, in its own process group."""
+    folder, calib = footage
+    return subprocess.Popen(
+        [sys.executable, "-m", "topofold.cli", "launch", "cell", *extra,
+         "-p", f"camera_bridge.source:={folder}", "-p", f"*.calibration:={calib}",
+         "-p", "camera_bridge.loop:=true"], env=ros_env, start_new_session=True)
+
+
 def test_the_cell_profile_folds_on_footage_with_a_mock_arm(ros_env, footage) -> None:
     import rclpy
     from rclpy.node import Node
@@ -49,7 +58,6 @@ def test_the_cell_profile_folds_on_footage_with_a_mock_arm(ros_env, footage) -> 
     from topofold.ros.common import stop_process_group
     from topofold_sim import panda
 
-    folder, calib = footage
 
     def operator(verb: str, timeout_s: float = 30.0) -> subprocess.CompletedProcess:
         return subprocess.run([sys.executable, "-m", "topofold.cli", "control", verb,
@@ -58,10 +66,7 @@ def test_the_cell_profile_folds_on_footage_with_a_mock_arm(ros_env, footage) -> 
 
     alone = operator("pause", 0.5)  # no controller yet: a clear error, not a hang
     assert alone.returncode == 1 and "no service /controller/pause" in alone.stderr, alone
-    launch = subprocess.Popen(
-        [sys.executable, "-m", "topofold.cli", "launch", "cell", "--with", "mock_arm",
-         "-p", f"camera_bridge.source:={folder}", "-p", f"*.calibration:={calib}",
-         "-p", "camera_bridge.loop:=true"], env=ros_env, start_new_session=True)
+    launch = launch_cell(ros_env, footage, "--with", "mock_arm")
     rclpy.init()
     node = Node("cell_test")
     reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
@@ -157,14 +162,10 @@ def test_a_killed_controller_leaves_the_arm_braked_by_the_command_guard(ros_env,
     from msgs_json import decode
     from topofold.ros.common import stop_process_group
 
-    folder, calib = footage
     arm = subprocess.Popen([sys.executable, "-m", "topofold_control.nodes.mock_arm",
                             "--ros-args", "-p", "command_timeout_s:=0.0"], env=ros_env,
                            start_new_session=True)
-    launch = subprocess.Popen(
-        [sys.executable, "-m", "topofold.cli", "launch", "cell",
-         "-p", f"camera_bridge.source:={folder}", "-p", f"*.calibration:={calib}",
-         "-p", "camera_bridge.loop:=true"], env=ros_env, start_new_session=True)
+    launch = launch_cell(ros_env, footage)
     rclpy.init()
     node = Node("cell_kill_test")
     reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
