@@ -58,7 +58,6 @@ def test_the_cell_profile_folds_on_footage_with_a_mock_arm(ros_env, footage) -> 
     from topofold.ros.common import stop_process_group
     from topofold_sim import panda
 
-
     def operator(verb: str, timeout_s: float = 30.0) -> subprocess.CompletedProcess:
         return subprocess.run([sys.executable, "-m", "topofold.cli", "control", verb,
                                "--timeout-s", str(timeout_s)], env=ros_env,
