@@ -130,18 +130,16 @@ def test_a_bad_setting_says_what_to_give(kwargs) -> None:
         GuardConfig(**kwargs)
 
 
-def test_a_late_command_may_change_the_velocity_by_the_time_it_took() -> None:
-    guard = CommandGuard()
+def test_a_late_command_is_held_to_one_periods_step_as_the_controller_holds_itself() -> None:
+    """The controller limits each command against its last one over its fixed period, so
+    the guard does the same whatever the gap (a late tick is not a licence to jump)."""
     target = np.zeros(7)
     target[0] = 0.4
-    ramp_up(guard, target, ticks=10)
-    t = 10 * PERIOD
-    late = target.copy()
-    late[0] += 15.0 * 0.08  # joint 1 at its limit over the 0.08 s since the last command
-    out = guard.command(late, t + 0.08 - PERIOD)
-    assert out[0] == pytest.approx(late[0]) and guard.counts.clipped == 0
-    # the same change one period after: clipped to one period's step
-    guard2 = CommandGuard()
-    ramp_up(guard2, target, ticks=10)
-    out = guard2.command(late, t)
-    assert out[0] == pytest.approx(0.4 + 15.0 * PERIOD) and guard2.counts.clipped == 1
+    jump = target.copy()
+    jump[0] += 15.0 * 0.08  # what joint 1's limit would allow over an 0.08 s gap
+    for gap in (PERIOD, 0.08):
+        guard = CommandGuard()
+        ramp_up(guard, target, ticks=10)
+        out = guard.command(jump, 9 * PERIOD + gap)
+        assert out[0] == pytest.approx(0.4 + 15.0 * PERIOD) and guard.counts.clipped == 1
+        assert guard.counts.longest_gap_s == pytest.approx(gap)

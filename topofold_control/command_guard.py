@@ -6,10 +6,10 @@ is SIGKILLed or hangs leaves the arm moving at its last joint velocities. The gu
 command topic between the two and
 
 - forwards every valid command at once (7 finite joint velocities), within the Panda's
-  datasheet velocity limits, an acceleration step of at most ``qdd_max * dt`` from what it
-  sent before (dt: the controller's period, or the gap since its last command when longer
-  and under the timeout), and, while the joint states are fresh, the speed from which each
-  joint can still stop before its position limit (``sqrt(2 * qdd_max * room)``);
+  datasheet velocity limits, an acceleration step of at most ``qdd_max * period_s`` from what
+  it sent before (the controller's own limit, over its fixed period, is 90 % of that), and,
+  while the joint states are fresh, the speed from which each joint can still stop before
+  its position limit (``sqrt(2 * qdd_max * room)``);
 - rejects anything else (a NaN, the wrong length) and counts it;
 - when no valid command has come for ``timeout_s``, brakes the arm from the last velocity it
   sent to rest along a straight line in joint space, every joint reaching zero together at
@@ -48,7 +48,6 @@ class GuardConfig:
     # the guard's own check and braking period (s): how often it looks for a timeout
     tick_s: float = 0.01
     # the controller's period (s): each command may change the velocity by qdd_max * period_s
-    # (by qdd_max * gap after a longer gap under timeout_s)
     period_s: float = 1.0 / 30.0
     # joint states older than this (s) are not used for the position limits
     max_state_age_s: float = 0.2
@@ -119,18 +118,13 @@ class CommandGuard:
             self.counts.last_reject = (f"{qd.size} values" if qd.shape != (NUM_JOINTS,)
                                        else "a value not finite")
             return None
-        # the time the controller's step is judged over: its period, or the gap since its
-        # last command when that was longer (a late tick may change the velocity more), but
-        # from a timeout or the first command, one period
-        dt = self.cfg.period_s
         if self._in_at is not None:
-            gap = now_s - self._in_at
-            self.counts.longest_gap_s = max(self.counts.longest_gap_s, gap)
-            if gap <= self.cfg.timeout_s:
-                dt = max(dt, gap)
+            self.counts.longest_gap_s = max(self.counts.longest_gap_s, now_s - self._in_at)
         self._in_at = float(now_s)
         self._brake, self._silent = None, False
-        lo, hi = self.bounds(now_s, dt)
+        # One period's step whatever the gap: the controller limits each command against its
+        # last one over its own fixed period, so a late tick changes no more than an early one.
+        lo, hi = self.bounds(now_s)
         out = np.clip(qd, lo, hi)
         if np.any(out != qd):
             self.counts.clipped += 1
@@ -176,11 +170,9 @@ class CommandGuard:
         return steps
 
     # --- the limits -----------------------------------------------------------------------
-    def bounds(self, now_s: float, dt_s: float | None = None
-               ) -> tuple[np.ndarray, np.ndarray]:
-        """Per joint [lo, hi] of the velocity a command may have now, ``dt_s`` (default the
-        controller's period) after the last."""
-        step = self.qdd_max * (self.cfg.period_s if dt_s is None else dt_s)
+    def bounds(self, now_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Per joint [lo, hi] of the velocity a command may have now."""
+        step = self.qdd_max * self.cfg.period_s
         hi = np.minimum(self.qd_max, self.out + step)
         lo = np.maximum(-self.qd_max, self.out - step)
         if self._q is not None and now_s - self._q_at <= self.cfg.max_state_age_s:
