@@ -22,6 +22,11 @@ damping), so in a healthy run the guard clips nothing; its counters say so. The 
 help when its own process dies with the controller's (a SIGKILL of both, the computer losing
 power): a real arm still needs its driver's own command timeout or the robot's stop button.
 
+Its bounds are its own, not the controller's ``DiffIK.bounds``: an independent second layer on
+the datasheet's limits (no margins or fractions), where a joint already too fast to stop
+before its limit brakes at the acceleration limit rather than jumping (the controller's
+choice, position first, is its own to make).
+
 Pure numpy, no ROS: the node (``topofold_control.nodes.command_guard``) is a thin shell.
 """
 
@@ -62,7 +67,7 @@ class GuardConfig:
             raise TopofoldError(f"command guard: timeout_s ({self.timeout_s} s) is shorter "
                                 f"than the controller's period ({self.period_s:.4f} s): every "
                                 f"command would time out; give timeout_s >= period_s "
-                                f"(3 periods is the default's margin)")
+                                f"(the default, 0.25 s, is 7.5 periods)")
 
 
 @dataclass

@@ -139,7 +139,7 @@ class ControllerConfig:
     # cell's own where its camera or mount differs from the bench's)
     home_q: tuple[float, ...] = panda.HOME_Q_RAD
     # Plan the next fold in a worker thread while the ticks hold the arm at home (a
-    # free-running servo: a body fold's crease search takes 0.5-1.2 s of Python, and planned in
+    # free-running servo: a body fold's crease search took 0.8-1.2 s of Python, and planned in
     # the tick it stopped the 30 Hz commands that long: session 39's dry run). False: in the
     # tick, so that in the sim's lockstep the plan is the same on every run and machine.
     plan_in_background: bool = False
@@ -387,7 +387,8 @@ class FoldController:
             self.belief = g  # the only graph open loop ever plans from
         if self.cfg.plan_in_background:
             if self._planning is None:
-                worker = threading.Thread(target=self._plan_into, args=(g, box := []),
+                box: list = []
+                worker = threading.Thread(target=self._plan_into, args=(g, box),
                                           name="fold-planner", daemon=True)
                 self._planning = (g, worker, box)
                 worker.start()

@@ -366,7 +366,7 @@ class ControllerNode(Node):
         first: each publish wakes its subscribers, and on a loaded machine the kernel runs
         them before this node goes on (in the cell's dry run on 2 cores the action took
         3.5 ms and the gripper 2.5 ms per publish of wall time, for 3.7 ms of this node's
-        CPU per tick), so a command published last left 8-10 ms after the tick began."""
+        CPU per tick), so a command published last left 11-13 ms (p50) after the tick began."""
         command = Float64MultiArray(data=[float(x) for x in out.qd])
         if self.cfg.tick_timer:
             self._cmd_pub.publish(command)

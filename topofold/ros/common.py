@@ -375,7 +375,7 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None,
     try:
         node = make_node()
         # What the node built (modules, models, the kinematics) is never garbage: freezing it
-        # keeps the collector's full passes from walking it mid-spin (a 70-130 ms pause of the
+        # keeps the collector's full passes from walking it mid-spin (a 70-126 ms pause of the
         # controller's servo in session 39's dry run of the cell).
         gc.freeze()
         if finished is None:
